@@ -1,0 +1,41 @@
+"""The exceptions of empc-cosim: each names the file, variable or option at fault and what would be valid."""
+from __future__ import annotations
+
+
+class CosimError(Exception):
+    """Base class of every error empc-cosim raises on purpose (the CLI prints these as one line)."""
+
+
+class FMUFileError(CosimError):
+    """The FMU file cannot be used: missing, not a zip, unsafe entries, no or invalid modelDescription.xml."""
+
+
+class FMUPlatformError(CosimError):
+    """The FMU has no binary for this platform and could not be built from its sources."""
+
+
+class FMUBuildError(CosimError):
+    """Exporting or compiling an FMU from a model definition failed."""
+
+
+class VariableError(CosimError, KeyError):
+    """A variable name is unknown, or used against its causality or variability."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class ValueRangeError(CosimError, ValueError):
+    """A value is non-finite or outside the variable's declared min/max."""
+
+
+class SimulationError(CosimError):
+    """Stepping the FMU failed (doStep or CVode error, NaN/inf outputs); carries time and FMU log."""
+
+
+class ControllerError(CosimError):
+    """A controller returned an input of the wrong shape, or a non-finite value."""
+
+
+class OptionError(CosimError, ValueError):
+    """A scenario, sweep or CLI option has the wrong type or value."""

@@ -1,0 +1,316 @@
+"""The co-simulation master: sample, call the controller, hold its input (ZOH), disturb, record.
+
+Time is an integer count of ticks (t_n = t_start + n * tick, no float drift). The master knows nothing
+of MPC: any object with `input_names`, `measurement_names`, `reset()` and `control(k, t, y)` will do.
+"""
+from __future__ import annotations
+
+import time as wallclock
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from cosim.disturbances import Realization
+from cosim.errors import ControllerError, OptionError, VariableError
+from cosim.plants.base import Plant
+from cosim.results import Result, ResultWriter
+from cosim.variables import check_names
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A sampled-data controller: at t_k it reads `measurement_names` and returns the inputs u_k.
+
+    `control` returns u_k (shape (len(input_names),)) or (u_k, diagnostics) with scalar values and
+    arrays under keys starting with "pred_".
+    """
+
+    input_names: Sequence[str]
+    measurement_names: Sequence[str]
+
+    def reset(self) -> None: ...
+
+    def control(self, k: int, t: float, y: np.ndarray) -> Any: ...
+
+
+@dataclass
+class ConstantInput:
+    """Holds fixed input values: the open-loop 'controller' (and the overhead benchmark's)."""
+
+    values: Mapping[str, float]
+    measurement_names: Sequence[str] = ()
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(self.values)
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
+        return np.array([float(v) for v in self.values.values()])
+
+
+@dataclass
+class InputSequence:
+    """Piecewise-constant inputs from a table of (time, {name: value}) rows, each held until the next."""
+
+    table: Sequence[tuple[float, Mapping[str, float]]]
+    measurement_names: Sequence[str] = ()
+
+    def __post_init__(self) -> None:
+        self.table = sorted(self.table, key=lambda row: row[0])
+        names = {n for _, row in self.table for n in row}
+        first = set(self.table[0][1]) if self.table else set()
+        if names != first:
+            raise OptionError(f"InputSequence: the first row must set every input ({sorted(names)}), "
+                              f"it sets {sorted(first)}")
+        self._names = tuple(self.table[0][1])
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return self._names
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
+        current = dict(self.table[0][1])
+        for t_row, row in self.table:
+            if t_row <= t + 1e-9 * max(1.0, abs(t)):
+                current.update(row)
+        return np.array([current[n] for n in self._names], dtype=float)
+
+
+@dataclass
+class PIController:
+    """Discrete PI (velocity form, so anti-windup is a clip): u_k = u_{k-1} + Kp (e_k - e_{k-1}) + Kp h/Ti e_k."""
+
+    input: str
+    measurement: str
+    setpoint: float
+    Kp: float
+    Ti: float
+    sample_time: float
+    u0: float
+    u_min: float = -np.inf
+    u_max: float = np.inf
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return (self.input,)
+
+    @property
+    def measurement_names(self) -> tuple[str, ...]:
+        return (self.measurement,)
+
+    def reset(self) -> None:
+        """Back to u0 and zero error history."""
+        self._u, self._e = self.u0, None
+
+    def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
+        e = self.setpoint - float(y[0])
+        de = 0.0 if self._e is None else e - self._e
+        self._u = float(np.clip(self._u + self.Kp * (de + self.sample_time / self.Ti * e),
+                                self.u_min, self.u_max))
+        self._e = e
+        return np.array([self._u]), {"error": e}
+
+
+@dataclass(frozen=True)
+class TimeBase:
+    """Integer tick time base: the sampling period is `substeps` communication steps of one tick each."""
+
+    sample_time: float
+    substeps: int = 1
+    start_time: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.sample_time, (int, float)) and self.sample_time > 0):
+            raise OptionError(f"sample_time must be a number > 0, got {self.sample_time!r}")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise OptionError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+
+    @property
+    def tick(self) -> float:
+        return self.sample_time / self.substeps
+
+    def at(self, n: int) -> float:
+        """Time of tick n."""
+        return self.start_time + n * self.tick
+
+
+ProgressCallback = Callable[[int, int], None]
+
+
+def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float, n_steps: int,
+                    disturbances: Realization | None = None, substeps: int = 1,
+                    start_values: Mapping[str, float] | None = None, reset: bool = True,
+                    out_dir: str | Path | None = None, manifest: Mapping[str, Any] | None = None,
+                    progress: ProgressCallback | None = None) -> Result:
+    """Run K = n_steps sampling intervals of `plant` under `controller` and return the Result.
+
+    At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) until t_{k+1}, then add
+    the state disturbance w_k. With `out_dir`, rows are written as the run goes (see ResultWriter).
+    """
+    if not isinstance(n_steps, int) or n_steps < 0:
+        raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    timebase = TimeBase(float(sample_time), substeps)
+    w = disturbances if disturbances is not None else Realization.none(n_steps)
+    _check_wiring(plant, controller, w, n_steps)
+    u_names = tuple(controller.input_names)
+    y_names = tuple(controller.measurement_names)
+    d_inputs = tuple(n for n in w.inputs if n not in w.additive_inputs)
+    applied_names = u_names + d_inputs
+    dist_names = (tuple(f"w:{n}" for n in w.states) + tuple(f"d:{n}" for n in w.additive_inputs)
+                  + tuple(f"p:{n}" for n in w.parameters))
+
+    if reset:
+        plant.reset(start_values, start_time=timebase.start_time)
+    controller.reset()
+    meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
+                start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
+                fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
+                controller=type(controller).__name__, start_values=dict(start_values or {}))
+    writer = ResultWriter(out_dir, meta) if out_dir is not None else None
+
+    times, outs, applied, dists = [], [], [], []
+    diags: dict[str, list] = {}
+    preds: dict[str, list] = {}
+
+    def result() -> Result:
+        return Result(time=np.array(times), output_names=plant.output_names,
+                      outputs=np.array(outs).reshape(len(outs), len(plant.output_names)),
+                      input_names=applied_names,
+                      inputs=np.array(applied).reshape(len(applied), len(applied_names)),
+                      disturbance_names=dist_names,
+                      disturbances=np.array(dists).reshape(len(dists), len(dist_names)),
+                      diagnostics={key: _column(v) for key, v in diags.items()},
+                      predictions={key: np.stack(v) for key, v in preds.items()}, manifest=meta)
+
+    try:
+        for k in range(n_steps + 1):
+            t_k = timebase.at(k * substeps)
+            y_all = plant.get_outputs()
+            times.append(t_k)
+            outs.append(y_all)
+            row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))}
+            if k == n_steps:
+                if writer:
+                    writer.write_row(row)
+                break
+            y = plant.get_outputs(y_names) if y_names else np.zeros(0)
+            t0 = wallclock.perf_counter()
+            u, diag = _normalize(controller.control(k, t_k, y), u_names, k, t_k)
+            diag["controller_time"] = wallclock.perf_counter() - t0
+            u_applied = u.copy()
+            for i, name in enumerate(u_names):
+                if name in w.additive_inputs:
+                    u_applied[i] += w.inputs[name][k]
+            values = dict(zip(u_names, u_applied))
+            values.update({n: float(w.inputs[n][k]) for n in d_inputs})
+            t1 = wallclock.perf_counter()
+            if w.parameters:
+                plant.set_parameters({n: float(v[k]) for n, v in w.parameters.items()})
+            plant.set_inputs(values)
+            for n in range(k * substeps + 1, (k + 1) * substeps + 1):
+                plant.advance(timebase.at(n))
+            if w.states:
+                x = plant.get_state()
+                for name, wk in w.states.items():
+                    x[plant.state_names.index(name)] += wk[k]
+                plant.set_state(x)
+            diag["plant_time"] = wallclock.perf_counter() - t1
+            d_row = ([w.states[n][k] for n in w.states] + [w.inputs[n][k] for n in w.additive_inputs]
+                     + [w.parameters[n][k] for n in w.parameters])
+            applied.append([values[n] for n in applied_names])
+            dists.append(d_row)
+            _append_diagnostics(diags, preds, diag, k)
+            if writer:
+                row.update({f"u:{n}": values[n] for n in applied_names})
+                row.update(dict(zip(dist_names, d_row)))
+                row.update({key: v for key, v in diag.items() if not key.startswith("pred_")})
+                writer.write_row(row)
+            if progress:
+                progress(k + 1, n_steps)
+    except BaseException as error:
+        if writer:
+            partial = result()
+            writer.finish(_trim(partial), error)
+        raise
+    res = result()
+    if writer:
+        writer.finish(res)
+    return res
+
+
+def _check_wiring(plant: Plant, controller: Controller, w: Realization, n_steps: int) -> None:
+    """Validate every name the run will use against the plant before the first step."""
+    check_names(controller.input_names, plant.input_names, "controller input")
+    check_names(controller.measurement_names, plant.output_names, "controller measurement")
+    check_names(list(w.states), plant.state_names, "disturbed state")
+    check_names(list(w.inputs), plant.input_names, "disturbed input")
+    check_names(list(w.parameters), plant.parameter_names, "disturbed parameter")
+    for name in w.additive_inputs:
+        if name not in controller.input_names:
+            raise VariableError(f"input disturbance on '{name}' has no nominal value and '{name}' is not "
+                                f"set by the controller (controller inputs: {list(controller.input_names)}); "
+                                f"give InputDisturbance(nominal=...)")
+    if w.n_steps < n_steps:
+        raise OptionError(f"the disturbance realization covers {w.n_steps} steps, the run needs {n_steps}")
+
+
+def _normalize(out: Any, names: tuple[str, ...], k: int, t: float) -> tuple[np.ndarray, dict]:
+    """Split a controller's return into (u, diagnostics) and check u's shape and finiteness."""
+    u, diag = (out if isinstance(out, tuple) else (out, {}))
+    try:
+        u = np.asarray(u, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ControllerError(f"controller returned a non-numeric input at k={k} (t={t:g}): {e}") from None
+    if u.shape != (len(names),):
+        raise ControllerError(f"controller returned {u.size} input values at k={k} (t={t:g}), expected "
+                              f"{len(names)} for {list(names)}")
+    bad = [n for n, v in zip(names, u) if not np.isfinite(v)]
+    if bad:
+        raise ControllerError(f"controller returned non-finite values at k={k} (t={t:g}) for "
+                              f"{', '.join(bad)}: {u.tolist()}; nothing was applied to the plant")
+    return u, dict(diag)
+
+
+def _append_diagnostics(diags: dict[str, list], preds: dict[str, list], diag: dict, k: int) -> None:
+    """Append step k's diagnostics, padding keys that appear or vanish between steps with None."""
+    for key, value in diag.items():
+        if key.startswith("pred_"):
+            value = np.asarray(value, dtype=float)
+            if key in preds and preds[key][0].shape != value.shape:
+                raise ControllerError(f"diagnostic '{key}' changed shape at k={k}: "
+                                      f"{preds[key][0].shape} -> {value.shape}")
+            preds.setdefault(key, []).append(value)
+        else:
+            diags.setdefault(key, [None] * k).append(value)
+    for key, values in diags.items():
+        if len(values) == k:
+            values.append(None)
+
+
+def _column(values: list) -> np.ndarray:
+    """One diagnostics column: bool, str ('' for missing) or float (nan for missing)."""
+    present = [v for v in values if v is not None]
+    if present and all(isinstance(v, (bool, np.bool_)) for v in present) and len(present) == len(values):
+        return np.array(values, dtype=bool)
+    if present and all(isinstance(v, str) for v in present):
+        return np.array(["" if v is None else v for v in values], dtype=str)
+    return np.array([np.nan if v is None else float(v) for v in values], dtype=float)
+
+
+def _trim(res: Result) -> Result:
+    """Drop a measurement row without its applied input (an interrupted step) from a partial result."""
+    n = len(res.inputs)
+    res.time, res.outputs = res.time[: n + 1], res.outputs[: n + 1]
+    res.diagnostics = {k: v[:n] for k, v in res.diagnostics.items()}
+    return res
