@@ -50,3 +50,14 @@ def test_bad_case_function_is_reported(tmp_path):
         resolve("no_colon")
     records = run_sweep([Case("tests.nonexistent:f", {})], tmp_path, workers=0)
     assert "cannot import module 'tests.nonexistent'" in next(iter(records.values()))["error"]
+
+
+def test_dask_local_cluster_gives_the_serial_numbers(tmp_path):
+    distributed = pytest.importorskip("dask.distributed", reason="the dask extra is not installed")
+    cases = grid("tests.sweep_cases:noisy_sum", n=[4], seed=[0, 1, 2, 3])
+    serial = run_sweep(cases, tmp_path / "serial", workers=0)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        on_dask = run_sweep(cases, tmp_path / "dask", dask=client)
+    assert {k: v["result"]["value"] for k, v in serial.items()} == \
+           {k: v["result"]["value"] for k, v in on_dask.items()}
