@@ -13,8 +13,8 @@ def _rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
     cA, cB = x[0], x[1]
     q = u[0]
     V, k, cAf = p[0], p[1], p[2]
-    return ca.vertcat(q / V * (cAf - cA) - k * cA**2,   # (28a)
-                      -q / V * cB + k * cA**2)          # (28b)
+    return ca.vertcat(q / V * (cAf - cA) - k * cA,   # (28a), first order: steady state cA = q/(q + kV)
+                      -q / V * cB + k * cA)          # (28b)
 
 
 def definition() -> ModelDefinition:
@@ -26,7 +26,7 @@ def definition() -> ModelDefinition:
                 Variable("cB", 1.0, "mol/L", "concentration of B", min=0.0)),
         inputs=(Variable("q", 12.0, "L/min", "feed flow rate", min=0.0),),
         parameters=(Variable("V", 10.0, "L", "reactor volume", min=0.0),
-                    Variable("k", 1.2, "L/(mol.min)", "rate constant", min=0.0),
+                    Variable("k", 1.2, "1/min", "first-order rate constant", min=0.0),
                     Variable("cAf", 1.0, "mol/L", "feed concentration of A", min=0.0)),
         rhs=_rhs,
     )
