@@ -199,7 +199,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
             y_all = plant.get_outputs()
             times.append(t_k)
             outs.append(y_all)
-            row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))}
+            row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))} if writer else {}
             if k == n_steps:
                 if writer:
                     writer.write_row(row)

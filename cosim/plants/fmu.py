@@ -1,0 +1,814 @@
+"""`FMUPlant`: any FMI 2.0 or 3.0 FMU (Model Exchange or Co-Simulation) as a `Plant`, driven by FMPy's classes.
+
+Model Exchange FMUs are integrated with FMPy's CVODE (`fmpy.sundials.CVodeSolver`) with time, state and step
+events; Co-Simulation FMUs are advanced with `doStep`. Files are checked before anything is extracted.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import difflib
+import math
+import os
+import shutil
+import stat
+import subprocess
+import tempfile
+import weakref
+import zipfile
+from collections import deque
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path, PurePosixPath
+from typing import Callable, Iterator, Literal, Mapping, Sequence
+
+import numpy as np
+from fmpy import calloc, extract, free, platform, platform_tuple, sharedLibraryExtension
+from fmpy.build import build_platform_binary
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2LastSuccessfulTime, fmi2Terminated)
+from fmpy.fmi3 import FMU3Model, FMU3Slave
+from fmpy.logging import addLoggerProxy
+from fmpy.model_description import InterfaceType, ModelDescription, ModelVariable, read_model_description
+from fmpy.simulation import settable_in_initialization_mode, settable_in_instantiated
+from fmpy.sundials import CVodeSolver
+from fmpy.sundials.libraries import sundials_cvode
+from fmpy.util import sha256_checksum
+
+from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
+                          ValueRangeError, VariableError)
+
+Interface = Literal["auto", "ModelExchange", "CoSimulation"]
+Logger = Callable[[str], None]
+FMUStateHandle = ctypes.c_void_p  # fmi2FMUstate / fmi3FMUState as fmpy returns them
+
+SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
+MAX_NUM_STEPS = 100_000       # CVODE internal steps per communication interval (fmpy's default is 500)
+LOG_LENGTH = 20               # FMU log messages kept for error reports
+_STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+
+# fmpy.sundials declares CVodeSVtolerances only; a scalar absolute tolerance needs CVodeSStolerances.
+_CVodeSStolerances = sundials_cvode.CVodeSStolerances
+_CVodeSStolerances.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double]
+_CVodeSStolerances.restype = ctypes.c_int
+
+# (getter, setter) method names of fmpy's FMU classes by variable type (FMI3 enumerations are Int64).
+_ACCESSORS_FMI2 = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
+                   "Enumeration": ("getInteger", "setInteger"), "Boolean": ("getBoolean", "setBoolean")}
+_ACCESSORS_FMI3 = {t: (f"get{t}", f"set{t}") for t in ("Float64", "Float32", "Int8", "UInt8", "Int16", "UInt16",
+                                                      "Int32", "UInt32", "Int64", "UInt64", "Boolean")}
+_ACCESSORS_FMI3["Enumeration"] = ("getInt64", "setInt64")
+_FLOAT_TYPES = {"Real", "Float64", "Float32"}
+
+
+@dataclass(frozen=True)
+class VariableInfo:
+    """One model variable as the model description declares it (FMI names), for `cosim info` and checks.
+
+    `start` is the XML literal (None when the FMU declares none); `min`/`max` are -inf/inf when undeclared.
+    """
+
+    name: str
+    type: str
+    causality: str
+    variability: str
+    initial: str | None
+    start: str | None
+    unit: str
+    min: float
+    max: float
+    description: str
+    shape: tuple[int, ...]
+
+    @property
+    def numeric(self) -> bool:
+        """Scalar and of a type `FMUPlant` exchanges as float (Real/Float*/Int*/Enumeration/Boolean)."""
+        return not self.shape and (self.type in _ACCESSORS_FMI2 or self.type in _ACCESSORS_FMI3)
+
+
+def describe(path: str | os.PathLike) -> str:
+    """FMI version, interfaces, platforms and the variables table of an FMU, as text for `cosim info`.
+
+    Reads only the model description (after the same archive checks as `FMUPlant`); nothing is extracted.
+    """
+    path = Path(path)
+    names = _check_archive(path)
+    md = _read_model_description(path)
+    lines = [f"{path.name}: {md.modelName} (FMI {md.fmiVersion}, {md.generationTool or 'unknown tool'})"]
+    if md.description:
+        lines.append(f"  {md.description}")
+    for kind in ("ModelExchange", "CoSimulation"):
+        itf = _interface_of(md, kind)
+        if itf is not None:
+            lines.append(f"  {kind}: modelIdentifier={itf.modelIdentifier} "
+                         f"canGetAndSetFMUstate={itf.canGetAndSetFMUstate}")
+    lines.append(f"  platforms: {', '.join(_platforms(names)) or 'none'}")
+    lines.append(f"  continuous states: {md.numberOfContinuousStates}, "
+                 f"event indicators: {md.numberOfEventIndicators}")
+    if md.defaultExperiment is not None:
+        de = md.defaultExperiment
+        lines.append(f"  default experiment: start={de.startTime} stop={de.stopTime} tolerance={de.tolerance} "
+                     f"stepSize={de.stepSize}")
+    header = ("name", "causality", "variability", "type", "start", "unit", "description")
+    rows = [(v.name, v.causality, v.variability, v.type + (str(list(v.shape)) if v.shape else ""),
+             v.start if v.start is not None else "", v.unit, v.description)
+            for v in _variable_infos(md).values() if v.causality != "independent"]
+    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header) - 1)]
+    for row in (header, *rows):
+        lines.append("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
+    return "\n".join(line.rstrip() for line in lines)
+
+
+class FMUPlant:
+    """A `Plant` backed by an FMU file: variables by name, inputs held between `advance` calls (ZOH).
+
+    Model Exchange: CVODE (BDF, dense LU) at `rtol`/`atol` with event handling, re-initialized after every
+    input, parameter or state change and never otherwise. Co-Simulation: one `doStep` per `advance`.
+    """
+
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    parameter_names: tuple[str, ...]
+    fixed_parameter_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    time: float
+
+    def __init__(self, path: str | os.PathLike, *, interface: Interface = "auto", rtol: float = 1e-8,
+                 atol: float = 1e-10, start_values: Mapping[str, float] | None = None,
+                 instance_name: str = "plant", max_step: float | None = None,
+                 logger: Logger | None = None) -> None:
+        """Open, check, extract and initialize the FMU at `path` (time 0, `start_values` applied).
+
+        interface: "auto" takes ModelExchange when the FMU offers it (integrated here with CVODE at
+            rtol/atol, events included), else CoSimulation. rtol/atol: CVODE tolerances (atol in the states'
+            units; rtol is also the FMI2/FMI3 CS `tolerance`). max_step: CVODE's largest internal step in the
+            model's time unit (None: unbounded). logger: receives every FMU log message as one line; when
+            given the FMU is instantiated with loggingOn. The last 20 messages are kept in `log` regardless.
+        """
+        if interface not in ("auto", "ModelExchange", "CoSimulation"):
+            raise OptionError(f"interface={interface!r}; valid: 'auto', 'ModelExchange', 'CoSimulation'")
+        for name, value in (("rtol", rtol), ("atol", atol)):
+            if not (math.isfinite(value) and value > 0):
+                raise OptionError(f"{name}={value!r}; it must be a positive finite float")
+        if max_step is not None and not max_step > 0:
+            raise OptionError(f"max_step={max_step!r}; it must be positive or None")
+        self.path = Path(path)
+        names = _check_archive(self.path)
+        self.model_description: ModelDescription = _read_model_description(self.path)
+        md = self.model_description
+        self.fmi_version: str = md.fmiVersion
+        self.interface: str = _choose_interface(self.path, md, interface)
+        self.rtol, self.atol, self.max_step = float(rtol), float(atol), max_step
+        self.instance_name = instance_name
+        self.variables: Mapping[str, VariableInfo] = _variable_infos(md)
+        self._mv: dict[str, ModelVariable] = {v.name: v for v in md.modelVariables}
+        numeric = [v for v in self.variables.values() if v.numeric]
+        self.input_names = tuple(v.name for v in numeric if v.causality == "input")
+        self.output_names = tuple(v.name for v in numeric if v.causality == "output")
+        self.parameter_names = tuple(v.name for v in numeric
+                                     if v.causality == "parameter" and v.variability == "tunable")
+        self.fixed_parameter_names = tuple(v.name for v in numeric
+                                           if v.causality == "parameter" and v.variability == "fixed")
+        self._me = self.interface == "ModelExchange"
+        self._fmi3 = not self.fmi_version.startswith("2.")
+        self._accessors = _ACCESSORS_FMI3 if self._fmi3 else _ACCESSORS_FMI2
+        self.state_names = _state_names(md) if self._me else ()
+        self._nx = md.numberOfContinuousStates if self._me else 0
+        self._log = _LogBuffer(logger)
+        self._default_start = self._checked_start_values(start_values or {})
+        self._float_output_names = [n for n in self.output_names if self.variables[n].type in _FLOAT_TYPES]
+        self._float_outputs = self._groups(self._float_output_names)
+        self._output_groups = self._groups(self.output_names)
+        self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
+        self.events: list[tuple[float, str]] = []  # ME events met while integrating: (time, "state"|"time"|"step")
+        self.time = 0.0
+        self._next_event_time: float | None = None
+        self._needs_reinit = False
+        self._x = np.zeros(self._nx)
+
+        unzipdir = Path(tempfile.mkdtemp(prefix=f"fmu-{self.path.stem}-"))
+        self._res = _Resources(unzipdir)
+        self._finalizer = weakref.finalize(self, self._res.release)
+        try:
+            extract(self.path, unzipdir)
+            self._library = _ensure_binary(self.path, md, self._identifier, unzipdir, names)
+            self.reset()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- public API --------------------------------------------------------------------------------------
+
+    @property
+    def log(self) -> tuple[str, ...]:
+        """The last FMU log messages ("[STATUS] category: message"), oldest first."""
+        return tuple(self._log.messages)
+
+    @cached_property
+    def sha256(self) -> str:
+        """sha256 of the .fmu file, for result manifests."""
+        return sha256_checksum(self.path)
+
+    def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+        """Return to the initial state at `start_time` with the constructor's start values updated by these.
+
+        Reuses one instance (fmi*Reset) rather than re-instantiating (FMPy #343/#608); held inputs are dropped.
+        """
+        values = {**self._default_start, **self._checked_start_values(start_values or {})}
+        self._held.clear()
+        self.events.clear()
+        self._next_event_time = None
+        self.time = float(start_time)
+        with self._failure("initialization"):
+            fmu = self._res.fmu
+            if fmu is None:
+                fmu = self._res.fmu = self._instantiate()
+            else:
+                fmu.reset()
+            tolerance = None if self._me else self.rtol
+            if not self._fmi3:
+                fmu.setupExperiment(tolerance=tolerance, startTime=self.time)
+            late = {n: v for n, v in values.items() if not settable_in_instantiated(self._mv[n])}
+            self._write({n: v for n, v in values.items() if n not in late})
+            if self._fmi3:
+                fmu.enterInitializationMode(tolerance=tolerance, startTime=self.time)
+            else:
+                fmu.enterInitializationMode()
+            self._write(late)
+            fmu.exitInitializationMode()
+            if self._me:
+                self._update_discrete_states()
+                fmu.enterContinuousTimeMode()
+        self._held.update((n, v) for n, v in values.items() if self._mv[n].causality in ("input", "parameter"))
+        if self._me:
+            if self._res.solver is None:
+                self._res.solver = self._new_solver()
+            else:
+                self._res.solver.reset(self.time)
+            self._needs_reinit = False
+
+    def set_inputs(self, values: Mapping[str, float]) -> None:
+        """Set inputs by name; they are held (ZOH) until changed. Unchanged values cost nothing."""
+        checked = self._checked(values, self._input_role)
+        changed = {n: v for n, v in checked.items() if self._held.get(n) != v}
+        if not changed:
+            return
+        discrete = any(self._mv[n].variability != "continuous" for n in changed)
+        with self._failure("setting inputs " + ", ".join(changed)):
+            if self._me and discrete:
+                self._event_update(lambda: self._write(changed))  # FMI: discrete inputs change in Event Mode
+            else:
+                self._write(changed)
+        self._held.update(changed)
+        self._needs_reinit = True
+
+    def set_parameters(self, values: Mapping[str, float]) -> None:
+        """Change tunable parameters by name between communication points (ME: through Event Mode)."""
+        checked = self._checked(values, self._parameter_role)
+        changed = {n: v for n, v in checked.items() if self._held.get(n) != v}
+        if not changed:
+            return
+        with self._failure("setting parameters " + ", ".join(changed)):
+            if self._me:
+                self._event_update(lambda: self._write(changed))
+            else:
+                self._write(changed)
+        self._held.update(changed)
+        self._needs_reinit = True
+
+    def advance(self, t_next: float) -> None:
+        """Integrate (ME) or doStep (CS) from `self.time` to exactly `t_next`; then check the outputs."""
+        t_next = float(t_next)
+        if not t_next >= self.time:
+            raise ValueRangeError(f"advance(t_next={t_next!r}) of {self.path.name}: t_next must not be before "
+                                  f"the plant time {self.time!r}")
+        if t_next == self.time:
+            return
+        if self._me:
+            self._integrate(t_next)
+        else:
+            self._do_step(t_next)
+        self.time = t_next
+        self._check_outputs()
+
+    def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
+        """Outputs by name (all `output_names` when None), as a float array in that order."""
+        if names is None:
+            groups, n = self._output_groups, len(self.output_names)
+        else:
+            for name in names:
+                self._role(name, self._output_role)
+            groups, n = self._groups(names), len(names)
+        return self._read(groups, n)
+
+    def get_state(self) -> np.ndarray | FMUStateHandle:
+        """ME: the continuous states ordered as `state_names`. CS: an FMU state handle (canGetAndSetFMUstate).
+
+        CS handles are freed by `close()`; pass one back to `set_state` to roll the FMU back.
+        """
+        if self._me:
+            with self._failure("getContinuousStates"):
+                self._res.fmu.getContinuousStates(_ptr(self._x), self._nx)
+            return self._x.copy()
+        self._require_fmu_state()
+        with self._failure("getFMUState"):
+            handle = self._res.fmu.getFMUState()
+        self._res.fmu_states[id(handle)] = (handle, self.time)
+        return handle
+
+    def set_state(self, x: np.ndarray | FMUStateHandle) -> None:
+        """ME: overwrite the continuous states (CVODE is re-initialized). CS: roll back to a `get_state` handle.
+
+        A CS rollback also restores the time at which the handle was taken.
+        """
+        if not self._me:
+            self._require_fmu_state()
+            handle, saved_time = self._res.fmu_states.get(id(x), (None, None))
+            if handle is not x:
+                raise CosimError(f"set_state of Co-Simulation FMU {self.path.name} takes a handle that this "
+                                 f"plant's get_state returned (got {type(x).__name__})")
+            with self._failure("setFMUState"):
+                self._res.fmu.setFMUState(x)
+            self.time = saved_time
+            self._held.clear()  # the restored state carries its own inputs and parameters
+            return
+        x = np.array(x, dtype=float).reshape(-1)
+        if x.shape != (self._nx,):
+            raise ValueRangeError(f"set_state of {self.path.name}: expected {self._nx} values "
+                                  f"{self.state_names}, got shape {x.shape}")
+        for name, value in zip(self.state_names, x):
+            self._check_value(name, value)
+        self._x[:] = x
+        with self._failure("setContinuousStates"):
+            self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
+        self._needs_reinit = True
+
+    def add_to_state(self, w: np.ndarray) -> None:
+        """Additive state disturbance x += w (ME only), ordered as `state_names`; CVODE is re-initialized."""
+        if not self._me:
+            raise CosimError(f"add_to_state needs a Model Exchange FMU; {self.path.name} runs as Co-Simulation, "
+                             f"whose states are internal (disturb its inputs or parameters instead)")
+        self.set_state(self.get_state() + np.asarray(w, dtype=float).reshape(-1))
+
+    def close(self) -> None:
+        """Free FMU states, terminate and free the instance, and remove the extracted files (idempotent)."""
+        self._finalizer()
+
+    def __enter__(self) -> FMUPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (f"FMUPlant({str(self.path)!r}, interface={self.interface!r}, fmi_version={self.fmi_version!r}, "
+                f"time={self.time!r})")
+
+    # -- FMI plumbing ------------------------------------------------------------------------------------
+
+    @property
+    def _identifier(self) -> str:
+        return _interface_of(self.model_description, self.interface).modelIdentifier
+
+    def _instantiate(self) -> FMU2Model | FMU2Slave | FMU3Model | FMU3Slave:
+        """Load the binary and instantiate it with our log callback (loggingOn when a logger was given)."""
+        md = self.model_description
+        cls = {(False, True): FMU2Model, (False, False): FMU2Slave,
+               (True, True): FMU3Model, (True, False): FMU3Slave}[(self._fmi3, self._me)]
+        try:  # fmpy raises plain Exception when the shared library cannot be loaded
+            fmu = cls(guid=md.guid, unzipDirectory=str(self._res.unzipdir), modelIdentifier=self._identifier,
+                      instanceName=self.instance_name, libraryPath=str(self._library))
+        except Exception as e:
+            raise FMUPlatformError(f"{self.path}: the binary {self._library.name} does not load on {platform}: "
+                                   f"{e}") from e
+        logging_on = self._log.user is not None
+        try:  # ... and plain Exception when fmi*Instantiate returns NULL
+            if not self._fmi3:
+                callbacks = fmi2CallbackFunctions()
+                callbacks.logger = fmi2CallbackLoggerTYPE(self._log.fmi2)
+                callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+                callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+                addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic message in C, as fmpy does
+                fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
+            elif self._me:
+                fmu.instantiate(loggingOn=logging_on, logMessage=self._log.fmi3)
+            else:
+                fmu.instantiate(loggingOn=logging_on, eventModeUsed=False, earlyReturnAllowed=False,
+                                logMessage=self._log.fmi3)
+        except Exception as e:
+            fmu.freeLibrary()
+            raise SimulationError(f"{self.path}: instantiating {self._identifier} ({self.interface}) failed: {e}"
+                                  f"{self._log.report()}") from e
+        return fmu
+
+    def _new_solver(self) -> CVodeSolver:
+        """fmpy's CVodeSolver on this instance, with a real absolute tolerance and a large step budget."""
+        res = self._res  # not self: the solver lives in _res, which the finalizer holds
+        fmu = res.fmu
+        get_dx = fmu.getContinuousStateDerivatives if self._fmi3 else fmu.getDerivatives
+
+        def derivatives(dx: ctypes.POINTER(ctypes.c_double), nx: int) -> None:
+            try:
+                get_dx(dx, nx)
+            except FMICallException as e:  # raising inside a ctypes callback would be ignored: fail CVODE
+                res.callback_error = e
+                np.ctypeslib.as_array(dx, (nx,))[:] = np.nan
+
+        solver = CVodeSolver(nx=self._nx, nz=self.model_description.numberOfEventIndicators,
+                             get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates, get_dx=derivatives,
+                             get_z=fmu.getEventIndicators, get_nominals=fmu.getNominalsOfContinuousStates,
+                             set_time=fmu.setTime, input=_HeldInputs(), startTime=self.time,
+                             maxStep=self.max_step if self.max_step is not None else math.inf,
+                             relativeTolerance=self.rtol, maxNumSteps=MAX_NUM_STEPS)
+        if _CVodeSStolerances(solver.cvode_mem, self.rtol, self.atol) != 0:
+            raise SimulationError(f"CVodeSStolerances(rtol={self.rtol}, atol={self.atol}) failed")
+        return solver
+
+    def _integrate(self, t_next: float) -> None:
+        """CVODE to t_next, stopping at time events and handling state and step events on the way."""
+        fmu, solver = self._res.fmu, self._res.solver
+        t = self.time
+        needs_step = self.model_description.modelExchange.needsCompletedIntegratorStep
+        if self._needs_reinit:
+            solver.reset(t)
+            self._needs_reinit = False
+        while t < t_next:
+            t_event = self._next_event_time
+            time_event = t_event is not None and t < t_event <= t_next
+            t_stop = t_event if time_event else t_next
+            self._res.callback_error = None
+            try:
+                state_event, _, t = solver.step(t, t_stop)
+            except RuntimeError as e:
+                self._needs_reinit = True
+                detail = str(e)
+                if solver.error_info is not None:  # (code, function, file, message) from fmpy's handler
+                    code, function, _, message = solver.error_info
+                    detail = f"{function} (code {code}): {message}"
+                cause = f" ({self._res.callback_error})" if self._res.callback_error else ""
+                raise SimulationError(f"{self.path.name}: CVODE failed advancing from t={self.time!r} to "
+                                      f"t={t_next!r}: {detail}{cause}{self._log.report()}") from e
+            time_event = time_event and t == t_stop
+            with self._failure(f"the step to t={t!r}"):
+                fmu.setTime(t)
+                step_event = terminate = False
+                if needs_step:
+                    step_event, terminate = fmu.completedIntegratorStep()
+                if terminate:
+                    raise SimulationError(f"{self.path.name} requested termination at t={t!r} "
+                                          f"(completedIntegratorStep){self._log.report()}")
+                if state_event or time_event or step_event:
+                    self.time = t
+                    self.events.append((t, "state" if state_event else "time" if time_event else "step"))
+                    self._event_update(None)
+                    solver.reset(t)
+
+    def _event_update(self, action: Callable[[], None] | None) -> None:
+        """Enter Event Mode, apply `action` (inputs/parameters), iterate discrete states, back to continuous."""
+        fmu = self._res.fmu
+        fmu.enterEventMode()
+        if action is not None:
+            action()
+        self._update_discrete_states()
+        fmu.enterContinuousTimeMode()
+
+    def _update_discrete_states(self) -> None:
+        """The event iteration (newDiscreteStates / updateDiscreteStates until converged); records nextEventTime."""
+        update = self._res.fmu.updateDiscreteStates if self._fmi3 else self._res.fmu.newDiscreteStates
+        while True:
+            needed, terminate, _, _, next_defined, next_time = update()
+            if terminate:
+                raise SimulationError(f"{self.path.name} requested termination at t={self.time!r} "
+                                      f"(event update){self._log.report()}")
+            if not needed:
+                break
+        self._next_event_time = float(next_time) if next_defined else None
+
+    def _do_step(self, t_next: float) -> None:
+        """One doStep over [time, t_next]; a refusal, early return or termination is a SimulationError."""
+        fmu, h = self._res.fmu, t_next - self.time
+        where = f"doStep(t={self.time!r}, h={h!r})"
+        if self._fmi3:
+            with self._failure(where):
+                _, terminate, early_return, last_time = fmu.doStep(self.time, h)
+            if early_return or terminate:
+                why = "returned early (not allowed: earlyReturnAllowed=false)" if early_return else \
+                    "requested termination"
+                raise SimulationError(f"{self.path.name}: {where} {why} at t={last_time!r}{self._log.report()}")
+            return
+        try:
+            fmu.doStep(self.time, h)
+        except FMICallException as e:
+            detail = ""
+            with contextlib.suppress(FMICallException):  # the status query itself may be refused
+                if fmu.getBooleanStatus(fmi2Terminated):
+                    last_time = fmu.getRealStatus(fmi2LastSuccessfulTime)
+                    detail = f"; the FMU terminated, last successful time {last_time!r}"
+            raise SimulationError(f"{self.path.name}: {where} failed: {e}{detail}{self._log.report()}") from e
+
+    def _check_outputs(self) -> None:
+        """NaN/inf in any float output after a step is a SimulationError naming them."""
+        y = self._read(self._float_outputs, len(self._float_output_names))
+        if not np.all(np.isfinite(y)):
+            bad = [f"{n}={v}" for n, v in zip(self._float_output_names, y) if not math.isfinite(v)]
+            raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
+                                  f"{self._log.report()}")
+
+    @contextlib.contextmanager
+    def _failure(self, what: str) -> Iterator[None]:
+        """Turn an FMI call failure into a SimulationError naming the FMU, the action, the time and the log."""
+        try:
+            yield
+        except FMICallException as e:
+            raise SimulationError(f"{self.path.name}: {e} during {what} at t={self.time!r}"
+                                  f"{self._log.report()}") from e
+
+    def _require_fmu_state(self) -> None:
+        if not _interface_of(self.model_description, self.interface).canGetAndSetFMUstate:
+            raise CosimError(f"{self.path.name} ({self.interface}) has canGetAndSetFMUstate=false, so its state "
+                             f"can be neither saved nor restored; reset() and replay the inputs instead")
+
+    # -- values ------------------------------------------------------------------------------------------
+
+    def _groups(self, names: Sequence[str]) -> list[tuple[str, list[int], list[int]]]:
+        """Names grouped by getter: (getter, value references, positions in `names`), for one call per type."""
+        groups: dict[str, tuple[str, list[int], list[int]]] = {}
+        for i, name in enumerate(names):
+            var = self._mv[name]
+            getter = self._accessors[var.type][0]
+            _, vrs, idx = groups.setdefault(getter, (getter, [], []))
+            vrs.append(var.valueReference)
+            idx.append(i)
+        return list(groups.values())
+
+    def _read(self, groups: list[tuple[str, list[int], list[int]]], n: int) -> np.ndarray:
+        out = np.empty(n)
+        fmu = self._res.fmu
+        with self._failure("reading outputs"):
+            for getter, vrs, idx in groups:
+                out[idx] = getattr(fmu, getter)(vrs)
+        return out
+
+    def _write(self, values: Mapping[str, float]) -> None:
+        """Set checked values with one fmi*Set call per type."""
+        by_setter: dict[str, tuple[list[int], list]] = {}
+        for name, value in values.items():
+            var = self._mv[name]
+            vrs, vals = by_setter.setdefault(self._accessors[var.type][1], ([], []))
+            vrs.append(var.valueReference)
+            vals.append(_converted(var.type, value))
+        for setter, (vrs, vals) in by_setter.items():
+            getattr(self._res.fmu, setter)(vrs, vals)
+
+    def _checked(self, values: Mapping[str, float], role: Callable[[VariableInfo], str | None]) -> dict[str, float]:
+        """Validate names against `role` and values against finiteness and declared min/max."""
+        out = {}
+        for name, value in values.items():
+            self._role(name, role)
+            out[name] = self._check_value(name, value)
+        return out
+
+    def _checked_start_values(self, values: Mapping[str, float]) -> dict[str, float]:
+        return self._checked(values, self._start_role)
+
+    def _role(self, name: str, role: Callable[[VariableInfo], str | None]) -> None:
+        info = self.variables.get(name)
+        if info is None:
+            lower = {n.lower(): n for n in self.variables}
+            close = [lower[c] for c in difflib.get_close_matches(name.lower(), list(lower), n=3, cutoff=0.6)]
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            raise VariableError(f"{self.path.name} has no variable {name!r}{hint}")
+        if not info.numeric:
+            raise VariableError(f"{name!r} of {self.path.name} is a {info.type}"
+                                f"{str(list(info.shape)) if info.shape else ''} variable; FMUPlant exchanges "
+                                f"scalar numeric variables only")
+        problem = role(info)
+        if problem:
+            raise VariableError(f"{name!r} of {self.path.name} has causality={info.causality!r}, "
+                                f"variability={info.variability!r}: {problem}")
+
+    def _input_role(self, v: VariableInfo) -> str | None:
+        return None if v.causality == "input" else f"it is not an input; inputs: {', '.join(self.input_names)}"
+
+    def _output_role(self, v: VariableInfo) -> str | None:
+        return None if v.causality == "output" else f"it is not an output; outputs: {', '.join(self.output_names)}"
+
+    def _parameter_role(self, v: VariableInfo) -> str | None:
+        if v.causality == "parameter" and v.variability == "tunable":
+            return None
+        if v.causality == "parameter" and v.variability == "fixed":
+            return "a fixed parameter cannot change after initialization; pass it to reset(start_values=...)"
+        return f"it is not a tunable parameter; tunable parameters: {', '.join(self.parameter_names) or 'none'}"
+
+    def _start_role(self, v: VariableInfo) -> str | None:
+        mv = self._mv[v.name]
+        if settable_in_instantiated(mv) or settable_in_initialization_mode(mv):
+            return None
+        return f"initial={v.initial!r} has no settable start value (only inputs and initial='exact'/'approx')"
+
+    def _check_value(self, name: str, value: float) -> float:
+        info = self.variables[name]
+        try:
+            x = float(value)
+        except (TypeError, ValueError) as e:
+            raise ValueRangeError(f"{name!r} of {self.path.name}: {value!r} is not a number") from e
+        if not math.isfinite(x):
+            raise ValueRangeError(f"{name!r} of {self.path.name}: value {x!r} is not finite")
+        if not info.min <= x <= info.max:
+            raise ValueRangeError(f"{name!r} of {self.path.name}: value {x!r} is outside its declared range "
+                                  f"[{info.min}, {info.max}]{' ' + info.unit if info.unit else ''}")
+        if info.type not in _FLOAT_TYPES and not x.is_integer():
+            raise ValueRangeError(f"{name!r} of {self.path.name} is {info.type}; {x!r} is not an integer value")
+        return x
+
+
+# -- helpers ----------------------------------------------------------------------------------------------
+
+class _HeldInputs:
+    """The `input` object fmpy's CVodeSolver calls in its root function: our inputs are held in the FMU (ZOH)."""
+
+    def apply(self, time: float) -> None:
+        """Nothing to apply: inputs were set with fmi*Set before the step and stay constant during it."""
+
+
+class _LogBuffer:
+    """Collects FMU log messages (FMI2 and FMI3 callback signatures), keeps the last ones, forwards to a logger."""
+
+    def __init__(self, user: Logger | None) -> None:
+        self.user = user
+        self.messages: deque[str] = deque(maxlen=LOG_LENGTH)
+
+    def add(self, status: int, category: bytes | None, message: bytes | None) -> None:
+        label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+        text = f"[{label}] {_decode(category)}: {_decode(message)}"
+        self.messages.append(text)
+        if self.user is not None:
+            self.user(text)
+
+    def fmi2(self, component: object, instance_name: bytes, status: int, category: bytes, message: bytes) -> None:
+        self.add(status, category, message)
+
+    def fmi3(self, environment: object, status: int, category: bytes, message: bytes) -> None:
+        self.add(status, category, message)
+
+    def report(self) -> str:
+        """The kept messages as a suffix for error messages ('' when the FMU logged nothing)."""
+        return "; FMU log:\n  " + "\n  ".join(self.messages) if self.messages else ""
+
+
+class _Resources:
+    """What an FMUPlant owns outside Python (instance, CVODE memory, FMU states, extracted files), for release."""
+
+    def __init__(self, unzipdir: Path) -> None:
+        self.unzipdir = unzipdir
+        self.fmu: FMU2Model | FMU2Slave | FMU3Model | FMU3Slave | None = None
+        self.solver: CVodeSolver | None = None
+        self.fmu_states: dict[int, tuple[FMUStateHandle, float]] = {}  # id(handle) -> (handle, its time)
+        self.callback_error: FMICallException | None = None  # an FMI error inside a CVODE callback
+
+    def release(self) -> None:
+        """Free in dependency order; an FMU that refuses terminate (e.g. after an error) is still freed."""
+        self.solver = None
+        if self.fmu is not None:
+            fmu, self.fmu = self.fmu, None
+            for state, _ in self.fmu_states.values():
+                with contextlib.suppress(FMICallException):
+                    fmu.freeFMUState(state)
+            self.fmu_states.clear()
+            with contextlib.suppress(FMICallException):
+                fmu.terminate()
+            fmu.freeInstance()
+        shutil.rmtree(self.unzipdir, ignore_errors=True)
+
+
+def _decode(b: bytes | None) -> str:
+    return b.decode("utf-8", errors="replace") if b else ""
+
+
+def _ptr(x: np.ndarray) -> ctypes.POINTER(ctypes.c_double):
+    return x.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def _converted(type_: str, value: float) -> float | int | bool:
+    if type_ in _FLOAT_TYPES:
+        return value
+    if type_ == "Boolean":
+        return bool(value)
+    return int(value)
+
+
+def _check_archive(path: Path) -> list[str]:
+    """Refuse a missing file, a non-zip, or any entry that could land outside the extraction folder."""
+    if not path.exists():
+        raise FMUFileError(f"FMU file {str(path)!r} does not exist")
+    if not path.is_file():
+        raise FMUFileError(f"FMU {str(path)!r} is not a file (an .fmu is a zip archive)")
+    if not zipfile.is_zipfile(path):
+        raise FMUFileError(f"{str(path)!r} is not an FMU: not a zip archive")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise FMUFileError(f"{str(path)!r}: cannot read the zip archive: {e}") from e
+    for info in infos:
+        name = info.filename
+        parts = PurePosixPath(name).parts
+        if name.startswith("/") or "\\" in name or (len(name) > 1 and name[1] == ":"):
+            raise FMUFileError(f"{path}: unsafe entry {name!r} (absolute path or drive letter); nothing extracted")
+        if ".." in parts:
+            raise FMUFileError(f"{path}: unsafe entry {name!r} points outside the FMU folder; nothing extracted")
+        if stat.S_ISLNK(info.external_attr >> 16):
+            raise FMUFileError(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
+    names = [i.filename for i in infos]
+    if "modelDescription.xml" not in names:
+        raise FMUFileError(f"{path}: no modelDescription.xml at the top level of the archive")
+    return names
+
+
+def _read_model_description(path: Path) -> ModelDescription:
+    """fmpy's read_model_description (schema-validated) with errors naming the file; FMI 2.0 and 3.x only."""
+    try:
+        md = read_model_description(path, validate=True)
+    except Exception as e:  # lxml syntax errors, fmpy ValidationError and plain Exception all land here
+        raise FMUFileError(f"{path}: invalid modelDescription.xml: {e}") from e
+    if not (md.fmiVersion == "2.0" or md.fmiVersion.startswith("3.")):
+        raise FMUFileError(f"{path}: fmiVersion={md.fmiVersion!r} is not supported; supported FMI versions: "
+                           f"{', '.join(SUPPORTED_FMI_VERSIONS)}")
+    return md
+
+
+def _interface_of(md: ModelDescription, kind: str) -> InterfaceType | None:
+    return md.modelExchange if kind == "ModelExchange" else md.coSimulation
+
+
+def _choose_interface(path: Path, md: ModelDescription, requested: Interface) -> str:
+    offered = [k for k in ("ModelExchange", "CoSimulation") if _interface_of(md, k) is not None]
+    if not offered:
+        raise FMUFileError(f"{path}: the FMU offers neither ModelExchange nor CoSimulation")
+    if requested == "auto":
+        return offered[0]
+    if requested not in offered:
+        raise OptionError(f"interface={requested!r}, but {path.name} offers only {', '.join(offered)}")
+    return requested
+
+
+def _platforms(names: Sequence[str]) -> list[str]:
+    """The binaries/<platform> folders holding a file, plus 'sources' when C sources are present."""
+    found = sorted({n.split("/")[1] for n in names
+                    if n.startswith("binaries/") and n.count("/") >= 2 and not n.endswith("/")})
+    if any(n.startswith("sources/") and n.endswith((".c", ".cpp")) for n in names):
+        found.append("sources")
+    return found
+
+
+def _ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: Path, names: list[str]) -> Path:
+    """The shared library for this platform, built from `sources/` with fmpy (CMake) when it is missing."""
+    folder = platform_tuple if not md.fmiVersion.startswith("2.") else platform
+    library = unzipdir / "binaries" / folder / f"{identifier}{sharedLibraryExtension}"
+    if library.is_file():
+        return library
+    have = ", ".join(_platforms(names)) or "none"
+    if not md.buildConfigurations or not (unzipdir / "sources").is_dir():
+        raise FMUPlatformError(f"{path}: no binary for this platform (binaries/{folder}/{library.name}); the FMU "
+                               f"has: {have}")
+    if shutil.which("cmake") is None:
+        raise FMUPlatformError(f"{path}: no binary for binaries/{folder}; it has sources, but building them needs "
+                               f"cmake on PATH (pip install cmake) and a C compiler. The FMU has: {have}")
+    try:
+        build_platform_binary(unzipdir)
+    except (subprocess.CalledProcessError, OSError) as e:
+        raise FMUPlatformError(f"{path}: building binaries/{folder} from sources with fmpy/cmake failed: {e}") from e
+    if not library.is_file():
+        raise FMUPlatformError(f"{path}: building from sources did not produce binaries/{folder}/{library.name}")
+    return library
+
+
+def _state_names(md: ModelDescription) -> tuple[str, ...]:
+    """The continuous states in FMI order: the variables named by the derivatives' `derivative` attributes."""
+    names: list[str] = []
+    for unknown in md.derivatives:
+        state = unknown.variable.derivative
+        size = int(np.prod(state.shape)) if state.shape else 1
+        names += [state.name] if size == 1 and not state.shape else [f"{state.name}[{i}]" for i in range(size)]
+    return tuple(names)
+
+
+def _variable_infos(md: ModelDescription) -> dict[str, VariableInfo]:
+    out = {}
+    for v in md.modelVariables:
+        dt = v.declaredType
+        lo = v.min if v.min is not None else (dt.min if dt is not None else None)
+        hi = v.max if v.max is not None else (dt.max if dt is not None else None)
+        out[v.name] = VariableInfo(
+            name=v.name, type=v.type, causality=v.causality or "local", variability=v.variability or "continuous",
+            initial=v.initial, start=None if v.start is None else str(v.start),
+            unit=v.unit or (dt.unit if dt is not None and dt.unit else "") or "",
+            min=_bound(lo, -math.inf), max=_bound(hi, math.inf), description=v.description or "",
+            shape=tuple(v.shape or ()))
+    return out
+
+
+def _bound(text: str | None, default: float) -> float:
+    return float(text) if text is not None else default
+

@@ -1,0 +1,201 @@
+"""FMUs for the plant tests, built once per session: our CSTR, small C FMI2 ME models, a pythonfmu FMI2 CS
+tank, and the OpenModelica/PythonFMU3 FMUs shipped inside the gemseo-fmu wheel (downloaded, never installed).
+
+`tests/conftest.py` re-exports the fixtures; the helpers (`c_fmu`, `rezip`) are for tests that need variants.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import textwrap
+import zipfile
+from pathlib import Path
+from typing import Callable, Iterable
+from xml.sax.saxutils import quoteattr
+
+import fmpy
+import pytest
+
+__all__ = ["c_fmus", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "rezip", "C_MODELS"]
+
+SOURCES = Path(__file__).parent / "fmu_sources"
+GEMSEO_FMU = "gemseo-fmu==3.1.1"
+GEMSEO_CACHE = Path.home() / ".cache" / "empc-cosim" / "gemseo-fmu"
+
+# Per variable: (name, type, causality, variability, initial, start, derivative of (index in this list), extra
+# attributes). The value reference is the position in the list (Integers after the Reals), as the C file expects.
+C_MODELS: dict[str, dict] = {
+    "ball": {"macro": "MODEL_BALL", "nz": 1, "vars": [
+        ("h", "Real", "output", "continuous", "exact", 1.0, None, {}),
+        ("v", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(h)", "Real", "local", "continuous", None, None, 0, {}),
+        ("der(v)", "Real", "local", "continuous", None, None, 1, {}),
+        ("g", "Real", "parameter", "fixed", "exact", 9.81, None, {"unit": "m/s2"}),
+        ("e", "Real", "parameter", "tunable", "exact", 0.7, None, {"min": 0.0, "max": 1.0})]},
+    "timer": {"macro": "MODEL_TIMER", "nz": 0, "vars": [
+        ("x", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
+        ("u", "Real", "input", "continuous", None, 0.0, None, {}),
+        ("a", "Real", "output", "discrete", "exact", 1.0, None, {}),
+        ("period", "Real", "parameter", "fixed", "exact", 0.5, None, {}),
+        ("gain", "Integer", "input", "discrete", None, 1, None, {})]},
+    "blowup": {"macro": "MODEL_BLOWUP", "nz": 0, "vars": [
+        ("x", "Real", "output", "continuous", "exact", 1.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {})]},
+    "nanout": {"macro": "MODEL_NANOUT", "nz": 0, "vars": [
+        ("x", "Real", "local", "continuous", "exact", 0.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
+        ("y", "Real", "output", "continuous", "calculated", None, None, {})]},
+}
+
+
+def _model_description(name: str, spec: dict, sources: bool) -> str:
+    """modelDescription.xml (FMI 2.0 ME) of a C test model, valid against fmpy's schema."""
+    rows = []
+    for name_, type_, causality, variability, initial, start, der_of, extra in spec["vars"]:
+        attrs = f'name={quoteattr(name_)} valueReference="{len(rows)}" causality="{causality}" ' \
+                f'variability="{variability}"' + (f' initial="{initial}"' if initial else "")
+        inner = (f' start="{start}"' if start is not None else "") + \
+                (f' derivative="{der_of + 1}"' if der_of is not None else "") + \
+                "".join(f' {k}="{v}"' for k, v in extra.items())
+        rows.append(f"    <ScalarVariable {attrs}><{type_}{inner}/></ScalarVariable>")
+    index = {v[0]: i + 1 for i, v in enumerate(spec["vars"])}
+    outputs = [index[v[0]] for v in spec["vars"] if v[2] == "output"]
+    derivatives = [index[v[0]] for v in spec["vars"] if v[6] is not None]
+    initial = sorted(derivatives + [index[v[0]] for v in spec["vars"] if v[2] == "output" and v[4] == "calculated"])
+    units = {v[7]["unit"] for v in spec["vars"] if "unit" in v[7]}
+
+    def unknowns(tag: str, idx: Iterable[int]) -> str:
+        return f"    <{tag}>" + "".join(f'<Unknown index="{i}"/>' for i in idx) + f"</{tag}>\n"
+
+    src = f'<SourceFiles><File name="{name}.c"/></SourceFiles>' if sources else ""
+    return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
+            f'<fmiModelDescription fmiVersion="2.0" modelName="{name}" guid="{{empc-cosim-test-{name}}}" '
+            f'numberOfEventIndicators="{spec["nz"]}" variableNamingConvention="flat" generationTool="tests">\n'
+            f'  <ModelExchange modelIdentifier="{name}">{src}</ModelExchange>\n'
+            + ("  <UnitDefinitions>" + "".join(f'<Unit name="{u}"/>' for u in sorted(units))
+               + "</UnitDefinitions>\n" if units else "")
+            + "  <ModelVariables>\n" + "\n".join(rows) + "\n  </ModelVariables>\n  <ModelStructure>\n"
+            + (unknowns("Outputs", outputs) if outputs else "") + unknowns("Derivatives", derivatives)
+            + (unknowns("InitialUnknowns", initial) if initial else "") + "  </ModelStructure>\n"
+            "</fmiModelDescription>\n")
+
+
+def c_fmu(name: str, out_dir: Path, binary: bool = True, sources: bool = False) -> Path:
+    """Pack the C test model `name` as `<out_dir>/<name>.fmu`, with a gcc-built binary and/or its sources."""
+    spec = C_MODELS[name]
+    work = out_dir / f"{name}-tree"
+    (work / "sources").mkdir(parents=True, exist_ok=True)
+    (work / "modelDescription.xml").write_text(_model_description(name, spec, sources))
+    wrapper = work / "sources" / f"{name}.c"  # one translation unit per model: FMI2 SourceFiles has no defines
+    wrapper.write_text(f'#define {spec["macro"]}\n#include "fmi2_me_models.c"\n')
+    shutil.copy(SOURCES / "fmi2_me_models.c", work / "sources")
+    if binary:
+        gcc = shutil.which("gcc")
+        if gcc is None:
+            pytest.skip("gcc is needed to compile the C test FMUs")
+        lib = work / "binaries" / fmpy.platform / f"{name}{fmpy.sharedLibraryExtension}"
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        headers = Path(fmpy.__file__).parent / "c-code"
+        subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", "-I", str(headers),
+                        "-I", str(work / "sources"), str(wrapper), "-o", str(lib), "-lm"], check=True)
+    fmu = out_dir / f"{name}.fmu"
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(work.rglob("*")):
+            if f.is_file() and (sources or not f.is_relative_to(work / "sources")):
+                zf.write(f, f.relative_to(work).as_posix())
+    shutil.rmtree(work)
+    return fmu
+
+
+def rezip(src: Path, dst: Path, keep: Callable[[str], bool] = lambda n: True,
+          rename: Callable[[str], str] = lambda n: n) -> Path:
+    """Copy the FMU `src` to `dst`, keeping the entries `keep` accepts under the names `rename` gives."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for info in zin.infolist():
+            if keep(info.filename):
+                zout.writestr(rename(info.filename), zin.read(info))
+    return dst
+
+
+@pytest.fixture(scope="session")
+def c_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The C test FMUs with binaries (no sources), compiled once: name -> path."""
+    out = tmp_path_factory.mktemp("c_fmus")
+    return {name: c_fmu(name, out) for name in C_MODELS}
+
+
+@pytest.fixture(scope="session")
+def cstr_fmu_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Our FMI 3.0 ME CSTR FMU (fmus.cstr exported by CasADi), built once."""
+    from fmus import build, cstr
+    return build.build_fmu(cstr.definition(), tmp_path_factory.mktemp("cstr"))
+
+
+TANK_SOURCE = '''
+"""First-order tank A dh/dt = q - h/R, FMI 2.0 Co-Simulation through pythonfmu, RK4 with 20 substeps."""
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+
+
+class Tank(Fmi2Slave):
+    author = "empc-cosim tests"
+    description = "first-order tank"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.q, self.h, self.A, self.R = 1.0, 0.5, 2.0, 1.5
+        self.register_variable(Real("q", causality=Fmi2Causality.input))
+        self.register_variable(Real("h", causality=Fmi2Causality.output))
+        self.register_variable(Real("A", causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable))
+        self.register_variable(Real("R", causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed))
+
+    def do_step(self, current_time, step_size):
+        def f(h):
+            return (self.q - h / self.R) / self.A
+        s = step_size / 20
+        for _ in range(20):
+            k1 = f(self.h)
+            k2 = f(self.h + s / 2 * k1)
+            k3 = f(self.h + s / 2 * k2)
+            k4 = f(self.h + s * k3)
+            self.h += s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return True
+'''
+
+
+@pytest.fixture(scope="session")
+def tank_fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An FMI 2.0 CS tank built with pythonfmu (with FMU state get/set and serialization)."""
+    pytest.importorskip("pythonfmu")
+    out = tmp_path_factory.mktemp("tank")
+    script = out / "tank.py"
+    script.write_text(textwrap.dedent(TANK_SOURCE))
+    subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", str(script), "-d", str(out),
+                    "--handle-state", "--serialize-state"], check=True, capture_output=True)
+    return out / "Tank.fmu"
+
+
+@pytest.fixture(scope="session")
+def gemseo_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The linux FMUs inside the gemseo-fmu wheel: name -> path (the wheel is cached, never installed)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the gemseo-fmu test FMUs are used from their linux folder")
+    wheels = sorted(GEMSEO_CACHE.glob("gemseo_fmu-3.1.1-*.whl"))
+    if not wheels:
+        GEMSEO_CACHE.mkdir(parents=True, exist_ok=True)
+        run = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", GEMSEO_FMU, "-d",
+                              str(GEMSEO_CACHE), "-q"], capture_output=True, text=True)
+        wheels = sorted(GEMSEO_CACHE.glob("gemseo_fmu-3.1.1-*.whl"))
+        if run.returncode != 0 or not wheels:
+            pytest.skip(f"pip download {GEMSEO_FMU} failed: {(run.stderr or run.stdout).strip()[-300:]}")
+    out = tmp_path_factory.mktemp("gemseo")
+    prefix = "gemseo_fmu/problems/fmu_files/linux/"
+    fmus = {}
+    with zipfile.ZipFile(wheels[-1]) as zf:
+        for n in zf.namelist():
+            if n.startswith(prefix) and n.endswith(".fmu"):
+                path = out / n[len(prefix):]
+                path.write_bytes(zf.read(n))
+                fmus[path.stem] = path
+    return fmus
