@@ -13,7 +13,6 @@ from fmpy.validation import validate_fmu
 from controllers.steady_state import solve_steady_state
 from cosim.errors import VariableError
 from fmus import cstr, distillation as dist
-from fmus.build import build_fmu
 
 LSS = -0.2235483  # Lec at the published reference inputs (Sec. 6.2; paper rounds to -0.223)
 
@@ -103,12 +102,8 @@ def test_steady_state_is_general_cstr():
     np.testing.assert_allclose(ss.multipliers["f"], [-10.0, -20.0], atol=1e-5)
 
 
-@pytest.fixture(scope="session")
-def fmu(tmp_path_factory):
-    return build_fmu(dist.definition(), tmp_path_factory.mktemp("fmu"))
-
-
-def test_fmu_validates_and_simulates(fmu):
+def test_fmu_validates_and_simulates(distillation_fmu):
+    fmu = distillation_fmu
     assert validate_fmu(str(fmu)) == []
     # 10 min from x0 at the reference inputs: total inventory is conserved since F = D1 + D2 + B2 there
     res = simulate_fmu(str(fmu), stop_time=10.0, output=["xD1_A", "col1.holdup", "col2.holdup"])

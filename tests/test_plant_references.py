@@ -27,11 +27,6 @@ def cvodes_reference(model, x0, u_rows, p, h, n_steps):
     return np.array(xs)
 
 
-@pytest.fixture(scope="module")
-def distillation_fmu(tmp_path_factory):
-    return build.build_fmu(distillation.definition(), tmp_path_factory.mktemp("fmus"))
-
-
 def piecewise_inputs(u_nom, n_steps, seed, rel):
     """Inputs changed every 5 min by up to +-rel (relative); None where the input is held."""
     rng = np.random.default_rng(seed)
