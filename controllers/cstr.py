@@ -1,0 +1,67 @@
+"""Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1) and the paper's table values.
+
+Costs and settings as resolved in cstr-facts: Ltr with the Gershgorin weights as they stand (Sec. 3),
+rho = 1e4 and no IPOPT scaling (Sec. 7), h = 1 min, N = 100, x0 = (0.1, 1).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from controllers import formulations as F
+from controllers.ocp import OCPProblem, SolverOptions
+from fmus import cstr
+
+X0 = np.array([0.1, 1.0])           # initial state (cA, cB) [mol/L]
+X_SS = np.array([0.5, 0.5])         # steady state [mol/L]
+U_SS = np.array([12.0])             # steady flow q [L/min]
+LSS = -6.0                          # Lec(x_ss, u_ss)
+H = 1.0                             # element length = sample time [min]
+N = 100                             # horizon [elements]
+DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
+OMEGAS = (1.0, 0.75, 0.5, 0.25)
+
+PAPER_TABLE1 = dict(zip(DELTAS, (-28.0709, -28.4348, -28.461, -28.4872, -28.5134, -28.5396, -28.5514)))
+PAPER_TABLE2 = {  # case: (w/o uncertainty, w/ uncertainty)
+    "Tracking": (-14.0177, -12.689),
+    "eMPC-reg 100%": (-14.3527, -13.0301), "eMPC-reg 75%": (-14.4694, -13.1488),
+    "eMPC-reg 50%": (-14.7109, -13.3944), "eMPC-reg 25%": (-15.5087, -14.2052),
+    "eMPC-sc 0.99": (-20.8853, -19.3943), "eMPC-sc 0.9": (-20.8774, -19.3459),
+    "eMPC-sc 0.7": (-20.9073, -19.3292), "eMPC-sc 0.5": (-20.9122, -19.3692),
+    "eMPC-sc 0.3": (-20.9106, -19.3529), "eMPC-sc 0.1": (-20.9116, -19.389),
+    "eMPC-sc 0.01": (-20.9168, -19.4038),
+    "Economic": (-21.7259, -20.2366),
+}
+
+
+def Lec(x: ca.SX, u: ca.SX) -> ca.SX:
+    """Economic stage cost (29): -q (2 cB - 1/2), the negative profit rate."""
+    return -u[0] * (2 * x[1] - 0.5)
+
+
+def Ltr(x: ca.SX, u: ca.SX) -> ca.SX:
+    """Tracking stage cost (30): the Gershgorin weights (1.01, 0.01, 1.01) as they stand (facts Sec. 3).
+
+    No factor 1/2: with it the eMPC-reg rows miss the paper by 0.36 to 2.0.
+    """
+    return 1.01 * (x[0] - X_SS[0]) ** 2 + 0.01 * (x[1] - X_SS[1]) ** 2 + 1.01 * (u[0] - U_SS[0]) ** 2
+
+
+def problem(N: int = N, **overrides) -> OCPProblem:
+    """The CSTR OCP: 10 <= q <= 20 hard, 0.45 <= cB <= 1 soft at every collocation point, rho = 1e4.
+
+    Softening at every Radau point (facts Sec. 7) puts the eMPC-sc rows within 0.040 of the paper; at the
+    element ends only they are within 0.047. `overrides` replace any OCPProblem field (solver, rho, ...).
+    """
+    data = dict(model=cstr.definition(), h=H, N=N, x_ss=X_SS, u_ss=U_SS, Lec=Lec, Ltr=Ltr,
+                u_lb=np.array([10.0]), u_ub=np.array([20.0]),
+                x_lb=np.array([-np.inf, 0.45]), x_ub=np.array([np.inf, 1.0]),
+                soft_bounds_at="collocation", rho=1e4, solver=SolverOptions())
+    data.update(overrides)
+    return OCPProblem(**data)
+
+
+def table2_formulations() -> list[F.Formulation]:
+    """The rows of Table 2 in the paper's order: tracking, eMPC-reg 100..25 %, eMPC-sc, economic."""
+    return [F.tracking(), *(F.regularized(w) for w in OMEGAS), *(F.stabilizing(d) for d in DELTAS),
+            F.economic()]

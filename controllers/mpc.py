@@ -1,0 +1,120 @@
+"""`MPC`: one formulation's OCP in closed loop, with the V recursion (10), warm starts and a failure policy.
+
+It satisfies the master's Controller protocol: `input_names`, `measurement_names`, `reset()` and
+`control(k, t, y) -> (u_k, diagnostics)`. The master knows nothing of MPC; this knows nothing of FMUs.
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from controllers.formulations import Formulation
+from controllers.ocp import CollocationOCP, Iterate, OCPProblem, Outcome, Plan
+from cosim.errors import ControllerError, OptionError
+
+DESCENT_TOL = 1e-6  # descent certificate tolerance: 100 x IPOPT tol, which bounds the violation of (11g)
+
+
+class MPC:
+    """Receding-horizon control with one `CollocationOCP`, solved warm from the shifted previous solution.
+
+    Failure policy: a solve counts when IPOPT returns Solve_Succeeded (or Solved_To_Acceptable_Level
+    with SolverOptions.accept_acceptable). Otherwise the failed iterate is discarded and the shifted plan
+    of the last successful solve is applied (its v_1, then v_2, ..., u_ss once exhausted), flagged
+    "fallback"; before any successful solve, `safe_input` is applied, or ControllerError is raised.
+    """
+
+    def __init__(self, problem: OCPProblem, formulation: Formulation, *,
+                 safe_input: np.ndarray | None = None, descent_tol: float = DESCENT_TOL) -> None:
+        self.ocp = CollocationOCP(problem, formulation)
+        self.formulation = formulation
+        self.input_names: tuple[str, ...] = tuple(problem.model.input_names)
+        self.measurement_names: tuple[str, ...] = tuple(problem.model.state_names)
+        self.safe_input = None if safe_input is None else self._check_safe_input(safe_input)
+        self.descent_tol = descent_tol
+        x, u = ca.SX.sym("x", self.ocp.nx), ca.SX.sym("u", self.ocp.nu)
+        self._Ltr = ca.Function("Ltr", [x, u], [problem.Ltr(x, u)])
+        self.reset()
+
+    @property
+    def name(self) -> str:
+        """The formulation's table label, e.g. "eMPC-sc 0.99"."""
+        return self.formulation.name
+
+    def reset(self) -> None:
+        """Forget the recursion state and the warm start: the next call is a k = 0 solve without (11g)."""
+        self._guess: Iterate | None = None    # shifted plan: warm start of the next solve
+        self._guess_x: np.ndarray | None = None  # state the shifted plan starts from (its prediction)
+        self._V: float | None = None          # V_{k-1} (10)
+        self._Ltr_prev: float | None = None   # Ltr(x_{k-1}, u_{k-1}) of the measured state and applied input
+        self._t_prev: float | None = None
+
+    def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Solve the OCP at the measured state y (ordered as measurement_names) and return (u_k, diagnostics).
+
+        Sampling must be every h (the warm start shifts by one element).
+        """
+        x = np.asarray(y, dtype=float).reshape(-1)
+        if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
+            raise ControllerError(f"MPC {self.name!r}: measurement {x} must be {self.ocp.nx} finite values "
+                                  f"ordered as {self.measurement_names}")
+        h = self.ocp.problem.h
+        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
+            raise OptionError(f"MPC {self.name!r}: called at t={t} after t={self._t_prev}; the sampling "
+                              f"interval must equal the element length h={h}")
+        cold = self._guess is None
+        guess = self.ocp.cold_guess(x) if cold else self._guess
+        sc = (self._V, self._Ltr_prev) if self._V is not None else None
+        outcome, solved = self.ocp.solve(x, guess, sc, cold=cold)
+        V_prev = self._V
+        if outcome.success:
+            plan = solved
+        elif not cold:  # the failed iterate is discarded; the shifted plan is applied
+            plan = self.ocp.decode(self._guess, self._guess_x)
+        elif self.safe_input is not None:
+            plan = None
+        else:
+            raise ControllerError(f"MPC {self.name!r}: first solve at k={k} failed ({outcome.status}) and "
+                                  "no safe_input was given")
+        u = plan.u[0] if plan is not None else self.safe_input
+        if plan is not None:
+            self._guess, self._guess_x = self.ocp.shift(plan.iterate), plan.x[1]
+            self._V = plan.V
+        self._Ltr_prev = float(self._Ltr(x, u))
+        self._t_prev = t
+        return u.copy(), self._diagnostics(outcome, plan, V_prev, sc)
+
+    def _diagnostics(self, outcome: Outcome, plan: Plan | None, V_prev: float | None,
+                     sc: tuple[float, float] | None) -> dict:
+        """Per-step record: IPOPT's outcome (status, success, iterations, solve_time [s], fallback) and, of
+        the applied `plan`, objective (11a), V (10), Lec_pred, the largest slacks, pred_x and pred_u.
+
+        eMPC-sc adds S, lambda_sc (multiplier of (11g), "price of stability"), descent_margin and
+        descent_ok; the margin is nan and descent_ok True when there is nothing to certify (k = 0).
+        """
+        nan = math.nan
+        d = {"status": outcome.status, "success": outcome.success, "fallback": not outcome.success,
+             "iterations": outcome.iterations, "solve_time": outcome.solve_time}
+        for key in ("objective", "V", "Lec_pred", "slack_state_max", "slack_end_max"):
+            d[key] = getattr(plan, key) if plan else nan
+        if self.formulation.stabilizing:
+            margin = nan
+            if plan is not None and sc is not None:  # (10)+(11g): V_k - V_{k-1} + delta Ltr_{k-1} - S_k <= 0
+                margin = plan.V - V_prev + self.formulation.delta * sc[1] - plan.S
+            d.update(S=plan.S if plan else nan, lambda_sc=plan.lambda_sc if outcome.success else nan,
+                     descent_margin=margin, descent_ok=bool(math.isnan(margin) or margin <= self.descent_tol))
+        nx, nu, N = self.ocp.nx, self.ocp.nu, self.ocp.N
+        d["pred_x"] = plan.x if plan else np.full((N + 1, nx), nan)
+        d["pred_u"] = plan.u if plan else np.full((N, nu), nan)
+        return d
+
+    def _check_safe_input(self, u: np.ndarray) -> np.ndarray:
+        """The safe input as a float array of shape (nu,) within the hard input bounds."""
+        pb = self.ocp.problem
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (self.ocp.nu,) or np.any(u < pb.u_lb) or np.any(u > pb.u_ub):
+            raise OptionError(f"MPC {self.name!r}: safe_input={u} must have shape ({self.ocp.nu},) and lie "
+                              f"in [{pb.u_lb}, {pb.u_ub}]")
+        return u

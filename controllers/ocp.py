@@ -1,0 +1,337 @@
+"""The collocation OCP (11) behind every formulation: transcribed once (SX), solved by IPOPT at every step.
+
+Transcription: N finite elements of length h, 3-point Radau collocation, piecewise-constant inputs with
+hard bounds (11e), state bounds softened with L1 slacks (11d), soft endpoint z_N = x_ss (11f), stage costs
+at the start of each element L(z_i, v_i) (cstr-facts Sec. 4). NLP parameters: the measured state x_k and,
+for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is dropped at k = 0 by an infinite bound.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Literal, Mapping
+
+import casadi as ca
+import numpy as np
+
+from controllers.formulations import Formulation
+from controllers.radau import element_residual, radau_step
+from cosim.errors import OptionError
+from fmus.model import ModelDefinition
+
+StageCost = Callable[[ca.SX, ca.SX], ca.SX]  # L(x, u) -> scalar SX
+SUCCESS = "Solve_Succeeded"
+ACCEPTABLE = "Solved_To_Acceptable_Level"
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """IPOPT settings; the defaults are the measured ones (cstr-facts Sec. 7, tech-notes Sec. 6).
+
+    max_cpu_time: budget per solve [s]. A cold solve (k = 0) uses IPOPT's own starting point rules
+    (mu_init 0.1); warm solves start from the shifted primal-dual solution with `warm_mu_init` and
+    bound pushes `warm_start_push`. `accept_acceptable`: count Solved_To_Acceptable_Level as success
+    (default False, because (11g) and the descent certificate are claimed for converged solves only).
+    `extra`: further IPOPT options, passed verbatim to both solves (names without "ipopt.").
+    """
+
+    tol: float = 1e-8
+    max_iter: int = 1000
+    max_cpu_time: float = 60.0
+    nlp_scaling_method: str = "none"
+    warm_mu_init: float = 1e-4
+    warm_start_push: float = 1e-6
+    accept_acceptable: bool = False
+    print_level: int = 0
+    extra: Mapping[str, object] = field(default_factory=dict)
+
+    def ipopt(self, warm: bool) -> dict:
+        """IPOPT options of the cold (warm=False) or the warm-started solve."""
+        opts = {"tol": self.tol, "max_iter": self.max_iter, "max_cpu_time": self.max_cpu_time,
+                "nlp_scaling_method": self.nlp_scaling_method, "print_level": self.print_level, "sb": "yes",
+                # IPOPT relaxes bounds by 1e-8 (relative); projecting its result back makes the applied
+                # input and the slacks meet their bounds exactly
+                "honor_original_bounds": "yes"}
+        if warm:
+            push = self.warm_start_push
+            opts.update({"warm_start_init_point": "yes", "mu_init": self.warm_mu_init,
+                         **{f"warm_start_{k}": push for k in ("bound_push", "bound_frac", "slack_bound_push",
+                                                              "slack_bound_frac", "mult_bound_push")}})
+        return {**opts, **self.extra}
+
+
+@dataclass(frozen=True)
+class OCPProblem:
+    """Declarative OCP data: model, horizon, costs, bounds, penalty and solver settings.
+
+    h: element length = sample time, in the model's time unit. N: number of elements. x_ss, u_ss: the
+    steady state of the endpoint constraint (11f) and of the tail of shifted guesses. Lec, Ltr: economic
+    and tracking stage costs L(x, u) on SX. u_lb, u_ub: hard input bounds (11e). x_lb, x_ub: state bounds,
+    softened with L1 slacks (11d), +-inf where absent. soft_bounds_at: "collocation" (every Radau point)
+    or "boundaries" (element ends only). rho: penalty on every slack (11a). p: model parameters (p0).
+    """
+
+    model: ModelDefinition
+    h: float
+    N: int
+    x_ss: np.ndarray
+    u_ss: np.ndarray
+    Lec: StageCost
+    Ltr: StageCost
+    u_lb: np.ndarray
+    u_ub: np.ndarray
+    x_lb: np.ndarray
+    x_ub: np.ndarray
+    soft_bounds_at: Literal["collocation", "boundaries"] = "collocation"
+    rho: float = 1e4
+    p: np.ndarray | None = None
+    solver: SolverOptions = SolverOptions()
+
+    def __post_init__(self) -> None:
+        nx, nu = len(self.model.states), len(self.model.inputs)
+        for name, n in (("x_ss", nx), ("u_ss", nu), ("u_lb", nu), ("u_ub", nu), ("x_lb", nx), ("x_ub", nx)):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (n,):
+                raise OptionError(f"OCPProblem.{name}: shape {value.shape}, expected ({n},) for "
+                                  f"model {self.model.name!r}")
+            object.__setattr__(self, name, value)
+        if not (self.h > 0 and self.N >= 1 and self.rho >= 0):
+            raise OptionError(f"OCPProblem: need h > 0, N >= 1, rho >= 0; got h={self.h}, N={self.N}, "
+                              f"rho={self.rho}")
+        if self.soft_bounds_at not in ("collocation", "boundaries"):
+            raise OptionError(f"OCPProblem.soft_bounds_at={self.soft_bounds_at!r}; valid: "
+                              "'collocation', 'boundaries'")
+        if np.any(self.u_lb > self.u_ub) or np.any(self.x_lb > self.x_ub):
+            raise OptionError("OCPProblem: a lower bound exceeds its upper bound (u_lb/u_ub or x_lb/x_ub)")
+        p = self.model.p0 if self.p is None else np.asarray(self.p, dtype=float)
+        if p.shape != (len(self.model.parameters),):
+            raise OptionError(f"OCPProblem.p: shape {p.shape}, expected ({len(self.model.parameters)},)")
+        object.__setattr__(self, "p", p)
+
+
+@dataclass(frozen=True)
+class Iterate:
+    """A primal-dual point of the NLP: variables w, bound multipliers lam_x, constraint multipliers lam_g."""
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An iterate decoded: predictions, cost terms, slacks and the multiplier of (11g).
+
+    x: states at the element boundaries (N+1, nx), x[0] = x_k; u: inputs (N, nu). objective: the NLP
+    objective (11a) at this point; V = sum_i Ltr(z_i, v_i) (10), Lec_pred = sum_i Lec(z_i, v_i).
+    S: slack of (11g) (0 without it); lambda_sc: its multiplier (nan).
+    """
+
+    iterate: Iterate
+    x: np.ndarray
+    u: np.ndarray
+    objective: float
+    V: float
+    Lec_pred: float
+    S: float
+    slack_state_max: float
+    slack_end_max: float
+    lambda_sc: float
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What IPOPT reported for one solve: status string, success by the policy, iterations, wall time [s]."""
+
+    status: str
+    success: bool
+    iterations: int
+    solve_time: float
+
+
+class _Builder:
+    """Accumulates variables and constraints with their bounds, in order."""
+
+    def __init__(self) -> None:
+        self.w, self.lbw, self.ubw, self.g, self.lbg, self.ubg = [], [], [], [], [], []
+
+    def var(self, name: str, n: int, lb, ub) -> ca.SX:
+        v = ca.SX.sym(name, n)
+        self.w.append(v)
+        self.lbw.append(np.broadcast_to(np.asarray(lb, float), (n,)))
+        self.ubw.append(np.broadcast_to(np.asarray(ub, float), (n,)))
+        return v
+
+    def con(self, expr: ca.SX, lb, ub) -> None:
+        n = expr.numel()
+        self.g.append(expr)
+        self.lbg.append(np.broadcast_to(np.asarray(lb, float), (n,)))
+        self.ubg.append(np.broadcast_to(np.asarray(ub, float), (n,)))
+
+    @property
+    def n_w(self) -> int:
+        return sum(len(b) for b in self.lbw)
+
+    @property
+    def n_g(self) -> int:
+        return sum(len(b) for b in self.lbg)
+
+
+class CollocationOCP:
+    """The NLP of one formulation, transcribed once; `solve` takes x_k, a guess and the (11g) data.
+
+    Variables per element i: [v_i, Z_i (nx x d, column-stacked), state slacks]; then the endpoint
+    slacks and, for eMPC-sc, S. Constraints per element: collocation, then soft bounds; then endpoint
+    and (11g). Two IPOPT instances share the derivative functions: `cold_solver` (first solve) and
+    `solver` (every warm-started solve). The Jacobian of the dense row (11g) is formed on its own.
+    """
+
+    def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3) -> None:
+        self.problem, self.formulation, self.degree = problem, formulation, degree
+        self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
+        self._step = radau_step(problem.model.ode_function(), problem.h, degree)
+        self._soft = np.flatnonzero(np.isfinite(problem.x_lb) | np.isfinite(problem.x_ub))
+        self._points = list(range(degree)) if problem.soft_bounds_at == "collocation" else [degree - 1]
+        b, nlp, g_sparse, g_sc, V, Lec_sum = self._transcribe()
+        self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
+        self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum])
+        self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
+        self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
+        self.n_w, self.n_g = b.n_w, b.n_g
+        self._iw = np.arange(self.N * self._block_w).reshape(self.N, self._block_w)  # per-element indices
+        self._ig = np.arange(self.N * self._block_g).reshape(self.N, self._block_g)
+        self._i_end = self.N * self._block_w + np.arange(self.nx)
+        self._i_S = self.n_w - 1 if formulation.stabilizing else None
+        self._g_sc = self.n_g - 1 if formulation.stabilizing else None
+
+    def _transcribe(self) -> tuple[_Builder, dict, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """The NLP (11) in SX: (builder with bounds, nlp dict, per-element rows, (11g) row, V, sum Lec)."""
+        pb, form, d, nx, nu = self.problem, self.formulation, self.degree, self.nx, self.nu
+        residual = element_residual(pb.model.ode_function(), pb.h, d)
+        soft, n_pts = self._soft, len(self._points)
+        hi, lo = np.flatnonzero(np.isfinite(pb.x_ub[soft])), np.flatnonzero(np.isfinite(pb.x_lb[soft]))
+        x_k = ca.SX.sym("x_k", nx)                                       # (11c) z_0 = x_k
+        sc_data = ca.SX.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
+        b = _Builder()
+        obj, V, Lec_sum, slacks, z = 0, 0, 0, [], x_k
+        for i in range(pb.N):
+            v = b.var(f"v_{i}", nu, pb.u_lb, pb.u_ub)                    # (11e) hard input bounds
+            Zc = ca.reshape(b.var(f"Z_{i}", nx * d, -np.inf, np.inf), nx, d)
+            E = ca.reshape(b.var(f"eps_{i}", len(soft) * n_pts, 0.0, np.inf), len(soft), n_pts)  # (11h)
+            l_ec, l_tr = pb.Lec(z, v), pb.Ltr(z, v)  # stage costs at the element start (facts Sec. 4)
+            obj += form.omega_ec * l_ec + form.omega_tr * l_tr         # (3a) (7a) (8a) (11a)
+            V += l_tr                                                   # (10)
+            Lec_sum += l_ec
+            b.con(residual(z, ca.vec(Zc), v, pb.p), 0.0, 0.0)           # (11b), collocated
+            for col, r in enumerate(self._points):                     # (11d): x_lb - eps <= z <= x_ub + eps
+                zs, e = Zc[soft.tolist(), r], E[:, col]
+                if hi.size:
+                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, pb.x_ub[soft[hi]])
+                if lo.size:
+                    b.con(zs[lo.tolist()] + e[lo.tolist()], pb.x_lb[soft[lo]], np.inf)
+            slacks.append(ca.vec(E))
+            z = Zc[:, d - 1]  # Radau's last point is the element end: z_{i+1}
+        self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
+        s_end = b.var("s_end", nx, 0.0, np.inf)  # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
+        b.con(z - pb.x_ss - s_end, -np.inf, 0.0)
+        b.con(z - pb.x_ss + s_end, 0.0, np.inf)
+        obj += pb.rho * (ca.sum1(ca.vertcat(*slacks)) + ca.sum1(s_end))
+        g_sparse, g_sc = ca.vertcat(*b.g), ca.SX(0, 1)
+        if form.stabilizing:
+            S = b.var("S", 1, 0.0, np.inf)
+            g_sc = V - sc_data[0] + form.delta * sc_data[1] - S        # (11g), <= 0
+            b.con(g_sc, -np.inf, 0.0)  # upper bound set to +inf when (11g) is dropped (k = 0)
+            obj += pb.rho * S
+        nlp = {"x": ca.vertcat(*b.w), "p": ca.vertcat(x_k, sc_data), "f": obj, "g": ca.vertcat(g_sparse, g_sc)}
+        return b, nlp, g_sparse, g_sc, V, Lec_sum
+
+    def _solvers(self, nlp: dict, g_sparse: ca.SX, g_sc: ca.SX) -> tuple[ca.Function, ca.Function]:
+        """The cold and the warm IPOPT instance; the warm one reuses the cold one's derivative functions.
+
+        The constraint Jacobian is given explicitly: the dense row (11g) differentiated on its own costs
+        one reverse sweep, where CasADi's colouring of the whole Jacobian would need one per column.
+        """
+        w, p = nlp["x"], nlp["p"]
+        jac = ca.vertcat(ca.jacobian(g_sparse, w), ca.jacobian(g_sc, w))
+        jac_g = ca.Function("nlp_jac_g", [w, p], [nlp["g"], jac], ["x", "p"], ["g", "jac_g_x"])
+        base = {"print_time": False, "error_on_fail": False, "jac_g": jac_g}
+        cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
+        warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, "grad_f": cold.get_function("nlp_grad_f"),
+                                               "hess_lag": cold.get_function("nlp_hess_l"),
+                                               "ipopt": self.problem.solver.ipopt(warm=True)})
+        return cold, warm
+
+    def params(self, x: np.ndarray, sc: tuple[float, float] | None = None) -> np.ndarray:
+        """NLP parameters: x_k, then (V_{k-1}, Ltr(x_{k-1}, u_{k-1})) for eMPC-sc (zeros when dropped)."""
+        x = np.asarray(x, dtype=float)
+        return np.concatenate([x, (0.0, 0.0) if sc is None else sc]) if self.formulation.stabilizing else x
+
+    def _element(self, u: np.ndarray, Zc: np.ndarray) -> np.ndarray:
+        """One element block of w: [v, vec(Zc), the smallest slacks satisfying the soft bounds]."""
+        pb, Zs = self.problem, Zc[self._soft][:, self._points]
+        lo, hi = pb.x_lb[self._soft, None], pb.x_ub[self._soft, None]
+        viol = np.maximum(np.maximum(lo - Zs, Zs - hi), 0.0)
+        return np.concatenate([u, Zc.ravel(order="F"), viol.ravel(order="F")])
+
+    def cold_guess(self, x: np.ndarray) -> Iterate:
+        """The discrete model's trajectory from x under u_ss, with consistent slacks and zero multipliers.
+
+        Used for the first solve (k = 0, or after a reset), when there is no solution to shift.
+        """
+        pb, w = self.problem, np.zeros(self.n_w)
+        z = np.asarray(x, dtype=float)
+        for i in range(pb.N):
+            z_next, Zc = self._step(z, pb.u_ss, pb.p)
+            w[self._iw[i]] = self._element(pb.u_ss, np.asarray(Zc).reshape(self.degree, self.nx).T)
+            z = np.asarray(z_next).ravel()
+        w[self._i_end] = np.abs(z - pb.x_ss)
+        return Iterate(w, np.zeros(self.n_w), np.zeros(self.n_g))
+
+    def shift(self, it: Iterate) -> Iterate:
+        """The iterate shifted by one element; the new last element rests at (x_ss, u_ss).
+
+        Multipliers of the last element are repeated; endpoint and (11g) entries are kept.
+        """
+        pb = self.problem
+        w, lam_x, lam_g = it.w.copy(), it.lam_x.copy(), it.lam_g.copy()
+        for new, old, idx in ((w, it.w, self._iw), (lam_x, it.lam_x, self._iw),
+                              (lam_g, it.lam_g, self._ig)):
+            new[idx[:-1]] = old[idx[1:]]
+        w[self._iw[-1]] = self._element(pb.u_ss, np.tile(pb.x_ss[:, None], self.degree))
+        return Iterate(w, lam_x, lam_g)
+
+    def solve(self, x: np.ndarray, guess: Iterate, sc: tuple[float, float] | None,
+              cold: bool) -> tuple[Outcome, Plan]:
+        """Solve at the measured state x from `guess`; sc = (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None drops (11g).
+
+        Returns IPOPT's outcome and the decoded final iterate; the caller must not apply a failed one.
+        """
+        ubg = self._ubg.copy()
+        if self._g_sc is not None and sc is None:
+            ubg[self._g_sc] = np.inf  # (11g) left out at k = 0
+        p = self.params(x, sc)
+        solver = self.cold_solver if cold else self.solver
+        t0 = time.perf_counter()
+        out = solver(x0=guess.w, lam_x0=guess.lam_x, lam_g0=guess.lam_g, p=p,
+                     lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=ubg)
+        wall = time.perf_counter() - t0
+        stats = solver.stats()
+        status = str(stats["return_status"])
+        ok = status == SUCCESS or (self.problem.solver.accept_acceptable and status == ACCEPTABLE)
+        it = Iterate(*(np.asarray(out[k]).ravel() for k in ("x", "lam_x", "lam_g")))
+        return Outcome(status, ok, int(stats["iter_count"]), wall), self.decode(it, x)
+
+    def decode(self, it: Iterate, x: np.ndarray) -> Plan:
+        """Predictions and cost terms of an iterate whose first element starts at x."""
+        pb, d, nx, nu = self.problem, self.degree, self.nx, self.nu
+        blocks = it.w[self._iw]
+        Z = blocks[:, nu:nu + nx * d].reshape(pb.N, d, nx)
+        f, V, Lec_sum = (float(v) for v in self._summary(it.w, self.params(x)))
+        eps = blocks[:, nu + nx * d:]
+        return Plan(iterate=it, x=np.vstack([x, Z[:, -1, :]]), u=blocks[:, :nu].copy(), objective=f,
+                    V=V, Lec_pred=Lec_sum,
+                    S=float(it.w[self._i_S]) if self._i_S is not None else 0.0,
+                    slack_state_max=float(eps.max()) if eps.size else 0.0,
+                    slack_end_max=float(it.w[self._i_end].max()),
+                    lambda_sc=float(it.lam_g[self._g_sc]) if self._g_sc is not None else math.nan)

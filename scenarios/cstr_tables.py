@@ -1,0 +1,125 @@
+"""CSTR study, Griffith, Zavala & Biegler (2017), Sec. 6.1: Tables 1 and 2 beside the paper's values.
+
+Table 2: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss) from the plant's data, nominal and with additive state
+noise w_k ~ N(0, 0.01^2) (one seeded realization for every case). Table 1: the predicted
+sum_i (Lec(z_i, v_i) - Lss) of the eMPC-sc NLP solved at k = 4 of the nominal run (cstr-facts Sec. 8).
+--plant collocation reproduces the paper's own plant (Sec. 5); the default FMU plant is the true ODE.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controllers import cstr as C
+from controllers.mpc import MPC
+from cosim.disturbances import DisturbanceModel, Realization
+from cosim.errors import OptionError
+from cosim.master import run_closed_loop
+from cosim.plants.base import Plant
+from cosim.plants.collocation import CollocationPlant
+from cosim.plants.fmu import FMUPlant
+from cosim.results import Result
+from fmus import cstr
+from fmus.build import build_fmu
+
+K = 9                 # last sampling instant of the Table 2 sum (10 terms)
+TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
+NOISE_STD = 0.01      # [mol/L] on cA and cB
+
+
+def make_plant(kind: str) -> Plant:
+    """The CSTR plant: "fmu" (our FMU, CVODE at rtol 1e-8) or "collocation" (the paper's Radau plant)."""
+    model = cstr.definition()
+    if kind == "collocation":
+        return CollocationPlant(model, C.H)
+    if kind == "fmu":
+        return FMUPlant(build_fmu(model))
+    raise OptionError(f"plant kind {kind!r}; valid: 'fmu', 'collocation'")
+
+
+def noise(seed: int) -> Realization:
+    """The additive state noise realization w_0..w_K shared by every uncertain case."""
+    return DisturbanceModel(states={"cA": NOISE_STD, "cB": NOISE_STD}).realize(K + 1, C.H, seed)
+
+
+def accumulated_cost(result: Result) -> float:
+    """Table 2's KPI from plant data: sum_k (Lec(x_k, u_k) - Lss) over the applied inputs (29)."""
+    n = result.n_steps
+    x = np.vstack([result.output(name)[:n] for name in cstr.definition().state_names])
+    u = np.vstack([result.input(name) for name in cstr.definition().input_names])
+    return float(np.sum(C.Lec(x, u)) - n * C.LSS)
+
+
+def run_tables(plant: Plant, seed: int, N: int = C.N) -> dict:
+    """Every Table 2 case nominal and uncertain, and Table 1 from the nominal eMPC-sc runs.
+
+    Returns {"table1": {delta: v}, "table2": {"nominal": {case: v}, "uncertain": {case: v}},
+    "timing": {...}} with the keys of the paper's tables.
+    """
+    start = {"cA": C.X0[0], "cB": C.X0[1]}
+    cases = {"nominal": None, "uncertain": noise(seed)}
+    out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {}}
+    for form in C.table2_formulations():
+        ctrl = MPC(C.problem(N=N), form)
+        for case, w in cases.items():
+            res = run_closed_loop(plant, ctrl, sample_time=C.H, n_steps=K + 1, disturbances=w,
+                                  start_values=start)
+            out["table2"][case][form.name] = accumulated_cost(res)
+            d = res.diagnostics
+            if not d["success"].all():
+                print(f"warning: {form.name} ({case}): fallback at k = {np.flatnonzero(~d['success'])}",
+                      file=sys.stderr)
+            if case == "nominal":
+                out["timing"][form.name] = {"cold_ms": 1e3 * d["solve_time"][0],
+                                            "warm_ms_mean": 1e3 * float(np.mean(d["solve_time"][1:])),
+                                            "warm_iterations_mean": float(np.mean(d["iterations"][1:]))}
+                if form.delta is not None:
+                    out["table1"][f"{form.delta:g}"] = float(d["Lec_pred"][TABLE1_STEP] - N * C.LSS)
+    return out
+
+
+def print_tables(tables: dict) -> None:
+    """The paper's layout: value printed in the paper, ours, and the difference (ours - paper)."""
+    print("Table 1: predicted sum_i (Lec(z_i, v_i) - Lss) of the NLP at k = 4, N = 100")
+    print(f"{'delta':>8} {'paper':>10} {'ours':>10} {'diff':>8}")
+    for delta, ours in tables["table1"].items():
+        paper = C.PAPER_TABLE1[float(delta)]
+        print(f"{delta:>8} {paper:10.4f} {ours:10.4f} {ours - paper:+8.4f}")
+    print("\nTable 2: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss), N = 100")
+    print(f"{'case':<15} {'paper':>9} {'ours':>9} {'diff':>8}   {'paper':>9} {'ours':>9} {'diff':>8}")
+    print(f"{'':<15} {'w/o uncertainty':^28}   {'w/ uncertainty':^28}")
+    for case, (p_nom, p_unc) in C.PAPER_TABLE2.items():
+        o_nom, o_unc = tables["table2"]["nominal"][case], tables["table2"]["uncertain"][case]
+        print(f"{case:<15} {p_nom:9.4f} {o_nom:9.4f} {o_nom - p_nom:+8.4f}   "
+              f"{p_unc:9.4f} {o_unc:9.4f} {o_unc - p_unc:+8.4f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run both tables on the chosen plant, print them, optionally write JSON; exit code 0."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plant", choices=("fmu", "collocation"), default="fmu",
+                        help="fmu: our CSTR FMU (CVODE); collocation: the paper's Radau plant")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the tables as JSON to FILE")
+    args = parser.parse_args(argv)
+    plant = make_plant(args.plant)
+    t0 = time.perf_counter()
+    try:
+        tables = run_tables(plant, args.seed)
+    finally:
+        plant.close()
+    print_tables(tables)
+    print(f"\nplant {args.plant}, seed {args.seed}, wall time {time.perf_counter() - t0:.1f} s")
+    if args.json is not None:
+        args.json.write_text(json.dumps({k: tables[k] for k in ("table1", "table2")}, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""The CSTR formulations on short horizons (N = 15): convergence, bounds, the eMPC-sc certificate, fallbacks.
+
+Closed loops use the paper's own plant (CollocationPlant), so the nominal prediction is exact and the
+descent certificate of Lemma 17 must hold with S = 0 (tolerance 1e-6 = DESCENT_TOL, 100 x IPOPT's tol).
+The full Table 2 (N = 100) is the slow test at the end.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers import cstr as C
+from controllers import formulations as F
+from controllers.mpc import DESCENT_TOL, MPC
+from controllers.ocp import CollocationOCP, SolverOptions
+from cosim.errors import ControllerError, OptionError
+from cosim.plants.collocation import CollocationPlant
+from fmus import cstr
+
+N_SHORT = 15
+FORMULATIONS = [F.tracking(), F.economic(), F.regularized(0.5), F.stabilizing(0.5), F.stabilizing(0.01)]
+
+
+def closed_loop(ctrl: MPC, n_steps: int, x0=C.X0) -> list[tuple[np.ndarray, np.ndarray, dict]]:
+    """x_{k+1} = plant(x_k, u_k): (x_k, u_k, diagnostics_k) for k < n_steps, without the master."""
+    plant = CollocationPlant(cstr.definition(), C.H)
+    plant.reset(dict(zip(plant.state_names, x0)))
+    ctrl.reset()
+    rows = []
+    for k in range(n_steps):
+        x = plant.get_state()
+        u, diag = ctrl.control(k, k * C.H, x)
+        rows.append((x, u, diag))
+        plant.set_inputs(dict(zip(plant.input_names, u)))
+        plant.advance((k + 1) * C.H)
+    return rows
+
+
+@pytest.mark.parametrize("form", FORMULATIONS, ids=lambda f: f.name)
+def test_formulation_converges_within_bounds(form):
+    ctrl = MPC(C.problem(N=N_SHORT), form)
+    rows = closed_loop(ctrl, 4)
+    for x, u, d in rows:
+        assert d["success"] and d["status"] == "Solve_Succeeded" and not d["fallback"]
+        assert 10.0 - 1e-8 <= u[0] <= 20.0 + 1e-8
+        assert u.shape == (1,) and d["pred_u"].shape == (N_SHORT, 1) and d["pred_x"].shape == (N_SHORT + 1, 2)
+        np.testing.assert_allclose(d["pred_x"][0], x)
+        assert d["slack_end_max"] < 1e-6 and d["iterations"] > 0 and d["solve_time"] > 0
+    assert all(d["iterations"] < rows[0][2]["iterations"] for _, _, d in rows[1:])  # warm starts pay off
+
+
+def test_prediction_is_the_plant_step():
+    ctrl = MPC(C.problem(N=N_SHORT), F.economic())
+    (x0, u0, d0), (x1, _, _) = closed_loop(ctrl, 2)
+    np.testing.assert_allclose(d0["pred_x"][1], x1, atol=1e-7)  # same Radau element, IPOPT tol 1e-8
+
+
+@pytest.mark.parametrize("delta", [0.99, 0.5, 0.01])
+def test_stabilizing_constraint_certifies_descent(delta):
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(delta))
+    rows = closed_loop(ctrl, 6)
+    first = rows[0][2]
+    assert np.isnan(first["descent_margin"]) and first["descent_ok"] and abs(first["lambda_sc"]) < 1e-6
+    for k, (x, u, d) in enumerate(rows[1:], start=1):
+        prev_x, prev_u, prev_d = rows[k - 1]
+        ltr_prev = float(C.Ltr(prev_x, prev_u))
+        margin = d["V"] - prev_d["V"] + delta * ltr_prev - d["S"]  # (10) + (11g)
+        assert d["S"] < 1e-6, "nominal: (11g) holds without its slack"
+        assert d["descent_ok"] and d["descent_margin"] <= DESCENT_TOL
+        assert d["descent_margin"] == pytest.approx(margin, abs=1e-9)
+        assert d["lambda_sc"] >= -1e-8
+
+
+def test_solver_is_built_once():
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5))
+    cold, warm = ctrl.ocp.cold_solver, ctrl.ocp.solver
+    closed_loop(ctrl, 3)
+    closed_loop(ctrl, 2)  # after reset()
+    assert ctrl.ocp.cold_solver is cold and ctrl.ocp.solver is warm
+
+
+def test_failed_first_solve_applies_the_safe_input():
+    problem = C.problem(N=N_SHORT, solver=SolverOptions(max_iter=1))
+    ctrl = MPC(problem, F.economic(), safe_input=C.U_SS)
+    (_, u, d), = closed_loop(ctrl, 1)
+    assert d["fallback"] and not d["success"] and d["status"] == "Maximum_Iterations_Exceeded"
+    np.testing.assert_array_equal(u, C.U_SS)
+    with pytest.raises(ControllerError, match="no safe_input"):
+        closed_loop(MPC(problem, F.economic()), 1)
+
+
+def test_failed_warm_solve_applies_the_shifted_plan():
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5))
+    failing = CollocationOCP(C.problem(N=N_SHORT, solver=SolverOptions(max_iter=1)), F.stabilizing(0.5))
+    plant = CollocationPlant(cstr.definition(), C.H)
+    u0, d0 = ctrl.control(0, 0.0, plant.get_state())
+    ctrl.ocp.solver = failing.solver  # the same NLP, stopped after one iteration
+    for k in (1, 2):
+        plant.set_inputs({"q": (u0 if k == 1 else u)[0]})
+        plant.advance(k * C.H)
+        u, d = ctrl.control(k, k * C.H, plant.get_state())
+        assert d["fallback"] and d["status"] == "Maximum_Iterations_Exceeded"
+        np.testing.assert_allclose(u, d0["pred_u"][k])  # v_1, then v_2 of the last successful solve
+        np.testing.assert_allclose(d["pred_u"][0], d0["pred_u"][k])
+        assert np.isnan(d["lambda_sc"]) and d["descent_ok"]
+
+
+def test_sampling_must_match_the_element_length():
+    ctrl = MPC(C.problem(N=N_SHORT), F.tracking())
+    ctrl.control(0, 0.0, C.X0)
+    with pytest.raises(OptionError, match="sampling interval"):
+        ctrl.control(1, 2.0, C.X0)
+    with pytest.raises(ControllerError, match="finite"):
+        ctrl.control(1, 1.0, np.array([np.nan, 1.0]))
+
+
+def test_invalid_definitions_are_refused():
+    with pytest.raises(OptionError, match="delta"):
+        F.stabilizing(1.5)
+    with pytest.raises(OptionError, match="x_lb"):
+        C.problem(x_lb=np.array([0.45]))
+    with pytest.raises(OptionError, match="soft_bounds_at"):
+        C.problem(soft_bounds_at="midpoints")
+    with pytest.raises(OptionError, match="safe_input"):
+        MPC(C.problem(N=N_SHORT), F.tracking(), safe_input=np.array([25.0]))
+
+
+@pytest.mark.slow
+def test_table2_with_the_collocation_plant():
+    """Table 2 (nominal) within 0.04 of the paper, except the pure-economic row (cstr-facts Sec. 9)."""
+    from scenarios.cstr_tables import make_plant, run_tables
+    tables = run_tables(make_plant("collocation"), seed=0)
+    for case, ours in tables["table2"]["nominal"].items():
+        paper = C.PAPER_TABLE2[case][0]
+        if case == "Economic":
+            assert ours == pytest.approx(-20.9183, abs=1e-3)  # every faithful formulation gives this
+        else:
+            assert ours == pytest.approx(paper, abs=0.04), case
