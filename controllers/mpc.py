@@ -6,6 +6,7 @@ It satisfies the master's Controller protocol: `input_names`, `measurement_names
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import casadi as ca
 import numpy as np
@@ -27,11 +28,16 @@ class MPC:
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, *,
-                 safe_input: np.ndarray | None = None, descent_tol: float = DESCENT_TOL) -> None:
+                 safe_input: np.ndarray | None = None, descent_tol: float = DESCENT_TOL,
+                 measurements: Sequence[str] | None = None) -> None:
         self.ocp = CollocationOCP(problem, formulation)
         self.formulation = formulation
         self.input_names: tuple[str, ...] = tuple(problem.model.input_names)
-        self.measurement_names: tuple[str, ...] = tuple(problem.model.state_names)
+        # plant outputs that measure the model states, in state order (default: outputs named as the states)
+        self.measurement_names: tuple[str, ...] = tuple(measurements or problem.model.state_names)
+        if len(self.measurement_names) != len(problem.model.states):
+            raise OptionError(f"MPC: {len(self.measurement_names)} measurements for "
+                              f"{len(problem.model.states)} states of {problem.model.name!r}")
         self.safe_input = None if safe_input is None else self._check_safe_input(safe_input)
         self.descent_tol = descent_tol
         x, u = ca.SX.sym("x", self.ocp.nx), ca.SX.sym("u", self.ocp.nu)

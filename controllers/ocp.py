@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from controllers.formulations import Formulation
-from controllers.radau import element_residual, radau_step
+from controllers.radau import element_residual, radau_step, symbol_type
 from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
@@ -153,11 +153,12 @@ class Outcome:
 class _Builder:
     """Accumulates variables and constraints with their bounds, in order."""
 
-    def __init__(self) -> None:
+    def __init__(self, sym: type) -> None:
+        self.sym = sym
         self.w, self.lbw, self.ubw, self.g, self.lbg, self.ubg = [], [], [], [], [], []
 
     def var(self, name: str, n: int, lb, ub) -> ca.SX:
-        v = ca.SX.sym(name, n)
+        v = self.sym.sym(name, n)
         self.w.append(v)
         self.lbw.append(np.broadcast_to(np.asarray(lb, float), (n,)))
         self.ubw.append(np.broadcast_to(np.asarray(ub, float), (n,)))
@@ -209,11 +210,12 @@ class CollocationOCP:
         """The NLP (11) in SX: (builder with bounds, nlp dict, per-element rows, (11g) row, V, sum Lec)."""
         pb, form, d, nx, nu = self.problem, self.formulation, self.degree, self.nx, self.nu
         residual = element_residual(pb.model.ode_function(), pb.h, d)
+        sym = symbol_type(residual)  # SX, or MX when the model calls an FMU
         soft, n_pts = self._soft, len(self._points)
         hi, lo = np.flatnonzero(np.isfinite(pb.x_ub[soft])), np.flatnonzero(np.isfinite(pb.x_lb[soft]))
-        x_k = ca.SX.sym("x_k", nx)                                       # (11c) z_0 = x_k
-        sc_data = ca.SX.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
-        b = _Builder()
+        x_k = sym.sym("x_k", nx)                                         # (11c) z_0 = x_k
+        sc_data = sym.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
+        b = _Builder(sym)
         obj, V, Lec_sum, slacks, z = 0, 0, 0, [], x_k
         for i in range(pb.N):
             v = b.var(f"v_{i}", nu, pb.u_lb, pb.u_ub)                    # (11e) hard input bounds
@@ -237,7 +239,7 @@ class CollocationOCP:
         b.con(z - pb.x_ss - s_end, -np.inf, 0.0)
         b.con(z - pb.x_ss + s_end, 0.0, np.inf)
         obj += pb.rho * (ca.sum1(ca.vertcat(*slacks)) + ca.sum1(s_end))
-        g_sparse, g_sc = ca.vertcat(*b.g), ca.SX(0, 1)
+        g_sparse, g_sc = ca.vertcat(*b.g), sym(0, 1)
         if form.stabilizing:
             S = b.var("S", 1, 0.0, np.inf)
             g_sc = V - sc_data[0] + form.delta * sc_data[1] - S        # (11g), <= 0
@@ -257,9 +259,10 @@ class CollocationOCP:
         jac_g = ca.Function("nlp_jac_g", [w, p], [nlp["g"], jac], ["x", "p"], ["g", "jac_g_x"])
         base = {"print_time": False, "error_on_fail": False, "jac_g": jac_g}
         cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
-        warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, "grad_f": cold.get_function("nlp_grad_f"),
-                                               "hess_lag": cold.get_function("nlp_hess_l"),
-                                               "ipopt": self.problem.solver.ipopt(warm=True)})
+        shared = {"grad_f": cold.get_function("nlp_grad_f")}
+        if cold.has_function("nlp_hess_l"):  # absent under a quasi-Newton Hessian approximation
+            shared["hess_lag"] = cold.get_function("nlp_hess_l")
+        warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, **shared, "ipopt": self.problem.solver.ipopt(warm=True)})
         return cold, warm
 
     def params(self, x: np.ndarray, sc: tuple[float, float] | None = None) -> np.ndarray:

@@ -11,6 +11,11 @@ import numpy as np
 ROOT_TOL = 1e-12  # Newton tolerance of the exact collocation step (residual inf-norm)
 
 
+def symbol_type(f: ca.Function) -> type:
+    """SX for a pure-expression Function (fast, expandable), MX when it calls external code (an FMU)."""
+    return ca.SX if f.is_a("SXFunction") else ca.MX
+
+
 def collocation_matrix(degree: int = 3) -> np.ndarray:
     """C[j, r] = l_j'(tau_r) for the Lagrange basis on (0, tau_1..tau_d): the collocation derivative matrix.
 
@@ -37,12 +42,18 @@ def element_residual(ode: ca.Function, h: float, degree: int = 3) -> ca.Function
     """
     nx, nu, npar = ode.size1_in(0), ode.size1_in(1), ode.size1_in(2)
     C = collocation_matrix(degree)
-    z0, v, p = ca.SX.sym("z0", nx), ca.SX.sym("v", nu), ca.SX.sym("p", npar)
-    Zc = ca.SX.sym("Zc", nx, degree)
+    kind = symbol_type(ode)
+    sym = kind.sym
+    z0, v, p = sym("z0", nx), sym("v", nu), sym("p", npar)
+    Zc_vec = sym("Zc", nx * degree)  # a plain symbol: an MX Function input must not be an expression
+    Zc = ca.reshape(Zc_vec, nx, degree)
     Z = ca.horzcat(z0, Zc)
     res = [ca.mtimes(Z, C[:, r]) - h * ode(Zc[:, r], v, p) for r in range(degree)]
-    return ca.Function("radau_residual", [z0, ca.vec(Zc), v, p], [ca.vertcat(*res)],
-                       ["z0", "Zc", "v", "p"], ["res"])
+    # MX (a model calling an FmuFunction): inline this Function into its callers; nested around an
+    # FmuFunction, its Jacobian was measured wrong in casadi 3.8.2 (off-diagonal blocks off by h*df/dx)
+    opts = {"always_inline": True} if kind is ca.MX else {}
+    return ca.Function("radau_residual", [z0, Zc_vec, v, p], [ca.vertcat(*res)],
+                       ["z0", "Zc", "v", "p"], ["res"], opts)
 
 
 def radau_step(ode: ca.Function, h: float, degree: int = 3) -> ca.Function:
@@ -52,7 +63,8 @@ def radau_step(ode: ca.Function, h: float, degree: int = 3) -> ca.Function:
     """
     nx, nu, npar = ode.size1_in(0), ode.size1_in(1), ode.size1_in(2)
     res = element_residual(ode, h, degree)
-    Zc, x, u, p = (ca.SX.sym(n, k) for n, k in (("Zc", nx * degree), ("x", nx), ("u", nu), ("p", npar)))
+    sym = symbol_type(ode).sym
+    Zc, x, u, p = (sym(n, k) for n, k in (("Zc", nx * degree), ("x", nx), ("u", nu), ("p", npar)))
     G = ca.Function("G", [Zc, ca.vertcat(x, u, p)], [res(x, Zc, u, p)])
     solve = ca.rootfinder("radau_newton", "newton", G, {"abstol": ROOT_TOL, "max_iter": 50,
                                                            "error_on_fail": True})

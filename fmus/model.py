@@ -14,7 +14,7 @@ from typing import Callable, Mapping
 import casadi as ca
 import numpy as np
 
-Rhs = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
+Rhs = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]  # or MX -> MX for models with external (FMU) calls
 OutputMap = Callable[[ca.SX, ca.SX, ca.SX], Mapping[str, ca.SX]]
 
 
@@ -49,6 +49,7 @@ class ModelDefinition:
     extra_outputs: OutputMap | None = None
     description: str = ""
     time_unit: str = "min"
+    symbolic: type = ca.SX  # ca.MX when rhs calls external functions (an imported third-party FMU)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
@@ -76,9 +77,9 @@ class ModelDefinition:
         return np.array([v.start for v in self.parameters], dtype=float)
 
     def symbols(self) -> tuple[ca.SX, ca.SX, ca.SX]:
-        """Symbolic x, u, p columns (SX), named after the variables' first entries."""
-        return (ca.SX.sym("x", len(self.states)), ca.SX.sym("u", len(self.inputs)),
-                ca.SX.sym("p", len(self.parameters)))
+        """Symbolic x, u, p columns of the model's symbolic type (SX, or MX for external calls)."""
+        sym = self.symbolic.sym
+        return sym("x", len(self.states)), sym("u", len(self.inputs)), sym("p", len(self.parameters))
 
     def ode_function(self) -> ca.Function:
         """The CasADi Function f(x, u, p) -> dx/dt, built once and cached."""
@@ -96,7 +97,7 @@ class ModelDefinition:
         if "g" not in self._cache:
             x, u, p = self.symbols()
             outs = dict(self.extra_outputs(x, u, p)) if self.extra_outputs else {}
-            expr = ca.vertcat(*outs.values()) if outs else ca.SX(0, 1)
+            expr = ca.vertcat(*outs.values()) if outs else self.symbolic(0, 1)
             self._cache["g"] = ca.Function("g", [x, u, p], [expr], ["x", "u", "p"], ["y"])
             self._cache["g_names"] = list(outs)
         return self._cache["g"]
