@@ -1,14 +1,17 @@
-"""The `cosim` command: build our FMUs, inspect and simulate any FMU.
+"""The `cosim` command: build our FMUs, inspect and simulate any FMU, run scenarios and sweeps, plot results.
 
-Every error empc-cosim raises on purpose is printed as one line (exit code 2); `--debug` shows the
-traceback. Exit 0 means the job finished.
+Exit codes: 0 the job finished; 1 it ran but something failed (a sweep case, an internal error);
+2 bad input (a one-line message naming the culprit; `--debug` shows the traceback).
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
+import pkgutil
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from cosim.errors import CosimError, OptionError
 
@@ -73,6 +76,88 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _scenarios() -> list[str]:
+    """Names of the runnable scenario modules (those with a main function)."""
+    import scenarios
+    return sorted(m.name for m in pkgutil.iter_modules(scenarios.__path__) if not m.name.endswith("_common"))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a scenario script of `scenarios/` by name, passing on its own arguments."""
+    names = _scenarios()
+    if args.scenario not in names:
+        from cosim.variables import suggest
+        raise OptionError(f"unknown scenario {args.scenario!r}{suggest(args.scenario, names)}; "
+                          f"available: {', '.join(names)}")
+    module = importlib.import_module(f"scenarios.{args.scenario}")
+    code = module.main(list(args.args))
+    return EXIT_OK if code is None else int(code)
+
+
+def _grid_axis(text: str) -> tuple[str, list[Any]]:
+    """Parse NAME=V1,V2,... (values as JSON where possible: numbers, true/false, null; else strings)."""
+    name, sep, values = text.partition("=")
+    if not sep or not name or not values:
+        raise argparse.ArgumentTypeError(f"expected NAME=V1,V2,..., got {text!r}")
+
+    def parse(v: str) -> Any:
+        try:
+            return json.loads(v)
+        except ValueError:
+            return v
+    return name.strip(), [parse(v.strip()) for v in values.split(",")]
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run the grid of cases of a case function locally (worker processes) or on Dask; skip finished ones."""
+    from cosim.sweep import grid, resolve, run_sweep
+    resolve(args.function)  # fail before starting workers
+    cases = grid(args.function, **dict(args.grid))
+    bar = _progress_bar(len(cases), "cases", args.quiet)
+
+    def progress(done: int, total: int, record: dict) -> None:
+        bar.update(1)
+        if record["status"] != "completed":
+            bar.write(f"case {record['case_id']} failed: {record.get('error', '')}")
+
+    bar.update(0)
+    records = run_sweep(cases, args.out, workers=args.workers, dask=args.dask, retry_failed=args.retry_failed,
+                        progress=progress)
+    bar.close()
+    failed = [r for r in records.values() if r["status"] != "completed"]
+    summary = args.out / "summary.json"
+    summary.write_text(json.dumps({"cases": len(records), "failed": len(failed), "records": records},
+                                  indent=2, default=str))
+    if not args.quiet:
+        print(f"{len(records) - len(failed)}/{len(records)} cases completed; records in {args.out}/cases, "
+              f"summary in {summary}")
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Draw the standard closed-loop figure of a result.npz (written by the master's out_dir)."""
+    from cosim.plots import plot_closed_loop
+    from cosim.results import Result
+    if not args.result.exists():
+        raise OptionError(f"result file {str(args.result)!r} does not exist")
+    result = Result.from_npz(args.result)
+    outputs = args.outputs.split(",") if args.outputs else None
+    if outputs:
+        from cosim.variables import check_names
+        check_names(outputs, result.output_names, "output")
+    out = args.out or args.result.with_suffix(".png")
+    plot_closed_loop(result, out, outputs=outputs, title=args.title or str(result.manifest.get("scenario", "")))
+    if not args.quiet:
+        print(out)
+    return EXIT_OK
+
+
+def _progress_bar(total: int, unit: str, quiet: bool):
+    """A tqdm bar on stderr (silent with --quiet)."""
+    from tqdm import tqdm
+    return tqdm(total=total, unit=unit, disable=quiet, file=sys.stderr, dynamic_ncols=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse tree of `cosim` and its subcommands."""
     parser = argparse.ArgumentParser(prog="cosim", description="Economic NMPC against FMU plants.")
@@ -104,6 +189,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rtol", type=_positive, default=1e-8, help="CVode relative tolerance (ME)")
     p.add_argument("--out", type=Path, required=True, help="CSV file to write")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("run", help="run a scenario of scenarios/ by name (arguments pass through)",
+                       description="Run SCENARIO's main() with ARGS; 'cosim run SCENARIO --help' shows "
+                                   "its options. Scenarios: " + ", ".join(_scenarios()))
+    p.add_argument("scenario")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="the scenario's own arguments")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sweep", help="run a grid of cases in parallel (local processes or Dask)",
+                       description="Run FUNCTION ('module:function', called with one keyword argument per "
+                                   "grid axis) over the cartesian product of the --grid axes. Each case is "
+                                   "stored in OUT/cases as it finishes; a rerun skips finished cases.")
+    p.add_argument("function", help="case function, e.g. scenarios.cstr_sweep:case")
+    p.add_argument("--grid", type=_grid_axis, action="append", default=[], metavar="NAME=V1,V2",
+                   help="one axis of the grid (repeatable)")
+    p.add_argument("--out", type=Path, required=True, help="sweep folder (created)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (0: serial; default: "
+                                                             "one per core)")
+    p.add_argument("--dask", metavar="ADDRESS", default=None, help="Dask scheduler address instead of local "
+                                                                   "workers (needs the dask extra)")
+    p.add_argument("--retry-failed", action="store_true", help="rerun cases stored as failed")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("plot", help="standard figure of a closed-loop result (result.npz)")
+    p.add_argument("result", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="PNG file (default: next to the result)")
+    p.add_argument("--outputs", default=None, help="comma-separated outputs to show (default: first six)")
+    p.add_argument("--title", default=None)
+    p.set_defaults(func=cmd_plot)
     return parser
 
 
