@@ -193,10 +193,19 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                       diagnostics={key: _column(v) for key, v in diags.items()},
                       predictions={key: np.stack(v) for key, v in preds.items()}, manifest=meta)
 
+    # everything that does not change from step to step, looked up once
+    additive = [(i, w.inputs[name]) for i, name in enumerate(u_names) if name in w.additive_inputs]
+    d_input_cols = [w.inputs[n] for n in d_inputs]
+    d_cols = [w.states[n] for n in w.states] + [w.inputs[n] for n in w.additive_inputs] + list(w.parameters.values())
+    parameter_cols = list(w.parameters.items())
+    state_cols = [(plant.state_names.index(name), wk) for name, wk in w.states.items()]
+    no_measurement = np.zeros(0)
+    perf_counter = wallclock.perf_counter
+    control, set_inputs, advance, get_outputs = controller.control, plant.set_inputs, plant.advance, plant.get_outputs
     try:
         for k in range(n_steps + 1):
             t_k = timebase.at(k * substeps)
-            y_all = plant.get_outputs()
+            y_all = get_outputs()
             times.append(t_k)
             outs.append(y_all)
             row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))} if writer else {}
@@ -204,31 +213,33 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 if writer:
                     writer.write_row(row)
                 break
-            y = plant.get_outputs(y_names) if y_names else np.zeros(0)
-            t0 = wallclock.perf_counter()
-            u, diag = _normalize(controller.control(k, t_k, y), u_names, k, t_k)
-            diag["controller_time"] = wallclock.perf_counter() - t0
-            u_applied = u.copy()
-            for i, name in enumerate(u_names):
-                if name in w.additive_inputs:
-                    u_applied[i] += w.inputs[name][k]
+            y = get_outputs(y_names) if y_names else no_measurement
+            t0 = perf_counter()
+            u, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
+            diag["controller_time"] = perf_counter() - t0
+            u_applied = u.tolist()
+            for i, wi in additive:
+                u_applied[i] += float(wi[k])
             values = dict(zip(u_names, u_applied))
-            values.update({n: float(w.inputs[n][k]) for n in d_inputs})
-            t1 = wallclock.perf_counter()
-            if w.parameters:
-                plant.set_parameters({n: float(v[k]) for n, v in w.parameters.items()})
-            plant.set_inputs(values)
+            if d_input_cols:
+                values.update({n: float(col[k]) for n, col in zip(d_inputs, d_input_cols)})
+                applied_row = [values[n] for n in applied_names]
+            else:
+                applied_row = u_applied
+            t1 = perf_counter()
+            if parameter_cols:
+                plant.set_parameters({n: float(v[k]) for n, v in parameter_cols})
+            set_inputs(values)
             for n in range(k * substeps + 1, (k + 1) * substeps + 1):
-                plant.advance(timebase.at(n))
-            if w.states:
+                advance(timebase.at(n))
+            if state_cols:
                 x = plant.get_state()
-                for name, wk in w.states.items():
-                    x[plant.state_names.index(name)] += wk[k]
+                for i, wk in state_cols:
+                    x[i] += wk[k]
                 plant.set_state(x)
-            diag["plant_time"] = wallclock.perf_counter() - t1
-            d_row = ([w.states[n][k] for n in w.states] + [w.inputs[n][k] for n in w.additive_inputs]
-                     + [w.parameters[n][k] for n in w.parameters])
-            applied.append([values[n] for n in applied_names])
+            diag["plant_time"] = perf_counter() - t1
+            d_row = [col[k] for col in d_cols]
+            applied.append(applied_row)
             dists.append(d_row)
             _append_diagnostics(diags, preds, diag, k)
             if writer:

@@ -11,6 +11,7 @@ import itertools
 import json
 import multiprocessing as mp
 import os
+import signal
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -139,9 +140,12 @@ def run_sweep(cases: Iterable[Case], out_dir: str | Path, *, workers: int | None
 
 
 def _worker(conn: Connection) -> None:
-    """Worker process loop: receive a Case, send back its record, until told to stop (None)."""
+    """Worker process loop: receive a Case, send back its record, until told to stop (None) or orphaned."""
     while True:
-        case = conn.recv()
+        try:
+            case = conn.recv()
+        except EOFError:  # the sweep process is gone
+            return
         if case is None:
             return
         conn.send(run_case(case))
@@ -156,7 +160,9 @@ def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None]) 
 
     def start() -> tuple[Any, Connection]:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker, args=(child,), daemon=True)
+        # not daemonic, so that a case may start processes of its own (cosim.plants.IsolatedPlant does);
+        # the finally clause below ends every worker, and an orphaned worker exits at EOF on its pipe
+        proc = ctx.Process(target=_worker, args=(child,), daemon=False)
         proc.start()
         child.close()
         return proc, parent
@@ -178,7 +184,7 @@ def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None]) 
                     record = {"status": "failed", "case_id": case.case_id, "function": case.function,
                               "config": dict(case.config),
                               "error": f"worker process died with exit code {proc.exitcode} "
-                                       f"(signal {-proc.exitcode if proc.exitcode and proc.exitcode < 0 else 'none'})"}
+                                       f"({_signal_of(proc.exitcode)})"}
                 finished(record)
     finally:
         for proc, conn in idle + [(p, c) for c, (p, _) in busy.items()]:
@@ -189,6 +195,16 @@ def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None]) 
             proc.join(timeout=5)
             if proc.is_alive():
                 proc.terminate()
+
+
+def _signal_of(exitcode: int | None) -> str:
+    """'signal 11, SIGSEGV' for a process killed by a signal, else 'signal none'."""
+    if exitcode is None or exitcode >= 0:
+        return "signal none"
+    try:
+        return f"signal {-exitcode}, {signal.Signals(-exitcode).name}"
+    except ValueError:
+        return f"signal {-exitcode}"
 
 
 def _run_dask(todo: list[Case], dask: Any, finished: Callable[[dict], None]) -> None:

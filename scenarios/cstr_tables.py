@@ -17,58 +17,26 @@ import numpy as np
 
 from controllers import cstr as C
 from controllers.mpc import MPC
-from cosim.disturbances import DisturbanceModel, Realization
-from cosim.errors import OptionError
-from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
-from cosim.plants.collocation import CollocationPlant
-from cosim.plants.fmu import FMUPlant
-from cosim.results import Result
-from fmus import cstr
-from fmus.build import build_fmu
+from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, run
 
-K = 9                 # last sampling instant of the Table 2 sum (10 terms)
 TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
-NOISE_STD = 0.01      # [mol/L] on cA and cB
-
-
-def make_plant(kind: str) -> Plant:
-    """The CSTR plant: "fmu" (our FMU, CVODE at rtol 1e-8) or "collocation" (the paper's Radau plant)."""
-    model = cstr.definition()
-    if kind == "collocation":
-        return CollocationPlant(model, C.H)
-    if kind == "fmu":
-        return FMUPlant(build_fmu(model))
-    raise OptionError(f"plant kind {kind!r}; valid: 'fmu', 'collocation'")
-
-
-def noise(seed: int) -> Realization:
-    """The additive state noise realization w_0..w_K shared by every uncertain case."""
-    return DisturbanceModel(states={"cA": NOISE_STD, "cB": NOISE_STD}).realize(K + 1, C.H, seed)
-
-
-def accumulated_cost(result: Result) -> float:
-    """Table 2's KPI from plant data: sum_k (Lec(x_k, u_k) - Lss) over the applied inputs (29)."""
-    n = result.n_steps
-    x = np.vstack([result.output(name)[:n] for name in cstr.definition().state_names])
-    u = np.vstack([result.input(name) for name in cstr.definition().input_names])
-    return float(np.sum(C.Lec(x, u)) - n * C.LSS)
 
 
 def run_tables(plant: Plant, seed: int, N: int = C.N) -> dict:
     """Every Table 2 case nominal and uncertain, and Table 1 from the nominal eMPC-sc runs.
 
     Returns {"table1": {delta: v}, "table2": {"nominal": {case: v}, "uncertain": {case: v}},
-    "timing": {...}} with the keys of the paper's tables.
+    "timing": {...}, "results": {"nominal": {case: Result}, "uncertain": {...}}} with the paper's keys.
     """
-    start = {"cA": C.X0[0], "cB": C.X0[1]}
     cases = {"nominal": None, "uncertain": noise(seed)}
-    out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {}}
+    out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {},
+                 "results": {c: {} for c in cases}}
     for form in C.table2_formulations():
         ctrl = MPC(C.problem(N=N), form)
         for case, w in cases.items():
-            res = run_closed_loop(plant, ctrl, sample_time=C.H, n_steps=K + 1, disturbances=w,
-                                  start_values=start)
+            res = run(plant, ctrl, K + 1, w)
+            out["results"][case][form.name] = res
             out["table2"][case][form.name] = accumulated_cost(res)
             d = res.diagnostics
             if not d["success"].all():
@@ -102,7 +70,7 @@ def print_tables(tables: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run both tables on the chosen plant, print them, optionally write JSON; exit code 0."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--plant", choices=("fmu", "collocation"), default="fmu",
+    parser.add_argument("--plant", choices=PLANTS, default="fmu",
                         help="fmu: our CSTR FMU (CVODE); collocation: the paper's Radau plant")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the tables as JSON to FILE")

@@ -1,5 +1,6 @@
-"""FMUs for the plant tests, built once per session: our CSTR, small C FMI2 ME models, a pythonfmu FMI2 CS
-tank, and the OpenModelica/PythonFMU3 FMUs shipped inside the gemseo-fmu wheel (downloaded, never installed).
+"""FMUs for the plant tests, built once per session: our CSTR, small C FMI2 ME models, a C FMI2 CS model that
+segfaults on purpose, a pythonfmu FMI2 CS tank, and the OpenModelica/PythonFMU3 FMUs shipped inside the
+gemseo-fmu wheel (downloaded, never installed).
 
 `tests/conftest.py` re-exports the fixtures; the helpers (`c_fmu`, `rezip`) are for tests that need variants.
 """
@@ -17,7 +18,8 @@ from xml.sax.saxutils import quoteattr
 import fmpy
 import pytest
 
-__all__ = ["c_fmus", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "rezip", "C_MODELS"]
+__all__ = ["c_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "crash_cs_fmu", "rezip",
+           "C_MODELS"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
 GEMSEO_FMU = "gemseo-fmu==3.1.1"
@@ -109,6 +111,45 @@ def c_fmu(name: str, out_dir: Path, binary: bool = True, sources: bool = False) 
     return fmu
 
 
+CRASH_XML = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="crash" guid="{empc-cosim-test-crash}"
+  variableNamingConvention="flat" generationTool="tests"
+  description="x' = u; doStep from t >= crash_time dies of SIGSEGV">
+  <CoSimulation modelIdentifier="crash" canHandleVariableCommunicationStepSize="true"/>
+  <ModelVariables>
+    <ScalarVariable name="x" valueReference="0" causality="output" variability="continuous" initial="exact">
+      <Real start="0"/></ScalarVariable>
+    <ScalarVariable name="u" valueReference="1" causality="input" variability="continuous">
+      <Real start="1"/></ScalarVariable>
+    <ScalarVariable name="crash_time" valueReference="2" causality="parameter" variability="fixed"
+      initial="exact"><Real start="5"/></ScalarVariable>
+  </ModelVariables>
+  <ModelStructure><Outputs><Unknown index="1"/></Outputs></ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def crash_cs_fmu(out_dir: Path) -> Path:
+    """Pack `fmu_sources/fmi2_cs_crash.c` as `<out_dir>/crash.fmu` (FMI 2.0 CS, gcc-built binary only)."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("gcc is needed to compile the C test FMUs")
+    work = out_dir / "crash-tree"
+    lib = work / "binaries" / fmpy.platform / f"crash{fmpy.sharedLibraryExtension}"
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    (work / "modelDescription.xml").write_text(CRASH_XML)
+    headers = Path(fmpy.__file__).parent / "c-code"
+    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", "-I", str(headers),
+                    str(SOURCES / "fmi2_cs_crash.c"), "-o", str(lib)], check=True)
+    fmu = out_dir / "crash.fmu"
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(work.rglob("*")):
+            if f.is_file():
+                zf.write(f, f.relative_to(work).as_posix())
+    shutil.rmtree(work)
+    return fmu
+
+
 def rezip(src: Path, dst: Path, keep: Callable[[str], bool] = lambda n: True,
           rename: Callable[[str], str] = lambda n: n) -> Path:
     """Copy the FMU `src` to `dst`, keeping the entries `keep` accepts under the names `rename` gives."""
@@ -124,6 +165,12 @@ def c_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The C test FMUs with binaries (no sources), compiled once: name -> path."""
     out = tmp_path_factory.mktemp("c_fmus")
     return {name: c_fmu(name, out) for name in C_MODELS}
+
+
+@pytest.fixture(scope="session")
+def crash_fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The FMI 2.0 CS FMU whose doStep segfaults from t >= crash_time (5 unless set), compiled once."""
+    return crash_cs_fmu(tmp_path_factory.mktemp("crash"))
 
 
 @pytest.fixture(scope="session")

@@ -20,3 +20,12 @@ def crash(n: int, seed: int) -> dict:
 
 def fail(n: int, seed: int) -> dict:
     raise ValueError(f"case n={n} is invalid")
+
+
+def isolated_fmu_run(fmu: str, crash_time: float, stop: int) -> dict:
+    """Step the crash FMU (tests/fmu_sources/fmi2_cs_crash.c) in an IsolatedPlant to t = stop, 1 s at a time."""
+    from cosim.plants.isolated import IsolatedPlant
+    with IsolatedPlant(fmu, start_values={"crash_time": crash_time}) as plant:
+        for t in range(1, stop + 1):
+            plant.advance(float(t))
+        return {"x": float(plant.get_outputs()[0]), "pid": os.getpid()}

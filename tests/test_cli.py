@@ -60,3 +60,24 @@ def test_usage_errors_exit_2():
     assert cosim("--help").returncode == 0
     for sub in ("build-fmus", "info", "simulate"):
         assert cosim(sub, "--help").returncode == 0
+
+
+def test_sweep_records_cases_and_exit_code(tmp_path):
+    ok = cosim("--quiet", "sweep", "tests.sweep_cases:noisy_sum", "--grid", "n=3,4", "--grid", "seed=0,1",
+               "--out", str(tmp_path / "ok"), "--workers", "2")
+    assert ok.returncode == 0, ok.stderr
+    assert len(list((tmp_path / "ok" / "cases").glob("*.json"))) == 4
+    bad = cosim("--quiet", "sweep", "tests.sweep_cases:fail", "--grid", "n=1", "--grid", "seed=0",
+                "--out", str(tmp_path / "bad"), "--workers", "0")
+    assert bad.returncode == 1
+    unknown = cosim("sweep", "tests.sweep_cases:nope", "--grid", "n=1", "--out", str(tmp_path / "x"))
+    assert unknown.returncode == 2 and "has no function 'nope'" in unknown.stderr
+
+
+def test_run_and_plot(tmp_path):
+    out = cosim("run", "cstr_closed_loop", "--help")
+    assert out.returncode == 0 and "usage" in out.stdout
+    wrong = cosim("run", "cstr_tabels")
+    assert wrong.returncode == 2 and "did you mean 'cstr_tables'" in wrong.stderr
+    missing = cosim("plot", str(tmp_path / "none.npz"))
+    assert missing.returncode == 2 and "does not exist" in missing.stderr

@@ -1,8 +1,8 @@
 """The CSTR formulations on short horizons (N = 15): convergence, bounds, the eMPC-sc certificate, fallbacks.
 
 Closed loops use the paper's own plant (CollocationPlant), so the nominal prediction is exact and the
-descent certificate of Lemma 17 must hold with S = 0 (tolerance 1e-6 = DESCENT_TOL, 100 x IPOPT's tol).
-The full Table 2 (N = 100) is the slow test at the end.
+descent certificate of Lemma 17 must hold with S = 0 (tolerance 1e-6 = DESCENT_TOL, 100 x IPOPT's tol);
+one runs on the FMU plant through the master. The full Tables 1-2 (N = 100) on both plants are slow tests.
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from controllers.mpc import DESCENT_TOL, MPC
 from controllers.ocp import CollocationOCP, SolverOptions
 from cosim.errors import ControllerError, OptionError
 from cosim.plants.collocation import CollocationPlant
+from cosim.pytest_plugin import assert_descent
 from fmus import cstr
 
 N_SHORT = 15
@@ -125,10 +126,30 @@ def test_invalid_definitions_are_refused():
         MPC(C.problem(N=N_SHORT), F.tracking(), safe_input=np.array([25.0]))
 
 
+def test_descent_on_the_fmu_plant_through_the_master(cstr_fmu, fmu_plant, closed_loop):
+    """On the FMU plant the prediction is not exact, yet (11g) still holds with S = 0 for k >= 1."""
+    from scenarios.cstr_common import START
+    res = closed_loop(fmu_plant(cstr_fmu), MPC(C.problem(N=N_SHORT), F.stabilizing(0.5)), sample_time=C.H,
+                      n_steps=6, start_values=START)
+    assert res.diagnostics["success"].all()
+    assert_descent(res, tol=DESCENT_TOL)
+    assert np.all(res.diagnostics["S"][1:] <= DESCENT_TOL)
+
+
+def assert_nominal_descent(tables: dict) -> None:
+    """Every nominal eMPC-sc loop of Table 2 converged and certifies descent with S_k = 0 for k >= 1."""
+    for delta in C.DELTAS:
+        res = tables["results"]["nominal"][F.stabilizing(delta).name]
+        assert res.diagnostics["success"].all(), delta
+        assert_descent(res, tol=DESCENT_TOL)
+        assert np.all(res.diagnostics["S"][1:] <= DESCENT_TOL), delta
+
+
 @pytest.mark.slow
 def test_table2_with_the_collocation_plant():
     """Table 2 (nominal) within 0.04 of the paper, except the pure-economic row (cstr-facts Sec. 9)."""
-    from scenarios.cstr_tables import make_plant, run_tables
+    from scenarios.cstr_common import make_plant
+    from scenarios.cstr_tables import run_tables
     tables = run_tables(make_plant("collocation"), seed=0)
     for case, ours in tables["table2"]["nominal"].items():
         paper = C.PAPER_TABLE2[case][0]
@@ -136,3 +157,25 @@ def test_table2_with_the_collocation_plant():
             assert ours == pytest.approx(-20.9183, abs=1e-3)  # every faithful formulation gives this
         else:
             assert ours == pytest.approx(paper, abs=0.04), case
+    assert_nominal_descent(tables)
+
+
+@pytest.mark.slow
+def test_tables_with_the_fmu_plant(cstr_fmu, fmu_plant):
+    """The true ODE moves Table 2 by +0.025..+0.1 (cstr-facts Sec. 5): rows within 0.12, Table 1 within 0.5.
+
+    Accumulated cost ordered Tracking > every eMPC-reg > every eMPC-sc, nominal and noisy (seed 0).
+    """
+    from scenarios.cstr_tables import run_tables
+    tables = run_tables(fmu_plant(cstr_fmu), seed=0)
+    for case, ours in tables["table2"]["nominal"].items():
+        if case != "Economic":
+            assert ours == pytest.approx(C.PAPER_TABLE2[case][0], abs=0.12), case
+    for delta, ours in tables["table1"].items():
+        assert ours == pytest.approx(C.PAPER_TABLE1[float(delta)], abs=0.5), delta
+    for column in ("nominal", "uncertain"):
+        t2 = tables["table2"][column]
+        reg = [t2[F.regularized(w).name] for w in C.OMEGAS]
+        sc = [t2[F.stabilizing(d).name] for d in C.DELTAS]
+        assert t2["Tracking"] > max(reg) and min(reg) > max(sc), column
+    assert_nominal_descent(tables)

@@ -1,6 +1,8 @@
 """FMUPlant refuses bad files, names and values with the specific cosim.errors class and names the culprit."""
 from __future__ import annotations
 
+import math
+import os
 import re
 import shutil
 import stat
@@ -132,12 +134,12 @@ def test_source_fmu_without_cmake(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
 def test_unknown_variable_suggests(cstr_fmu_file: Path) -> None:
     with FMUPlant(cstr_fmu_file) as plant:
-        with pytest.raises(VariableError, match="has no variable 'ca'; did you mean 'cA'"):
+        with pytest.raises(VariableError, match=r"has no variable 'ca' \(did you mean 'cA'\?\); inputs: q$"):
             plant.set_inputs({"ca": 1.0})
-        with pytest.raises(VariableError, match="'kk'; did you mean 'k'"):
+        with pytest.raises(VariableError, match=r"'kk' \(did you mean 'k'\?\); tunable parameters: .*\bk\b"):
             plant.set_parameters({"kk": 1.0})
-        with pytest.raises(VariableError, match="no variable 'qq'"):
-            FMUPlant(cstr_fmu_file, start_values={"qq": 1.0})
+        with pytest.raises(VariableError, match="has no variable 'y1'; outputs: cA, cB$"):
+            plant.get_outputs(["y1"])
 
 
 def test_output_as_input(cstr_fmu_file: Path) -> None:
@@ -213,3 +215,139 @@ def test_logger_receives_fmu_messages(c_fmus: dict[str, Path]) -> None:
     lines: list[str] = []
     with FMUPlant(c_fmus["ball"], logger=lines.append, instance_name="ball1") as plant:
         assert lines == ["[OK] logAll: instantiated ball1"] and plant.log == tuple(lines)
+
+
+# -- unreadable, truncated and corrupt files -------------------------------------------------------------
+
+def test_directory_as_path(cstr_fmu_file: Path, tmp_path: Path) -> None:
+    """An extracted FMU folder is refused by name (FMUPlant takes the .fmu file)."""
+    folder = tmp_path / "cstr_extracted"
+    with zipfile.ZipFile(cstr_fmu_file) as zf:
+        zf.extractall(folder)
+    with pytest.raises(FMUFileError, match=r"cstr_extracted' is a directory; give the .fmu file itself \(a zip "
+                                           r"archive\), not an extracted FMU folder"):
+        FMUPlant(folder)
+
+
+def test_unreadable_file(cstr_fmu_file: Path, scratch: Path) -> None:
+    """Mode 000: refused before anything is read, naming the file, its mode and the remedy."""
+    if os.geteuid() == 0:
+        pytest.skip("running as root, which reads a mode-000 file anyway (the message is checked by "
+                    "test_unreadable_file_message)")
+    path = scratch / "locked.fmu"
+    shutil.copy(cstr_fmu_file, path)
+    path.chmod(0)
+    try:
+        with pytest.raises(FMUFileError, match=r"locked.fmu' is not readable by this process \(mode ----------"):
+            FMUPlant(path)
+    finally:
+        path.chmod(0o644)
+    assert _nothing_extracted(scratch)
+
+
+def test_unreadable_file_message(cstr_fmu_file: Path, scratch: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same check as root (os.access is what a non-root user would get)."""
+    path = scratch / "locked.fmu"
+    shutil.copy(cstr_fmu_file, path)
+    path.chmod(0)
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == path else real_access(p, mode, **kw))
+    with pytest.raises(FMUFileError, match=r"locked.fmu' is not readable by this process \(mode ----------, "
+                                           r"owner uid \d+\); it must be readable, e.g. chmod u\+r"):
+        FMUPlant(path)
+    assert _nothing_extracted(scratch)
+
+
+def test_truncated_fmu(cstr_fmu_file: Path, scratch: Path) -> None:
+    """A valid FMU cut in half has lost its central directory: 'truncated or corrupt', not 'not a zip'."""
+    data = cstr_fmu_file.read_bytes()
+    path = scratch / "half.fmu"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(FMUFileError, match=rf"half.fmu' is truncated or corrupt: it starts like a zip archive "
+                                           rf"but has no central directory at its end \({len(data) // 2} bytes\); "
+                                           rf"copy or build the FMU again"):
+        FMUPlant(path)
+    assert _nothing_extracted(scratch)
+
+
+def test_corrupt_entry(cstr_fmu_file: Path, scratch: Path) -> None:
+    """Bytes flipped inside the binary (the directory intact): extraction fails, the error names the file
+    and the entry, and the half-extracted folder is removed."""
+    path = scratch / "flipped.fmu"
+    data = bytearray(cstr_fmu_file.read_bytes())
+    with zipfile.ZipFile(cstr_fmu_file) as zf:
+        info = next(i for i in zf.infolist() if i.filename.startswith("binaries/"))
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)  # local header, then data
+    for i in range(start + info.compress_size // 3, start + info.compress_size // 3 + 64):
+        data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(FMUFileError, match=rf"flipped.fmu: the archive is corrupt, extracting entry "
+                                           rf"'{re.escape(info.filename)}' failed: .*; copy or build the FMU again"):
+        FMUPlant(path)
+    assert _nothing_extracted(scratch)
+
+
+# -- values and names ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("value, problem", [(math.inf, "value inf is not finite"),
+                                            (-math.inf, "value -inf is not finite"),
+                                            (math.nan, "value nan is not finite"),
+                                            ("fast", "'fast' is not a number"),
+                                            (np.array([1.0, 2.0]), r"array\(\[1., 2.\]\) is not a number")])
+def test_non_finite_and_non_numeric_values(cstr_fmu_file: Path, value: object, problem: str) -> None:
+    """Inputs, parameters and start values: each refusal names the variable and the valid range; a refused
+    value is not applied (the held one stays, also on the fast path for unchanged values)."""
+    with FMUPlant(cstr_fmu_file) as plant:
+        plant.set_inputs({"q": 0.8})
+        with pytest.raises(ValueRangeError, match=rf"'q' of cstr.fmu: {problem}; valid: a finite number in "
+                                                  rf"\[0.0, inf\] L/min"):
+            plant.set_inputs({"q": value})
+        k = plant.variables["k"]
+        with pytest.raises(ValueRangeError, match=rf"'k' of cstr.fmu: {problem}; valid: a finite number in "
+                                                  rf"\[{k.min}, {k.max}\] {k.unit}"):
+            plant.set_parameters({"k": value})
+        with pytest.raises(ValueRangeError, match=rf"'cA' of cstr.fmu: {problem}"):
+            plant.reset(start_values={"cA": value})
+        plant.set_inputs({"q": 0.8})  # unchanged: accepted without a call
+        assert plant._held["q"] == 0.8
+    with pytest.raises(ValueRangeError, match=rf"'V' of cstr.fmu: {problem}"):
+        FMUPlant(cstr_fmu_file, start_values={"V": value})
+
+
+def test_out_of_range_and_non_integer_values(c_fmus: dict[str, Path], cstr_fmu_file: Path) -> None:
+    with pytest.raises(ValueRangeError, match=r"'e' of ball.fmu: value 1.5 is outside its declared range "
+                                              r"\[0.0, 1.0\]"):
+        FMUPlant(c_fmus["ball"], start_values={"e": 1.5})
+    with FMUPlant(c_fmus["ball"]) as plant:
+        with pytest.raises(ValueRangeError, match=r"'e' of ball.fmu: value -0.1 is outside .*\[0.0, 1.0\]"):
+            plant.reset({"e": -0.1})
+        with pytest.raises(ValueRangeError, match=r"'e' of ball.fmu: value inf is not finite; valid: a finite "
+                                                  r"number in \[0.0, 1.0\]"):
+            plant.set_parameters({"e": math.inf})
+    with FMUPlant(c_fmus["timer"]) as plant:
+        with pytest.raises(ValueRangeError, match=r"'gain' of timer.fmu is Integer; 1.5 is not an integer value; "
+                                                  r"valid: a finite integer in \[-inf, inf\]"):
+            plant.set_inputs({"u": 0.0, "gain": 1.5})
+        plant.set_inputs({"u": 0.0, "gain": 2})  # integral floats and ints are fine
+    with FMUPlant(cstr_fmu_file) as plant:
+        plant.set_inputs({"q": 1.0})
+        with pytest.raises(ValueRangeError, match=r"'q' .*value -1e-09 is outside its declared range "
+                                                  r"\[0.0, inf\] L/min"):
+            plant.set_inputs({"q": -1e-9})  # changed after a valid value: checked again
+        with pytest.raises(ValueRangeError, match=r"'cB' of cstr.fmu: value nan is not finite"):
+            plant.set_state([0.5, math.nan])
+
+
+def test_start_values_of_unknown_names(cstr_fmu_file: Path, c_fmus: dict[str, Path]) -> None:
+    """Unknown start names, in the constructor and in reset: close names suggested, settable ones listed."""
+    settable = r"settable start values: q, V, k, cAf, cA, cB$"
+    with pytest.raises(VariableError, match=rf"cstr.fmu has no variable 'qq' \(did you mean 'q'\?\); {settable}"):
+        FMUPlant(cstr_fmu_file, start_values={"qq": 1.0})
+    with FMUPlant(cstr_fmu_file) as plant:
+        with pytest.raises(VariableError, match=rf"has no variable 'CA0'; {settable}"):
+            plant.reset(start_values={"CA0": 0.2})
+        with pytest.raises(VariableError, match=r"'der\(cA\)' of cstr.fmu has causality='local'.*initial="):
+            plant.reset(start_values={"der(cA)": 0.0})
+        plant.advance(0.5)  # the plant is still usable after the refusals
+    with pytest.raises(VariableError, match=r"ball.fmu has no variable 'G' \(did you mean 'g'\?\)"):
+        FMUPlant(c_fmus["ball"], start_values={"G": 1.62})

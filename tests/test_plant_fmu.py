@@ -107,6 +107,33 @@ def test_held_inputs_do_not_reinit_cvode(cstr_fmu_file: Path) -> None:
         assert calls == [0.0, 5.0]
 
 
+def test_outputs_after_a_step_are_reused_until_something_changes(cstr_fmu_file: Path) -> None:
+    """advance reads (and checks) all outputs once; get_outputs, in full or by name, then makes no FMI call,
+    and any change of input, state or time reads afresh."""
+    with FMUPlant(cstr_fmu_file) as plant:
+        calls: list[str] = []
+        plant._res.fmu.fmiCallLogger = calls.append
+        plant.set_inputs({"q": 11.0})
+        calls.clear()
+        plant.advance(1.0)
+        assert sum(c.startswith("fmi3GetFloat64") for c in calls) == 1
+        calls.clear()
+        y = plant.get_outputs()
+        assert calls == [] and list(plant.get_outputs(["cB", "cA"])) == [y[1], y[0]]
+        y[0] = -1.0  # a copy: the caller may modify it
+        assert plant.get_outputs()[0] != -1.0 and calls == []
+        plant.set_inputs({"q": 11.0})  # unchanged: nothing to do
+        assert calls == []
+        plant.set_state([0.3, 0.6])
+        np.testing.assert_array_equal(plant.get_outputs(["cA"]), [0.3])
+        np.testing.assert_array_equal(plant.get_outputs(), [0.3, 0.6])
+        assert any(c.startswith("fmi3GetFloat64") for c in calls)
+        plant.reset()
+        np.testing.assert_allclose(plant.get_outputs(), [0.1, 1.0])
+    with pytest.raises(CosimError, match="cstr.fmu: the plant is closed"):
+        plant.get_outputs()
+
+
 def test_close_removes_files_and_finalizer(cstr_fmu_file: Path) -> None:
     """close() (idempotent) and garbage collection both remove the extracted folder."""
     plant = FMUPlant(cstr_fmu_file)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import difflib
 import math
 import os
 import shutil
@@ -16,6 +15,7 @@ import subprocess
 import tempfile
 import weakref
 import zipfile
+import zlib
 from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
@@ -23,6 +23,8 @@ from pathlib import Path, PurePosixPath
 from typing import Callable, Iterator, Literal, Mapping, Sequence
 
 import numpy as np
+import fmpy.fmi2
+import fmpy.fmi3
 from fmpy import calloc, extract, free, platform, platform_tuple, sharedLibraryExtension
 from fmpy.build import build_platform_binary
 from fmpy.fmi1 import FMICallException
@@ -33,11 +35,14 @@ from fmpy.logging import addLoggerProxy
 from fmpy.model_description import InterfaceType, ModelDescription, ModelVariable, read_model_description
 from fmpy.simulation import settable_in_initialization_mode, settable_in_instantiated
 from fmpy.sundials import CVodeSolver
-from fmpy.sundials.libraries import sundials_cvode
+from fmpy.sundials.cvode import CVodeFree
+from fmpy.sundials.libraries import sundials_core, sundials_cvode
+from fmpy.sundials.sundials_nvector import N_Vector
 from fmpy.util import sha256_checksum
 
 from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
                           ValueRangeError, VariableError)
+from cosim.variables import suggest
 
 Interface = Literal["auto", "ModelExchange", "CoSimulation"]
 Logger = Callable[[str], None]
@@ -52,6 +57,16 @@ _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 _CVodeSStolerances = sundials_cvode.CVodeSStolerances
 _CVodeSStolerances.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double]
 _CVodeSStolerances.restype = ctypes.c_int
+# ... and its CVodeSolver.__del__ frees only the CVODE memory, leaking the dense matrix (nx^2 doubles: 0.5 MB for
+# 246 states), the linear solver, two vectors and the SUNContext of every solver; _free_solver frees them.
+_SUNLinSolFree = sundials_core.SUNLinSolFree
+_SUNLinSolFree.argtypes, _SUNLinSolFree.restype = [ctypes.c_void_p], ctypes.c_int
+_SUNMatDestroy = sundials_core.SUNMatDestroy
+_SUNMatDestroy.argtypes, _SUNMatDestroy.restype = [ctypes.c_void_p], None
+_N_VDestroy = sundials_core.N_VDestroy
+_N_VDestroy.argtypes, _N_VDestroy.restype = [N_Vector], None
+_SUNContext_Free = sundials_core.SUNContext_Free
+_SUNContext_Free.argtypes, _SUNContext_Free.restype = [ctypes.POINTER(ctypes.c_void_p)], ctypes.c_int
 
 # (getter, setter) method names of fmpy's FMU classes by variable type (FMI3 enumerations are Int64).
 _ACCESSORS_FMI2 = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
@@ -60,6 +75,7 @@ _ACCESSORS_FMI3 = {t: (f"get{t}", f"set{t}") for t in ("Float64", "Float32", "In
                                                       "Int32", "UInt32", "Int64", "UInt64", "Boolean")}
 _ACCESSORS_FMI3["Enumeration"] = ("getInt64", "setInt64")
 _FLOAT_TYPES = {"Real", "Float64", "Float32"}
+MAX_CACHED_BATCHES = 256      # name tuples whose value references and buffers are kept (see _Batch)
 
 
 @dataclass(frozen=True)
@@ -93,7 +109,7 @@ def describe(path: str | os.PathLike) -> str:
     Reads only the model description (after the same archive checks as `FMUPlant`); nothing is extracted.
     """
     path = Path(path)
-    names = _check_archive(path)
+    names = check_archive(path)
     md = _read_model_description(path)
     lines = [f"{path.name}: {md.modelName} (FMI {md.fmiVersion}, {md.generationTool or 'unknown tool'})"]
     if md.description:
@@ -154,7 +170,7 @@ class FMUPlant:
         if max_step is not None and not max_step > 0:
             raise OptionError(f"max_step={max_step!r}; it must be positive or None")
         self.path = Path(path)
-        names = _check_archive(self.path)
+        names = check_archive(self.path)
         self.model_description: ModelDescription = _read_model_description(self.path)
         md = self.model_description
         self.fmi_version: str = md.fmiVersion
@@ -177,9 +193,9 @@ class FMUPlant:
         self._nx = md.numberOfContinuousStates if self._me else 0
         self._log = _LogBuffer(logger)
         self._default_start = self._checked_start_values(start_values or {})
-        self._float_output_names = [n for n in self.output_names if self.variables[n].type in _FLOAT_TYPES]
-        self._float_outputs = self._groups(self._float_output_names)
-        self._output_groups = self._groups(self.output_names)
+        self._output_index: dict[tuple[str, ...], np.ndarray] = {}  # names -> positions in output_names
+        self._y: np.ndarray | None = None      # all outputs as last read; None once anything may have changed
+        self._needs_step = self._me and bool(md.modelExchange.needsCompletedIntegratorStep)
         self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
         self.events: list[tuple[float, str]] = []  # ME events met while integrating: (time, "state"|"time"|"step")
         self.time = 0.0
@@ -191,7 +207,7 @@ class FMUPlant:
         self._res = _Resources(unzipdir)
         self._finalizer = weakref.finalize(self, self._res.release)
         try:
-            extract(self.path, unzipdir)
+            _extract(self.path, unzipdir, _needed_at_run_time)  # sources/ only if they must be built
             self._library = _ensure_binary(self.path, md, self._identifier, unzipdir, names)
             self.reset()
         except BaseException:
@@ -217,6 +233,7 @@ class FMUPlant:
         """
         values = {**self._default_start, **self._checked_start_values(start_values or {})}
         self._held.clear()
+        self._y = None
         self.events.clear()
         self._next_event_time = None
         self.time = float(start_time)
@@ -249,24 +266,37 @@ class FMUPlant:
             self._needs_reinit = False
 
     def set_inputs(self, values: Mapping[str, float]) -> None:
-        """Set inputs by name; they are held (ZOH) until changed. Unchanged values cost nothing."""
-        checked = self._checked(values, self._input_role)
+        """Set inputs by name; they are held (ZOH) until changed. Unchanged values cost nothing.
+
+        Names are checked once per distinct tuple of names; values are checked (finite, declared min/max,
+        integral for integer types) whenever one of them differs from the held value.
+        """
+        batch = self._batch(tuple(values), "input")
+        if self._unchanged(values):
+            return
+        x = self._checked_values(batch, values)
+        checked = dict(zip(batch.names, x.tolist()))
         changed = {n: v for n, v in checked.items() if self._held.get(n) != v}
         if not changed:
             return
-        discrete = any(self._mv[n].variability != "continuous" for n in changed)
         with self._failure("setting inputs " + ", ".join(changed)):
-            if self._me and discrete:
+            if not batch.discrete:  # one raw fmi*Set per type; rewriting the unchanged ones is harmless
+                batch.write(x)
+            elif self._me and any(self._mv[n].variability != "continuous" for n in changed):
                 self._event_update(lambda: self._write(changed))  # FMI: discrete inputs change in Event Mode
             else:
                 self._write(changed)
-        self._held.update(changed)
+        self._held.update(checked)
+        self._y = None
         self._needs_reinit = True
 
     def set_parameters(self, values: Mapping[str, float]) -> None:
         """Change tunable parameters by name between communication points (ME: through Event Mode)."""
-        checked = self._checked(values, self._parameter_role)
-        changed = {n: v for n, v in checked.items() if self._held.get(n) != v}
+        batch = self._batch(tuple(values), "parameter")
+        if self._unchanged(values):
+            return
+        x = self._checked_values(batch, values)
+        changed = {n: v for n, v in zip(batch.names, x.tolist()) if self._held.get(n) != v}
         if not changed:
             return
         with self._failure("setting parameters " + ", ".join(changed)):
@@ -275,6 +305,7 @@ class FMUPlant:
             else:
                 self._write(changed)
         self._held.update(changed)
+        self._y = None
         self._needs_reinit = True
 
     def advance(self, t_next: float) -> None:
@@ -285,6 +316,7 @@ class FMUPlant:
                                   f"the plant time {self.time!r}")
         if t_next == self.time:
             return
+        self._y = None
         if self._me:
             self._integrate(t_next)
         else:
@@ -293,14 +325,25 @@ class FMUPlant:
         self._check_outputs()
 
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
-        """Outputs by name (all `output_names` when None), as a float array in that order."""
+        """Outputs by name (all `output_names` when None), as a float array in that order.
+
+        The outputs read after `advance` (to check them) are kept until an input, parameter or state changes,
+        so reading them again, in full or by name, does not call the FMU.
+        """
         if names is None:
-            groups, n = self._output_groups, len(self.output_names)
-        else:
-            for name in names:
-                self._role(name, self._output_role)
-            groups, n = self._groups(names), len(names)
-        return self._read(groups, n)
+            y = self._y
+            if y is None:
+                y = self._y = self._read(self.output_names)
+            return y.copy()
+        key = names if type(names) is tuple else tuple(names)
+        index = self._output_index.get(key)
+        if index is None:
+            for name in key:
+                self._role(name, "output")
+            index = self._output_index[key] = np.array([self.output_names.index(n) for n in key], dtype=np.intp)
+        if self._y is not None:
+            return self._y[index]
+        return self._read(key)
 
     def get_state(self) -> np.ndarray | FMUStateHandle:
         """ME: the continuous states ordered as `state_names`. CS: an FMU state handle (canGetAndSetFMUstate).
@@ -328,6 +371,7 @@ class FMUPlant:
             if handle is not x:
                 raise CosimError(f"set_state of Co-Simulation FMU {self.path.name} takes a handle that this "
                                  f"plant's get_state returned (got {type(x).__name__})")
+            self._y = None
             with self._failure("setFMUState"):
                 self._res.fmu.setFMUState(x)
             self.time = saved_time
@@ -339,6 +383,7 @@ class FMUPlant:
                                   f"{self.state_names}, got shape {x.shape}")
         for name, value in zip(self.state_names, x):
             self._check_value(name, value)
+        self._y = None
         self._x[:] = x
         with self._failure("setContinuousStates"):
             self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
@@ -353,6 +398,7 @@ class FMUPlant:
 
     def close(self) -> None:
         """Free FMU states, terminate and free the instance, and remove the extracted files (idempotent)."""
+        self._y = None
         self._finalizer()
 
     def __enter__(self) -> FMUPlant:
@@ -406,11 +452,13 @@ class FMUPlant:
         """fmpy's CVodeSolver on this instance, with a real absolute tolerance and a large step budget."""
         res = self._res  # not self: the solver lives in _res, which the finalizer holds
         fmu = res.fmu
-        get_dx = fmu.getContinuousStateDerivatives if self._fmi3 else fmu.getDerivatives
+        # fmpy's own function (status checked), called without its getDerivatives wrapper: this runs per RHS
+        get_dx, instance = (fmu.fmi3GetContinuousStateDerivatives if self._fmi3 else fmu.fmi2GetDerivatives,
+                            fmu.component)
 
         def derivatives(dx: ctypes.POINTER(ctypes.c_double), nx: int) -> None:
             try:
-                get_dx(dx, nx)
+                get_dx(instance, dx, nx)
             except FMICallException as e:  # raising inside a ctypes callback would be ignored: fail CVODE
                 res.callback_error = e
                 np.ctypeslib.as_array(dx, (nx,))[:] = np.nan
@@ -429,7 +477,7 @@ class FMUPlant:
         """CVODE to t_next, stopping at time events and handling state and step events on the way."""
         fmu, solver = self._res.fmu, self._res.solver
         t = self.time
-        needs_step = self.model_description.modelExchange.needsCompletedIntegratorStep
+        needs_step = self._needs_step
         if self._needs_reinit:
             solver.reset(t)
             self._needs_reinit = False
@@ -450,7 +498,7 @@ class FMUPlant:
                 raise SimulationError(f"{self.path.name}: CVODE failed advancing from t={self.time!r} to "
                                       f"t={t_next!r}: {detail}{cause}{self._log.report()}") from e
             time_event = time_event and t == t_stop
-            with self._failure(f"the step to t={t!r}"):
+            try:  # not self._failure(...): this runs at every communication step
                 fmu.setTime(t)
                 step_event = terminate = False
                 if needs_step:
@@ -463,6 +511,8 @@ class FMUPlant:
                     self.events.append((t, "state" if state_event else "time" if time_event else "step"))
                     self._event_update(None)
                     solver.reset(t)
+            except FMICallException as e:
+                raise self._fmi_error(e, f"the step to t={t!r}") from e
 
     def _event_update(self, action: Callable[[], None] | None) -> None:
         """Enter Event Mode, apply `action` (inputs/parameters), iterate discrete states, back to continuous."""
@@ -508,12 +558,13 @@ class FMUPlant:
             raise SimulationError(f"{self.path.name}: {where} failed: {e}{detail}{self._log.report()}") from e
 
     def _check_outputs(self) -> None:
-        """NaN/inf in any float output after a step is a SimulationError naming them."""
-        y = self._read(self._float_outputs, len(self._float_output_names))
-        if not np.all(np.isfinite(y)):
-            bad = [f"{n}={v}" for n, v in zip(self._float_output_names, y) if not math.isfinite(v)]
+        """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
+        y = self._read(self.output_names)
+        if not np.isfinite(y).all():
+            bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
             raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
                                   f"{self._log.report()}")
+        self._y = y
 
     @contextlib.contextmanager
     def _failure(self, what: str) -> Iterator[None]:
@@ -521,8 +572,10 @@ class FMUPlant:
         try:
             yield
         except FMICallException as e:
-            raise SimulationError(f"{self.path.name}: {e} during {what} at t={self.time!r}"
-                                  f"{self._log.report()}") from e
+            raise self._fmi_error(e, what) from e
+
+    def _fmi_error(self, e: FMICallException, what: str) -> SimulationError:
+        return SimulationError(f"{self.path.name}: {e} during {what} at t={self.time!r}{self._log.report()}")
 
     def _require_fmu_state(self) -> None:
         if not _interface_of(self.model_description, self.interface).canGetAndSetFMUstate:
@@ -531,27 +584,47 @@ class FMUPlant:
 
     # -- values ------------------------------------------------------------------------------------------
 
-    def _groups(self, names: Sequence[str]) -> list[tuple[str, list[int], list[int]]]:
-        """Names grouped by getter: (getter, value references, positions in `names`), for one call per type."""
-        groups: dict[str, tuple[str, list[int], list[int]]] = {}
-        for i, name in enumerate(names):
-            var = self._mv[name]
-            getter = self._accessors[var.type][0]
-            _, vrs, idx = groups.setdefault(getter, (getter, [], []))
-            vrs.append(var.valueReference)
-            idx.append(i)
-        return list(groups.values())
+    def _batch(self, names: tuple[str, ...], role: str | None) -> _Batch:
+        """The cached `_Batch` of `names`, built (and the names checked against `role`) on first use."""
+        batches = self._res.batches
+        batch = batches.get((role, names))
+        if batch is None:
+            if role is not None:
+                for name in names:
+                    self._role(name, role)
+            fmu = self._res.fmu
+            if fmu is None:
+                raise CosimError(f"{self.path.name}: the plant is closed (FMUPlant.close() was called)")
+            if len(batches) >= MAX_CACHED_BATCHES:
+                batches.clear()
+            batch = batches[(role, names)] = _Batch(fmu, self._fmi3, [self._mv[n] for n in names],
+                                                    [self.variables[n] for n in names], self._accessors)
+        return batch
 
-    def _read(self, groups: list[tuple[str, list[int], list[int]]], n: int) -> np.ndarray:
-        out = np.empty(n)
-        fmu = self._res.fmu
-        with self._failure("reading outputs"):
-            for getter, vrs, idx in groups:
-                out[idx] = getattr(fmu, getter)(vrs)
-        return out
+    def _read(self, names: tuple[str, ...]) -> np.ndarray:
+        batch = self._batch(names, None)
+        try:
+            return batch.read()
+        except FMICallException as e:
+            raise self._fmi_error(e, "reading outputs") from e
+
+    def _unchanged(self, values: Mapping[str, float]) -> bool:
+        """True when every value equals the one held (held values were checked when they were set)."""
+        held = self._held
+        try:
+            return all(held[n] == v for n, v in values.items())
+        except (KeyError, TypeError, ValueError):  # not held yet, or not comparable (e.g. an array)
+            return False
+
+    def _checked_values(self, batch: _Batch, values: Mapping[str, float]) -> np.ndarray:
+        """The values as a float array in `batch` order, checked; the per-name check explains any refusal."""
+        x = batch.check(values)
+        if x is None:
+            x = np.array([self._check_value(n, v) for n, v in values.items()], dtype=float)
+        return x
 
     def _write(self, values: Mapping[str, float]) -> None:
-        """Set checked values with one fmi*Set call per type."""
+        """Set checked values (any mix of names) with one fmi*Set call per type, through fmpy's setters."""
         by_setter: dict[str, tuple[list[int], list]] = {}
         for name, value in values.items():
             var = self._mv[name]
@@ -561,7 +634,7 @@ class FMUPlant:
         for setter, (vrs, vals) in by_setter.items():
             getattr(self._res.fmu, setter)(vrs, vals)
 
-    def _checked(self, values: Mapping[str, float], role: Callable[[VariableInfo], str | None]) -> dict[str, float]:
+    def _checked(self, values: Mapping[str, float], role: str) -> dict[str, float]:
         """Validate names against `role` and values against finiteness and declared min/max."""
         out = {}
         for name, value in values.items():
@@ -570,23 +643,35 @@ class FMUPlant:
         return out
 
     def _checked_start_values(self, values: Mapping[str, float]) -> dict[str, float]:
-        return self._checked(values, self._start_role)
+        return self._checked(values, "start")
 
-    def _role(self, name: str, role: Callable[[VariableInfo], str | None]) -> None:
+    def _role(self, name: str, role: str) -> None:
+        """VariableError unless `name` is a scalar numeric variable usable as `role` (input, output, ...)."""
         info = self.variables.get(name)
         if info is None:
-            lower = {n.lower(): n for n in self.variables}
-            close = [lower[c] for c in difflib.get_close_matches(name.lower(), list(lower), n=3, cutoff=0.6)]
-            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-            raise VariableError(f"{self.path.name} has no variable {name!r}{hint}")
+            kind, valid = self._role_names(role)
+            shown = ", ".join(valid[:12]) + (", ..." if len(valid) > 12 else "")
+            raise VariableError(f"{self.path.name} has no variable {name!r}{suggest(name, self.variables)}; "
+                                f"{kind}: {shown or 'none'}")
         if not info.numeric:
             raise VariableError(f"{name!r} of {self.path.name} is a {info.type}"
                                 f"{str(list(info.shape)) if info.shape else ''} variable; FMUPlant exchanges "
                                 f"scalar numeric variables only")
-        problem = role(info)
+        problem = self._roles[role](self, info)
         if problem:
             raise VariableError(f"{name!r} of {self.path.name} has causality={info.causality!r}, "
                                 f"variability={info.variability!r}: {problem}")
+
+    def _role_names(self, role: str) -> tuple[str, list[str]]:
+        """What `role` accepts, as (a label, the valid names), for error messages."""
+        if role == "input":
+            return "inputs", list(self.input_names)
+        if role == "output":
+            return "outputs", list(self.output_names)
+        if role == "parameter":
+            return "tunable parameters", list(self.parameter_names)
+        return "settable start values", [n for n, v in self.variables.items()
+                                         if v.numeric and self._start_role(v) is None]
 
     def _input_role(self, v: VariableInfo) -> str | None:
         return None if v.causality == "input" else f"it is not an input; inputs: {', '.join(self.input_names)}"
@@ -607,19 +692,27 @@ class FMUPlant:
             return None
         return f"initial={v.initial!r} has no settable start value (only inputs and initial='exact'/'approx')"
 
+    _roles: dict[str, Callable[[FMUPlant, VariableInfo], str | None]] = {
+        "input": _input_role, "output": _output_role, "parameter": _parameter_role, "start": _start_role}
+
     def _check_value(self, name: str, value: float) -> float:
+        """`value` as a float, or a ValueRangeError naming the variable, the value and what would be valid."""
         info = self.variables[name]
+        unit = f" {info.unit}" if info.unit else ""
+        valid = (f"valid: a finite {'number' if info.type in _FLOAT_TYPES else 'integer'} in "
+                 f"[{info.min}, {info.max}]{unit}")
         try:
             x = float(value)
         except (TypeError, ValueError) as e:
-            raise ValueRangeError(f"{name!r} of {self.path.name}: {value!r} is not a number") from e
+            raise ValueRangeError(f"{name!r} of {self.path.name}: {value!r} is not a number; {valid}") from e
         if not math.isfinite(x):
-            raise ValueRangeError(f"{name!r} of {self.path.name}: value {x!r} is not finite")
+            raise ValueRangeError(f"{name!r} of {self.path.name}: value {x!r} is not finite; {valid}")
         if not info.min <= x <= info.max:
             raise ValueRangeError(f"{name!r} of {self.path.name}: value {x!r} is outside its declared range "
-                                  f"[{info.min}, {info.max}]{' ' + info.unit if info.unit else ''}")
+                                  f"[{info.min}, {info.max}]{unit}")
         if info.type not in _FLOAT_TYPES and not x.is_integer():
-            raise ValueRangeError(f"{name!r} of {self.path.name} is {info.type}; {x!r} is not an integer value")
+            raise ValueRangeError(f"{name!r} of {self.path.name} is {info.type}; {x!r} is not an integer value; "
+                                  f"{valid}")
         return x
 
 
@@ -632,11 +725,75 @@ class _HeldInputs:
         """Nothing to apply: inputs were set with fmi*Set before the step and stay constant during it."""
 
 
+class _Batch:
+    """A fixed tuple of variables grouped by FMI type, with the value-reference arrays and value buffers built
+    once, so that reading or writing all of them is one raw `fmi2Get*`/`fmi3Get*` (or Set) call per type,
+    without fmpy's per-call list <-> ctypes conversions. Holds fmpy's bound functions of one instance: it is
+    kept in `_Resources.batches`, which is emptied when the instance is freed.
+    """
+
+    __slots__ = ("names", "n", "discrete", "_calls", "_lo", "_hi", "_integral", "_has_integral")
+
+    def __init__(self, fmu: FMU2Model | FMU2Slave | FMU3Model | FMU3Slave, fmi3: bool,
+                 variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
+                 accessors: Mapping[str, tuple[str, str]]) -> None:
+        self.names = tuple(v.name for v in variables)
+        self.n = len(variables)
+        self.discrete = any(v.variability not in (None, "continuous") for v in variables)
+        module, prefix = (fmpy.fmi3, "fmi3") if fmi3 else (fmpy.fmi2, "fmi2")
+        value_ref = module.fmi3ValueReference if fmi3 else module.fmi2ValueReference
+        groups: dict[str, list[int]] = {}
+        for i, v in enumerate(variables):
+            groups.setdefault(accessors[v.type][0], []).append(i)
+        self._calls = []
+        for getter, positions in groups.items():
+            suffix = getter[3:]  # "getFloat64" -> "Float64", "getReal" -> "Real"
+            ctype = getattr(module, prefix + suffix)
+            m = len(positions)
+            vrs = (value_ref * m)(*(variables[i].valueReference for i in positions))
+            buffer = (ctype * m)()
+            args = (fmu.component, vrs, m, buffer) + ((m,) if fmi3 else ())
+            where = slice(None) if positions == list(range(self.n)) else np.array(positions, dtype=np.intp)
+            self._calls.append((getattr(fmu, f"{prefix}Get{suffix}"), getattr(fmu, f"{prefix}Set{suffix}"), args,
+                                np.ctypeslib.as_array(buffer) if m else np.empty(0), where))
+        self._lo = np.array([i.min for i in infos], dtype=float)
+        self._hi = np.array([i.max for i in infos], dtype=float)
+        self._integral = np.array([i.type not in _FLOAT_TYPES for i in infos], dtype=bool)
+        self._has_integral = bool(self._integral.any())
+
+    def read(self) -> np.ndarray:
+        """The current values as floats, in `names` order (FMICallException when the FMU refuses)."""
+        out = np.empty(self.n)
+        for get, _, args, view, where in self._calls:
+            get(*args)
+            out[where] = view
+        return out
+
+    def write(self, x: np.ndarray) -> None:
+        """Set checked values given in `names` order (converted to each type's C representation)."""
+        for _, set_, args, view, where in self._calls:
+            view[:] = x[where]
+            set_(*args)
+
+    def check(self, values: Mapping[str, float]) -> np.ndarray | None:
+        """The values (in `names` order) as floats when all are finite, in range and integral where they must
+        be; None otherwise, for the caller's per-name check to say why."""
+        try:
+            x = np.fromiter(values.values(), dtype=float, count=self.n)
+        except (TypeError, ValueError):
+            return None
+        ok = np.isfinite(x) & (x >= self._lo) & (x <= self._hi)
+        if self._has_integral:
+            ok &= ~self._integral | (x == np.round(x))
+        return x if ok.all() else None
+
+
 class _LogBuffer:
     """Collects FMU log messages (FMI2 and FMI3 callback signatures), keeps the last ones, forwards to a logger."""
 
     def __init__(self, user: Logger | None) -> None:
         self.user = user
+        self.tap: Logger | None = None  # also sees every message, without turning loggingOn on (IsolatedPlant)
         self.messages: deque[str] = deque(maxlen=LOG_LENGTH)
 
     def add(self, status: int, category: bytes | None, message: bytes | None) -> None:
@@ -645,6 +802,8 @@ class _LogBuffer:
         self.messages.append(text)
         if self.user is not None:
             self.user(text)
+        if self.tap is not None:
+            self.tap(text)
 
     def fmi2(self, component: object, instance_name: bytes, status: int, category: bytes, message: bytes) -> None:
         self.add(status, category, message)
@@ -666,10 +825,14 @@ class _Resources:
         self.solver: CVodeSolver | None = None
         self.fmu_states: dict[int, tuple[FMUStateHandle, float]] = {}  # id(handle) -> (handle, its time)
         self.callback_error: FMICallException | None = None  # an FMI error inside a CVODE callback
+        self.batches: dict[tuple[str | None, tuple[str, ...]], _Batch] = {}  # (role, names) -> _Batch of fmu
 
     def release(self) -> None:
         """Free in dependency order; an FMU that refuses terminate (e.g. after an error) is still freed."""
-        self.solver = None
+        if self.solver is not None:
+            solver, self.solver = self.solver, None
+            _free_solver(solver)
+        self.batches.clear()
         if self.fmu is not None:
             fmu, self.fmu = self.fmu, None
             for state, _ in self.fmu_states.values():
@@ -680,6 +843,17 @@ class _Resources:
                 fmu.terminate()
             fmu.freeInstance()
         shutil.rmtree(self.unzipdir, ignore_errors=True)
+
+
+def _free_solver(solver: CVodeSolver) -> None:
+    """Free all that fmpy's CVodeSolver allocated (its __del__ frees the CVODE memory only), in reverse order."""
+    CVodeFree(ctypes.byref(ctypes.c_void_p(solver.cvode_mem)))
+    solver.cvode_mem = None  # so that __del__ calls CVodeFree(NULL), which does nothing
+    _SUNLinSolFree(solver.LS)
+    _SUNMatDestroy(solver.A)
+    _N_VDestroy(solver.x)
+    _N_VDestroy(solver.abstol)
+    _SUNContext_Free(ctypes.byref(solver.sunctx))
 
 
 def _decode(b: bytes | None) -> str:
@@ -698,13 +872,30 @@ def _converted(type_: str, value: float) -> float | int | bool:
     return int(value)
 
 
-def _check_archive(path: Path) -> list[str]:
-    """Refuse a missing file, a non-zip, or any entry that could land outside the extraction folder."""
+def check_archive(path: Path) -> list[str]:
+    """Refuse a missing, unreadable or truncated file, a non-zip, or any entry that could land outside the
+    extraction folder; return the entry names."""
     if not path.exists():
         raise FMUFileError(f"FMU file {str(path)!r} does not exist")
+    if path.is_dir():
+        raise FMUFileError(f"FMU {str(path)!r} is a directory; give the .fmu file itself (a zip archive), "
+                           f"not an extracted FMU folder")
     if not path.is_file():
-        raise FMUFileError(f"FMU {str(path)!r} is not a file (an .fmu is a zip archive)")
+        raise FMUFileError(f"FMU {str(path)!r} is not a regular file (an .fmu is a zip archive)")
+    if not os.access(path, os.R_OK):
+        raise FMUFileError(f"FMU file {str(path)!r} is not readable by this process (mode "
+                           f"{stat.filemode(path.stat().st_mode)}, owner uid {path.stat().st_uid}); it must be "
+                           f"readable, e.g. chmod u+r")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise FMUFileError(f"FMU file {str(path)!r} cannot be read: {e}") from e
     if not zipfile.is_zipfile(path):
+        if head == b"PK\x03\x04":
+            raise FMUFileError(f"{str(path)!r} is truncated or corrupt: it starts like a zip archive but has no "
+                               f"central directory at its end ({path.stat().st_size} bytes); copy or build the FMU "
+                               f"again")
         raise FMUFileError(f"{str(path)!r} is not an FMU: not a zip archive")
     try:
         with zipfile.ZipFile(path) as zf:
@@ -724,6 +915,31 @@ def _check_archive(path: Path) -> list[str]:
     if "modelDescription.xml" not in names:
         raise FMUFileError(f"{path}: no modelDescription.xml at the top level of the archive")
     return names
+
+
+def _extract(path: Path, unzipdir: Path, include: Callable[[str], bool]) -> None:
+    """fmpy's extract, with a corrupt entry (bad CRC, broken deflate stream) an FMUFileError naming the file."""
+    try:
+        extract(path, unzipdir, include=include)
+    except (zipfile.BadZipFile, zlib.error, EOFError) as e:
+        raise FMUFileError(f"{path}: the archive is corrupt, extracting {_bad_entry(path, include) or 'it'} "
+                           f"failed: {e}; copy or build the FMU again") from e
+    except OSError as e:
+        raise FMUFileError(f"{path}: extracting to {unzipdir} failed: {e}") from e
+
+
+def _bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
+    """The first entry (of those `include` selects) that cannot be read back intact, as 'entry NAME'."""
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            if include(info.filename) and not info.is_dir():
+                try:
+                    with zf.open(info) as f:
+                        while f.read(1 << 20):
+                            pass
+                except (zipfile.BadZipFile, zlib.error, EOFError):
+                    return f"entry {info.filename!r}"
+    return None
 
 
 def _read_model_description(path: Path) -> ModelDescription:
@@ -769,6 +985,8 @@ def _ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: 
     if library.is_file():
         return library
     have = ", ".join(_platforms(names)) or "none"
+    if md.buildConfigurations and any(n.startswith("sources/") for n in names):
+        _extract(path, unzipdir, lambda n: n.startswith("sources/"))
     if not md.buildConfigurations or not (unzipdir / "sources").is_dir():
         raise FMUPlatformError(f"{path}: no binary for this platform (binaries/{folder}/{library.name}); the FMU "
                                f"has: {have}")
@@ -782,6 +1000,12 @@ def _ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: 
     if not library.is_file():
         raise FMUPlatformError(f"{path}: building from sources did not produce binaries/{folder}/{library.name}")
     return library
+
+
+def _needed_at_run_time(name: str) -> bool:
+    """The archive entries an instance may use: binaries, resources and the model description (not sources/,
+    documentation/, ...; FMI 3 keeps extra/ for tools, also skipped)."""
+    return name.startswith(("binaries/", "resources/")) or name == "modelDescription.xml"
 
 
 def _state_names(md: ModelDescription) -> tuple[str, ...]:

@@ -1,0 +1,369 @@
+"""`IsolatedPlant`: an `FMUPlant` in a worker process of its own, so a native fault in the FMU (a segfault,
+an abort, a stack overflow) ends that process and becomes a `SimulationError` here, instead of ending ours.
+
+Every `Plant` call is forwarded over a `multiprocessing` Pipe to the worker (started with "spawn", so nothing
+of this process is inherited) and answered there by an ordinary `FMUPlant`; its errors come back as the same
+exception classes with the same messages. The FMU's log messages are forwarded as they are written, so the
+last ones before a crash are in the error. Costs one pipe round trip per call (tens of microseconds); outputs
+come back with `advance`, so reading them after a step needs none, and unchanged inputs are not sent.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import shutil
+import signal
+import tempfile
+import weakref
+from collections import deque
+from functools import cached_property
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from fmpy.util import sha256_checksum
+
+from cosim.errors import CosimError, OptionError, SimulationError
+from cosim.plants.fmu import LOG_LENGTH, FMUPlant, Logger
+
+CLOSE_TIMEOUT = 10.0   # seconds the worker gets to free the FMU and exit before it is killed
+
+
+class RemoteFMUState:
+    """Stands for a Co-Simulation FMU state handle that lives in the worker (from `IsolatedPlant.get_state`)."""
+
+    def __init__(self, token: int, time: float) -> None:
+        self.token, self.time = token, time
+
+    def __repr__(self) -> str:
+        return f"RemoteFMUState(token={self.token}, time={self.time!r})"
+
+
+class IsolatedPlant:
+    """The `Plant` of an FMU run by an `FMUPlant` in a separate process (see the module docstring).
+
+    When the worker dies, the call in progress raises SimulationError naming the signal (e.g. SIGSEGV), the
+    call and the plant time; the plant is then closed (a new IsolatedPlant starts a fresh worker).
+    """
+
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    parameter_names: tuple[str, ...]
+    fixed_parameter_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    time: float
+
+    def __init__(self, path: str | os.PathLike, *, timeout: float | None = None, logger: Logger | None = None,
+                 **options: Any) -> None:
+        """Start the worker and open the FMU at `path` there with `FMUPlant(path, **options)`.
+
+        timeout: seconds any one call (opening included) may take before the worker is killed and the call
+            raises SimulationError (None: wait forever). logger: receives every FMU log message, as with
+            FMUPlant (it stays in this process; the worker forwards the messages).
+        Options are FMUPlant's (interface, rtol, atol, start_values, instance_name, max_step).
+        """
+        if timeout is not None and not timeout > 0:
+            raise OptionError(f"timeout={timeout!r}; it must be a positive number of seconds or None")
+        self.path = Path(path)
+        self.timeout = timeout
+        self._logger = logger
+        self._log: deque[str] = deque(maxlen=LOG_LENGTH)
+        self._y: np.ndarray | None = None            # outputs returned by the last advance, until a change
+        self._output_index: dict[tuple[str, ...], np.ndarray] = {}
+        self._sent: dict[str, float] = {}            # inputs the worker holds, to skip unchanged ones
+        self._closed = False
+        self.time = 0.0
+        # the worker extracts the FMU under a folder of ours, removed here even when the worker could not
+        self._tempdir = tempfile.mkdtemp(prefix=f"isolated-{self.path.stem}-")
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, str(self.path), options, logger is not None,
+                                                      self._tempdir),
+                                 name=f"IsolatedPlant-{self.path.stem}", daemon=True)
+        try:
+            self._proc.start()
+        except AssertionError as e:  # multiprocessing: "daemonic processes are not allowed to have children"
+            self._conn.close()
+            shutil.rmtree(self._tempdir, ignore_errors=True)
+            raise OptionError(f"IsolatedPlant({self.path.name}) cannot start its worker process from here: {e}. "
+                              f"Run it in the main process or in cosim.sweep.run_sweep's workers") from None
+        finally:
+            child.close()
+        self._finalizer = weakref.finalize(self, _shutdown, self._conn, self._proc, self._tempdir)
+        try:
+            info = self._call("opening the FMU (instantiate and initialize)", "open")
+        except BaseException:
+            self.close()
+            raise
+        for name, value in info.items():
+            setattr(self, name, value)
+
+    # -- the Plant protocol ------------------------------------------------------------------------------
+
+    @property
+    def log(self) -> tuple[str, ...]:
+        """The last FMU log messages, as forwarded by the worker (they survive its death)."""
+        return tuple(self._log)
+
+    @cached_property
+    def sha256(self) -> str:
+        """sha256 of the .fmu file, for result manifests."""
+        return sha256_checksum(self.path)
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id."""
+        return self._proc.pid
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def events(self) -> list[tuple[float, str]]:
+        """The Model Exchange events the worker's plant met (see FMUPlant.events)."""
+        return self._call("reading events", "getattr", "events")
+
+    @property
+    def model_description(self) -> Any:
+        return self._call("reading the model description", "getattr", "model_description")
+
+    def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+        """FMUPlant.reset in the worker."""
+        self._y = None
+        self._sent.clear()
+        self._call(f"reset(start_time={start_time!r})", "reset", dict(start_values or {}), start_time)
+
+    def set_inputs(self, values: Mapping[str, float]) -> None:
+        """FMUPlant.set_inputs in the worker; values equal to those last sent are not sent again."""
+        sent = self._sent
+        try:
+            if all(sent[n] == v for n, v in values.items()):
+                return
+        except (KeyError, TypeError, ValueError):
+            pass
+        values = dict(values)
+        self._y = None
+        self._call("set_inputs(" + ", ".join(values) + ")", "set_inputs", values)
+        sent.update(values)
+
+    def set_parameters(self, values: Mapping[str, float]) -> None:
+        """FMUPlant.set_parameters in the worker."""
+        values = dict(values)
+        self._y = None
+        self._call("set_parameters(" + ", ".join(values) + ")", "set_parameters", values)
+
+    def advance(self, t_next: float) -> None:
+        """FMUPlant.advance in the worker; the outputs come back with it."""
+        self._y = None
+        self._y = self._call(f"advance(t_next={t_next!r})", "advance", t_next)
+
+    def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
+        """Outputs by name (all when None); after `advance` answered here, without asking the worker."""
+        y = self._y
+        if y is not None:
+            if names is None:
+                return y.copy()
+            key = names if type(names) is tuple else tuple(names)
+            index = self._output_index.get(key)
+            if index is None and set(key) <= set(self.output_names):
+                index = self._output_index[key] = np.array([self.output_names.index(n) for n in key], dtype=np.intp)
+            if index is not None:
+                return y[index]
+        return self._call("get_outputs", "get_outputs", None if names is None else list(names))
+
+    def get_state(self) -> np.ndarray | RemoteFMUState:
+        """ME: the continuous states. CS: a `RemoteFMUState` standing for the handle kept in the worker."""
+        return self._call("get_state", "get_state")
+
+    def set_state(self, x: np.ndarray | RemoteFMUState) -> None:
+        """ME: overwrite the continuous states. CS: roll back to a `RemoteFMUState` from `get_state`."""
+        self._y = None
+        if isinstance(x, RemoteFMUState):
+            self._sent.clear()
+        else:
+            x = np.asarray(x, dtype=float)
+        self._call("set_state", "set_state", x)
+
+    def add_to_state(self, w: np.ndarray) -> None:
+        """FMUPlant.add_to_state in the worker."""
+        self._y = None
+        self._call("add_to_state", "add_to_state", np.asarray(w, dtype=float))
+
+    def close(self) -> None:
+        """Close the FMUPlant in the worker and end the worker (idempotent; a dead worker is just reaped)."""
+        self._closed = True
+        self._y = None
+        self._finalizer()
+
+    def __enter__(self) -> IsolatedPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"IsolatedPlant({str(self.path)!r}, pid={self.pid}, time={self.time!r}, closed={self._closed})"
+
+    # -- the pipe ----------------------------------------------------------------------------------------
+
+    def _call(self, what: str, method: str, *args: Any) -> Any:
+        """Send one request and wait for its answer, passing forwarded log messages on as they arrive."""
+        if self._closed:
+            raise CosimError(f"{self.path.name}: the IsolatedPlant is closed; {what} is not possible")
+        conn = self._conn
+        try:
+            conn.send((method, args))
+            while True:
+                if self.timeout is not None and not conn.poll(self.timeout):
+                    raise self._lost(what, f"did not answer within timeout={self.timeout!r} s and was killed")
+                kind, value, t = conn.recv()
+                if kind != "log":
+                    break
+                self._log.append(value)
+                if self._logger is not None:
+                    self._logger(value)
+        except (EOFError, OSError):  # the worker is gone (OSError covers BrokenPipeError and ConnectionReset)
+            raise self._lost(what, None) from None
+        except BaseException:  # e.g. KeyboardInterrupt mid-call: the answer would arrive out of turn later
+            self._kill()
+            raise
+        if t is not None:
+            self.time = t
+        if kind == "error":
+            raise value
+        return value
+
+    def _lost(self, what: str, why: str | None) -> SimulationError:
+        """The error for a worker that died (or hung), after making sure it is gone; closes the plant."""
+        pid = self._proc.pid
+        if why is None:
+            self._proc.join(CLOSE_TIMEOUT)
+            why = _cause_of_death(self._proc.exitcode)
+        self._kill()
+        log = "; FMU log:\n  " + "\n  ".join(self._log) if self._log else ""
+        return SimulationError(f"{self.path.name}: the FMU worker process (pid {pid}) {why} during {what} at "
+                               f"t={self.time!r}; this IsolatedPlant is closed (open a new one to go on){log}")
+
+    def _kill(self) -> None:
+        self._closed = True
+        self._y = None
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._proc.join(CLOSE_TIMEOUT)
+        self._finalizer()
+
+
+def _cause_of_death(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "stopped answering"
+    if exitcode < 0:
+        try:
+            sig = signal.Signals(-exitcode)
+        except ValueError:
+            return f"was killed by signal {-exitcode}"
+        return f"was killed by {sig.name} ({signal.strsignal(sig)}, signal {-exitcode})"
+    return f"exited with code {exitcode}"
+
+
+def _shutdown(conn: Connection, proc: mp.process.BaseProcess, tempdir: str) -> None:
+    """Ask the worker to close its plant and exit; kill it if it does not; remove what it extracted."""
+    try:
+        if proc.is_alive():
+            conn.send(("close", ()))
+            if conn.poll(CLOSE_TIMEOUT):
+                while conn.recv()[0] == "log":
+                    pass
+    except (EOFError, OSError):
+        pass
+    finally:
+        conn.close()
+        proc.join(CLOSE_TIMEOUT)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        shutil.rmtree(tempdir, ignore_errors=True)
+
+
+# -- the worker ------------------------------------------------------------------------------------------
+
+def _serve(conn: Connection, path: str, options: dict[str, Any], logging_on: bool, tempdir: str) -> None:
+    """Worker main: open the FMUPlant, then answer (method, args) requests until "close" or a closed pipe."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (it kills this process)
+    tempfile.tempdir = tempdir  # FMUPlant extracts here; the parent removes the folder whatever happens
+    plant: FMUPlant | None = None
+    states: dict[int, Any] = {}
+    try:
+        method, _ = conn.recv()
+        assert method == "open"
+        try:
+            plant = FMUPlant(path, logger=(lambda text: None) if logging_on else None, **options)
+        except Exception as e:
+            conn.send(("error", _portable(e), None))
+            return
+        plant._log.tap = lambda text: conn.send(("log", text, None))
+        for text in plant.log:  # what the FMU said while it was instantiated, before the tap was on
+            conn.send(("log", text, None))
+        conn.send(("ok", _static(plant), plant.time))
+        while True:
+            method, args = conn.recv()
+            if method == "close":
+                plant.close()
+                conn.send(("ok", None, plant.time))
+                return
+            try:
+                conn.send(("ok", _dispatch(plant, states, method, args), plant.time))
+            except Exception as e:  # the FMUPlant's own errors: sent back to be raised in the parent
+                conn.send(("error", _portable(e), plant.time))
+    except (EOFError, OSError):  # the parent went away
+        return
+    finally:
+        if plant is not None:
+            plant.close()
+
+
+def _static(plant: FMUPlant) -> dict[str, Any]:
+    """The attributes the parent mirrors once: names, interface, options."""
+    keys = ("input_names", "output_names", "parameter_names", "fixed_parameter_names", "state_names",
+            "interface", "fmi_version", "rtol", "atol", "max_step", "instance_name", "variables")
+    out = {k: getattr(plant, k) for k in keys}
+    out["variables"] = dict(out["variables"])
+    return out
+
+
+def _dispatch(plant: FMUPlant, states: dict[int, Any], method: str, args: tuple) -> Any:
+    if method == "advance":
+        plant.advance(*args)
+        return plant.get_outputs()
+    if method == "get_state":
+        x = plant.get_state()
+        if isinstance(x, np.ndarray):
+            return x
+        token = len(states) + 1
+        states[token] = x
+        return RemoteFMUState(token, plant.time)
+    if method == "set_state":
+        (x,) = args
+        if isinstance(x, RemoteFMUState):
+            if x.token not in states:
+                raise CosimError(f"set_state of {plant.path.name}: {x!r} was not returned by this plant's get_state")
+            x = states[x.token]
+        return plant.set_state(x)
+    if method == "getattr":
+        (name,) = args
+        return getattr(plant, name)
+    if method in ("reset", "set_inputs", "set_parameters", "get_outputs", "add_to_state"):
+        return getattr(plant, method)(*args)
+    raise CosimError(f"IsolatedPlant worker: unknown request {method!r}")
+
+
+def _portable(error: Exception) -> Exception:
+    """`error` if it survives pickling (our CosimError classes do), else a SimulationError with its text."""
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:
+        return SimulationError(f"{type(error).__name__} in the FMU worker process: {error}")
+

@@ -1,0 +1,151 @@
+"""Standard figures of a closed loop and comparisons across cases (matplotlib, written as PNG).
+
+Plant data only: states with their bounds, applied inputs, stage cost with its accumulated KPI, V_k with
+the descent margin, and solve time per step (failed solves marked).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cosim.results import Result  # noqa: E402
+
+Bounds = Mapping[str, tuple[float, float]]
+MARKER_MAX = 60  # mark samples only on runs this short; longer ones read better as lines
+
+
+def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str] | None = None,
+                     bounds: Bounds | None = None, stage_cost: np.ndarray | None = None,
+                     cost_label: str = "stage cost", time_unit: str = "", title: str = "") -> Path:
+    """Write the standard closed-loop figure set of `result` to `path` (PNG) and return the path.
+
+    `stage_cost` (length K) is the economic stage cost on the plant data, e.g. Lec(x_k, u_k) - Lss, shown
+    with its running sum; `time_unit` labels the time axis.
+    """
+    outputs = list(outputs or result.output_names[:6])
+    bounds = dict(bounds or {})
+    diag = result.diagnostics
+    panels = ["outputs", "inputs"] + (["cost"] if stage_cost is not None else [])
+    panels += (["lyapunov"] if "V" in diag else []) + ["time"]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.3 * len(panels) + 0.6), sharex=True,
+                             squeeze=False)
+    axes = axes[:, 0]
+    marker = "." if result.n_steps <= MARKER_MAX else None
+    t, tk = result.time, result.time[:-1]
+    for ax, panel in zip(axes, panels):
+        twin = None
+        if panel == "outputs":
+            for name in outputs:
+                line, = ax.plot(t, result.output(name), marker=marker, label=name)
+                _bounds(ax, bounds.get(name), line.get_color(), f"{name} bounds")
+            ax.set_ylabel("outputs")
+        elif panel == "inputs":
+            for name in result.input_names[:8]:
+                line, = _hold(ax, t, result.input(name), label=name)
+                _bounds(ax, bounds.get(name), line.get_color(), f"{name} bounds")
+            ax.set_ylabel("inputs (ZOH)")
+        elif panel == "cost":
+            _hold(ax, t, stage_cost, label=cost_label)
+            ax.set_ylabel(cost_label)
+            twin = ax.twinx()
+            twin.plot(tk, np.cumsum(stage_cost), color="C3", marker=marker, label="accumulated")
+            twin.set_ylabel("accumulated", color="C3")
+        elif panel == "lyapunov":
+            ax.semilogy(tk, np.maximum(diag["V"], 1e-12), marker=marker, label="V_k")
+            ax.set_ylabel("V_k")
+            if "descent_margin" in diag:
+                twin = ax.twinx()
+                twin.plot(tk, diag["descent_margin"], color="C2", marker="x", ls=":", label="descent margin")
+                twin.axhline(0.0, color="C2", lw=0.6)
+                twin.set_ylabel("descent margin (<= 0)", color="C2")
+        elif panel == "time":
+            _solve_times(ax, tk, diag)
+        _legend(ax, twin)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel(f"time [{time_unit}]" if time_unit else "time")
+    return _save(fig, path, title)
+
+
+def plot_comparison(results: Mapping[str, Result], path: str | Path, *, variables: Sequence[str],
+                    bounds: Bounds | None = None, kpis: Mapping[str, np.ndarray] | None = None,
+                    time_unit: str = "", title: str = "") -> Path:
+    """Outputs or inputs (`variables`, one panel each) of several cases over time, in one PNG.
+
+    Inputs are drawn as held (ZOH); `kpis` adds a bar panel of each case's summed KPI.
+    """
+    bounds = dict(bounds or {})
+    n = len(variables) + (1 if kpis else 0)
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.4 * n + 0.6), squeeze=False)
+    axes = axes[:, 0]
+    for ax, name in zip(axes, variables):
+        for label, res in results.items():
+            marker = "." if res.n_steps <= MARKER_MAX else None
+            if name in res.output_names:
+                ax.plot(res.time, res.output(name), marker=marker, label=label)
+            else:
+                _hold(ax, res.time, res.input(name), label=label)
+        _bounds(ax, bounds.get(name), "0.4", "bounds")
+        ax.set_ylabel(name)
+        _legend(ax)
+        ax.grid(alpha=0.3)
+    axes[len(variables) - 1].set_xlabel(f"time [{time_unit}]" if time_unit else "time")
+    if kpis:
+        ax = axes[-1]
+        labels = list(kpis)
+        ax.barh(labels, [float(np.sum(kpis[k])) for k in labels], color="C0")
+        ax.set_xlabel("accumulated cost")
+        ax.invert_yaxis()
+        ax.grid(alpha=0.3, axis="x")
+    return _save(fig, path, title)
+
+
+def _hold(ax: plt.Axes, t: np.ndarray, u: np.ndarray, **style) -> list:
+    """Draw u_k held on [t_k, t_k+1) for every k, the last interval included."""
+    return ax.step(t[:len(u) + 1], np.append(u, u[-1:]), where="post", **style)
+
+
+def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: str) -> None:
+    """Dashed lines at the finite entries of (lo, hi), labelled once."""
+    for value in [b for b in (bound or ()) if np.isfinite(b)]:
+        ax.axhline(value, color=color, ls="--", lw=0.8, label=label)
+        label = "_nolegend_"
+
+
+def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -> None:
+    """Bars of the solver's wall time per step, failed solves (fallback inputs) marked in red."""
+    solve = diag.get("solve_time", diag.get("controller_time"))
+    if solve is not None:
+        solve = np.asarray(solve, dtype=float)
+        ax.bar(tk, solve, width=0.8 * (tk[1] - tk[0] if len(tk) > 1 else 1.0), label="solve time")
+        failed = np.asarray(diag.get("fallback", np.zeros(len(tk))), dtype=bool)
+        if failed.any():
+            ax.plot(tk[failed], solve[failed], "rv", label="fallback input")
+    ax.set_ylabel("time [s]")
+
+
+def _legend(ax: plt.Axes, twin: plt.Axes | None = None) -> None:
+    """One legend for an axis and its twin, if anything is labelled, in a row above the axis."""
+    handles, labels = ax.get_legend_handles_labels()
+    if twin is not None:
+        more = twin.get_legend_handles_labels()
+        handles, labels = handles + more[0], labels + more[1]
+    if handles:  # above the panel, where it covers no data
+        (twin or ax).legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=8,
+                            ncol=min(6, len(handles)), frameon=False, borderaxespad=0.2)
+
+
+def _save(fig: plt.Figure, path: str | Path, title: str) -> Path:
+    """Title, tight layout, write PNG at 120 dpi, close; return the path."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
