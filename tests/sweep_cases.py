@@ -29,3 +29,10 @@ def isolated_fmu_run(fmu: str, crash_time: float, stop: int) -> dict:
         for t in range(1, stop + 1):
             plant.advance(float(t))
         return {"x": float(plant.get_outputs()[0]), "pid": os.getpid()}
+
+
+def slow_sum(n: int, seed: int, seconds: float) -> dict:
+    """noisy_sum that takes `seconds`: long enough to kill a sweep in the middle."""
+    import time
+    time.sleep(seconds)
+    return {"value": float(np.random.default_rng(seed).normal(size=n).sum())}
