@@ -41,7 +41,7 @@ class MPC:
         self.safe_input = None if safe_input is None else self._check_safe_input(safe_input)
         self.descent_tol = descent_tol
         x, u = ca.SX.sym("x", self.ocp.nx), ca.SX.sym("u", self.ocp.nu)
-        self._Ltr = ca.Function("Ltr", [x, u], [problem.Ltr(x, u)])
+        self._Ltr = ca.Function("Ltr", [x, u], [self.ocp.Ltr(x, u)])
         self.reset()
 
     @property

@@ -1,9 +1,10 @@
 """The collocation OCP (11) behind every formulation: transcribed once (SX), solved by IPOPT at every step.
 
 Transcription: N finite elements of length h, 3-point Radau collocation, piecewise-constant inputs with
-hard bounds (11e), state bounds softened with L1 slacks (11d), soft endpoint z_N = x_ss (11f), stage costs
-at the start of each element L(z_i, v_i) (cstr-facts Sec. 4). NLP parameters: the measured state x_k and,
-for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is dropped at k = 0 by an infinite bound.
+hard bounds (11e), state bounds and bounds on functions c(x) of the state softened with L1 slacks (11d),
+soft endpoint z_N = x_ss (11f), stage costs at the start of each element L(z_i, v_i) (cstr-facts Sec. 4).
+NLP parameters: the measured state x_k and, for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is
+dropped at k = 0 by an infinite bound.
 """
 from __future__ import annotations
 
@@ -15,12 +16,12 @@ from typing import Callable, Literal, Mapping
 import casadi as ca
 import numpy as np
 
-from controllers.formulations import Formulation
+from controllers.formulations import Formulation, StageCost
 from controllers.radau import element_residual, radau_step, symbol_type
 from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
-StageCost = Callable[[ca.SX, ca.SX], ca.SX]  # L(x, u) -> scalar SX
+StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
 SUCCESS = "Solve_Succeeded"
 ACCEPTABLE = "Solved_To_Acceptable_Level"
 
@@ -68,8 +69,10 @@ class OCPProblem:
     h: element length = sample time, in the model's time unit. N: number of elements. x_ss, u_ss: the
     steady state of the endpoint constraint (11f) and of the tail of shifted guesses. Lec, Ltr: economic
     and tracking stage costs L(x, u) on SX. u_lb, u_ub: hard input bounds (11e). x_lb, x_ub: state bounds,
-    softened with L1 slacks (11d), +-inf where absent. soft_bounds_at: "collocation" (every Radau point)
-    or "boundaries" (element ends only). rho: penalty on every slack (11a). p: model parameters (p0).
+    softened with L1 slacks (11d), +-inf where absent. c, c_lb, c_ub: further soft constraints
+    c_lb <= c(z) <= c_ub of (11d) on functions of the state (e.g. product purities), at the same points.
+    soft_bounds_at: "collocation" (every Radau point) or "boundaries" (element ends z_1..z_N only).
+    rho: penalty on every slack (11a). p: model parameters (p0).
     """
 
     model: ModelDefinition
@@ -87,6 +90,9 @@ class OCPProblem:
     rho: float = 1e4
     p: np.ndarray | None = None
     solver: SolverOptions = SolverOptions()
+    c: StateFunction | None = None
+    c_lb: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    c_ub: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         nx, nu = len(self.model.states), len(self.model.inputs)
@@ -102,8 +108,14 @@ class OCPProblem:
         if self.soft_bounds_at not in ("collocation", "boundaries"):
             raise OptionError(f"OCPProblem.soft_bounds_at={self.soft_bounds_at!r}; valid: "
                               "'collocation', 'boundaries'")
-        if np.any(self.u_lb > self.u_ub) or np.any(self.x_lb > self.x_ub):
-            raise OptionError("OCPProblem: a lower bound exceeds its upper bound (u_lb/u_ub or x_lb/x_ub)")
+        n_c = 0 if self.c is None else ca.vertcat(self.c(ca.SX.sym("x", nx))).numel()
+        for name in ("c_lb", "c_ub"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (n_c,):
+                raise OptionError(f"OCPProblem.{name}: shape {value.shape}, expected ({n_c},) = size of c(x)")
+            object.__setattr__(self, name, value)
+        if np.any(self.u_lb > self.u_ub) or np.any(self.x_lb > self.x_ub) or np.any(self.c_lb > self.c_ub):
+            raise OptionError("OCPProblem: a lower bound exceeds its upper bound (u, x or c bounds)")
         p = self.model.p0 if self.p is None else np.asarray(self.p, dtype=float)
         if p.shape != (len(self.model.parameters),):
             raise OptionError(f"OCPProblem.p: shape {p.shape}, expected ({len(self.model.parameters)},)")
@@ -182,17 +194,23 @@ class _Builder:
 class CollocationOCP:
     """The NLP of one formulation, transcribed once; `solve` takes x_k, a guess and the (11g) data.
 
-    Variables per element i: [v_i, Z_i (nx x d, column-stacked), state slacks]; then the endpoint
-    slacks and, for eMPC-sc, S. Constraints per element: collocation, then soft bounds; then endpoint
-    and (11g). Two IPOPT instances share the derivative functions: `cold_solver` (first solve) and
-    `solver` (every warm-started solve). The Jacobian of the dense row (11g) is formed on its own.
+    Variables per element i: [v_i, Z_i (nx x d, column-stacked), slacks of the soft states and of c];
+    then the endpoint slacks and, for eMPC-sc, S. Ltr: the formulation's own, else the problem's.
+    Constraints per element: collocation, then soft bounds; then endpoint and (11g). Two IPOPT instances
+    share the derivative functions: `cold_solver` (first solve) and `solver` (every warm-started solve). The
+    Jacobian of the dense row (11g) is formed on its own.
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3) -> None:
         self.problem, self.formulation, self.degree = problem, formulation, degree
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)
+        self.Ltr: StageCost = formulation.Ltr or problem.Ltr
         self._soft = np.flatnonzero(np.isfinite(problem.x_lb) | np.isfinite(problem.x_ub))
+        x = ca.SX.sym("x", self.nx)
+        self._c = ca.Function("c", [x], [ca.vertcat(problem.c(x)) if problem.c is not None else ca.SX(0, 1)])
+        self._soft_lb = np.concatenate([problem.x_lb[self._soft], problem.c_lb])  # soft rows: states, then c
+        self._soft_ub = np.concatenate([problem.x_ub[self._soft], problem.c_ub])
         self._points = list(range(degree)) if problem.soft_bounds_at == "collocation" else [degree - 1]
         b, nlp, g_sparse, g_sc, V, Lec_sum = self._transcribe()
         self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
@@ -211,8 +229,8 @@ class CollocationOCP:
         pb, form, d, nx, nu = self.problem, self.formulation, self.degree, self.nx, self.nu
         residual = element_residual(pb.model.ode_function(), pb.h, d)
         sym = symbol_type(residual)  # SX, or MX when the model calls an FMU
-        soft, n_pts = self._soft, len(self._points)
-        hi, lo = np.flatnonzero(np.isfinite(pb.x_ub[soft])), np.flatnonzero(np.isfinite(pb.x_lb[soft]))
+        soft, n_pts, n_soft = self._soft, len(self._points), len(self._soft_lb)
+        hi, lo = np.flatnonzero(np.isfinite(self._soft_ub)), np.flatnonzero(np.isfinite(self._soft_lb))
         x_k = sym.sym("x_k", nx)                                         # (11c) z_0 = x_k
         sc_data = sym.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
         b = _Builder(sym)
@@ -220,18 +238,18 @@ class CollocationOCP:
         for i in range(pb.N):
             v = b.var(f"v_{i}", nu, pb.u_lb, pb.u_ub)                    # (11e) hard input bounds
             Zc = ca.reshape(b.var(f"Z_{i}", nx * d, -np.inf, np.inf), nx, d)
-            E = ca.reshape(b.var(f"eps_{i}", len(soft) * n_pts, 0.0, np.inf), len(soft), n_pts)  # (11h)
-            l_ec, l_tr = pb.Lec(z, v), pb.Ltr(z, v)  # stage costs at the element start (facts Sec. 4)
+            E = ca.reshape(b.var(f"eps_{i}", n_soft * n_pts, 0.0, np.inf), n_soft, n_pts)  # (11h)
+            l_ec, l_tr = pb.Lec(z, v), self.Ltr(z, v)  # stage costs at the element start (facts Sec. 4)
             obj += form.omega_ec * l_ec + form.omega_tr * l_tr         # (3a) (7a) (8a) (11a)
             V += l_tr                                                   # (10)
             Lec_sum += l_ec
             b.con(residual(z, ca.vec(Zc), v, pb.p), 0.0, 0.0)           # (11b), collocated
             for col, r in enumerate(self._points):                     # (11d): x_lb - eps <= z <= x_ub + eps
-                zs, e = Zc[soft.tolist(), r], E[:, col]
+                zs, e = ca.vertcat(Zc[soft.tolist(), r], self._c(Zc[:, r])), E[:, col]
                 if hi.size:
-                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, pb.x_ub[soft[hi]])
+                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, self._soft_ub[hi])
                 if lo.size:
-                    b.con(zs[lo.tolist()] + e[lo.tolist()], pb.x_lb[soft[lo]], np.inf)
+                    b.con(zs[lo.tolist()] + e[lo.tolist()], self._soft_lb[lo], np.inf)
             slacks.append(ca.vec(E))
             z = Zc[:, d - 1]  # Radau's last point is the element end: z_{i+1}
         self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
@@ -272,8 +290,8 @@ class CollocationOCP:
 
     def _element(self, u: np.ndarray, Zc: np.ndarray) -> np.ndarray:
         """One element block of w: [v, vec(Zc), the smallest slacks satisfying the soft bounds]."""
-        pb, Zs = self.problem, Zc[self._soft][:, self._points]
-        lo, hi = pb.x_lb[self._soft, None], pb.x_ub[self._soft, None]
+        Zs = np.vstack([Zc[self._soft], np.asarray(self._c.map(Zc.shape[1])(Zc))])[:, self._points]
+        lo, hi = self._soft_lb[:, None], self._soft_ub[:, None]
         viol = np.maximum(np.maximum(lo - Zs, Zs - hi), 0.0)
         return np.concatenate([u, Zc.ravel(order="F"), viol.ravel(order="F")])
 

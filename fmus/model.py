@@ -8,11 +8,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping
 
 import casadi as ca
 import numpy as np
+
+from cosim.errors import VariableError
 
 Rhs = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]  # or MX -> MX for models with external (FMU) calls
 OutputMap = Callable[[ca.SX, ca.SX, ca.SX], Mapping[str, ca.SX]]
@@ -106,6 +108,32 @@ class ModelDefinition:
     def extra_output_names(self) -> list[str]:
         self.output_function()
         return list(self._cache["g_names"])
+
+    def with_parameters(self, values: Mapping[str, float]) -> "ModelDefinition":
+        """This model with the named inputs held at `values`: they become its first parameters, in that order.
+
+        The other inputs keep their order; rhs and extra outputs see the original input vector unchanged.
+        """
+        names = self.input_names
+        unknown = [n for n in values if n not in names]
+        if unknown:
+            raise VariableError(f"{self.name}: cannot hold {unknown}: not inputs; inputs: {', '.join(names)}")
+        kept = [v for v in self.inputs if v.name not in values]
+        order = [names.index(v.name) for v in kept] + [names.index(n) for n in values]
+        perm, n_held = np.argsort(order).tolist(), len(values)
+
+        def original(u, p):
+            return ca.vertcat(u, p[:n_held])[perm], p[n_held:]
+
+        outputs = self.extra_outputs
+        return ModelDefinition(
+            name=self.name, states=self.states, inputs=tuple(kept),
+            parameters=tuple(replace(self.inputs[names.index(n)], start=float(x)) for n, x in values.items())
+            + self.parameters,
+            rhs=lambda x, u, p: self.rhs(x, *original(u, p)),
+            extra_outputs=None if outputs is None else (lambda x, u, p: outputs(x, *original(u, p))),
+            description=f"{self.description} (held: {', '.join(values)})", time_unit=self.time_unit,
+            symbolic=self.symbolic)
 
     def digest(self) -> str:
         """sha256 of the variable metadata and the serialized equations: the FMU cache key."""

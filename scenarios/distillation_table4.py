@@ -1,20 +1,42 @@
 """Distillation train study, Griffith, Zavala & Biegler (2017), Sec. 6.2 and Table 4.
 
 Mode --steady-state solves the steady-state economic problem (6) and prints Lss beside the paper's -0.223.
+Mode --table4 runs the Table 4 closed loops through the distillation FMU from the paper's x0: 10 NLP solves,
+sum_{k=0}^{9} (Lec(u_k) - Lss), nominal and with additive feed noise (F: std 0.1, zA, zB: std 0.01; one seeded
+realization for every case). Each finished case is saved at once as JSON under --out; a rerun with the same
+settings skips it.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
+from controllers import distillation as D
+from controllers.formulations import Formulation
+from controllers.mpc import MPC
+from controllers.ocp import SolverOptions
 from controllers.steady_state import SteadyState, solve_steady_state
+from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
+from cosim.master import run_closed_loop
+from cosim.plants.base import Plant
+from cosim.plants.fmu import FMUPlant
+from cosim.results import Result, write_json_atomic
 from fmus import distillation
+from fmus.build import build_fmu
 
 PAPER_LSS = -0.223  # Sec. 6.2 / Table 4 offset (the authors' data give -0.2235483)
+K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
+NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
+CONDITIONS = ("nominal", "uncertain")
+# IPOPT: tol 1e-6 of the authors' runs; neg_curv_test_tol 1e-11 halved the time per iteration of the N = 25
+# NLP in the speed prototype (fewer inertia corrections); the warm-start settings are SolverOptions' defaults
+IPOPT_EXTRA = {"neg_curv_test_tol": 1e-11}
 
 
 def steady_state() -> SteadyState:
@@ -45,6 +67,116 @@ def _run_steady_state(args: argparse.Namespace) -> int:
     return 0 if ss.success else 1
 
 
+def noise(seed: int) -> Realization:
+    """F = 1.41 + w_F, zA = 0.4 + w_zA, zB = 0.2 + w_zB held over each step k = 0..K, one draw per seed."""
+    inputs = {n: InputDisturbance(std, nominal=D.NOMINAL[n]) for n, std in NOISE_STD.items()}
+    return DisturbanceModel(inputs=inputs).realize(K + 1, D.H, seed)
+
+
+def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]:
+    """Table 4's sum_{k=0}^{last} (Lec(u_k) - Lss) with the nominal F (facts Sec. 5), and its terms."""
+    u = np.vstack([result.input(n) for n in distillation.MANIPULATED])
+    terms = [float(D.Lec(None, u[:, k])) - D.LSS for k in range(min(last + 1, u.shape[1]))]
+    return float(np.sum(terms)), terms
+
+
+def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: SolverOptions, N: int) -> dict:
+    """One Table 4 closed loop from x0 (K + 1 solves); the record saved per case (cost, per-step solver data).
+
+    A failed first solve applies u_ss (flagged in `status`); later failures apply the shifted plan (MPC).
+    """
+    t0 = time.perf_counter()
+    ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS)
+    build = time.perf_counter() - t0
+    start = dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
+    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=start)
+    cost, terms = accumulated_cost(res)
+    d = res.diagnostics
+    per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
+                                                            "slack_state_max", "slack_end_max")}
+    per_step.update({key: [float(v) for v in d[key]] for key in ("S", "descent_margin") if key in d})
+    return {"case": form.name, "cost": cost, "stage_costs": terms, "status": [str(s) for s in d["status"]],
+            "all_success": bool(np.all(d["success"])), "build_time": build, **per_step,
+            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}}
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.]+", "_", name).strip("_")
+
+
+def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_cpu_time: float,
+               N: int = D.N, conditions: tuple[str, ...] = CONDITIONS) -> dict:
+    """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
+
+    Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}}.
+    """
+    forms = {f.name: f for f in D.table4_formulations(mapping)}
+    unknown = sorted(set(names or ()) - set(forms))
+    if unknown:
+        raise SystemExit(f"unknown case(s) {unknown}; valid: {', '.join(forms)}")
+    solver = SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, extra=IPOPT_EXTRA)
+    plant: Plant | None = None  # built on the first case that has to run
+    table: dict = {c: {} for c in conditions}
+    cases: dict = {c: {} for c in conditions}
+    for condition in conditions:
+        w = noise(seed) if condition == "uncertain" else None
+        settings = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "ipopt_extra": IPOPT_EXTRA,
+                    "seed": seed if w is not None else None}
+        for name in names or list(forms):
+            path = out / condition / f"{_slug(name)}.json"
+            record = json.loads(path.read_text()) if path.exists() else None
+            if record is None or record.get("settings") != settings:
+                print(f"running {name} ({condition}) ...", flush=True)
+                plant = plant or FMUPlant(build_fmu(distillation.definition()))
+                record = {**run_case(plant, forms[name], w, solver, N), "settings": settings,
+                          "condition": condition}
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write_json_atomic(path, record)
+            table[condition][name], cases[condition][name] = record["cost"], record
+    return {"table4": table, "cases": cases}
+
+
+def print_table4(table: dict) -> None:
+    """The paper's layout (rows of Table 4, both columns): paper, ours and the difference (ours - paper)."""
+    conditions = list(table)
+    print("Table 4: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss), Lss = %.7f" % D.LSS)
+    print(f"{'case':<16}" + "".join(f"{c + ' paper':>18}{'ours':>9}{'diff':>8}" for c in conditions))
+    names = list(D.PAPER_TABLE4)
+    rows = [names[0], *names[1:5], "eMPC-reg average", *names[5:12], "eMPC-sc average", names[12]]
+    for row in rows:
+        line, shown = f"{row:<16}", False
+        for j, condition in enumerate(conditions):
+            col = 0 if condition == "nominal" else 1
+            if row.endswith("average"):
+                group = row.split()[0]
+                paper = D.PAPER_AVERAGES[group][col]
+                members = [r for r in D.PAPER_TABLE4 if r.startswith(group)]
+                ours = (np.mean([table[condition][r] for r in members])
+                        if all(r in table[condition] for r in members) else None)
+            else:
+                paper, ours = D.PAPER_TABLE4[row][col], table[condition].get(row)
+            shown |= ours is not None
+            shown_value = f"{ours:9.3f}{ours - paper:+8.3f}" if ours is not None else f"{'-':>9}{'':8}"
+            line += f"{paper:18.3f}{shown_value}"
+        if shown:
+            print(line)
+
+
+def _run_table4(args: argparse.Namespace) -> int:
+    conditions = tuple(args.conditions.split(","))
+    out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
+                     args.max_cpu_time, args.N, conditions)
+    print_table4(out["table4"])
+    failed = [(c, n) for c, recs in out["cases"].items() for n, r in recs.items() if not r["all_success"]]
+    for c, n in failed:
+        print(f"warning: {n} ({c}): IPOPT did not succeed at every step: {out['cases'][c][n]['status']}",
+              file=sys.stderr)
+    if args.json is not None:
+        write_json_atomic(args.json, {"table4": out["table4"], "paper": D.PAPER_TABLE4})
+        print(f"wrote {args.json}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse the command line and run the chosen mode; the exit code is 0 on success.
 
@@ -54,7 +186,17 @@ def main(argv: list[str] | None = None) -> int:
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--steady-state", dest="run", action="store_const", const=_run_steady_state,
                       help="solve the steady-state economic optimization (6) and report L_ss")
+    mode.add_argument("--table4", dest="run", action="store_const", const=_run_table4,
+                      help="run the Table 4 closed loops (FMU plant) and print them beside the paper")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON to FILE")
+    parser.add_argument("--cases", help="comma-separated Table 4 rows, e.g. 'Tracking,eMPC-sc 0.9' (default all)")
+    parser.add_argument("--conditions", default=",".join(CONDITIONS), help="nominal,uncertain (default both)")
+    parser.add_argument("--out", type=Path, default=Path("results/table4"), help="directory of the per-case JSON")
+    parser.add_argument("--seed", type=int, default=7, help="seed of the noise realization (default 7)")
+    parser.add_argument("--mapping", choices=("literal", "semantic"), default="literal",
+                        help="index mapping of the 979 regularization weights (facts Sec. 3.3 (a)/(b))")
+    parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
+    parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
     args = parser.parse_args(argv)
     return args.run(args)
 

@@ -1,0 +1,184 @@
+"""Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2) and the paper's Table 4.
+
+Resolved as in distillation-facts: the controller manipulates the 8 flows with F, zA, zB held nominal (Sec. 5);
+Lec uses the nominal F (Sec. 3.1); three Ltr: unit-weight quadratic for tracking (3) (Sec. 3.2), the 979
+weights of the regularization (8) on states, inputs and the algebraic y, V, L, y_num, y_den (Sec. 3.3), and
+the smoothed 1-norm of (10)/(11g) with B2 - B2ref (Sec. 3.4; the authors' code has B2 - B1ref, quirk Q2).
+Bounds: 0 <= LT, VB <= 10 and D, B >= 0 hard (11e); x >= 0, 0.25 <= M <= 0.75 and the three purities >= 0.95
+soft (11d) at the element ends z_1..z_N. The authors penalize z_0..z_{N-1}: z_0 is the measured state (a
+constant) and z_N, left to their terminal condition, is driven to x_ss by (11f), where the bounds hold.
+Hard D, B >= 0 equal the authors' soft ones whenever the l1 penalty is exact (multiplier < rho = 1e4) and keep
+the FMU plant's flows physical. Model as the paper describes it: LT1[f] in every element (no quirk Q1).
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from controllers import formulations as Fm
+from controllers.ocp import OCPProblem, SolverOptions
+from fmus import distillation as dist
+from fmus.model import ModelDefinition
+
+H = 1.0                      # element length = sample time [min]
+N = 25                       # horizon [elements]
+LSS = -0.2235483             # Lec at the reference steady state (paper: -0.223)
+SMT = 0.01                   # smoothing of |a| in the Ltr of (11g): sqrt(a^2 + smt^2) - smt
+RHO = 1e4
+NOMINAL = {"F": 1.41, "zA": 0.4, "zB": 0.2}  # held inputs of the controller model (kmol/min, 1, 1)
+DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
+OMEGAS = (1.0, 0.75, 0.5, 0.25)
+WeightMapping = Literal["literal", "semantic"]
+
+PAPER_TABLE4 = {  # case: (nominal, w/ uncertainty), Table 4
+    "Tracking": (-20.903, -20.736),
+    "eMPC-reg 100%": (-22.665, -21.662), "eMPC-reg 75%": (-22.675, -21.599),
+    "eMPC-reg 50%": (-22.676, -21.511), "eMPC-reg 25%": (-22.658, -21.361),
+    "eMPC-sc 0.99": (-25.876, -24.283), "eMPC-sc 0.9": (-28.933, -24.162),
+    "eMPC-sc 0.7": (-28.406, -24.947), "eMPC-sc 0.5": (-29.701, -24.234),
+    "eMPC-sc 0.3": (-27.481, -25.199), "eMPC-sc 0.1": (-29.453, -25.656),
+    "eMPC-sc 0.01": (-29.693, -24.039),
+    "Economic": (-27.081, -24.479),
+}
+PAPER_AVERAGES = {"eMPC-reg": (-22.668, -21.534), "eMPC-sc": (-28.506, -24.646)}
+
+_REF = dist.reference_steady_state()
+X_SS, U_SS = _REF["x"], _REF["u"]
+
+
+def controller_model() -> ModelDefinition:
+    """The train with the 8 flows as inputs; F, zA, zB held at their nominal values (parameters F, zA, zB, qF)."""
+    return dist.definition().with_parameters(NOMINAL)
+
+
+def Lec(x: ca.SX, u: ca.SX) -> ca.SX:
+    """Economic stage cost of Sec. 6.2 at the nominal feed F = 1.41 (the controller's, facts Sec. 3.1)."""
+    return dist.Lec(u, NOMINAL["F"])
+
+
+def purities(x: ca.SX) -> ca.SX:
+    """c(x) = (xD1_A, xD2_B, xB2_C) = (x1A[41], x2B[41], 1 - x2A[1] - x2B[1]), each >= 0.95 (soft)."""
+    i = dist.state_index
+    return ca.vertcat(x[i("col1", "xA", 41)], x[i("col2", "xB", 41)],
+                      1 - x[i("col2", "xA", 1)] - x[i("col2", "xB", 1)])
+
+
+def tracking_cost(x: ca.SX, u: ca.SX) -> ca.SX:
+    """Ltr of the tracking row (3): unit-weight squares of the 246 states and 8 inputs (facts Sec. 3.2)."""
+    return ca.sumsqr(x - X_SS) + ca.sumsqr(u - U_SS)
+
+
+def descent_cost(x: ca.SX, u: ca.SX) -> ca.SX:
+    """Ltr of (10)/(11g): sum of phi(a) = sqrt(a^2 + smt^2) - smt over the 246 states and 8 inputs.
+
+    Unit weights as in the authors' code; B2 - B2ref where their code has B2 - B1ref (quirk Q2).
+    """
+    a = ca.vertcat(x - X_SS, u - U_SS)
+    return ca.sum1(ca.sqrt(a ** 2 + SMT ** 2) - SMT)
+
+
+def algebraic(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
+    """The regularized quantities of each column c = 1, 2 (facts Sec. 3.3), by name with the column suffix.
+
+    x{c}A, x{c}B, M{c} (41); y{c}A, y{c}B, ynum{c}A, ynum{c}B, yden{c} (stages 1..40); V{c} (1..40); L{c} (2..41).
+    """
+    out = {}
+    blocks = [x[k * dist.NT:(k + 1) * dist.NT] for k in range(6)]
+    for c, (xA, xB, M) in enumerate((blocks[:3], blocks[3:]), start=1):
+        LT, VB = u[4 * (c - 1)], u[4 * (c - 1) + 1]
+        xa, xb = xA[:dist.NT - 1], xB[:dist.NT - 1]
+        ynA, ynB = dist.ALPHA_A * xa, dist.ALPHA_B * xb
+        yden = 1 + (dist.ALPHA_A - 1) * xa + (dist.ALPHA_B - 1) * xb                     # (31b)
+        over = M[1:dist.NT - 1] - dist.MUW                                                 # (33a-b)
+        K = np.where(np.arange(2, dist.NT) <= dist.NF, dist.KBF, dist.KUF)
+        weir = K * ((over + ca.sqrt(over ** 2 + dist.WEIR_EPS)) / 2) ** 1.5
+        out.update({f"x{c}A": xA, f"x{c}B": xB, f"M{c}": M, f"y{c}A": ynA / yden, f"y{c}B": ynB / yden,
+                    f"ynum{c}A": ynA, f"ynum{c}B": ynB, f"yden{c}": yden,
+                    f"V{c}": ca.repmat(VB, dist.NT - 1, 1),  # qF = 1 (col. 1) and liquid feed (col. 2): V = VB
+                    f"L{c}": ca.vertcat(weir, LT)})                                        # (33c): L_NT = LT
+    return out
+
+
+def _semantic(w: np.ndarray) -> dict[str, np.ndarray]:
+    """Mapping (b): newd.dat in the order column2_dynamic.dat reads the *_w (facts Sec. 3.3), pairs interleaved.
+
+    Column 2 repeats column 1's layout 443 entries later; the end-stage holdups, VB, LT and TC come last.
+    """
+    out = {}
+    for c, o in ((1, 0), (2, 443)):
+        y, x = w[o + 2:o + 82].reshape(40, 2), w[o + 82:o + 164].reshape(41, 2)
+        m_end = w[892:894] if c == 1 else w[936:938]  # M_w[1], M_w[41]
+        out.update({f"y{c}A": y[:, 0], f"y{c}B": y[:, 1], f"x{c}A": x[:, 0], f"x{c}B": x[:, 1],
+                    f"M{c}": np.r_[m_end[0], w[o + 164:o + 203], m_end[1]], f"V{c}": w[o + 203:o + 243],
+                    f"L{c}": w[o + 243:o + 283], f"D{c}": w[o + 283:o + 284], f"B{c}": w[o + 284:o + 285]})
+        num, den = w[o + 285:o + 365].reshape(40, 2), w[o + 365:o + 445].reshape(40, 2)
+        out.update({f"ynum{c}A": num[:, 0], f"ynum{c}B": num[:, 1], f"yden{c}": den[:, 0] + den[:, 1]})
+    out.update(VB1=w[889:890], VB2=w[890:891], LT1=w[891:892], LT2=w[935:936])
+    assert not (w[894:935].any() or w[938:979].any())  # TC1_w, TC2_w: all zero, TC left out
+    return out
+
+
+def _literal(w: np.ndarray) -> dict[str, np.ndarray]:
+    """Mapping (a): the index arithmetic of `double_col_dyn_devin.run` as executed (blocks; 567 used twice)."""
+    def at(first: int, n: int) -> np.ndarray:  # n weights from the 1-based AMPL index `first`
+        return w[first - 1:first - 1 + n]
+
+    out = {"y1A": at(1, 40), "y1B": at(41, 40), "y2A": at(81, 40), "y2B": at(121, 40),
+           "x1A": at(161, 41), "x1B": at(202, 41), "x2A": at(243, 41), "x2B": at(284, 41),
+           "M1": at(325, 41), "M2": at(366, 41), "V1": at(407, 40), "V2": at(447, 40),
+           "L1": at(488, 40), "L2": at(528, 40), "D1": at(567, 1), "B1": at(568, 1), "D2": at(569, 1),
+           "B2": at(570, 1), "ynum1A": at(572, 40), "ynum1B": at(612, 40), "yden1": at(652, 40) + at(692, 40),
+           "ynum2A": at(732, 40), "ynum2B": at(772, 40), "yden2": at(812, 40) + at(852, 40),
+           "VB1": at(893, 1), "VB2": at(894, 1), "LT1": at(895, 1), "LT2": at(896, 1)}
+    assert not at(898, 82).any()  # TC1_w, TC2_w: all zero, TC left out
+    return out
+
+
+def regularization_weights(mapping: WeightMapping = "literal") -> dict[str, np.ndarray]:
+    """The 979 weights of `newd.dat` by regularized quantity (names of `algebraic`, plus the 8 inputs).
+
+    yden{c} carries the sum of the two weights the code puts on the same y_den (j = A, B). Parameters
+    (F, qF, pV) are constants in (8) and are left out.
+    """
+    w = np.asarray(dist._data()["newd_weight_1to979"], dtype=float)
+    if mapping == "literal":
+        return _literal(w)
+    if mapping == "semantic":
+        return _semantic(w)
+    raise ValueError(f"regularization mapping {mapping!r}; valid: 'literal' (a), 'semantic' (b)")
+
+
+def regularization(mapping: WeightMapping = "literal") -> Fm.StageCost:
+    """The stage cost of eMPC-reg (8): sum of weight * (q(x, u) - q_ss)^2 over the regularized quantities q."""
+    weights = regularization_weights(mapping)
+    x, u = ca.SX.sym("x", dist.N_STATES), ca.SX.sym("u", len(dist.MANIPULATED))
+    q = {**algebraic(x, u), **{n: u[i] for i, n in enumerate(dist.MANIPULATED)}}
+    q_ss = ca.Function("q_ss", [x, u], list(q.values()))(X_SS, U_SS)
+    R = sum(ca.dot(ca.DM(weights[n]), (q[n] - qs) ** 2) for n, qs in zip(q, q_ss))
+    return ca.Function("Lreg", [x, u], [R])
+
+
+def problem(N: int = N, **overrides) -> OCPProblem:
+    """The distillation OCP (11): h = 1 min, rho = 1e4, soft bounds at the element ends (module docstring).
+
+    `overrides` replace any OCPProblem field (solver, N, ...); Ltr is the descent cost of (11g).
+    """
+    inf = np.inf
+    u_ub = np.array([10.0 if n[:2] in ("LT", "VB") else inf for n in dist.MANIPULATED])  # D, B: only >= 0
+    is_M = np.array([name.split(".")[1].startswith("M") for name in dist.definition().state_names])
+    data = dict(model=controller_model(), h=H, N=N, x_ss=X_SS, u_ss=U_SS, Lec=Lec, Ltr=descent_cost,
+                u_lb=np.zeros(len(u_ub)), u_ub=u_ub,
+                x_lb=np.where(is_M, dist.MUW, 0.0), x_ub=np.where(is_M, 0.75, inf),
+                c=purities, c_lb=np.full(3, dist.PURITY_MIN), c_ub=np.full(3, inf),
+                soft_bounds_at="boundaries", rho=RHO, solver=SolverOptions(tol=1e-6))
+    data.update(overrides)
+    return OCPProblem(**data)
+
+
+def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
+    """The rows of Table 4 in the paper's order, each with its own Ltr (module docstring)."""
+    reg = regularization(mapping)
+    return [Fm.tracking(tracking_cost), *(Fm.regularized(w, reg) for w in OMEGAS),
+            *(Fm.stabilizing(d, descent_cost) for d in DELTAS), Fm.economic()]
