@@ -1,0 +1,113 @@
+"""Benchmark: the distillation eMPC-sc and eMPC-reg NLPs (N = 25, 3-point Radau) in closed loop on the FMU plant.
+
+Reports the NLP size (paper: 120,000 variables / 108,000 equalities / 14,000 inequalities), build time,
+the cold first solve and the warm closed-loop steps (median, max, iterations), each split into function
+evaluations and the rest (linear algebra and IPOPT's own work), against the paper's 271 s / 188 iterations
+(eMPC-sc) and 83 s / 70 iterations (eMPC-reg).
+
+    python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 900] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controllers import distillation as D
+from controllers import formulations as F
+from controllers.mpc import MPC
+from controllers.ocp import SolverOptions
+from cosim.disturbances import DisturbanceModel, InputDisturbance
+from cosim.master import run_closed_loop
+from cosim.plants.fmu import FMUPlant
+from fmus import build, distillation
+
+EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
+PAPER = {"sc": (271.0, 188), "reg": (83.0, 70)}
+
+
+class _Timed:
+    """Wraps an MPC to keep IPOPT's timing statistics of every solve (evaluations vs the rest)."""
+
+    def __init__(self, mpc: MPC):
+        self.mpc, self.input_names, self.measurement_names = mpc, mpc.input_names, mpc.measurement_names
+        self.stats: list[dict] = []
+
+    def reset(self) -> None:
+        self.mpc.reset()
+
+    def control(self, k, t, y):
+        u, diag = self.mpc.control(k, t, y)
+        solver = self.mpc.ocp.cold_solver if k == 0 else self.mpc.ocp.solver
+        st = solver.stats()
+        evals = sum(float(st.get(key, 0.0)) for key in EVAL_KEYS)
+        self.stats.append({"k": k, "status": diag["status"], "iterations": int(diag["iterations"]),
+                           "wall_s": float(diag["solve_time"]), "evaluations_s": evals,
+                           "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals})
+        return u, diag
+
+
+def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
+    """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0."""
+    form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
+    problem = D.problem(N=N, solver=SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time,
+                                                  extra={"neg_curv_test_tol": 1e-11}))
+    t0 = time.perf_counter()
+    mpc = MPC(problem, form, safe_input=D.U_SS)
+    build_s = time.perf_counter() - t0
+    ocp = mpc.ocp
+    lbg, ubg = ocp._lbg, ocp._ubg
+    n_eq = int(np.sum(lbg == ubg))
+    controller = _Timed(mpc)
+    plant = FMUPlant(build.build_fmu(distillation.definition()), rtol=1e-8, atol=1e-10)
+    nominal = DisturbanceModel(inputs={k: InputDisturbance(0.0, nominal=v) for k, v in D.NOMINAL.items()})
+    try:
+        run_closed_loop(plant, controller, sample_time=D.H, n_steps=steps,
+                        disturbances=nominal.realize(steps, D.H, seed=None),
+                        start_values=dict(zip(distillation.definition().state_names, distillation.initial_state())))
+    finally:
+        plant.close()
+    warm = [s for s in controller.stats if s["k"] > 0]
+    return {"formulation": form.name, "N": N, "variables": ocp.n_w, "equalities": n_eq,
+            "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "cold": controller.stats[0],
+            "warm_median_s": statistics.median(s["wall_s"] for s in warm) if warm else None,
+            "warm_max_s": max(s["wall_s"] for s in warm) if warm else None,
+            "warm_median_iterations": statistics.median(s["iterations"] for s in warm) if warm else None,
+            "steps": controller.stats}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--formulations", default="sc,reg", help="comma-separated: sc, reg")
+    ap.add_argument("--steps", type=int, default=3, help="closed-loop steps (the first is the cold solve)")
+    ap.add_argument("--max-cpu-time", type=float, default=900.0, help="IPOPT budget per solve [s]")
+    ap.add_argument("--N", type=int, default=D.N)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    report = {}
+    for kind in args.formulations.split(","):
+        r = measure(kind.strip(), args.steps, args.max_cpu_time, args.N)
+        report[kind] = r
+        paper_s, paper_it = PAPER[kind.strip()]
+        print(f"{r['formulation']}: {r['variables']} variables, {r['equalities']} equalities, "
+              f"{r['inequalities']} inequalities (paper ~120k / 108k / 14k); build {r['build_s']:.1f} s")
+        for s in r["steps"]:
+            print(f"  k={s['k']} {s['status']:<28} {s['iterations']:4d} it {s['wall_s']:8.1f} s "
+                  f"(evaluations {s['evaluations_s']:.1f} s, linear algebra and rest "
+                  f"{s['linear_algebra_and_rest_s']:.1f} s)")
+        if r["warm_median_s"] is not None:
+            versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
+                      if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
+            print(f"  warm steps: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, median "
+                  f"{r['warm_median_iterations']} iterations{versus}")
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+if __name__ == "__main__":
+    main()
