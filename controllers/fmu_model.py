@@ -52,13 +52,7 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
     else:
         derivatives, symbolic = "exact (symbolic, from the serialized CasADi model)", ca.SX
         f = f.expand()
-    order = [fmu_inputs.index(n) for n in list(inputs) + fixed]
-    perm = np.argsort(order)
     n_par = len(dae.p())
-
-    def rhs(x, u, p):
-        u_all = ca.vertcat(u, p[: len(fixed)])
-        return f(x, u_all[perm.tolist()], p[len(fixed):])
 
     def start(name: str) -> float:
         return float(np.asarray(dae.start(name)).ravel()[0])
@@ -67,10 +61,10 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
         name=f"{path.stem}_imported",
         description=f"imported from {path.name} with casadi.DaeBuilder; derivatives: {derivatives}",
         states=tuple(Variable(n, start(n)) for n in dae.x()),
-        inputs=tuple(Variable(n, start(n)) for n in inputs),
-        parameters=tuple(Variable(n, held.get(n, start(n))) for n in fixed)
-        + tuple(Variable(n, start(n)) for n in dae.p()[:n_par]),
-        rhs=rhs, time_unit=time_unit, symbolic=symbolic)
+        inputs=tuple(Variable(n, start(n)) for n in fmu_inputs),
+        parameters=tuple(Variable(n, start(n)) for n in dae.p()[:n_par]),
+        rhs=f, time_unit=time_unit, symbolic=symbolic,
+    ).with_parameters({n: held.get(n, start(n)) for n in fixed})
     definition._cache["dae"] = dae  # the FmuFunction loads the binary from unzipdir: keep both alive
     weakref.finalize(definition, shutil.rmtree, unzipdir, True)
     return definition

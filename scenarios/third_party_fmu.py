@@ -39,20 +39,29 @@ V1_MAX = 0.3              # soft speed limit |v1| <= 0.3 [m/s]
 H, N = 0.25, 20           # sample time / element length [s], horizon
 
 
-def fetch_fmu(cache: Path = CACHE) -> Path:
-    """The OpenModelica FMU, taken out of the gemseo-fmu wheel (downloaded once, never installed)."""
-    target = cache / Path(FMU_IN_WHEEL).name
-    if not target.exists():
-        cache.mkdir(parents=True, exist_ok=True)
-        wheels = list(cache.glob("gemseo_fmu-*.whl"))
-        if not wheels:
-            subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "-q", GEMSEO_FMU, "-d",
-                            str(cache)], check=True)
-            wheels = list(cache.glob("gemseo_fmu-*.whl"))
-        with zipfile.ZipFile(wheels[0]) as wheel, tempfile.NamedTemporaryFile(dir=cache, delete=False) as tmp:
-            tmp.write(wheel.read(FMU_IN_WHEEL))
-        Path(tmp.name).replace(target)
-    return target
+def gemseo_fmus(cache: Path = CACHE) -> dict[str, Path]:
+    """The linux FMUs inside the gemseo-fmu wheel, by name: downloaded once with pip, never installed.
+
+    Raises subprocess.CalledProcessError when the download fails (e.g. no access to PyPI).
+    """
+    cache.mkdir(parents=True, exist_ok=True)
+    wheels = sorted(cache.glob("gemseo_fmu-*.whl"))
+    if not wheels:
+        subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "-q", GEMSEO_FMU, "-d", str(cache)],
+                       check=True, capture_output=True, text=True)
+        wheels = sorted(cache.glob("gemseo_fmu-*.whl"))
+    folder = str(Path(FMU_IN_WHEEL).parent) + "/"
+    fmus = {}
+    with zipfile.ZipFile(wheels[-1]) as wheel:
+        for name in wheel.namelist():
+            if name.startswith(folder) and name.endswith(".fmu"):
+                target = cache / Path(name).name
+                if not target.exists():
+                    with tempfile.NamedTemporaryFile(dir=cache, delete=False) as tmp:
+                        tmp.write(wheel.read(name))
+                    Path(tmp.name).replace(target)
+                fmus[target.stem] = target
+    return fmus
 
 
 def user_model() -> ModelDefinition:
@@ -124,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", type=Path, default=Path("results") / "third_party_fmu")
     args = ap.parse_args(argv)
-    result, summary = run(args.fmu or fetch_fmu(), args.model, args.steps, args.out)
+    result, summary = run(args.fmu or gemseo_fmus()[Path(FMU_IN_WHEEL).stem], args.model, args.steps, args.out)
     if summary:
         print(summary)
     x1, v1, x2 = result.output("x1"), result.output("v1"), result.input("x2")

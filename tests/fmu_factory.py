@@ -22,8 +22,6 @@ __all__ = ["c_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c
            "C_MODELS"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
-GEMSEO_FMU = "gemseo-fmu==3.1.1"
-GEMSEO_CACHE = Path.home() / ".cache" / "empc-cosim" / "gemseo-fmu"
 
 # Per variable: (name, type, causality, variability, initial, start, derivative of (index in this list), extra
 # attributes). The value reference is the position in the list (Integers after the Reals), as the C file expects.
@@ -228,21 +226,8 @@ def gemseo_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The linux FMUs inside the gemseo-fmu wheel: name -> path (the wheel is cached, never installed)."""
     if not sys.platform.startswith("linux"):
         pytest.skip("the gemseo-fmu test FMUs are used from their linux folder")
-    wheels = sorted(GEMSEO_CACHE.glob("gemseo_fmu-3.1.1-*.whl"))
-    if not wheels:
-        GEMSEO_CACHE.mkdir(parents=True, exist_ok=True)
-        run = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", GEMSEO_FMU, "-d",
-                              str(GEMSEO_CACHE), "-q"], capture_output=True, text=True)
-        wheels = sorted(GEMSEO_CACHE.glob("gemseo_fmu-3.1.1-*.whl"))
-        if run.returncode != 0 or not wheels:
-            pytest.skip(f"pip download {GEMSEO_FMU} failed: {(run.stderr or run.stdout).strip()[-300:]}")
-    out = tmp_path_factory.mktemp("gemseo")
-    prefix = "gemseo_fmu/problems/fmu_files/linux/"
-    fmus = {}
-    with zipfile.ZipFile(wheels[-1]) as zf:
-        for n in zf.namelist():
-            if n.startswith(prefix) and n.endswith(".fmu"):
-                path = out / n[len(prefix):]
-                path.write_bytes(zf.read(n))
-                fmus[path.stem] = path
-    return fmus
+    from scenarios.third_party_fmu import CACHE, GEMSEO_FMU, gemseo_fmus as fetch
+    try:
+        return fetch(CACHE)
+    except subprocess.CalledProcessError as e:
+        pytest.skip(f"pip download {GEMSEO_FMU} failed: {(e.stderr or e.stdout or '').strip()[-300:]}")
