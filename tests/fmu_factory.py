@@ -6,20 +6,22 @@ gemseo-fmu wheel (downloaded, never installed).
 """
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 import shutil
 import subprocess
 import sys
 import textwrap
 import zipfile
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 from xml.sax.saxutils import quoteattr
 
 import fmpy
 import pytest
 
 __all__ = ["c_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "crash_cs_fmu", "rezip",
-           "C_MODELS"]
+           "in_fresh_process", "C_MODELS"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
 
@@ -146,6 +148,48 @@ def crash_cs_fmu(out_dir: Path) -> Path:
                 zf.write(f, f.relative_to(work).as_posix())
     shutil.rmtree(work)
     return fmu
+
+
+def in_fresh_process(func: Callable[..., Any], *args: Any, timeout: float = 120.0) -> Any:
+    """func(*args) (importable, picklable result) in a spawned process that then ends without running its exit
+    handlers; its exception is re-raised here.
+
+    For FMUs that embed Python (pythonfmu 0.7, PythonFMU3): their library destructor
+    (finalizePythonInterpreter) reads an instance freed earlier at exit (valgrind: invalid read in _dl_fini),
+    which now and then corrupts the heap of the process that loaded them, seen as "corrupted double-linked
+    list" and SIGABRT when pytest exits, after all tests passed. Loaded only here, they cannot.
+    """
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_serve_once, args=(child, func, args), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        if not parent.poll(timeout):
+            raise TimeoutError(f"{func.__name__} did not finish within {timeout} s in its process")
+        ok, value = parent.recv()
+    except EOFError:
+        proc.join(5)
+        raise RuntimeError(f"{func.__name__}: its process died (exit code {proc.exitcode})") from None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+        parent.close()
+    if not ok:
+        raise value
+    return value
+
+
+def _serve_once(conn: Any, func: Callable[..., Any], args: tuple) -> None:
+    try:
+        result = (True, func(*args))
+    except BaseException as e:  # sent back to be raised in the test
+        result = (False, e)
+    conn.send(result)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # no atexit handlers or library destructors: see in_fresh_process
 
 
 def rezip(src: Path, dst: Path, keep: Callable[[str], bool] = lambda n: True,

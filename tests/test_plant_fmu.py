@@ -17,6 +17,7 @@ from cosim.errors import CosimError
 from cosim.plants import FMUPlant, Plant
 from cosim.plants.fmu import describe
 from fmus import cstr
+from tests.fmu_factory import in_fresh_process
 
 
 def _cstr_reference(q: list[float], k: list[float], kick: dict[int, float]) -> np.ndarray:
@@ -208,40 +209,54 @@ def test_timer_time_events_and_discrete_input(c_fmus: dict[str, Path]) -> None:
         np.testing.assert_allclose(plant.get_outputs(["x"]), [0.1 + 0.4 * 3.5], atol=1e-9)
 
 
-def test_pythonfmu_cs_tank_matches_simulate_fmu(tank_fmu: Path) -> None:
-    """FMI2 CS (pythonfmu, RK4): FMUPlant's doStep loop equals simulate_fmu's and the exact solution.
-
-    The same doStep(t, 1) sequence runs in both, so they agree to round-off; RK4 with 20 substeps of
-    0.05 on a time constant of 3 is accurate to ~1e-9 against the exponential.
-    """
-    ref = fmpy.simulate_fmu(tank_fmu, stop_time=20.0, output_interval=1.0, start_values={"A": 2.5},
-                            output=["h"])
-    with FMUPlant(tank_fmu, start_values={"A": 2.5}) as plant:
-        assert (plant.fmi_version, plant.interface, plant.state_names) == ("2.0", "CoSimulation", ())
+def _tank_run(path: Path) -> dict:
+    """The tank runs of the next test, in their own process (tests.fmu_factory.in_fresh_process)."""
+    ref = fmpy.simulate_fmu(path, stop_time=20.0, output_interval=1.0, start_values={"A": 2.5}, output=["h"])
+    out: dict = {"ref": np.array(ref["h"])}
+    with FMUPlant(path, start_values={"A": 2.5}) as plant:
+        out["meta"] = (plant.fmi_version, plant.interface, plant.state_names)
         h = [plant.get_outputs(["h"])[0]]
         for n in range(1, 21):
             plant.advance(float(n))
             h.append(plant.get_outputs()[0])
-        np.testing.assert_allclose(h, ref["h"], rtol=1e-12)
-        tau, hss = 1.5 * 2.5, 1.0 * 1.5
-        np.testing.assert_allclose(h, hss + (0.5 - hss) * np.exp(-np.arange(21) / tau), atol=1e-8)
-
+        out["h"] = np.array(h)
         # piecewise-constant input and a tunable parameter, then a rollback through the FMU state
         plant.set_inputs({"q": 2.0})
         plant.set_parameters({"A": 1.0})
         snapshot = plant.get_state()
         for n in range(21, 26):
             plant.advance(float(n))
-        after = plant.get_outputs()
-        hss = 2.0 * 1.5
-        np.testing.assert_allclose(after, hss + (h[-1] - hss) * np.exp(-5 / 1.5), atol=1e-8)
+        out["after"] = plant.get_outputs()
         plant.set_inputs({"q": 0.0})
         plant.advance(30.0)
         plant.set_state(snapshot)
-        assert plant.time == 20.0
+        out["time_after_rollback"] = plant.time
         plant.set_inputs({"q": 2.0})  # written again: the held-value memory is dropped on a rollback
         for n in range(21, 26):
             plant.advance(float(n))
-        np.testing.assert_array_equal(plant.get_outputs(), after)
-        with pytest.raises(CosimError, match="Model Exchange"):
+        out["replayed"] = plant.get_outputs()
+        try:
             plant.add_to_state([0.1])
+        except CosimError as e:
+            out["add_to_state_error"] = str(e)
+    return out
+
+
+def test_pythonfmu_cs_tank_matches_simulate_fmu(tank_fmu: Path) -> None:
+    """FMI2 CS (pythonfmu, RK4): FMUPlant's doStep loop equals simulate_fmu's and the exact solution.
+
+    The same doStep(t, 1) sequence runs in both, so they agree to round-off; RK4 with 20 substeps of
+    0.05 on a time constant of 3 is accurate to ~1e-9 against the exponential. Runs in a fresh process:
+    pythonfmu's library corrupts the heap of its host at exit now and then (see in_fresh_process).
+    """
+    r = in_fresh_process(_tank_run, tank_fmu)
+    assert r["meta"] == ("2.0", "CoSimulation", ())
+    h = r["h"]
+    np.testing.assert_allclose(h, r["ref"], rtol=1e-12)
+    tau, hss = 1.5 * 2.5, 1.0 * 1.5
+    np.testing.assert_allclose(h, hss + (0.5 - hss) * np.exp(-np.arange(21) / tau), atol=1e-8)
+    hss = 2.0 * 1.5
+    np.testing.assert_allclose(r["after"], hss + (h[-1] - hss) * np.exp(-5 / 1.5), atol=1e-8)
+    assert r["time_after_rollback"] == 20.0
+    np.testing.assert_array_equal(r["replayed"], r["after"])
+    assert "Model Exchange" in r["add_to_state_error"]

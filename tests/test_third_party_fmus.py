@@ -11,6 +11,7 @@ import pytest
 
 from cosim.errors import CosimError
 from cosim.plants import FMUPlant
+from tests.fmu_factory import in_fresh_process
 
 OPENMODELICA = ["Mass_Damper", "MassSpringSystem", "MassSpringSubSystem1", "MassSpringSubSystem2", "add", "ramp"]
 RTOL = 1e-8
@@ -77,23 +78,31 @@ def test_openmodelica_inputs_and_state_disturbance(gemseo_fmus: dict[str, Path])
         assert np.all(np.isfinite(plant.get_outputs()))
 
 
-def test_pythonfmu3_cs_fmu(gemseo_fmus: dict[str, Path]) -> None:
-    """gemseo-fmu's FMU3Model (FMI 3.0 CS by PythonFMU3) matches simulate_fmu; it needs this Python as host."""
-    path = gemseo_fmus["FMU3Model"]
+def _pythonfmu3_run(path: Path) -> dict:
+    """The FMU3Model runs of the next test, in their own process (tests.fmu_factory.in_fresh_process)."""
     try:
         plant = FMUPlant(path)
     except CosimError as e:
-        pytest.skip(f"FMU3Model (PythonFMU3, runs inside the host Python) cannot run here: {e}")
+        return {"skip": str(e)}
     with plant:
-        assert (plant.fmi_version, plant.interface) == ("3.0", "CoSimulation")
-        # scalar numeric variables only: the String input and the 5-vector output are listed but not exchanged
-        assert plant.output_names == ("output",) and "string" not in plant.input_names
-        assert plant.variables["vector"].shape == (5,)
-        assert set(plant.input_names) == {"input", "int32", "int64", "float64", "boolean", "enumeration"}
-        actual = _run(plant)
-        # output := 3 + increment*input at initialization, then += increment per doStep
+        out = {"meta": (plant.fmi_version, plant.interface, plant.output_names, set(plant.input_names),
+                        plant.variables["vector"].shape), "actual": _run(plant)}
         plant.reset({"increment": 2.0, "input": 1.0})
         plant.set_inputs({"int32": -4, "int64": 2**40, "boolean": 0, "enumeration": 3, "float64": 0.5})
-        np.testing.assert_array_equal(_run(plant)[[0, -1], 0], [5.0, 5.0 + 2.0 * 100])
-    expected = _reference(path, "CoSimulation", ("output",))
-    np.testing.assert_array_equal(actual, expected)
+        out["changed"] = _run(plant)
+    out["expected"] = _reference(path, "CoSimulation", ("output",))
+    return out
+
+
+def test_pythonfmu3_cs_fmu(gemseo_fmus: dict[str, Path]) -> None:
+    """gemseo-fmu's FMU3Model (FMI 3.0 CS by PythonFMU3) matches simulate_fmu; it needs a Python as host, and
+    runs in a fresh one: such FMUs corrupt their host's heap at exit now and then (see in_fresh_process)."""
+    r = in_fresh_process(_pythonfmu3_run, gemseo_fmus["FMU3Model"])
+    if "skip" in r:
+        pytest.skip(f"FMU3Model (PythonFMU3, runs inside the host Python) cannot run here: {r['skip']}")
+    # scalar numeric variables only: the String input and the 5-vector output are listed but not exchanged
+    assert r["meta"] == ("3.0", "CoSimulation", ("output",),
+                         {"input", "int32", "int64", "float64", "boolean", "enumeration"}, (5,))
+    # output := 3 + increment*input at initialization, then += increment per doStep
+    np.testing.assert_array_equal(r["changed"][[0, -1], 0], [5.0, 5.0 + 2.0 * 100])
+    np.testing.assert_array_equal(r["actual"], r["expected"])

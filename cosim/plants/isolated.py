@@ -14,7 +14,9 @@ import os
 import pickle
 import shutil
 import signal
+import sys
 import tempfile
+import traceback
 import weakref
 from collections import deque
 from functools import cached_property
@@ -322,6 +324,18 @@ def _serve(conn: Connection, path: str, options: dict[str, Any], logging_on: boo
     finally:
         if plant is not None:
             plant.close()
+        # End without exit handlers and library destructors: the FMU is freed and the parent has its answer,
+        # and some FMUs' destructors fault at exit (pythonfmu's read freed memory), which would only blur the
+        # exit code. A bug here still prints its traceback first (sys.excepthook is not needed for that).
+        _quit(0 if sys.exc_info()[0] is None else 1)
+
+
+def _quit(code: int) -> None:
+    if code:
+        traceback.print_exc()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _static(plant: FMUPlant) -> dict[str, Any]:
