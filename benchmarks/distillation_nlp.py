@@ -48,7 +48,15 @@ class _Timed:
         self.stats.append({"k": k, "status": diag["status"], "iterations": int(diag["iterations"]),
                            "wall_s": float(diag["solve_time"]), "evaluations_s": evals,
                            "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals})
+        _print_step(self.mpc.name, self.stats[-1])
         return u, diag
+
+
+def _print_step(name: str, s: dict) -> None:
+    """One line per solve, printed as it finishes (a long run shows its progress)."""
+    print(f"  {name} k={s['k']} {s['status']:<28} {s['iterations']:4d} it {s['wall_s']:8.1f} s (evaluations "
+          f"{s['evaluations_s']:.1f} s, linear algebra and rest {s['linear_algebra_and_rest_s']:.1f} s)",
+          flush=True)
 
 
 def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
@@ -59,6 +67,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
     t0 = time.perf_counter()
     mpc = MPC(problem, form, safe_input=D.U_SS)
     build_s = time.perf_counter() - t0
+    print(f"{form.name}: NLP built in {build_s:.1f} s", flush=True)
     ocp = mpc.ocp
     lbg, ubg = ocp._lbg, ocp._ubg
     n_eq = int(np.sum(lbg == ubg))
@@ -95,10 +104,6 @@ def main(argv: list[str] | None = None) -> dict:
         paper_s, paper_it = PAPER[kind.strip()]
         print(f"{r['formulation']}: {r['variables']} variables, {r['equalities']} equalities, "
               f"{r['inequalities']} inequalities (paper ~120k / 108k / 14k); build {r['build_s']:.1f} s")
-        for s in r["steps"]:
-            print(f"  k={s['k']} {s['status']:<28} {s['iterations']:4d} it {s['wall_s']:8.1f} s "
-                  f"(evaluations {s['evaluations_s']:.1f} s, linear algebra and rest "
-                  f"{s['linear_algebra_and_rest_s']:.1f} s)")
         if r["warm_median_s"] is not None:
             versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
                       if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
