@@ -5,6 +5,7 @@ Local runs use worker processes of our own (a crashed worker fails only its case
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib
 import itertools
@@ -188,10 +189,8 @@ def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None]) 
                 finished(record)
     finally:
         for proc, conn in idle + [(p, c) for c, (p, _) in busy.items()]:
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):  # the worker may already be gone
                 conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
             proc.join(timeout=5)
             if proc.is_alive():
                 proc.terminate()
