@@ -110,10 +110,11 @@ def _grid_axis(text: str) -> tuple[str, list[Any]]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the grid of cases of a case function locally (worker processes) or on Dask; skip finished ones."""
+    from cosim.progress import progress_bar
     from cosim.sweep import grid, resolve, run_sweep
     resolve(args.function)  # fail before starting workers
     cases = grid(args.function, **dict(args.grid))
-    bar = _progress_bar(len(cases), "cases", args.quiet)
+    bar = progress_bar(len(cases), "cases", args.quiet)
 
     def progress(done: int, total: int, record: dict) -> None:
         bar.update(1)
@@ -152,17 +153,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _progress_bar(total: int, unit: str, quiet: bool):
-    """A tqdm bar on stderr (silent with --quiet)."""
-    from tqdm import tqdm
-    return tqdm(total=total, unit=unit, disable=quiet, file=sys.stderr, dynamic_ncols=True)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argparse tree of `cosim` and its subcommands."""
     parser = argparse.ArgumentParser(prog="cosim", description="Economic NMPC against FMU plants.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
-    parser.add_argument("--quiet", action="store_true", help="print only results and errors")
+    parser.add_argument("--quiet", action="store_true",
+                        help="print only results and errors; no progress bars (sets COSIM_QUIET=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("build-fmus", help="build the CSTR and distillation FMUs (cached)",
@@ -225,8 +221,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cosim` console script; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from cosim.progress import quiet_env
     try:
-        return args.func(args)
+        with quiet_env(args.quiet):  # scenarios run by `cosim --quiet run` see it too (cosim.progress)
+            return args.func(args)
     except CosimError as e:
         if args.debug:
             raise

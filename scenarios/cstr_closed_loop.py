@@ -4,7 +4,7 @@ Griffith, Zavala & Biegler (2017), Sec. 6.1, from x_0 = (0.1, 1): prints one row
 the accumulated cost sum_{k=0}^{9} (Lec - Lss) beside the paper's Table 2; writes result.csv, result.npz
 and manifest.json as the run goes, then summary.json and closed_loop.png (cosim.plots), into --out.
 
-    python3 scenarios/cstr_closed_loop.py [--delta 0.99] [--N 100] [--steps 30] [--noise [--seed 0]]
+    python3 scenarios/cstr_closed_loop.py [--delta 0.99] [--N 100] [--steps 30] [--noise [--seed 0]] [--quiet]
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ import numpy as np
 from controllers import cstr as C
 from controllers import formulations as F
 from controllers.mpc import DESCENT_TOL, MPC
+from cosim.progress import closed_loop_progress
 from cosim.results import Result
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, plot, run, stage_cost
 
@@ -92,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="fmu: the CSTR FMU (CVODE), built on first use; collocation: the paper's plant")
     parser.add_argument("--out", type=Path, default=Path("results/cstr_closed_loop"),
                         help="output directory (default results/cstr_closed_loop)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     form = F.stabilizing(args.delta)
     t0 = time.perf_counter()
@@ -101,9 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     case = f"noise seed {args.seed}" if args.noise else "nominal"
     print(f"CSTR {form.name}, N = {args.N}, {args.steps} steps of 1 min, {args.plant} plant, {case}\n{HEADER}")
     try:
-        result = run(plant, ctrl, args.steps, w, out_dir=args.out,
-                     manifest={"scenario": "cstr_closed_loop", "formulation": form.name, "N": args.N,
-                               "plant_kind": args.plant, "noise": args.noise})
+        with closed_loop_progress(form.name, args.quiet) as progress:
+            result = run(plant, ctrl, args.steps, w, out_dir=args.out, progress=progress,
+                         manifest={"scenario": "cstr_closed_loop", "formulation": form.name, "N": args.N,
+                                   "plant_kind": args.plant, "noise": args.noise})
     finally:
         plant.close()
     print("\n".join(step_rows(result)))

@@ -3,7 +3,7 @@
 Fig. 1 without, Fig. 2 with the additive state noise w_k ~ N(0, 0.01^2) of Sec. 6.1; cA, cB and q over
 time, long enough to see the economic oscillation die out at the steady state (0.5, 0.5, 12).
 
-    python3 scenarios/cstr_figures.py [--out results] [--plant fmu] [--horizons 100 20] [--steps 300]
+    python3 scenarios/cstr_figures.py [--out results] [--plant fmu] [--horizons 100 20] [--steps 300] [--quiet]
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from controllers import cstr as C
 from controllers import formulations as F
 from controllers.mpc import MPC
 from cosim.plots import plot_comparison
+from cosim.progress import closed_loop_progress
 from cosim.results import Result
 from scenarios.cstr_common import BOUNDS, PLANTS, START, make_plant, noise, run
 
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="closed-loop steps of 1 min (default 300)")
     parser.add_argument("--delta", type=float, default=0.99, help="delta of (11g) (default 0.99)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the Fig. 2 noise (default 0)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars on stderr")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     form = F.stabilizing(args.delta)
@@ -57,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             results = {}
             for N, ctrl in controllers.items():
                 t0 = time.perf_counter()
-                results[f"N = {N}"] = res = run(plant, ctrl, args.steps, w)
+                with closed_loop_progress(f"{stem} N = {N}", args.quiet) as progress:
+                    results[f"N = {N}"] = res = run(plant, ctrl, args.steps, w, progress=progress)
                 settled = settling_step(res, tol)
                 state = f"settled at k = {settled}" if settled is not None else "not settled"
                 print(f"{stem}: N = {N:3d}: {state} (tol {tol:g}), fallbacks "

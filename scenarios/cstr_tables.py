@@ -18,36 +18,43 @@ import numpy as np
 from controllers import cstr as C
 from controllers.mpc import MPC
 from cosim.plants.base import Plant
+from cosim.progress import progress_bar
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, run
 
 TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
 
 
-def run_tables(plant: Plant, seed: int, N: int = C.N) -> dict:
+def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False) -> dict:
     """Every Table 2 case nominal and uncertain, and Table 1 from the nominal eMPC-sc runs.
 
     Returns {"table1": {delta: v}, "table2": {"nominal": {case: v}, "uncertain": {case: v}},
     "timing": {...}, "results": {"nominal": {case: Result}, "uncertain": {...}}} with the paper's keys.
+    One progress bar over the closed loops on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
     """
     cases = {"nominal": None, "uncertain": noise(seed)}
     out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {},
                  "results": {c: {} for c in cases}}
-    for form in C.table2_formulations():
+    forms = C.table2_formulations()
+    bar = progress_bar(len(forms) * len(cases), "loops", quiet)
+    for form in forms:
         ctrl = MPC(C.problem(N=N), form)
         for case, w in cases.items():
+            bar.set_description(f"{form.name} ({case})")
             res = run(plant, ctrl, K + 1, w)
+            bar.update(1)
             out["results"][case][form.name] = res
             out["table2"][case][form.name] = accumulated_cost(res)
             d = res.diagnostics
             if not d["success"].all():
-                print(f"warning: {form.name} ({case}): fallback at k = {np.flatnonzero(~d['success'])}",
-                      file=sys.stderr)
+                bar.write(f"warning: {form.name} ({case}): fallback at k = {np.flatnonzero(~d['success'])}",
+                          file=sys.stderr)
             if case == "nominal":
                 out["timing"][form.name] = {"cold_ms": 1e3 * d["solve_time"][0],
                                             "warm_ms_mean": 1e3 * float(np.mean(d["solve_time"][1:])),
                                             "warm_iterations_mean": float(np.mean(d["iterations"][1:]))}
                 if form.delta is not None:
                     out["table1"][f"{form.delta:g}"] = float(d["Lec_pred"][TABLE1_STEP] - N * C.LSS)
+    bar.close()
     return out
 
 
@@ -74,11 +81,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="fmu: our CSTR FMU (CVODE); collocation: the paper's Radau plant")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the tables as JSON to FILE")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     plant = make_plant(args.plant)
     t0 = time.perf_counter()
     try:
-        tables = run_tables(plant, args.seed)
+        tables = run_tables(plant, args.seed, quiet=args.quiet)
     finally:
         plant.close()
     print_tables(tables)

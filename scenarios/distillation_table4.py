@@ -23,9 +23,10 @@ from controllers.mpc import MPC
 from controllers.ocp import SolverOptions
 from controllers.steady_state import SteadyState, solve_steady_state
 from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
-from cosim.master import run_closed_loop
+from cosim.master import ProgressCallback, run_closed_loop
 from cosim.plants.base import Plant
 from cosim.plants.fmu import FMUPlant
+from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
 from fmus import distillation
 from fmus.build import build_fmu
@@ -80,7 +81,8 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
     return float(np.sum(terms)), terms
 
 
-def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: SolverOptions, N: int) -> dict:
+def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: SolverOptions, N: int,
+             progress: ProgressCallback | None = None) -> dict:
     """One Table 4 closed loop from x0 (K + 1 solves); the record saved per case (cost, per-step solver data).
 
     A failed first solve applies u_ss (flagged in `status`); later failures apply the shifted plan (MPC).
@@ -89,7 +91,8 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS)
     build = time.perf_counter() - t0
     start = dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
-    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=start)
+    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=start,
+                          progress=progress)
     cost, terms = accumulated_cost(res)
     d = res.diagnostics
     per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
@@ -105,10 +108,11 @@ def _slug(name: str) -> str:
 
 
 def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_cpu_time: float,
-               N: int = D.N, conditions: tuple[str, ...] = CONDITIONS) -> dict:
+               N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False) -> dict:
     """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
 
     Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}}.
+    Each case that runs shows a per-step bar on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
     """
     forms = {f.name: f for f in D.table4_formulations(mapping)}
     unknown = sorted(set(names or ()) - set(forms))
@@ -128,8 +132,9 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
             if record is None or record.get("settings") != settings:
                 print(f"running {name} ({condition}) ...", flush=True)
                 plant = plant or FMUPlant(build_fmu(distillation.definition()))
-                record = {**run_case(plant, forms[name], w, solver, N), "settings": settings,
-                          "condition": condition}
+                with closed_loop_progress(f"{name} ({condition})", quiet) as progress:
+                    record = {**run_case(plant, forms[name], w, solver, N, progress), "settings": settings,
+                              "condition": condition}
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_json_atomic(path, record)
             table[condition][name], cases[condition][name] = record["cost"], record
@@ -165,7 +170,7 @@ def print_table4(table: dict) -> None:
 def _run_table4(args: argparse.Namespace) -> int:
     conditions = tuple(args.conditions.split(","))
     out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
-                     args.max_cpu_time, args.N, conditions)
+                     args.max_cpu_time, args.N, conditions, quiet=args.quiet)
     print_table4(out["table4"])
     failed = [(c, n) for c, recs in out["cases"].items() for n, r in recs.items() if not r["all_success"]]
     for c, n in failed:
@@ -197,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="index mapping of the 979 regularization weights (facts Sec. 3.3 (a)/(b))")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
+    parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
     args = parser.parse_args(argv)
     return args.run(args)
 
