@@ -15,8 +15,6 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
-
 from controllers import distillation as D
 from controllers import formulations as F
 from controllers.mpc import MPC
@@ -69,8 +67,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
     build_s = time.perf_counter() - t0
     print(f"{form.name}: NLP built in {build_s:.1f} s", flush=True)
     ocp = mpc.ocp
-    lbg, ubg = ocp._lbg, ocp._ubg
-    n_eq = int(np.sum(lbg == ubg))
+    n_eq = ocp.n_eq
     controller = _Timed(mpc)
     plant = FMUPlant(build.build_fmu(distillation.definition()), rtol=1e-8, atol=1e-10)
     nominal = DisturbanceModel(inputs={k: InputDisturbance(0.0, nominal=v) for k, v in D.NOMINAL.items()})

@@ -218,6 +218,7 @@ class CollocationOCP:
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
         self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
         self.n_w, self.n_g = b.n_w, b.n_g
+        self.n_eq = int(np.sum(self._lbg == self._ubg))  # equality rows; the other n_g - n_eq are inequalities
         self._iw = np.arange(self.N * self._block_w).reshape(self.N, self._block_w)  # per-element indices
         self._ig = np.arange(self.N * self._block_g).reshape(self.N, self._block_g)
         self._i_end = self.N * self._block_w + np.arange(self.nx)
