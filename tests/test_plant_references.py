@@ -79,7 +79,7 @@ def test_distillation_steady_state_stays_put_for_an_hour(distillation_fmu):
     """The steady state of the equations (the research data to 3e-6) holds to 1e-6 over 60 min.
 
     The 7-digit published data themselves leave a residual of 1.4e-6 kmol/min that the integrating
-    levels accumulate (about 1e-4 after 60 min), so the plant starts from the re-solved point.
+    levels accumulate (measured: 4.9e-5 after 60 min), so the plant starts from the re-solved point.
     """
     model = distillation.definition()
     ref = distillation.reference_steady_state()
