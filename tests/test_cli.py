@@ -81,3 +81,15 @@ def test_run_and_plot(tmp_path):
     assert wrong.returncode == 2 and "did you mean 'cstr_tables'" in wrong.stderr
     missing = cosim("plot", str(tmp_path / "none.npz"))
     assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_plot_writes_a_png_of_a_result(tmp_path):
+    from cosim.master import PIController, run_closed_loop
+    from tests.doubles import FirstOrderPlant
+    pi = PIController(input="u", measurement="x", setpoint=2.0, Kp=0.3, Ti=2.0, sample_time=0.5, u0=0.0)
+    run_closed_loop(FirstOrderPlant(), pi, sample_time=0.5, n_steps=20, out_dir=tmp_path)
+    out = cosim("--quiet", "plot", str(tmp_path / "result.npz"), "--outputs", "x", "--out", str(tmp_path / "p.png"))
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    wrong = cosim("plot", str(tmp_path / "result.npz"), "--outputs", "xx")
+    assert wrong.returncode == 2 and "did you mean 'x'" in wrong.stderr
