@@ -40,10 +40,10 @@ class _Timed:
 
     def control(self, k, t, y):
         u, diag = self.mpc.control(k, t, y)
-        solver = self.mpc.ocp.cold_solver if k == 0 else self.mpc.ocp.solver
+        solver = self.mpc.ocp.cold_solver if diag["cold"] else self.mpc.ocp.solver
         st = solver.stats()
         evals = sum(float(st.get(key, 0.0)) for key in EVAL_KEYS)
-        self.stats.append({"k": k, "status": diag["status"], "iterations": int(diag["iterations"]),
+        self.stats.append({"k": k, "cold": diag["cold"], "status": diag["status"], "iterations": int(diag["iterations"]),
                            "wall_s": float(diag["solve_time"]), "evaluations_s": evals,
                            "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals})
         _print_step(self.mpc.name, self.stats[-1])
@@ -77,7 +77,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
                         start_values=dict(zip(distillation.definition().state_names, distillation.initial_state())))
     finally:
         plant.close()
-    warm = [s for s in controller.stats if s["k"] > 0]
+    warm = [s for s in controller.stats if not s["cold"]]  # after a failed first solve, k = 1 is cold again
     return {"formulation": form.name, "N": N, "variables": ocp.n_w, "equalities": n_eq,
             "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "cold": controller.stats[0],
             "warm_median_s": statistics.median(s["wall_s"] for s in warm) if warm else None,
@@ -106,6 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
                       if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
             print(f"  warm steps: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, median "
                   f"{r['warm_median_iterations']} iterations{versus}")
+        else:
+            print("  no warm step: no solve succeeded, so every solve started from the cold guess")
         if args.json:
             args.json.write_text(json.dumps(report, indent=2, default=str))
     return report

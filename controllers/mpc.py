@@ -90,11 +90,12 @@ class MPC:
             self._V = plan.V
         self._Ltr_prev = float(self._Ltr(x, u))
         self._t_prev = t
-        return u.copy(), self._diagnostics(outcome, plan, V_prev, sc)
+        return u.copy(), {**self._diagnostics(outcome, plan, V_prev, sc), "cold": cold}
 
     def _diagnostics(self, outcome: Outcome, plan: Plan | None, V_prev: float | None,
                      sc: tuple[float, float] | None) -> dict:
-        """Per-step record: IPOPT's outcome (status, success, iterations, solve_time [s], fallback) and, of
+        """Per-step record: IPOPT's outcome (status, success, iterations, solve_time [s], fallback; `cold`
+        is added by the caller: True when IPOPT started from the cold guess) and, of
         the applied `plan`, objective (11a), V (10), Lec_pred, the largest slacks, pred_x and pred_u.
 
         eMPC-sc adds S, lambda_sc (multiplier of (11g), "price of stability"), descent_margin and
