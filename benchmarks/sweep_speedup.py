@@ -18,10 +18,11 @@ from cosim.sweep import grid, run_sweep
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=10, help="closed-loop steps per case (Table 2 uses 10)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     cases = grid("scenarios.cstr_sweep:case", formulation=["sc"], delta=[0.99, 0.7, 0.3, 0.01],
-                 seed=[None, 0])
+                 seed=[None, 0], steps=[args.steps])
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         serial = run_sweep(cases, Path(tmp) / "serial", workers=0)
@@ -30,9 +31,9 @@ def main(argv: list[str] | None = None) -> dict:
         pool = run_sweep(cases, Path(tmp) / "pool", workers=args.workers)
         t_pool = time.perf_counter() - t0
     same = all(serial[c]["result"] == pool[c]["result"] for c in serial)
-    report = {"cases": len(cases), "workers": args.workers, "serial_s": t_serial, "pool_s": t_pool,
+    report = {"cases": len(cases), "steps": args.steps, "workers": args.workers, "serial_s": t_serial, "pool_s": t_pool,
               "speedup": t_serial / t_pool, "identical": same}
-    print(f"{len(cases)} CSTR closed loops (N=100): serial {t_serial:.1f} s, {args.workers} workers "
+    print(f"{len(cases)} CSTR closed loops (N=100, {args.steps} steps): serial {t_serial:.1f} s, {args.workers} workers "
           f"{t_pool:.1f} s, speed-up {report['speedup']:.2f}x (goal >= 1.6x); identical numbers: {same}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
