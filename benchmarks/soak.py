@@ -39,6 +39,16 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * PAGE / 2**20
 
 
+def open_close_cycles(path, n: int) -> float:
+    """Open, step once and close the FMU at `path` n times; returns the wall time [s]."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        plant = FMUPlant(path)
+        plant.advance(0.5)
+        plant.close()
+    return time.perf_counter() - t0
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10_000, help="plant steps through the master (multiple of 1000)")
@@ -78,20 +88,9 @@ def main(argv: list[str] | None = None) -> dict:
         t_steps = time.perf_counter() - t0
         after_steps = rss_mb()
 
-        t0 = time.perf_counter()
-        for _ in range(args.cycles):
-            plant = FMUPlant(path)
-            plant.advance(0.5)
-            plant.close()
-        t_cycles = time.perf_counter() - t0
+        t_cycles = open_close_cycles(path, args.cycles)
         after_cycles = rss_mb()
-
-        t0 = time.perf_counter()
-        for _ in range(args.big_cycles):
-            plant = FMUPlant(big)
-            plant.advance(0.5)
-            plant.close()
-        t_big = time.perf_counter() - t0
+        t_big = open_close_cycles(big, args.big_cycles)
         after_big = rss_mb()
         leftovers = sorted(p.name for p in temp.iterdir())
     finally:
