@@ -9,6 +9,10 @@ soft (11d) at the element ends z_1..z_N. The authors penalize z_0..z_{N-1}: z_0 
 constant) and z_N, left to their terminal condition, is driven to x_ss by (11f), where the bounds hold.
 Hard D, B >= 0 equal the authors' soft ones whenever the l1 penalty is exact (multiplier < rho = 1e4) and keep
 the FMU plant's flows physical. Model as the paper describes it: LT1[f] in every element (no quirk Q1).
+Endpoint (11f) as the authors' termeps row, i.e. the penalty rho ||z_N - x_ss||^2 (facts Sec. 3.5), not L1
+slacks: 246 states cannot be steered exactly onto x_ss by 8 inputs, so L1 endpoint multipliers sit at +-rho
+and every shifted warm start begins far from dual feasibility (measured in the README). The first solve
+starts on the line from x_0 to x_ss (simulating u_ss from x_0 overflows the drums).
 """
 from __future__ import annotations
 
@@ -172,7 +176,8 @@ def problem(N: int = N, **overrides) -> OCPProblem:
                 u_lb=np.zeros(len(u_ub)), u_ub=u_ub,
                 x_lb=np.where(is_M, dist.MUW, 0.0), x_ub=np.where(is_M, 0.75, inf),
                 c=purities, c_lb=np.full(3, dist.PURITY_MIN), c_ub=np.full(3, inf),
-                soft_bounds_at="boundaries", rho=RHO, solver=SolverOptions(tol=1e-6))
+                soft_bounds_at="boundaries", endpoint="quadratic",
+                cold_start="interpolation", rho=RHO, solver=SolverOptions(tol=1e-6))
     data.update(overrides)
     return OCPProblem(**data)
 

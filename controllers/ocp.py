@@ -2,7 +2,7 @@
 
 Transcription: N finite elements of length h, 3-point Radau collocation, piecewise-constant inputs with
 hard bounds (11e), state bounds and bounds on functions c(x) of the state softened with L1 slacks (11d),
-soft endpoint z_N = x_ss (11f), stage costs at the start of each element L(z_i, v_i) (cstr-facts Sec. 4).
+soft endpoint z_N = x_ss (11f, L1 slacks or a quadratic penalty), stage costs at the start of each element L(z_i, v_i) (cstr-facts Sec. 4).
 NLP parameters: the measured state x_k and, for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is
 dropped at k = 0 by an infinite bound.
 """
@@ -72,6 +72,9 @@ class OCPProblem:
     softened with L1 slacks (11d), +-inf where absent. c, c_lb, c_ub: further soft constraints
     c_lb <= c(z) <= c_ub of (11d) on functions of the state (e.g. product purities), at the same points.
     soft_bounds_at: "collocation" (every Radau point) or "boundaries" (element ends z_1..z_N only).
+    endpoint: (11f) as "l1" (slacks s_end >= |z_N - x_ss|, penalty rho) or "quadratic" (the penalty
+    rho ||z_N - x_ss||^2, the authors' termeps row of the distillation code, distillation-facts Sec. 3.5).
+    cold_start: the first solve's state guess (`CollocationOCP.cold_guess`).
     rho: penalty on every slack (11a). p: model parameters (p0).
     """
 
@@ -87,6 +90,8 @@ class OCPProblem:
     x_lb: np.ndarray
     x_ub: np.ndarray
     soft_bounds_at: Literal["collocation", "boundaries"] = "collocation"
+    endpoint: Literal["l1", "quadratic"] = "l1"
+    cold_start: Literal["simulation", "interpolation"] = "simulation"
     rho: float = 1e4
     p: np.ndarray | None = None
     solver: SolverOptions = SolverOptions()
@@ -108,6 +113,10 @@ class OCPProblem:
         if self.soft_bounds_at not in ("collocation", "boundaries"):
             raise OptionError(f"OCPProblem.soft_bounds_at={self.soft_bounds_at!r}; valid: "
                               "'collocation', 'boundaries'")
+        if self.endpoint not in ("l1", "quadratic"):
+            raise OptionError(f"OCPProblem.endpoint={self.endpoint!r}; valid: 'l1', 'quadratic'")
+        if self.cold_start not in ("simulation", "interpolation"):
+            raise OptionError(f"OCPProblem.cold_start={self.cold_start!r}; valid: 'simulation', 'interpolation'")
         n_c = 0 if self.c is None else ca.vertcat(self.c(ca.SX.sym("x", nx))).numel()
         for name in ("c_lb", "c_ub"):
             value = np.asarray(getattr(self, name), dtype=float)
@@ -137,7 +146,8 @@ class Plan:
 
     x: states at the element boundaries (N+1, nx), x[0] = x_k; u: inputs (N, nu). objective: the NLP
     objective (11a) at this point; V = sum_i Ltr(z_i, v_i) (10), Lec_pred = sum_i Lec(z_i, v_i).
-    S: slack of (11g) (0 without it); lambda_sc: its multiplier (nan).
+    S: slack of (11g) (0 without it); lambda_sc: its multiplier (nan). slack_end_max: the largest
+    endpoint slack (l1) or ||z_N - x_ss||^2 (quadratic, the authors' termeps).
     """
 
     iterate: Iterate
@@ -212,21 +222,22 @@ class CollocationOCP:
         self._soft_lb = np.concatenate([problem.x_lb[self._soft], problem.c_lb])  # soft rows: states, then c
         self._soft_ub = np.concatenate([problem.x_ub[self._soft], problem.c_ub])
         self._points = list(range(degree)) if problem.soft_bounds_at == "collocation" else [degree - 1]
-        b, nlp, g_sparse, g_sc, V, Lec_sum = self._transcribe()
+        b, nlp, g_sparse, g_sc, V, Lec_sum, end_dev = self._transcribe()
         self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
-        self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum])
+        self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum, end_dev])
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
         self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
         self.n_w, self.n_g = b.n_w, b.n_g
         self.n_eq = int(np.sum(self._lbg == self._ubg))  # equality rows; the other n_g - n_eq are inequalities
         self._iw = np.arange(self.N * self._block_w).reshape(self.N, self._block_w)  # per-element indices
         self._ig = np.arange(self.N * self._block_g).reshape(self.N, self._block_g)
-        self._i_end = self.N * self._block_w + np.arange(self.nx)
+        self._i_end = self.N * self._block_w + np.arange(self.nx if problem.endpoint == "l1" else 0)
         self._i_S = self.n_w - 1 if formulation.stabilizing else None
         self._g_sc = self.n_g - 1 if formulation.stabilizing else None
 
-    def _transcribe(self) -> tuple[_Builder, dict, ca.SX, ca.SX, ca.SX, ca.SX]:
-        """The NLP (11) in SX: (builder with bounds, nlp dict, per-element rows, (11g) row, V, sum Lec)."""
+    def _transcribe(self) -> tuple[_Builder, dict, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """The NLP (11) in SX: (builder with bounds, nlp dict, per-element rows, (11g) row, V, sum Lec,
+        ||z_N - x_ss||^2)."""
         pb, form, d, nx, nu = self.problem, self.formulation, self.degree, self.nx, self.nu
         residual = element_residual(pb.model.ode_function(), pb.h, d)
         sym = symbol_type(residual)  # SX, or MX when the model calls an FMU
@@ -254,10 +265,14 @@ class CollocationOCP:
             slacks.append(ca.vec(E))
             z = Zc[:, d - 1]  # Radau's last point is the element end: z_{i+1}
         self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
-        s_end = b.var("s_end", nx, 0.0, np.inf)  # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
-        b.con(z - pb.x_ss - s_end, -np.inf, 0.0)
-        b.con(z - pb.x_ss + s_end, 0.0, np.inf)
-        obj += pb.rho * (ca.sum1(ca.vertcat(*slacks)) + ca.sum1(s_end))
+        obj += pb.rho * ca.sum1(ca.vertcat(*slacks))
+        if pb.endpoint == "l1":
+            s_end = b.var("s_end", nx, 0.0, np.inf)  # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
+            b.con(z - pb.x_ss - s_end, -np.inf, 0.0)
+            b.con(z - pb.x_ss + s_end, 0.0, np.inf)
+            obj += pb.rho * ca.sum1(s_end)
+        else:  # (11f) as rho ||z_N - x_ss||^2: its multiplier shrinks with the deviation instead of sitting at rho
+            obj += pb.rho * ca.sumsqr(z - pb.x_ss)
         g_sparse, g_sc = ca.vertcat(*b.g), sym(0, 1)
         if form.stabilizing:
             S = b.var("S", 1, 0.0, np.inf)
@@ -265,7 +280,7 @@ class CollocationOCP:
             b.con(g_sc, -np.inf, 0.0)  # upper bound set to +inf when (11g) is dropped (k = 0)
             obj += pb.rho * S
         nlp = {"x": ca.vertcat(*b.w), "p": ca.vertcat(x_k, sc_data), "f": obj, "g": ca.vertcat(g_sparse, g_sc)}
-        return b, nlp, g_sparse, g_sc, V, Lec_sum
+        return b, nlp, g_sparse, g_sc, V, Lec_sum, ca.sumsqr(z - pb.x_ss)
 
     def _solvers(self, nlp: dict, g_sparse: ca.SX, g_sc: ca.SX) -> tuple[ca.Function, ca.Function]:
         """The cold and the warm IPOPT instance; the warm one reuses the cold one's derivative functions.
@@ -297,17 +312,26 @@ class CollocationOCP:
         return np.concatenate([u, Zc.ravel(order="F"), viol.ravel(order="F")])
 
     def cold_guess(self, x: np.ndarray) -> Iterate:
-        """The discrete model's trajectory from x under u_ss, with consistent slacks and zero multipliers.
+        """The first solve's start (k = 0, or after a reset): states by OCPProblem.cold_start, u = u_ss,
+        consistent slacks, zero multipliers.
 
-        Used for the first solve (k = 0, or after a reset), when there is no solution to shift.
+        "simulation": the discrete model's trajectory from x under u_ss (dynamically consistent);
+        "interpolation": the straight line from x to x_ss over the horizon (within the bounds when both ends are).
         """
         pb, w = self.problem, np.zeros(self.n_w)
-        z = np.asarray(x, dtype=float)
+        x = z = np.asarray(x, dtype=float)
+        tau = np.array(ca.collocation_points(self.degree, "radau"))
         for i in range(pb.N):
-            z_next, Zc = self._step(z, pb.u_ss, pb.p)
-            w[self._iw[i]] = self._element(pb.u_ss, np.asarray(Zc).reshape(self.degree, self.nx).T)
+            if pb.cold_start == "simulation":
+                z_next, Zc = self._step(z, pb.u_ss, pb.p)
+                Zc = np.asarray(Zc).reshape(self.degree, self.nx).T
+            else:
+                Zc = x[:, None] + np.outer(pb.x_ss - x, (i + tau) / pb.N)
+                z_next = Zc[:, -1]
+            w[self._iw[i]] = self._element(pb.u_ss, Zc)
             z = np.asarray(z_next).ravel()
-        w[self._i_end] = np.abs(z - pb.x_ss)
+        if self._i_end.size:
+            w[self._i_end] = np.abs(z - pb.x_ss)
         return Iterate(w, np.zeros(self.n_w), np.zeros(self.n_g))
 
     def shift(self, it: Iterate) -> Iterate:
@@ -349,11 +373,11 @@ class CollocationOCP:
         pb, d, nx, nu = self.problem, self.degree, self.nx, self.nu
         blocks = it.w[self._iw]
         Z = blocks[:, nu:nu + nx * d].reshape(pb.N, d, nx)
-        f, V, Lec_sum = (float(v) for v in self._summary(it.w, self.params(x)))
+        f, V, Lec_sum, end_dev = (float(v) for v in self._summary(it.w, self.params(x)))
         eps = blocks[:, nu + nx * d:]
         return Plan(iterate=it, x=np.vstack([x, Z[:, -1, :]]), u=blocks[:, :nu].copy(), objective=f,
                     V=V, Lec_pred=Lec_sum,
                     S=float(it.w[self._i_S]) if self._i_S is not None else 0.0,
                     slack_state_max=float(eps.max()) if eps.size else 0.0,
-                    slack_end_max=float(it.w[self._i_end].max()),
+                    slack_end_max=float(it.w[self._i_end].max()) if self._i_end.size else end_dev,
                     lambda_sc=float(it.lam_g[self._g_sc]) if self._g_sc is not None else math.nan)

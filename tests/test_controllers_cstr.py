@@ -106,6 +106,30 @@ def test_failed_warm_solve_applies_the_shifted_plan():
         assert np.isnan(d["lambda_sc"]) and d["descent_ok"]
 
 
+def test_quadratic_endpoint_is_the_penalty_rho_times_the_squared_deviation():
+    """endpoint="quadratic": no endpoint slacks; the objective carries rho ||z_N - x_ss||^2, reported as slack_end_max.
+
+    On a horizon too short to reach x_ss the deviation stays, so the term is checked where it is not zero.
+    """
+    l1, quad = (CollocationOCP(C.problem(N=3, endpoint=e), F.economic()) for e in ("l1", "quadratic"))
+    assert l1.n_w - quad.n_w == 2 and l1.n_g - quad.n_g == 4  # s_end (nx) and its two rows per state
+    outcome, plan = quad.solve(C.X0, quad.cold_guess(C.X0), None, cold=True)
+    assert outcome.success
+    dev2 = float(np.sum((plan.x[-1] - C.X_SS) ** 2))
+    assert plan.slack_end_max == pytest.approx(dev2, rel=1e-12) and dev2 > 1e-8
+    lec = float(sum(C.Lec(x, u) for x, u in zip(plan.x[:-1], plan.u)))
+    assert plan.objective == pytest.approx(lec + quad.problem.rho * dev2, rel=1e-10)
+
+
+def test_interpolated_cold_start_is_the_line_from_x_to_x_ss():
+    ocp = CollocationOCP(C.problem(N=4, cold_start="interpolation"), F.tracking())
+    plan = ocp.decode(ocp.cold_guess(C.X0), C.X0)
+    expected = C.X0 + np.outer(np.arange(5) / 4, C.X_SS - C.X0)
+    np.testing.assert_allclose(plan.x, expected, atol=1e-14)
+    np.testing.assert_array_equal(plan.u, np.tile(C.U_SS, (4, 1)))
+    assert ocp.solve(C.X0, ocp.cold_guess(C.X0), None, cold=True)[0].success
+
+
 def test_sampling_must_match_the_element_length():
     ctrl = MPC(C.problem(N=N_SHORT), F.tracking())
     ctrl.control(0, 0.0, C.X0)
@@ -122,6 +146,10 @@ def test_invalid_definitions_are_refused():
         C.problem(x_lb=np.array([0.45]))
     with pytest.raises(OptionError, match="soft_bounds_at"):
         C.problem(soft_bounds_at="midpoints")
+    with pytest.raises(OptionError, match="endpoint"):
+        C.problem(endpoint="l2")
+    with pytest.raises(OptionError, match="cold_start"):
+        C.problem(cold_start="zeros")
     with pytest.raises(OptionError, match="safe_input"):
         MPC(C.problem(N=N_SHORT), F.tracking(), safe_input=np.array([25.0]))
 

@@ -1,0 +1,66 @@
+"""The Table 4 scenario on a short horizon (N = 3): per-case records, the JSON layout, resume, bad case names.
+
+Same FMU plant, formulations, noise realization and accumulated cost as the N = 25 study (README), where
+one row takes minutes; here a row takes seconds, so the default suite checks the machinery for real.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from controllers import distillation as D
+from scenarios import distillation_table4 as T4
+
+N_FAST = 3
+
+
+@pytest.fixture(scope="module")
+def tracking_run(tmp_path_factory, distillation_fmu):
+    out = tmp_path_factory.mktemp("table4")
+    table = T4.run_table4(["Tracking"], out, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST, quiet=True)
+    return out, table
+
+
+def test_a_row_runs_both_conditions_and_is_stored(tracking_run):
+    out, table = tracking_run
+    for condition in T4.CONDITIONS:
+        record = json.loads((out / condition / "Tracking.json").read_text())
+        assert record["all_success"] and len(record["stage_costs"]) == T4.K + 1
+        assert record["cost"] == pytest.approx(sum(record["stage_costs"]), abs=1e-12)
+        assert table["table4"][condition]["Tracking"] == record["cost"]
+        assert record["settings"]["N"] == N_FAST
+        u = np.array([record["u"][n] for n in ("D1", "D2", "B2", "VB1", "VB2")])
+        assert np.all(u >= 0)  # hard D, B >= 0 and VB >= 0 of the applied inputs
+    nominal, uncertain = (table["cases"][c]["Tracking"] for c in T4.CONDITIONS)
+    assert nominal["u"] != uncertain["u"]  # the feed noise reaches the plant and the controller reacts
+    assert nominal["settings"]["seed"] is None and uncertain["settings"]["seed"] == 7
+
+
+def test_a_rerun_reads_finished_cases_back(tracking_run, monkeypatch):
+    out, table = tracking_run
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a finished case was run again")
+
+    monkeypatch.setattr(T4, "run_case", must_not_run)
+    again = T4.run_table4(["Tracking"], out, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST, quiet=True)
+    assert again["table4"] == table["table4"]
+
+
+def test_unknown_case_names_are_refused_with_the_valid_ones(tmp_path):
+    with pytest.raises(SystemExit, match="unknown case.*valid: Tracking"):
+        T4.run_table4(["eMPC-sc 0.42"], tmp_path, seed=7, mapping="literal", max_cpu_time=1.0, N=N_FAST)
+    assert not any(tmp_path.iterdir())
+
+
+def test_the_json_has_the_paper_layout(tracking_run, tmp_path, capsys):
+    out, _ = tracking_run
+    path = tmp_path / "t4.json"
+    assert T4.main(["--table4", "--cases", "Tracking", "--N", str(N_FAST), "--out", str(out), "--json", str(path),
+                    "--quiet"]) == 0
+    data = json.loads(path.read_text())
+    assert set(data["table4"]) == {"nominal", "uncertain"} and list(data["table4"]["nominal"]) == ["Tracking"]
+    assert data["paper"]["Tracking"] == list(D.PAPER_TABLE4["Tracking"])
+    assert "Tracking" in capsys.readouterr().out
