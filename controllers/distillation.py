@@ -34,6 +34,7 @@ RHO = 1e4
 NOMINAL = {"F": 1.41, "zA": 0.4, "zB": 0.2}  # held inputs of the controller model (kmol/min, 1, 1)
 DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
 OMEGAS = (1.0, 0.75, 0.5, 0.25)
+CONTINUATION = (1.0, 0.3, 0.1, 0.03, 0.01)  # eMPC-reg weights on the way to the economic first solve
 WeightMapping = Literal["literal", "semantic"]
 
 PAPER_TABLE4 = {  # case: (nominal, w/ uncertainty), Table 4
@@ -187,3 +188,12 @@ def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulati
     reg = regularization(mapping)
     return [Fm.tracking(tracking_cost), *(Fm.regularized(w, reg) for w in OMEGAS),
             *(Fm.stabilizing(d, descent_cost) for d in DELTAS), Fm.economic()]
+
+
+def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
+    """eMPC-reg with falling omega (CONTINUATION): the way to the first solve of Economic and eMPC-sc.
+
+    From a cold start that NLP stalls; each step of this path converges warm from the previous (README).
+    """
+    reg = regularization(mapping)
+    return [Fm.regularized(w, reg) for w in CONTINUATION]

@@ -25,12 +25,15 @@ class MPC:
     with SolverOptions.accept_acceptable). Otherwise the failed iterate is discarded and the shifted plan
     of the last successful solve is applied (its v_1, then v_2, ..., u_ss once exhausted), flagged
     "fallback"; before any successful solve, `safe_input` is applied, or ControllerError is raised.
+    `start`: the warm start of the first solve (after every reset), e.g. another formulation's solution
+    from `controllers.continuation` (`CollocationOCP.adopt` fits it in); None: the OCP's cold guess.
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, *,
                  safe_input: np.ndarray | None = None, descent_tol: float = DESCENT_TOL,
-                 measurements: Sequence[str] | None = None) -> None:
+                 measurements: Sequence[str] | None = None, start: Iterate | None = None) -> None:
         self.ocp = CollocationOCP(problem, formulation)
+        self._start = None if start is None else self.ocp.adopt(start)
         self.formulation = formulation
         self.input_names: tuple[str, ...] = tuple(problem.model.input_names)
         # plant outputs that measure the model states, in state order (default: outputs named as the states)
@@ -51,7 +54,7 @@ class MPC:
 
     def reset(self) -> None:
         """Forget the recursion state and the warm start: the next call is a k = 0 solve without (11g)."""
-        self._guess: Iterate | None = None    # shifted plan: warm start of the next solve
+        self._guess: Iterate | None = self._start  # warm start of the next solve: the shifted plan
         self._guess_x: np.ndarray | None = None  # state the shifted plan starts from (its prediction)
         self._V: float | None = None          # V_{k-1} (10)
         self._Ltr_prev: float | None = None   # Ltr(x_{k-1}, u_{k-1}) of the measured state and applied input
@@ -77,13 +80,13 @@ class MPC:
         V_prev = self._V
         if outcome.success:
             plan = solved
-        elif not cold:  # the failed iterate is discarded; the shifted plan is applied
+        elif self._guess_x is not None:  # the failed iterate is discarded; the shifted plan is applied
             plan = self.ocp.decode(self._guess, self._guess_x)
         elif self.safe_input is not None:
             plan = None
         else:
-            raise ControllerError(f"MPC {self.name!r}: first solve at k={k} failed ({outcome.status}) and "
-                                  "no safe_input was given")
+            raise ControllerError(f"MPC {self.name!r}: solve at k={k} failed ({outcome.status}) with no "
+                                  "previous plan to fall back on, and no safe_input was given")
         u = plan.u[0] if plan is not None else self.safe_input
         if plan is not None:
             self._guess, self._guess_x = self.ocp.shift(plan.iterate), plan.x[1]

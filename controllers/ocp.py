@@ -334,6 +334,23 @@ class CollocationOCP:
             w[self._i_end] = np.abs(z - pb.x_ss)
         return Iterate(w, np.zeros(self.n_w), np.zeros(self.n_g))
 
+    def adopt(self, it: Iterate) -> Iterate:
+        """An iterate of another formulation of the same problem (same horizon, blocks, endpoint) in this layout.
+
+        Elements, endpoint slacks and their multipliers carry over; S and the (11g) row, which only
+        eMPC-sc has, are dropped or start at 0. Used to start one formulation from another's solution.
+        """
+        n_w = self.N * self._block_w + self._i_end.size
+        n_g = self.N * self._block_g + 2 * self._i_end.size  # element rows, then the two endpoint rows per state
+        if it.w.size not in (n_w, n_w + 1) or it.lam_g.size not in (n_g, n_g + 1) or it.lam_x.size != it.w.size:
+            raise OptionError(f"CollocationOCP.adopt: an iterate of {it.w.size} variables and {it.lam_g.size} "
+                              f"constraints is not of this problem ({n_w} and {n_g}, plus S and (11g) for eMPC-sc)")
+        w, lam_x, lam_g = np.zeros(self.n_w), np.zeros(self.n_w), np.zeros(self.n_g)
+        w[:n_w], lam_x[:n_w], lam_g[:n_g] = it.w[:n_w], it.lam_x[:n_w], it.lam_g[:n_g]
+        if self._i_S is not None and it.w.size == n_w:  # S = 0 at its bound, dual feasible: z_S = rho
+            lam_x[self._i_S] = -self.problem.rho
+        return Iterate(w, lam_x, lam_g)
+
     def shift(self, it: Iterate) -> Iterate:
         """The iterate shifted by one element; the new last element rests at (x_ss, u_ss).
 

@@ -4,7 +4,8 @@ Mode --steady-state solves the steady-state economic problem (6) and prints Lss 
 Mode --table4 runs the Table 4 closed loops through the distillation FMU from the paper's x0: 10 NLP solves,
 sum_{k=0}^{9} (Lec(u_k) - Lss), nominal and with additive feed noise (F: std 0.1, zA, zB: std 0.01; one seeded
 realization for every case). Each finished case is saved at once as JSON under --out; a rerun with the same
-settings skips it.
+settings skips it. The first solve of Economic and eMPC-sc (one NLP at k = 0, where (11g) is left out) is
+reached by continuation from eMPC-reg (controllers.continuation), once, and stored under --out as well.
 """
 from __future__ import annotations
 
@@ -18,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from controllers import distillation as D
-from controllers.formulations import Formulation
+from controllers.continuation import continuation
+from controllers.formulations import Formulation, economic
 from controllers.mpc import MPC
-from controllers.ocp import SolverOptions
+from controllers.ocp import Iterate, SolverOptions
 from controllers.steady_state import SteadyState, solve_steady_state
 from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
 from cosim.master import ProgressCallback, run_closed_loop
@@ -81,14 +83,39 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
     return float(np.sum(terms)), terms
 
 
+def economic_start(out: Path, settings: dict, solver: SolverOptions, N: int, mapping: str) -> tuple[Iterate | None, dict]:
+    """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
+
+    Stored as out/economic_start.npz + .json and read back when the settings match, so it runs once per study.
+    """
+    meta_path, data_path = out / "economic_start.json", out / "economic_start.npz"
+    if meta_path.exists() and data_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta["settings"] == settings:
+            with np.load(data_path) as z:
+                return (Iterate(z["w"], z["lam_x"], z["lam_g"]) if meta["success"] else None), meta
+    print("first solve of Economic / eMPC-sc: continuation from eMPC-reg ...", flush=True)
+    start, steps = continuation(D.problem(N=N, solver=solver), D.continuation_path(mapping), economic(),
+                                distillation.initial_state())
+    meta = {"settings": settings, "success": start is not None,
+            "steps": [{"case": st.name, "status": st.outcome.status, "iterations": st.outcome.iterations,
+                       "solve_time": st.outcome.solve_time} for st in steps]}
+    out.mkdir(parents=True, exist_ok=True)
+    if start is not None:
+        np.savez(data_path, w=start.w, lam_x=start.lam_x, lam_g=start.lam_g)
+    write_json_atomic(meta_path, meta)
+    return start, meta
+
+
 def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: SolverOptions, N: int,
-             progress: ProgressCallback | None = None) -> dict:
+             progress: ProgressCallback | None = None, start: Iterate | None = None) -> dict:
     """One Table 4 closed loop from x0 (K + 1 solves); the record saved per case (cost, per-step solver data).
 
-    A failed first solve applies u_ss (flagged in `status`); later failures apply the shifted plan (MPC).
+    `start`: warm start of the first solve (else the cold guess). A failed first solve applies u_ss
+    (flagged in `status`); later failures apply the shifted plan (MPC).
     """
     t0 = time.perf_counter()
-    ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS)
+    ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
     start = dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
     res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=start,
@@ -130,11 +157,14 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
             path = out / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
             if record is None or record.get("settings") != settings:
+                start, start_record = None, None
+                if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
+                    start, start_record = economic_start(out, {**settings, "seed": None}, solver, N, mapping)
                 print(f"running {name} ({condition}) ...", flush=True)
                 plant = plant or FMUPlant(build_fmu(distillation.definition()))
                 with closed_loop_progress(f"{name} ({condition})", quiet) as progress:
-                    record = {**run_case(plant, forms[name], w, solver, N, progress), "settings": settings,
-                              "condition": condition}
+                    record = {**run_case(plant, forms[name], w, solver, N, progress, start), "settings": settings,
+                              "condition": condition, "first_solve_continuation": start_record}
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_json_atomic(path, record)
             table[condition][name], cases[condition][name] = record["cost"], record

@@ -11,6 +11,7 @@ import pytest
 
 from controllers import cstr as C
 from controllers import formulations as F
+from controllers.continuation import continuation
 from controllers.mpc import DESCENT_TOL, MPC
 from controllers.ocp import CollocationOCP, SolverOptions
 from cosim.errors import ControllerError, OptionError
@@ -128,6 +129,26 @@ def test_interpolated_cold_start_is_the_line_from_x_to_x_ss():
     np.testing.assert_allclose(plan.x, expected, atol=1e-14)
     np.testing.assert_array_equal(plan.u, np.tile(C.U_SS, (4, 1)))
     assert ocp.solve(C.X0, ocp.cold_guess(C.X0), None, cold=True)[0].success
+
+
+def test_continuation_reaches_the_direct_solution_and_seeds_the_mpc():
+    """eMPC-reg 50% -> eMPC-sc: the target's first solve from the path equals the direct cold solve."""
+    pb, target = C.problem(N=N_SHORT), F.stabilizing(0.5)
+    start, steps = continuation(pb, [F.regularized(0.5)], target, C.X0)
+    assert [s.name for s in steps] == ["eMPC-reg 50%", "eMPC-sc 0.5"] and all(s.outcome.success for s in steps)
+    direct = CollocationOCP(pb, target)
+    outcome, plan = direct.solve(C.X0, direct.cold_guess(C.X0), None, cold=True)
+    np.testing.assert_allclose(direct.decode(start, C.X0).u, plan.u, atol=1e-6)
+    assert steps[-1].outcome.iterations < outcome.iterations
+    ctrl = MPC(pb, target, start=start)
+    (_, u0, d0), (_, _, d1) = closed_loop(ctrl, 2)
+    assert not d0["cold"] and d0["success"] and d0["iterations"] <= steps[-1].outcome.iterations
+    np.testing.assert_allclose(u0, plan.u[0], atol=1e-6)
+    assert d1["success"] and d1["descent_ok"]
+    tracking = MPC(pb, F.tracking(), start=start)  # eMPC-sc's S and (11g) are dropped
+    assert tracking.ocp.n_w == direct.n_w - 1 and tracking.control(0, 0.0, C.X0)[1]["success"]
+    with pytest.raises(OptionError, match="not of this problem"):
+        CollocationOCP(C.problem(N=5), target).adopt(start)
 
 
 def test_sampling_must_match_the_element_length():

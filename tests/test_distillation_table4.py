@@ -64,3 +64,18 @@ def test_the_json_has_the_paper_layout(tracking_run, tmp_path, capsys):
     assert set(data["table4"]) == {"nominal", "uncertain"} and list(data["table4"]["nominal"]) == ["Tracking"]
     assert data["paper"]["Tracking"] == list(D.PAPER_TABLE4["Tracking"])
     assert "Tracking" in capsys.readouterr().out
+
+
+def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_fmu, monkeypatch):
+    """eMPC-sc's first solve (no (11g)) comes from the eMPC-reg path; it is stored and read back, not redone."""
+    table = T4.run_table4(["eMPC-sc 0.9"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
+                          conditions=("nominal",), quiet=True)
+    record = table["cases"]["nominal"]["eMPC-sc 0.9"]
+    steps = record["first_solve_continuation"]["steps"]
+    assert [s["case"] for s in steps] == [f.name for f in D.continuation_path()] + ["Economic"]
+    assert all(s["status"] == "Solve_Succeeded" for s in steps) and record["all_success"]
+    assert all(m <= 1e-6 for m in record["descent_margin"][1:])  # the certificate of (11g) for k >= 1
+    monkeypatch.setattr(T4, "continuation", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+    again = T4.run_table4(["Economic"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
+                          conditions=("nominal",), quiet=True)
+    assert again["cases"]["nominal"]["Economic"]["first_solve_continuation"] == record["first_solve_continuation"]

@@ -1,0 +1,43 @@
+"""Continuation: reach a hard first solve through a path of easier formulations, each warm from the last.
+
+The pure economic NLP of the distillation train (Economic, and eMPC-sc at k = 0 where (11g) is left out)
+stalls from a cold start, while eMPC-reg (8) converges; lowering omega from eMPC-reg to 0 in steps keeps
+every solve close to the previous solution (README, "Table 4"). The result seeds `MPC(start=...)`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from controllers.formulations import Formulation
+from controllers.ocp import CollocationOCP, Iterate, OCPProblem, Outcome
+
+
+@dataclass(frozen=True)
+class ContinuationStep:
+    """One solve of the path: the formulation's name and IPOPT's outcome."""
+
+    name: str
+    outcome: Outcome
+
+
+def continuation(problem: OCPProblem, path: Sequence[Formulation], target: Formulation,
+                 x: np.ndarray) -> tuple[Iterate | None, list[ContinuationStep]]:
+    """Solve `path` then `target` at state x (no (11g): a first solve), each from the previous solution.
+
+    path[0] starts from the cold guess. Returns the target's solution in the target's NLP layout (None when
+    a solve fails; the steps say which) and every step's outcome.
+    """
+    steps: list[ContinuationStep] = []
+    previous: Iterate | None = None
+    for form in [*path, target]:
+        ocp = CollocationOCP(problem, form)
+        guess = ocp.cold_guess(x) if previous is None else ocp.adopt(previous)
+        outcome, plan = ocp.solve(x, guess, None, cold=previous is None)
+        steps.append(ContinuationStep(form.name, outcome))
+        if not outcome.success:
+            return None, steps
+        previous = plan.iterate
+    return previous, steps
