@@ -138,7 +138,8 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
                N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False) -> dict:
     """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
 
-    Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}}.
+    Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}}. A row whose first
+    solve (the continuation) fails is recorded with cost None and the reason, without a closed loop.
     Each case that runs shows a per-step bar on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
     """
     forms = {f.name: f for f in D.table4_formulations(mapping)}
@@ -160,11 +161,18 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
                 start, start_record = None, None
                 if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
                     start, start_record = economic_start(out, {**settings, "seed": None}, solver, N, mapping)
-                print(f"running {name} ({condition}) ...", flush=True)
-                plant = plant or FMUPlant(build_fmu(distillation.definition()))
-                with closed_loop_progress(f"{name} ({condition})", quiet) as progress:
-                    record = {**run_case(plant, forms[name], w, solver, N, progress, start), "settings": settings,
-                              "condition": condition, "first_solve_continuation": start_record}
+                if start_record is not None and not start_record["success"]:
+                    failed = start_record["steps"][-1]
+                    print(f"skipping {name} ({condition}): its first solve was not reached ({failed['case']}: "
+                          f"{failed['status']})", file=sys.stderr, flush=True)
+                    record = {"case": name, "cost": None, "all_success": False, "status": [],
+                              "not_run": f"first solve not reached: {failed['case']} {failed['status']}"}
+                else:
+                    print(f"running {name} ({condition}) ...", flush=True)
+                    plant = plant or FMUPlant(build_fmu(distillation.definition()))
+                    with closed_loop_progress(f"{name} ({condition})", quiet) as progress:
+                        record = run_case(plant, forms[name], w, solver, N, progress, start)
+                record.update(settings=settings, condition=condition, first_solve_continuation=start_record)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_json_atomic(path, record)
             table[condition][name], cases[condition][name] = record["cost"], record
@@ -204,16 +212,17 @@ def _run_table4(args: argparse.Namespace) -> int:
     print_table4(out["table4"])
     failed = [(c, n) for c, recs in out["cases"].items() for n, r in recs.items() if not r["all_success"]]
     for c, n in failed:
-        print(f"warning: {n} ({c}): IPOPT did not succeed at every step: {out['cases'][c][n]['status']}",
-              file=sys.stderr)
+        record = out["cases"][c][n]
+        reason = record.get("not_run") or f"IPOPT did not succeed at every step: {record['status']}"
+        print(f"warning: {n} ({c}): {reason}", file=sys.stderr)
     if args.json is not None:
         write_json_atomic(args.json, {"table4": out["table4"], "paper": D.PAPER_TABLE4})
         print(f"wrote {args.json}")
-    return 0
+    return 1 if any(out["cases"][c][n].get("not_run") for c, n in failed) else 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse the command line and run the chosen mode; the exit code is 0 on success.
+    """Parse the command line and run the chosen mode; exit code 0 on success, 1 when a row could not run.
 
     Exactly one mode flag is given (each stores its runner in `args.run`); --json names the result file.
     """

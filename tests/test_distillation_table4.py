@@ -79,3 +79,18 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     again = T4.run_table4(["Economic"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
                           conditions=("nominal",), quiet=True)
     assert again["cases"]["nominal"]["Economic"]["first_solve_continuation"] == record["first_solve_continuation"]
+
+
+def test_a_row_whose_first_solve_is_not_reached_is_recorded_not_run(tmp_path, monkeypatch, capsys):
+    from controllers.continuation import ContinuationStep
+    from controllers.ocp import Outcome
+
+    stalled = ContinuationStep("eMPC-reg 1%", Outcome("Maximum_CpuTime_Exceeded", False, 40, 120.0))
+    monkeypatch.setattr(T4, "continuation", lambda *a, **k: (None, [stalled]))
+    monkeypatch.setattr(T4, "run_case", lambda *a, **k: (_ for _ in ()).throw(AssertionError("closed loop ran")))
+    code = T4.main(["--table4", "--cases", "Economic", "--conditions", "nominal", "--N", str(N_FAST),
+                    "--out", str(tmp_path), "--quiet"])
+    assert code == 1
+    record = json.loads((tmp_path / "nominal" / "Economic.json").read_text())
+    assert record["cost"] is None and "eMPC-reg 1% Maximum_CpuTime_Exceeded" in record["not_run"]
+    assert "Economic (nominal): first solve not reached" in capsys.readouterr().err
