@@ -2,7 +2,8 @@
 
 Transcription: N finite elements of length h, 3-point Radau collocation, piecewise-constant inputs with
 hard bounds (11e), state bounds and bounds on functions c(x) of the state softened with L1 slacks (11d),
-soft endpoint z_N = x_ss (11f, L1 slacks or a quadratic penalty), stage costs at the start of each element L(z_i, v_i) (cstr-facts Sec. 4).
+soft endpoint z_N = x_ss (11f: L1 slacks or a quadratic penalty), stage costs at the start of each element
+L(z_i, v_i) (cstr-facts Sec. 4).
 NLP parameters: the measured state x_k and, for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is
 dropped at k = 0 by an infinite bound.
 """

@@ -83,7 +83,8 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
     return float(np.sum(terms)), terms
 
 
-def economic_start(out: Path, settings: dict, solver: SolverOptions, N: int, mapping: str) -> tuple[Iterate | None, dict]:
+def economic_start(out: Path, settings: dict, solver: SolverOptions, N: int,
+                   mapping: str) -> tuple[Iterate | None, dict]:
     """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
 
     Stored as out/economic_start.npz + .json and read back when the settings match, so it runs once per study.
