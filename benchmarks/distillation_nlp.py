@@ -17,8 +17,9 @@ from pathlib import Path
 
 from controllers import distillation as D
 from controllers import formulations as F
+from controllers.continuation import continuation
 from controllers.mpc import MPC
-from controllers.ocp import SolverOptions
+from controllers.ocp import Iterate
 from cosim.disturbances import DisturbanceModel, InputDisturbance
 from cosim.master import run_closed_loop
 from cosim.plants.fmu import FMUPlant
@@ -57,13 +58,29 @@ def _print_step(name: str, s: dict) -> None:
           flush=True)
 
 
+def first_solve(max_cpu_time: float, N: int) -> tuple[Iterate | None, list[dict]]:
+    """eMPC-sc's first solve (the pure economic NLP) by continuation, as scenarios/distillation_table4 does."""
+    path = D.continuation_path()
+    start, steps = continuation(D.problem(N=N, solver=D.solver_options(path[0], max_cpu_time)), path, F.economic(),
+                                distillation.initial_state(), D.solver_options(F.economic(), max_cpu_time))
+    record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
+               "wall_s": s.outcome.solve_time} for s in steps]
+    for r in record:
+        print(f"  continuation {r['case']:<14} {r['status']:<28} {r['iterations']:4d} it {r['wall_s']:8.1f} s",
+              flush=True)
+    return start, record
+
+
 def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
-    """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0."""
+    """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0.
+
+    eMPC-sc starts from the continuation's economic solution (first_solve); without one its k = 0 is cold.
+    """
     form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
-    problem = D.problem(N=N, solver=SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time,
-                                                  extra={"neg_curv_test_tol": 1e-11}))
+    start, path = first_solve(max_cpu_time, N) if kind == "sc" else (None, [])
+    problem = D.problem(N=N, solver=D.solver_options(form, max_cpu_time))
     t0 = time.perf_counter()
-    mpc = MPC(problem, form, safe_input=D.U_SS)
+    mpc = MPC(problem, form, safe_input=D.U_SS, start=start)
     build_s = time.perf_counter() - t0
     print(f"{form.name}: NLP built in {build_s:.1f} s", flush=True)
     ocp = mpc.ocp
@@ -77,13 +94,14 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
                         start_values=dict(zip(distillation.definition().state_names, distillation.initial_state())))
     finally:
         plant.close()
-    warm = [s for s in controller.stats if not s["cold"]]  # after a failed first solve, k = 1 is cold again
+    # k >= 1 only: eMPC-sc's k = 0 restarts at its own start; after a failed first solve, k = 1 is cold again
+    warm = [s for s in controller.stats if s["k"] >= 1 and not s["cold"]]
     return {"formulation": form.name, "N": N, "variables": ocp.n_w, "equalities": n_eq,
             "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "cold": controller.stats[0],
             "warm_median_s": statistics.median(s["wall_s"] for s in warm) if warm else None,
             "warm_max_s": max(s["wall_s"] for s in warm) if warm else None,
             "warm_median_iterations": statistics.median(s["iterations"] for s in warm) if warm else None,
-            "steps": controller.stats}
+            "first_solve_continuation": path, "steps": controller.stats}
 
 
 def main(argv: list[str] | None = None) -> dict:

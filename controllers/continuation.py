@@ -6,13 +6,13 @@ every solve close to the previous solution (README, "Table 4"). The result seeds
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
 
 from controllers.formulations import Formulation
-from controllers.ocp import CollocationOCP, Iterate, OCPProblem, Outcome
+from controllers.ocp import CollocationOCP, Iterate, OCPProblem, Outcome, SolverOptions
 
 
 @dataclass(frozen=True)
@@ -24,16 +24,19 @@ class ContinuationStep:
 
 
 def continuation(problem: OCPProblem, path: Sequence[Formulation], target: Formulation,
-                 x: np.ndarray) -> tuple[Iterate | None, list[ContinuationStep]]:
+                 x: np.ndarray, target_solver: SolverOptions | None = None
+                 ) -> tuple[Iterate | None, list[ContinuationStep]]:
     """Solve `path` then `target` at state x (no (11g): a first solve), each from the previous solution.
 
-    path[0] starts from the cold guess. Returns the target's solution in the target's NLP layout (None when
-    a solve fails; the steps say which) and every step's outcome.
+    path[0] starts from the cold guess; `target_solver` replaces problem.solver for the target's solve.
+    Returns the target's solution in the target's NLP layout (None when a solve fails; the steps say which)
+    and every step's outcome.
     """
     steps: list[ContinuationStep] = []
     previous: Iterate | None = None
     for form in [*path, target]:
-        ocp = CollocationOCP(problem, form)
+        last = form is target and target_solver is not None
+        ocp = CollocationOCP(replace(problem, solver=target_solver) if last else problem, form)
         guess = ocp.cold_guess(x) if previous is None else ocp.adopt(previous)
         outcome, plan = ocp.solve(x, guess, None, cold=previous is None)
         steps.append(ContinuationStep(form.name, outcome))

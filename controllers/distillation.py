@@ -34,7 +34,7 @@ RHO = 1e4
 NOMINAL = {"F": 1.41, "zA": 0.4, "zB": 0.2}  # held inputs of the controller model (kmol/min, 1, 1)
 DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
 OMEGAS = (1.0, 0.75, 0.5, 0.25)
-CONTINUATION = (1.0, 0.3, 0.1, 0.03, 0.01)  # eMPC-reg weights on the way to the economic first solve
+CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (README)
 WeightMapping = Literal["literal", "semantic"]
 
 PAPER_TABLE4 = {  # case: (nominal, w/ uncertainty), Table 4
@@ -183,6 +183,18 @@ def problem(N: int = N, **overrides) -> OCPProblem:
     return OCPProblem(**data)
 
 
+def solver_options(formulation: Fm.Formulation, max_cpu_time: float = 1800.0) -> SolverOptions:
+    """IPOPT settings of a Table 4 row, chosen by measurement (README "Table 4"); tol 1e-6 as the authors'.
+
+    Tracking and eMPC-reg: no NLP scaling and neg_curv_test_tol 1e-11 (half the time per iteration). Economic
+    and eMPC-sc: the authors' own (gradient-based scaling, inertia-based Hessian correction; facts Sec. 6),
+    with which eMPC-sc's steps converge where the former stall.
+    """
+    if formulation.omega_tr == 0:
+        return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, nlp_scaling_method="gradient-based")
+    return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, extra={"neg_curv_test_tol": 1e-11})
+
+
 def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
     """The rows of Table 4 in the paper's order, each with its own Ltr (module docstring)."""
     reg = regularization(mapping)
@@ -193,7 +205,8 @@ def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulati
 def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
     """eMPC-reg with falling omega (CONTINUATION): the way to the first solve of Economic and eMPC-sc.
 
-    From a cold start that NLP stalls; each step of this path converges warm from the previous (README).
+    From a cold start that NLP creeps without converging; each step of this path converges warm from the
+    previous, and the economic NLP from the last with solver_options(economic) (README).
     """
     reg = regularization(mapping)
     return [Fm.regularized(w, reg) for w in CONTINUATION]

@@ -37,9 +37,6 @@ PAPER_LSS = -0.223  # Sec. 6.2 / Table 4 offset (the authors' data give -0.22354
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
 CONDITIONS = ("nominal", "uncertain")
-# IPOPT: tol 1e-6 of the authors' runs; neg_curv_test_tol 1e-11 halved the time per iteration of the N = 25
-# NLP in the speed prototype (fewer inertia corrections); the warm-start settings are SolverOptions' defaults
-IPOPT_EXTRA = {"neg_curv_test_tol": 1e-11}
 
 
 def steady_state() -> SteadyState:
@@ -83,11 +80,12 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
     return float(np.sum(terms)), terms
 
 
-def economic_start(out: Path, settings: dict, solver: SolverOptions, N: int,
+def economic_start(out: Path, settings: dict, max_cpu_time: float, N: int,
                    mapping: str) -> tuple[Iterate | None, dict]:
     """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
 
-    Stored as out/economic_start.npz + .json and read back when the settings match, so it runs once per study.
+    Each solve has its row's IPOPT settings (D.solver_options). Stored as out/economic_start.npz + .json and
+    read back when the settings match, so it runs once per study.
     """
     meta_path, data_path = out / "economic_start.json", out / "economic_start.npz"
     if meta_path.exists() and data_path.exists():
@@ -96,8 +94,9 @@ def economic_start(out: Path, settings: dict, solver: SolverOptions, N: int,
             with np.load(data_path) as z:
                 return (Iterate(z["w"], z["lam_x"], z["lam_g"]) if meta["success"] else None), meta
     print("first solve of Economic / eMPC-sc: continuation from eMPC-reg ...", flush=True)
-    start, steps = continuation(D.problem(N=N, solver=solver), D.continuation_path(mapping), economic(),
-                                distillation.initial_state())
+    path = D.continuation_path(mapping)
+    start, steps = continuation(D.problem(N=N, solver=D.solver_options(path[0], max_cpu_time)), path, economic(),
+                                distillation.initial_state(), D.solver_options(economic(), max_cpu_time))
     meta = {"settings": settings, "success": start is not None,
             "steps": [{"case": st.name, "status": st.outcome.status, "iterations": st.outcome.iterations,
                        "solve_time": st.outcome.solve_time} for st in steps]}
@@ -147,21 +146,21 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
     unknown = sorted(set(names or ()) - set(forms))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; valid: {', '.join(forms)}")
-    solver = SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, extra=IPOPT_EXTRA)
     plant: Plant | None = None  # built on the first case that has to run
     table: dict = {c: {} for c in conditions}
     cases: dict = {c: {} for c in conditions}
     for condition in conditions:
         w = noise(seed) if condition == "uncertain" else None
-        settings = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "ipopt_extra": IPOPT_EXTRA,
-                    "seed": seed if w is not None else None}
         for name in names or list(forms):
+            solver = D.solver_options(forms[name], max_cpu_time)
+            settings = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "ipopt_extra": dict(solver.extra),
+                        "nlp_scaling_method": solver.nlp_scaling_method, "seed": seed if w is not None else None}
             path = out / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
             if record is None or record.get("settings") != settings:
                 start, start_record = None, None
                 if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
-                    start, start_record = economic_start(out, {**settings, "seed": None}, solver, N, mapping)
+                    start, start_record = economic_start(out, {**settings, "seed": None}, max_cpu_time, N, mapping)
                 if start_record is not None and not start_record["success"]:
                     failed = start_record["steps"][-1]
                     print(f"skipping {name} ({condition}): its first solve was not reached ({failed['case']}: "
