@@ -31,6 +31,8 @@ def test_a_row_runs_both_conditions_and_is_stored(tracking_run):
         assert record["cost"] == pytest.approx(sum(record["stage_costs"]), abs=1e-12)
         assert table["table4"][condition]["Tracking"] == record["cost"]
         assert record["settings"]["N"] == N_FAST
+        assert record["settings"]["nlp_scaling_method"] == "none"  # Tracking / eMPC-reg: our settings
+        assert record["settings"]["ipopt_extra"] == {"neg_curv_test_tol": 1e-11}
         u = np.array([record["u"][n] for n in ("D1", "D2", "B2", "VB1", "VB2")])
         assert np.all(u >= 0)  # hard D, B >= 0 and VB >= 0 of the applied inputs
     nominal, uncertain = (table["cases"][c]["Tracking"] for c in T4.CONDITIONS)
@@ -75,6 +77,8 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     assert [s["case"] for s in steps] == [f.name for f in D.continuation_path()] + ["Economic"]
     assert all(s["status"] == "Solve_Succeeded" for s in steps) and record["all_success"]
     assert all(m <= 1e-6 for m in record["descent_margin"][1:])  # the certificate of (11g) for k >= 1
+    assert record["settings"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings (README)
+    assert record["first_solve_continuation"]["settings"]["nlp_scaling_method"] == "gradient-based"
     monkeypatch.setattr(T4, "continuation", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
     again = T4.run_table4(["Economic"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
                           conditions=("nominal",), quiet=True)
