@@ -17,7 +17,6 @@ from pathlib import Path
 
 from controllers import distillation as D
 from controllers import formulations as F
-from controllers.continuation import continuation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate
 from cosim.disturbances import DisturbanceModel, InputDisturbance
@@ -60,9 +59,7 @@ def _print_step(name: str, s: dict) -> None:
 
 def first_solve(max_cpu_time: float, N: int) -> tuple[Iterate | None, list[dict]]:
     """eMPC-sc's first solve (the pure economic NLP) by continuation, as scenarios/distillation_table4 does."""
-    path = D.continuation_path()
-    start, steps = continuation(D.problem(N=N, solver=D.solver_options(path[0], max_cpu_time)), path, F.economic(),
-                                distillation.initial_state(), D.solver_options(F.economic(), max_cpu_time))
+    start, steps = D.economic_first_solve(N, max_cpu_time)
     record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
                "wall_s": s.outcome.solve_time} for s in steps]
     for r in record:

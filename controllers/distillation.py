@@ -22,7 +22,8 @@ import casadi as ca
 import numpy as np
 
 from controllers import formulations as Fm
-from controllers.ocp import OCPProblem, SolverOptions
+from controllers.continuation import ContinuationStep, continuation
+from controllers.ocp import Iterate, OCPProblem, SolverOptions
 from fmus import distillation as dist
 from fmus.model import ModelDefinition
 
@@ -210,3 +211,14 @@ def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation
     """
     reg = regularization(mapping)
     return [Fm.regularized(w, reg) for w in CONTINUATION]
+
+
+def economic_first_solve(N: int = N, max_cpu_time: float = 1800.0, mapping: WeightMapping = "literal"
+                         ) -> tuple[Iterate | None, list[ContinuationStep]]:
+    """The pure economic NLP at the paper's x0 (the first solve of Economic and eMPC-sc), by continuation.
+
+    The path with eMPC-reg's settings, the economic solve with its own (solver_options); None when one fails.
+    """
+    path = continuation_path(mapping)
+    return continuation(problem(N=N, solver=solver_options(path[0], max_cpu_time)), path, Fm.economic(),
+                        dist.initial_state(), solver_options(Fm.economic(), max_cpu_time))

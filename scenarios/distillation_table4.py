@@ -5,7 +5,7 @@ Mode --table4 runs the Table 4 closed loops through the distillation FMU from th
 sum_{k=0}^{9} (Lec(u_k) - Lss), nominal and with additive feed noise (F: std 0.1, zA, zB: std 0.01; one seeded
 realization for every case). Each finished case is saved at once as JSON under --out; a rerun with the same
 settings skips it. The first solve of Economic and eMPC-sc (one NLP at k = 0, where (11g) is left out) is
-reached by continuation from eMPC-reg (controllers.continuation), once, and stored under --out as well.
+reached by continuation from eMPC-reg (D.economic_first_solve), once, and stored under --out as well.
 """
 from __future__ import annotations
 
@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import distillation as D
-from controllers.continuation import continuation
-from controllers.formulations import Formulation, economic
+from controllers.formulations import Formulation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, SolverOptions
 from controllers.steady_state import SteadyState, solve_steady_state
@@ -94,9 +93,7 @@ def economic_start(out: Path, settings: dict, max_cpu_time: float, N: int,
             with np.load(data_path) as z:
                 return (Iterate(z["w"], z["lam_x"], z["lam_g"]) if meta["success"] else None), meta
     print("first solve of Economic / eMPC-sc: continuation from eMPC-reg ...", flush=True)
-    path = D.continuation_path(mapping)
-    start, steps = continuation(D.problem(N=N, solver=D.solver_options(path[0], max_cpu_time)), path, economic(),
-                                distillation.initial_state(), D.solver_options(economic(), max_cpu_time))
+    start, steps = D.economic_first_solve(N, max_cpu_time, mapping)
     meta = {"settings": settings, "success": start is not None,
             "steps": [{"case": st.name, "status": st.outcome.status, "iterations": st.outcome.iterations,
                        "solve_time": st.outcome.solve_time} for st in steps]}

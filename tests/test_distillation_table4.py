@@ -79,7 +79,7 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     assert all(m <= 1e-6 for m in record["descent_margin"][1:])  # the certificate of (11g) for k >= 1
     assert record["settings"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings (README)
     assert record["first_solve_continuation"]["settings"]["nlp_scaling_method"] == "gradient-based"
-    monkeypatch.setattr(T4, "continuation", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+    monkeypatch.setattr(D, "economic_first_solve", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
     again = T4.run_table4(["Economic"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
                           conditions=("nominal",), quiet=True)
     assert again["cases"]["nominal"]["Economic"]["first_solve_continuation"] == record["first_solve_continuation"]
@@ -90,7 +90,7 @@ def test_a_row_whose_first_solve_is_not_reached_is_recorded_not_run(tmp_path, mo
     from controllers.ocp import Outcome
 
     stalled = ContinuationStep("eMPC-reg 1%", Outcome("Maximum_CpuTime_Exceeded", False, 40, 120.0))
-    monkeypatch.setattr(T4, "continuation", lambda *a, **k: (None, [stalled]))
+    monkeypatch.setattr(D, "economic_first_solve", lambda *a, **k: (None, [stalled]))
     monkeypatch.setattr(T4, "run_case", lambda *a, **k: (_ for _ in ()).throw(AssertionError("closed loop ran")))
     code = T4.main(["--table4", "--cases", "Economic", "--conditions", "nominal", "--N", str(N_FAST),
                     "--out", str(tmp_path), "--quiet"])
