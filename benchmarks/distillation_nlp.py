@@ -5,7 +5,11 @@ the cold first solve and the warm closed-loop steps (median, max, iterations), e
 evaluations and the rest (linear algebra and IPOPT's own work), against the paper's 271 s / 188 iterations
 (eMPC-sc) and 83 s / 70 iterations (eMPC-reg).
 
-    python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 900] [--json FILE]
+    python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 1800] [--json FILE]
+                                          [--start-dir DIR]
+
+eMPC-sc's first solve is the continuation of scenarios/distillation_table4.py (16 min); --start-dir reads and
+writes it where that scenario's --out keeps it (economic_start.{npz,json}), so it is computed once.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from cosim.disturbances import DisturbanceModel, InputDisturbance
 from cosim.master import run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from fmus import build, distillation
+from scenarios import distillation_table4 as T4
 
 EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
 PAPER = {"sc": (271.0, 188), "reg": (83.0, 70)}
@@ -57,24 +62,32 @@ def _print_step(name: str, s: dict) -> None:
           flush=True)
 
 
-def first_solve(max_cpu_time: float, N: int) -> tuple[Iterate | None, list[dict]]:
-    """eMPC-sc's first solve (the pure economic NLP) by continuation, as scenarios/distillation_table4 does."""
-    start, steps = D.economic_first_solve(N, max_cpu_time)
-    record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
-               "wall_s": s.outcome.solve_time} for s in steps]
+def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[Iterate | None, list[dict]]:
+    """eMPC-sc's first solve (the pure economic NLP) by continuation, as scenarios/distillation_table4 does.
+
+    With start_dir: the scenario's stored one when its settings match (else computed and stored there).
+    """
+    if start_dir is not None:
+        start, meta = T4.economic_start(start_dir, max_cpu_time, N, "literal")
+        record = [{"case": s["case"], "status": s["status"], "iterations": s["iterations"],
+                   "wall_s": s["solve_time"]} for s in meta["steps"]]
+    else:
+        start, steps = D.economic_first_solve(N, max_cpu_time)
+        record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
+                   "wall_s": s.outcome.solve_time} for s in steps]
     for r in record:
         print(f"  continuation {r['case']:<14} {r['status']:<28} {r['iterations']:4d} it {r['wall_s']:8.1f} s",
               flush=True)
     return start, record
 
 
-def measure(kind: str, steps: int, max_cpu_time: float, N: int) -> dict:
+def measure(kind: str, steps: int, max_cpu_time: float, N: int, start_dir: Path | None = None) -> dict:
     """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0.
 
     eMPC-sc starts from the continuation's economic solution (first_solve); without one its k = 0 is cold.
     """
     form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
-    start, path = first_solve(max_cpu_time, N) if kind == "sc" else (None, [])
+    start, path = first_solve(max_cpu_time, N, start_dir) if kind == "sc" else (None, [])
     problem = D.problem(N=N, solver=D.solver_options(form, max_cpu_time))
     t0 = time.perf_counter()
     mpc = MPC(problem, form, safe_input=D.U_SS, start=start)
@@ -105,13 +118,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--formulations", default="sc,reg", help="comma-separated: sc, reg")
     ap.add_argument("--steps", type=int, default=3, help="closed-loop steps (the first is the cold solve)")
-    ap.add_argument("--max-cpu-time", type=float, default=900.0, help="IPOPT budget per solve [s]")
+    ap.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     ap.add_argument("--N", type=int, default=D.N)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--start-dir", type=Path, help="the --out of scenarios/distillation_table4.py: eMPC-sc's "
+                    "stored first solve (economic_start.npz) is read from there, or computed and stored")
     args = ap.parse_args(argv)
     report = {}
     for kind in args.formulations.split(","):
-        r = measure(kind.strip(), args.steps, args.max_cpu_time, args.N)
+        r = measure(kind.strip(), args.steps, args.max_cpu_time, args.N, args.start_dir)
         report[kind] = r
         paper_s, paper_it = PAPER[kind.strip()]
         print(f"{r['formulation']}: {r['variables']} variables, {r['equalities']} equalities, "

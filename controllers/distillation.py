@@ -16,6 +16,7 @@ starts on the line from x_0 to x_ss (simulating u_ss from x_0 overflows the drum
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal
 
 import casadi as ca
@@ -189,11 +190,23 @@ def solver_options(formulation: Fm.Formulation, max_cpu_time: float = 1800.0) ->
 
     Tracking and eMPC-reg: no NLP scaling and neg_curv_test_tol 1e-11 (half the time per iteration). Economic
     and eMPC-sc: the authors' own (gradient-based scaling, inertia-based Hessian correction; facts Sec. 6),
-    with which eMPC-sc's steps converge where the former stall.
+    with which eMPC-sc's steps converge where the former stall, and warm solves at mu 1e-9: on their flat
+    optimum a warm mu of 1e-4 moves the iterate off the converged plan and IPOPT creeps back (README).
     """
     if formulation.omega_tr == 0:
-        return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, nlp_scaling_method="gradient-based")
+        return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, nlp_scaling_method="gradient-based",
+                             warm_mu_init=1e-9, warm_start_push=1e-9)
     return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, extra={"neg_curv_test_tol": 1e-11})
+
+
+def first_solve_options(max_cpu_time: float = 1800.0) -> SolverOptions:
+    """The economic solve that ends the continuation: Economic's settings with the default warm mu (1e-4).
+
+    It starts from the omega = 0.03 plan, which is not near the economic optimum.
+    """
+    default = SolverOptions()
+    return replace(solver_options(Fm.economic(), max_cpu_time), warm_mu_init=default.warm_mu_init,
+                   warm_start_push=default.warm_start_push)
 
 
 def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
@@ -217,8 +230,8 @@ def economic_first_solve(N: int = N, max_cpu_time: float = 1800.0, mapping: Weig
                          ) -> tuple[Iterate | None, list[ContinuationStep]]:
     """The pure economic NLP at the paper's x0 (the first solve of Economic and eMPC-sc), by continuation.
 
-    The path with eMPC-reg's settings, the economic solve with its own (solver_options); None when one fails.
+    The path with eMPC-reg's settings, the economic solve with first_solve_options; None when one fails.
     """
     path = continuation_path(mapping)
     return continuation(problem(N=N, solver=solver_options(path[0], max_cpu_time)), path, Fm.economic(),
-                        dist.initial_state(), solver_options(Fm.economic(), max_cpu_time))
+                        dist.initial_state(), first_solve_options(max_cpu_time))

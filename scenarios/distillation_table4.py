@@ -79,13 +79,20 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
     return float(np.sum(terms)), terms
 
 
-def economic_start(out: Path, settings: dict, max_cpu_time: float, N: int,
-                   mapping: str) -> tuple[Iterate | None, dict]:
+def run_settings(solver: SolverOptions, N: int, mapping: str, max_cpu_time: float, seed: int | None) -> dict:
+    """What a stored case (or the economic start) was computed with; a rerun recomputes it when this differs."""
+    return {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "ipopt_extra": dict(solver.extra),
+            "nlp_scaling_method": solver.nlp_scaling_method, "warm_mu_init": solver.warm_mu_init,
+            "warm_start_push": solver.warm_start_push, "seed": seed}
+
+
+def economic_start(out: Path, max_cpu_time: float, N: int, mapping: str) -> tuple[Iterate | None, dict]:
     """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
 
-    Each solve has its row's IPOPT settings (D.solver_options). Stored as out/economic_start.npz + .json and
-    read back when the settings match, so it runs once per study.
+    Its economic solve has D.first_solve_options. Stored as out/economic_start.npz + .json and read back when
+    the settings match, so it runs once per study.
     """
+    settings = run_settings(D.first_solve_options(max_cpu_time), N, mapping, max_cpu_time, None)
     meta_path, data_path = out / "economic_start.json", out / "economic_start.npz"
     if meta_path.exists() and data_path.exists():
         meta = json.loads(meta_path.read_text())
@@ -150,14 +157,13 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
         w = noise(seed) if condition == "uncertain" else None
         for name in names or list(forms):
             solver = D.solver_options(forms[name], max_cpu_time)
-            settings = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "ipopt_extra": dict(solver.extra),
-                        "nlp_scaling_method": solver.nlp_scaling_method, "seed": seed if w is not None else None}
+            settings = run_settings(solver, N, mapping, max_cpu_time, seed if w is not None else None)
             path = out / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
             if record is None or record.get("settings") != settings:
                 start, start_record = None, None
                 if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
-                    start, start_record = economic_start(out, {**settings, "seed": None}, max_cpu_time, N, mapping)
+                    start, start_record = economic_start(out, max_cpu_time, N, mapping)
                 if start_record is not None and not start_record["success"]:
                     failed = start_record["steps"][-1]
                     print(f"skipping {name} ({condition}): its first solve was not reached ({failed['case']}: "
