@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     n_out = len(plant.output_names)
     print(f"distillation FMU ({md.numberOfContinuousStates} states, {n_out} outputs), {args.steps} x 1 min, "
           f"rtol {args.rtol:g}, median of {args.repeat}")
-    print(f"  one instance reused, init + integrate + record all outputs each run:")
+    print("  one instance reused, init + integrate + record all outputs each run:")
     print(f"    fmpy.simulate_fmu : {t['fmpy']:8.4f} s")
     print(f"    cosim master      : {t['master']:8.4f} s  ({report['master_ms_per_step']:.2f} ms/step)")
     print(f"    ratio master/fmpy : {report['ratio_master_over_fmpy']:8.3f}  (goal <= 1.05)")

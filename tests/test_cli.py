@@ -8,7 +8,6 @@ import sys
 import pytest
 
 from cosim.cli import main
-from fmus import build, distillation
 
 
 def cosim(*args: str) -> subprocess.CompletedProcess:
