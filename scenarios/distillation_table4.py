@@ -139,12 +139,15 @@ def _slug(name: str) -> str:
 
 
 def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_cpu_time: float,
-               N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False) -> dict:
+               N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False,
+               report_only: bool = False) -> dict:
     """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
 
-    Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}}. A row whose first
-    solve (the continuation) fails is recorded with cost None and the reason, without a closed loop.
-    Each case that runs shows a per-step bar on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
+    Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}, "stale": {condition:
+    {case: {setting: [stored, current]}}}}. A row whose first solve (the continuation) fails is recorded with
+    cost None and the reason, without a closed loop. Each case that runs shows a per-step bar on stderr
+    (cosim.progress; off with `quiet` or $COSIM_QUIET). `report_only`: run nothing; stored cases of other
+    settings are returned with their differences in "stale", missing ones are left out.
     """
     forms = {f.name: f for f in D.table4_formulations(mapping)}
     unknown = sorted(set(names or ()) - set(forms))
@@ -153,6 +156,7 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
     plant: Plant | None = None  # built on the first case that has to run
     table: dict = {c: {} for c in conditions}
     cases: dict = {c: {} for c in conditions}
+    stale: dict = {c: {} for c in conditions}
     for condition in conditions:
         w = noise(seed) if condition == "uncertain" else None
         for name in names or list(forms):
@@ -160,7 +164,12 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
             settings = run_settings(solver, N, mapping, max_cpu_time, seed if w is not None else None)
             path = out / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
-            if record is None or record.get("settings") != settings:
+            if report_only and record is None:
+                continue
+            if report_only and record.get("settings") != settings:
+                stored = record.get("settings", {})
+                stale[condition][name] = {k: [stored.get(k), v] for k, v in settings.items() if stored.get(k) != v}
+            elif record is None or record.get("settings") != settings:
                 start, start_record = None, None
                 if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
                     start, start_record = economic_start(out, max_cpu_time, N, mapping)
@@ -179,7 +188,7 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_json_atomic(path, record)
             table[condition][name], cases[condition][name] = record["cost"], record
-    return {"table4": table, "cases": cases}
+    return {"table4": table, "cases": cases, "stale": stale}
 
 
 def print_table4(table: dict) -> None:
@@ -211,8 +220,12 @@ def print_table4(table: dict) -> None:
 def _run_table4(args: argparse.Namespace) -> int:
     conditions = tuple(args.conditions.split(","))
     out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
-                     args.max_cpu_time, args.N, conditions, quiet=args.quiet)
+                     args.max_cpu_time, args.N, conditions, quiet=args.quiet, report_only=args.report)
     print_table4(out["table4"])
+    for c, rows in out["stale"].items():
+        for n, diff in rows.items():
+            changes = ", ".join(f"{k} {old} (now {new})" for k, (old, new) in diff.items())
+            print(f"note: {n} ({c}) was computed with {changes}", file=sys.stderr)
     failed = [(c, n) for c, recs in out["cases"].items() for n, r in recs.items() if not r["all_success"]]
     for c, n in failed:
         record = out["cases"][c][n]
@@ -245,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
+    parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
+                        "stored under --out (and name those computed with other settings)")
     args = parser.parse_args(argv)
     return args.run(args)
 

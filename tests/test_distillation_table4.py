@@ -51,6 +51,18 @@ def test_a_rerun_reads_finished_cases_back(tracking_run, monkeypatch):
     assert again["table4"] == table["table4"]
 
 
+def test_report_runs_nothing_and_names_cases_of_other_settings(tracking_run, tmp_path, monkeypatch, capsys):
+    out, table = tracking_run
+    monkeypatch.setattr(T4, "run_case", lambda *a, **k: (_ for _ in ()).throw(AssertionError("a case ran")))
+    same = T4.run_table4(None, out, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST, report_only=True)
+    assert same["table4"] == table["table4"] and same["stale"] == {c: {} for c in T4.CONDITIONS}  # only Tracking
+    other = T4.run_table4(None, out, seed=7, mapping="literal", max_cpu_time=60.0, N=N_FAST, report_only=True)
+    assert other["table4"] == table["table4"]
+    assert other["stale"]["nominal"] == {"Tracking": {"max_cpu_time": [120.0, 60.0]}}
+    assert T4.main(["--table4", "--report", "--N", str(N_FAST), "--out", str(out), "--max-cpu-time", "60"]) == 0
+    assert "note: Tracking (uncertain) was computed with max_cpu_time 120.0 (now 60.0)" in capsys.readouterr().err
+
+
 def test_unknown_case_names_are_refused_with_the_valid_ones(tmp_path):
     with pytest.raises(SystemExit, match="unknown case.*valid: Tracking"):
         T4.run_table4(["eMPC-sc 0.42"], tmp_path, seed=7, mapping="literal", max_cpu_time=1.0, N=N_FAST)
