@@ -6,7 +6,7 @@ evaluations and the rest (linear algebra and IPOPT's own work), against the pape
 (eMPC-sc) and 83 s / 70 iterations (eMPC-reg).
 
     python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 1800] [--json FILE]
-                                          [--start-dir DIR]
+                                          [--start-dir DIR] [--warm 1e-4/1e-6,1e-9/1e-9]
 
 eMPC-sc's first solve is the continuation of scenarios/distillation_table4.py (16 min); --start-dir reads and
 writes it where that scenario's --out keeps it (economic_start.{npz,json}), so it is computed once.
@@ -17,6 +17,7 @@ import argparse
 import json
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from controllers import distillation as D
@@ -81,14 +82,18 @@ def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[It
     return start, record
 
 
-def measure(kind: str, steps: int, max_cpu_time: float, N: int, start_dir: Path | None = None) -> dict:
+def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate | None = None,
+            warm: tuple[float, float] | None = None) -> dict:
     """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0.
 
-    eMPC-sc starts from the continuation's economic solution (first_solve); without one its k = 0 is cold.
+    `start`: eMPC-sc's first warm start (first_solve); without one its k = 0 is cold. `warm`: (mu_init,
+    bound push) of the warm solves in place of the formulation's own (D.solver_options).
     """
     form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
-    start, path = first_solve(max_cpu_time, N, start_dir) if kind == "sc" else (None, [])
-    problem = D.problem(N=N, solver=D.solver_options(form, max_cpu_time))
+    solver = D.solver_options(form, max_cpu_time)
+    if warm is not None:
+        solver = replace(solver, warm_mu_init=warm[0], warm_start_push=warm[1])
+    problem = D.problem(N=N, solver=solver)
     t0 = time.perf_counter()
     mpc = MPC(problem, form, safe_input=D.U_SS, start=start)
     build_s = time.perf_counter() - t0
@@ -106,40 +111,55 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int, start_dir: Path 
         plant.close()
     # k >= 1 only: eMPC-sc's k = 0 restarts at its own start; after a failed first solve, k = 1 is cold again
     warm = [s for s in controller.stats if s["k"] >= 1 and not s["cold"]]
-    return {"formulation": form.name, "N": N, "variables": ocp.n_w, "equalities": n_eq,
-            "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "cold": controller.stats[0],
+    return {"formulation": form.name, "N": N, "warm_mu_init": solver.warm_mu_init,
+            "warm_start_push": solver.warm_start_push, "variables": ocp.n_w, "equalities": n_eq,
+            "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "first": controller.stats[0],
             "warm_median_s": statistics.median(s["wall_s"] for s in warm) if warm else None,
             "warm_max_s": max(s["wall_s"] for s in warm) if warm else None,
             "warm_median_iterations": statistics.median(s["iterations"] for s in warm) if warm else None,
-            "first_solve_continuation": path, "steps": controller.stats}
+            "steps": controller.stats}
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--formulations", default="sc,reg", help="comma-separated: sc, reg")
-    ap.add_argument("--steps", type=int, default=3, help="closed-loop steps (the first is the cold solve)")
+    ap.add_argument("--steps", type=int, default=3, help="closed-loop steps k = 0, 1, ... (k = 0: cold, or for eMPC-sc warm from the first solve)")
     ap.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     ap.add_argument("--N", type=int, default=D.N)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--start-dir", type=Path, help="the --out of scenarios/distillation_table4.py: eMPC-sc's "
                     "stored first solve (economic_start.npz) is read from there, or computed and stored")
+    ap.add_argument("--warm", help="comma-separated MU/PUSH pairs, e.g. 1e-4/1e-6,1e-9/1e-9: each formulation "
+                    "runs once per pair with that warm mu_init and bound push (default: its own settings)")
     args = ap.parse_args(argv)
-    report = {}
-    for kind in args.formulations.split(","):
-        r = measure(kind.strip(), args.steps, args.max_cpu_time, args.N, args.start_dir)
-        report[kind] = r
-        paper_s, paper_it = PAPER[kind.strip()]
-        print(f"{r['formulation']}: {r['variables']} variables, {r['equalities']} equalities, "
-              f"{r['inequalities']} inequalities (paper ~120k / 108k / 14k); build {r['build_s']:.1f} s")
-        if r["warm_median_s"] is not None:
-            versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
-                      if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
-            print(f"  warm steps: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, median "
-                  f"{r['warm_median_iterations']} iterations{versus}")
-        else:
-            print("  no warm step: no solve succeeded, so every solve started from the cold guess")
-        if args.json:
-            args.json.write_text(json.dumps(report, indent=2, default=str))
+    pairs = [tuple(float(v) for v in p.split("/")) for p in args.warm.split(",")] if args.warm else [None]
+    if any(p is not None and len(p) != 2 for p in pairs):
+        ap.error(f"--warm {args.warm!r}: give MU/PUSH pairs, e.g. 1e-4/1e-6,1e-9/1e-9")
+    kinds = [k.strip() for k in args.formulations.split(",")]
+    unknown = sorted(set(kinds) - set(PAPER))
+    if unknown:
+        ap.error(f"--formulations: unknown {unknown}; valid: {', '.join(PAPER)}")
+    start, path = first_solve(args.max_cpu_time, args.N, args.start_dir) if "sc" in kinds else (None, [])
+    report: dict = {"first_solve_continuation": path}
+    for kind in kinds:
+        for warm in pairs:
+            r = measure(kind, args.steps, args.max_cpu_time, args.N, start if kind == "sc" else None, warm)
+            key = kind if warm is None else f"{kind} warm {warm[0]:g}/{warm[1]:g}"
+            report[key] = r
+            paper_s, paper_it = PAPER[kind]
+            print(f"{r['formulation']} (warm mu {r['warm_mu_init']:g}, push {r['warm_start_push']:g}): "
+                  f"{r['variables']} variables, {r['equalities']} equalities, {r['inequalities']} inequalities "
+                  f"(paper ~120k / 108k / 14k); build {r['build_s']:.1f} s; k = 0: {r['first']['iterations']} it, "
+                  f"{r['first']['wall_s']:.1f} s")
+            if r["warm_median_s"] is not None:
+                versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
+                          if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
+                print(f"  warm steps k >= 1: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, "
+                      f"median {r['warm_median_iterations']} iterations{versus}")
+            else:
+                print("  no warm step: no solve succeeded, so every solve started from the cold guess")
+            if args.json:
+                args.json.write_text(json.dumps(report, indent=2, default=str))
     return report
 
 
