@@ -261,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
                         "stored under --out (and name those computed with other settings)")
     args = parser.parse_args(argv)
+    if args.report and args.run is not _run_table4:
+        parser.error("--report goes with --table4")
     return args.run(args)
 
 
