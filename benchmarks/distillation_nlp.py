@@ -6,7 +6,12 @@ evaluations and the rest (linear algebra and IPOPT's own work), against the pape
 (eMPC-sc) and 83 s / 70 iterations (eMPC-reg).
 
     python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 1800] [--json FILE]
-                                          [--start-dir DIR] [--warm 1e-4/1e-6,1e-9/1e-9]
+                                          [--start-dir DIR] [--variant NAME=VALUE,...]...
+
+Each `--variant` runs every formulation once more, in the same run, with those settings in place of its own
+(D.solver_options): SolverOptions fields (warm_mu_init, warm_start_push, ...) or IPOPT options, e.g.
+`--variant warm_mu_init=1e-4,warm_start_push=1e-6 --variant mumps_pivot_order=6`. IPOPT's CPU time is
+reported beside the wall time, because a shared machine stretches the latter.
 
 eMPC-sc's first solve is the continuation of scenarios/distillation_table4.py (16 min); --start-dir reads and
 writes it where that scenario's --out keeps it (economic_start.{npz,json}), so it is computed once.
@@ -17,13 +22,13 @@ import argparse
 import json
 import statistics
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 from controllers import distillation as D
 from controllers import formulations as F
 from controllers.mpc import MPC
-from controllers.ocp import Iterate
+from controllers.ocp import Iterate, SolverOptions
 from cosim.disturbances import DisturbanceModel, InputDisturbance
 from cosim.master import run_closed_loop
 from cosim.plants.fmu import FMUPlant
@@ -50,7 +55,8 @@ class _Timed:
         st = solver.stats()
         evals = sum(float(st.get(key, 0.0)) for key in EVAL_KEYS)
         self.stats.append({"k": k, "cold": diag["cold"], "status": diag["status"], "iterations": int(diag["iterations"]),
-                           "wall_s": float(diag["solve_time"]), "evaluations_s": evals,
+                           "wall_s": float(diag["solve_time"]), "cpu_s": float(st.get("t_proc_total", "nan")),
+                           "evaluations_s": evals,
                            "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals})
         _print_step(self.mpc.name, self.stats[-1])
         return u, diag
@@ -58,9 +64,9 @@ class _Timed:
 
 def _print_step(name: str, s: dict) -> None:
     """One line per solve, printed as it finishes (a long run shows its progress)."""
-    print(f"  {name} k={s['k']} {s['status']:<28} {s['iterations']:4d} it {s['wall_s']:8.1f} s (evaluations "
-          f"{s['evaluations_s']:.1f} s, linear algebra and rest {s['linear_algebra_and_rest_s']:.1f} s)",
-          flush=True)
+    print(f"  {name} k={s['k']} {s['status']:<28} {s['iterations']:4d} it {s['wall_s']:8.1f} s (CPU "
+          f"{s['cpu_s']:.1f} s; evaluations {s['evaluations_s']:.1f} s, linear algebra and rest "
+          f"{s['linear_algebra_and_rest_s']:.1f} s)", flush=True)
 
 
 def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[Iterate | None, list[dict]]:
@@ -82,17 +88,40 @@ def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[It
     return start, record
 
 
+def _variant(text: str) -> dict:
+    """Parse NAME=VALUE,... (argparse type); values become int, float or stay strings."""
+    variant = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"expected NAME=VALUE,..., got {item!r} in {text!r}")
+        for kind in (int, float):
+            try:
+                variant[name.strip()] = kind(value)
+                break
+            except ValueError:
+                continue
+        else:
+            variant[name.strip()] = value.strip()
+    return variant
+
+
+def with_variant(solver: SolverOptions, variant: dict) -> SolverOptions:
+    """`solver` with the variant's SolverOptions fields replaced and its other names added as IPOPT options."""
+    own = {f.name for f in fields(SolverOptions)} - {"extra"}
+    return replace(solver, **{k: v for k, v in variant.items() if k in own},
+                   extra={**solver.extra, **{k: v for k, v in variant.items() if k not in own}})
+
+
 def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate | None = None,
-            warm: tuple[float, float] | None = None) -> dict:
+            variant: dict | None = None) -> dict:
     """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0.
 
-    `start`: eMPC-sc's first warm start (first_solve); without one its k = 0 is cold. `warm`: (mu_init,
-    bound push) of the warm solves in place of the formulation's own (D.solver_options).
+    `start`: eMPC-sc's first warm start (first_solve); without one its k = 0 is cold. `variant`: settings in
+    place of the formulation's own (D.solver_options), see with_variant.
     """
     form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
-    solver = D.solver_options(form, max_cpu_time)
-    if warm is not None:
-        solver = replace(solver, warm_mu_init=warm[0], warm_start_push=warm[1])
+    solver = with_variant(D.solver_options(form, max_cpu_time), variant or {})
     problem = D.problem(N=N, solver=solver)
     t0 = time.perf_counter()
     mpc = MPC(problem, form, safe_input=D.U_SS, start=start)
@@ -111,12 +140,15 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate |
         plant.close()
     # k >= 1 only: eMPC-sc's k = 0 restarts at its own start; after a failed first solve, k = 1 is cold again
     warm = [s for s in controller.stats if s["k"] >= 1 and not s["cold"]]
-    return {"formulation": form.name, "N": N, "warm_mu_init": solver.warm_mu_init,
-            "warm_start_push": solver.warm_start_push, "variables": ocp.n_w, "equalities": n_eq,
+    per_it = [s["cpu_s"] / s["iterations"] for s in warm if s["iterations"]]
+    return {"formulation": form.name, "N": N, "variant": variant or {}, "warm_mu_init": solver.warm_mu_init,
+            "warm_start_push": solver.warm_start_push, "ipopt_extra": dict(solver.extra), "variables": ocp.n_w,
+            "equalities": n_eq,
             "inequalities": int(ocp.n_g - n_eq), "build_s": build_s, "first": controller.stats[0],
             "warm_median_s": statistics.median(s["wall_s"] for s in warm) if warm else None,
             "warm_max_s": max(s["wall_s"] for s in warm) if warm else None,
             "warm_median_iterations": statistics.median(s["iterations"] for s in warm) if warm else None,
+            "warm_median_cpu_s_per_iteration": statistics.median(per_it) if per_it else None,
             "steps": controller.stats}
 
 
@@ -129,12 +161,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--start-dir", type=Path, help="the --out of scenarios/distillation_table4.py: eMPC-sc's "
                     "stored first solve (economic_start.npz) is read from there, or computed and stored")
-    ap.add_argument("--warm", help="comma-separated MU/PUSH pairs, e.g. 1e-4/1e-6,1e-9/1e-9: each formulation "
-                    "runs once per pair with that warm mu_init and bound push (default: its own settings)")
+    ap.add_argument("--variant", type=_variant, action="append", default=[], metavar="NAME=VALUE,...",
+                    help="settings of one more run of each formulation (repeatable): SolverOptions fields, e.g. "
+                    "warm_mu_init=1e-4,warm_start_push=1e-6, or IPOPT options, e.g. mumps_pivot_order=6")
+    ap.add_argument("--no-baseline", action="store_true", help="run only the variants, not each formulation's "
+                    "own settings")
     args = ap.parse_args(argv)
-    pairs = [tuple(float(v) for v in p.split("/")) for p in args.warm.split(",")] if args.warm else [None]
-    if any(p is not None and len(p) != 2 for p in pairs):
-        ap.error(f"--warm {args.warm!r}: give MU/PUSH pairs, e.g. 1e-4/1e-6,1e-9/1e-9")
+    variants = ([] if args.no_baseline else [{}]) + args.variant
+    if not variants:
+        ap.error("--no-baseline needs at least one --variant")
     kinds = [k.strip() for k in args.formulations.split(",")]
     unknown = sorted(set(kinds) - set(PAPER))
     if unknown:
@@ -142,12 +177,12 @@ def main(argv: list[str] | None = None) -> dict:
     start, path = first_solve(args.max_cpu_time, args.N, args.start_dir) if "sc" in kinds else (None, [])
     report: dict = {"first_solve_continuation": path}
     for kind in kinds:
-        for warm in pairs:
-            r = measure(kind, args.steps, args.max_cpu_time, args.N, start if kind == "sc" else None, warm)
-            key = kind if warm is None else f"{kind} warm {warm[0]:g}/{warm[1]:g}"
-            report[key] = r
+        for variant in variants:
+            r = measure(kind, args.steps, args.max_cpu_time, args.N, start if kind == "sc" else None, variant)
+            label = ",".join(f"{k}={v}" for k, v in variant.items()) or "own settings"
+            report[f"{kind} {label}"] = r
             paper_s, paper_it = PAPER[kind]
-            print(f"{r['formulation']} (warm mu {r['warm_mu_init']:g}, push {r['warm_start_push']:g}): "
+            print(f"{r['formulation']} ({label}; warm mu {r['warm_mu_init']:g}, push {r['warm_start_push']:g}): "
                   f"{r['variables']} variables, {r['equalities']} equalities, {r['inequalities']} inequalities "
                   f"(paper ~120k / 108k / 14k); build {r['build_s']:.1f} s; k = 0: {r['first']['iterations']} it, "
                   f"{r['first']['wall_s']:.1f} s")
@@ -155,7 +190,8 @@ def main(argv: list[str] | None = None) -> dict:
                 versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
                           if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
                 print(f"  warm steps k >= 1: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, "
-                      f"median {r['warm_median_iterations']} iterations{versus}")
+                      f"median {r['warm_median_iterations']} iterations, median CPU "
+                      f"{r['warm_median_cpu_s_per_iteration'] or 0:.2f} s per iteration{versus}")
             else:
                 print("  no warm step: no solve succeeded, so every solve started from the cold guess")
             if args.json:

@@ -288,11 +288,12 @@ class CollocationOCP:
 
         The constraint Jacobian is given explicitly: the dense row (11g) differentiated on its own costs
         one reverse sweep, where CasADi's colouring of the whole Jacobian would need one per column.
+        record_time: the solvers' stats carry t_proc_total (CPU) and t_wall_total beside the per-function times.
         """
         w, p = nlp["x"], nlp["p"]
         jac = ca.vertcat(ca.jacobian(g_sparse, w), ca.jacobian(g_sc, w))
         jac_g = ca.Function("nlp_jac_g", [w, p], [nlp["g"], jac], ["x", "p"], ["g", "jac_g_x"])
-        base = {"print_time": False, "error_on_fail": False, "jac_g": jac_g}
+        base = {"print_time": False, "record_time": True, "error_on_fail": False, "jac_g": jac_g}
         cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
         shared = {"grad_f": cold.get_function("nlp_grad_f")}
         if cold.has_function("nlp_hess_l"):  # absent under a quasi-Newton Hessian approximation
