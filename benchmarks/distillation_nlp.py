@@ -6,7 +6,7 @@ evaluations and the rest (linear algebra and IPOPT's own work), against the pape
 (eMPC-sc) and 83 s / 70 iterations (eMPC-reg).
 
     python benchmarks/distillation_nlp.py [--formulations sc,reg] [--steps 3] [--max-cpu-time 1800] [--json FILE]
-                                          [--start-dir DIR] [--variant NAME=VALUE,...]...
+                                          [--start-dir DIR] [--variant NAME=VALUE,...]... [--repeat R]
 
 Each `--variant` runs every formulation once more, in the same run, with those settings in place of its own
 (D.solver_options): SolverOptions fields (warm_mu_init, warm_start_push, ...) or IPOPT options, e.g.
@@ -164,38 +164,41 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--variant", type=_variant, action="append", default=[], metavar="NAME=VALUE,...",
                     help="settings of one more run of each formulation (repeatable): SolverOptions fields, e.g. "
                     "warm_mu_init=1e-4,warm_start_push=1e-6, or IPOPT options, e.g. mumps_pivot_order=6")
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of the whole list (own settings, then each "
+                    "variant), interleaved, so that a machine whose speed drifts loads each alike")
     ap.add_argument("--no-baseline", action="store_true", help="run only the variants, not each formulation's "
                     "own settings")
     args = ap.parse_args(argv)
     variants = ([] if args.no_baseline else [{}]) + args.variant
     if not variants:
         ap.error("--no-baseline needs at least one --variant")
+    if args.repeat < 1:
+        ap.error(f"--repeat must be >= 1, got {args.repeat}")
     kinds = [k.strip() for k in args.formulations.split(",")]
     unknown = sorted(set(kinds) - set(PAPER))
     if unknown:
         ap.error(f"--formulations: unknown {unknown}; valid: {', '.join(PAPER)}")
     start, path = first_solve(args.max_cpu_time, args.N, args.start_dir) if "sc" in kinds else (None, [])
     report: dict = {"first_solve_continuation": path}
-    for kind in kinds:
-        for variant in variants:
-            r = measure(kind, args.steps, args.max_cpu_time, args.N, start if kind == "sc" else None, variant)
-            label = ",".join(f"{k}={v}" for k, v in variant.items()) or "own settings"
-            report[f"{kind} {label}"] = r
-            paper_s, paper_it = PAPER[kind]
-            print(f"{r['formulation']} ({label}; warm mu {r['warm_mu_init']:g}, push {r['warm_start_push']:g}): "
-                  f"{r['variables']} variables, {r['equalities']} equalities, {r['inequalities']} inequalities "
-                  f"(paper ~120k / 108k / 14k); build {r['build_s']:.1f} s; k = 0: {r['first']['iterations']} it, "
-                  f"{r['first']['wall_s']:.1f} s")
-            if r["warm_median_s"] is not None:
-                versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
-                          if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
-                print(f"  warm steps k >= 1: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, "
-                      f"median {r['warm_median_iterations']} iterations, median CPU "
-                      f"{r['warm_median_cpu_s_per_iteration'] or 0:.2f} s per iteration{versus}")
-            else:
-                print("  no warm step: no solve succeeded, so every solve started from the cold guess")
-            if args.json:
-                args.json.write_text(json.dumps(report, indent=2, default=str))
+    for kind, round_, variant in ((k, i, v) for k in kinds for i in range(args.repeat) for v in variants):
+        r = measure(kind, args.steps, args.max_cpu_time, args.N, start if kind == "sc" else None, variant)
+        label = ",".join(f"{k}={v}" for k, v in variant.items()) or "own settings"
+        report[f"{kind} {label}" + (f" round {round_}" if args.repeat > 1 else "")] = r
+        paper_s, paper_it = PAPER[kind]
+        print(f"{r['formulation']} ({label}; warm mu {r['warm_mu_init']:g}, push {r['warm_start_push']:g}): "
+              f"{r['variables']} variables, {r['equalities']} equalities, {r['inequalities']} inequalities "
+              f"(paper ~120k / 108k / 14k); build {r['build_s']:.1f} s; k = 0: {r['first']['iterations']} it, "
+              f"{r['first']['wall_s']:.1f} s")
+        if r["warm_median_s"] is not None:
+            versus = (f"; paper {paper_s:.0f} s / {paper_it} it (ratio {r['warm_median_s'] / paper_s:.3f})"
+                      if args.N == D.N else f" (N = {args.N}: not comparable with the paper's N = {D.N})")
+            print(f"  warm steps k >= 1: median {r['warm_median_s']:.1f} s, max {r['warm_max_s']:.1f} s, "
+                  f"median {r['warm_median_iterations']} iterations, median CPU "
+                  f"{r['warm_median_cpu_s_per_iteration'] or 0:.2f} s per iteration{versus}")
+        else:
+            print("  no warm step: no solve succeeded, so every solve started from the cold guess")
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=2, default=str))
     return report
 
 

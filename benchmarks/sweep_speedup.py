@@ -65,26 +65,28 @@ def main(argv: list[str] | None = None) -> dict:
                     "reference")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
     cases = grid("scenarios.cstr_sweep:case", formulation=["sc"], delta=[0.99, 0.7, 0.3, 0.01],
                  seed=[None, 0], steps=[args.steps])
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         serial = run_sweep(cases, Path(tmp) / "serial", workers=0)
         t_serial = time.perf_counter() - t0
-        pool_s, reference_s = [], []
+        pools, pool_s, reference_s = [], [], []
         for r in range(args.rounds):
             t0 = time.perf_counter()
-            pool = run_sweep(cases, Path(tmp) / f"pool{r}", workers=args.workers)
+            pools.append(run_sweep(cases, Path(tmp) / f"pool{r}", workers=args.workers))
             pool_s.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             with mp.get_context("spawn").Pool(args.workers) as reference:
                 reference.map(run_case, cases, chunksize=1)
             reference_s.append(time.perf_counter() - t0)
     t_pool = statistics.median(pool_s)
-    same = all(serial[c]["result"] == pool[c]["result"] for c in serial)
+    same = all(serial[c]["result"] == pool[c]["result"] for pool in pools for c in serial)
     ceiling, workload = machine_ceiling(args.workers), workload_ceiling(cases[0], args.workers)
     case_s = {name: statistics.mean(r["wall_time"] for r in records.values())
-              for name, records in (("serial", serial), ("pool", pool))}
+              for name, records in (("serial", serial), ("pool", pools[-1]))}
     report = {"cases": len(cases), "steps": args.steps, "workers": args.workers, "serial_s": t_serial, "pool_s": t_pool,
               "speedup": t_serial / t_pool, "machine_ceiling": ceiling, "workload_ceiling": workload,
               "efficiency": t_serial / t_pool / workload, "mean_case_s": case_s,
@@ -97,7 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"workers {t_pool:.1f} s (median of rounds), speed-up {report['speedup']:.2f}x (goal >= 1.6x); this "
           f"machine's ceilings now: {ceiling:.2f}x for {args.workers} CPU loops, {workload:.2f}x for {args.workers} "
           f"copies of one case (speed-up / that: {report['efficiency']:.2f}); mean case wall time serial "
-          f"{case_s['serial']:.2f} s, in the pool {case_s['pool']:.2f} s; identical numbers: {same}")
+          f"{case_s['serial']:.2f} s, in the last pool round {case_s['pool']:.2f} s; identical numbers (every round): "
+          f"{same}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
     return report
