@@ -6,6 +6,9 @@ sum_{k=0}^{9} (Lec(u_k) - Lss), nominal and with additive feed noise (F: std 0.1
 realization for every case). Each finished case is saved at once as JSON under --out; a rerun with the same
 settings skips it. The first solve of Economic and eMPC-sc (one NLP at k = 0, where (11g) is left out) is
 reached by continuation from eMPC-reg (D.economic_first_solve), once, and stored under --out as well.
+`--plant collocation` closes the loops on the authors' own plant (one Radau element per sample) instead of the
+FMU, to separate the plant's discretization from the controllers. Both print the plant's holdups and purities
+against their bounds.
 """
 from __future__ import annotations
 
@@ -24,8 +27,10 @@ from controllers.mpc import MPC
 from controllers.ocp import Iterate, SolverOptions
 from controllers.steady_state import SteadyState, solve_steady_state
 from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
-from cosim.master import ProgressCallback, run_closed_loop
+from cosim.errors import OptionError
+from cosim.master import InputSequence, ProgressCallback, run_closed_loop
 from cosim.plants.base import Plant
+from cosim.plants.collocation import CollocationPlant
 from cosim.plants.fmu import FMUPlant
 from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
@@ -36,6 +41,7 @@ PAPER_LSS = -0.223  # Sec. 6.2 / Table 4 offset (the authors' data give -0.22354
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
 CONDITIONS = ("nominal", "uncertain")
+PLANTS = ("fmu", "collocation")
 
 
 def steady_state() -> SteadyState:
@@ -121,8 +127,7 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     t0 = time.perf_counter()
     ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
-    start = dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
-    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=start,
+    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=_x0(),
                           progress=progress)
     cost, terms = accumulated_cost(res)
     d = res.diagnostics
@@ -131,28 +136,73 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     per_step.update({key: [float(v) for v in d[key]] for key in ("S", "descent_margin") if key in d})
     return {"case": form.name, "cost": cost, "stage_costs": terms, "status": [str(s) for s in d["status"]],
             "all_success": bool(np.all(d["success"])), "build_time": build, **per_step,
-            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}}
+            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}, "plant_bounds": plant_bounds(res)}
+
+
+def _x0() -> dict[str, float]:
+    """The paper's initial state by state name (the plant's start values)."""
+    return dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
+
+
+def plant_bounds(res: Result) -> dict[str, list[float]]:
+    """The plant's states at t_1..t_K+1 against Sec. 6.2's bounds: per step the largest holdup, the smallest purity
+    and the largest violation of 0.25 <= M <= 0.75, x >= 0, purities >= 0.95.
+
+    The controllers hold these as soft constraints on their predictions; a disturbed plant can leave them.
+    """
+    names = distillation.definition().state_names
+    X = np.column_stack([res.output(n) for n in names])[1:]
+    x_bounds = distillation.bounds()["x_bounds"]
+    lo, hi = (np.array([x_bounds[n][j] for n in names]) for j in (0, 1))
+    purity = np.array([np.asarray(D.purities(x)).ravel() for x in X])
+    violation = np.max(np.column_stack([X - hi, lo - X, distillation.PURITY_MIN - purity,
+                                        np.zeros(len(X))]), axis=1)
+    return {"M_max": X[:, np.isfinite(hi)].max(axis=1).tolist(), "purity_min": purity.min(axis=1).tolist(),
+            "violation_max": violation.tolist()}
+
+
+def replay(plant: Plant, record: dict, w: Realization | None) -> Result:
+    """A stored case's plant trajectory, simulated again from its applied inputs under the same realization.
+
+    The plant is deterministic, so this is the closed loop's own trajectory (records from before `plant_bounds`).
+    """
+    u = record["u"]
+    steps = [(k * D.H, {n: u[n][k] for n in distillation.MANIPULATED}) for k in range(len(u["D1"]))]
+    seq = InputSequence(steps, measurement_names=distillation.definition().state_names)
+    return run_closed_loop(plant, seq, sample_time=D.H, n_steps=len(steps), disturbances=w, start_values=_x0())
 
 
 def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "_", name).strip("_")
 
 
+def make_plant(kind: str) -> Plant:
+    """The train as plant: "fmu" (our FMU, CVODE: the true process) or "collocation" (the authors' plant: one
+    3-point Radau element of 1 min per sample, the controller's own discretization; facts Sec. 5)."""
+    if kind == "fmu":
+        return FMUPlant(build_fmu(distillation.definition()))
+    if kind == "collocation":
+        return CollocationPlant(distillation.definition(), D.H)
+    raise OptionError(f"plant kind {kind!r}; valid: {', '.join(PLANTS)}")
+
+
 def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_cpu_time: float,
                N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False,
-               report_only: bool = False) -> dict:
+               report_only: bool = False, plant_kind: str = "fmu") -> dict:
     """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
 
     Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}, "stale": {condition:
     {case: {setting: [stored, current]}}}}. A row whose first solve (the continuation) fails is recorded with
     cost None and the reason, without a closed loop. Each case that runs shows a per-step bar on stderr
     (cosim.progress; off with `quiet` or $COSIM_QUIET). `report_only`: run nothing; stored cases of other
-    settings are returned with their differences in "stale", missing ones are left out.
+    settings are returned with their differences in "stale", missing ones are left out. `plant_kind`: see
+    make_plant; the collocation plant's cases are kept under out/collocation_plant (the first solve is shared).
     """
     forms = {f.name: f for f in D.table4_formulations(mapping)}
     unknown = sorted(set(names or ()) - set(forms))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; valid: {', '.join(forms)}")
+    cases_dir = out if plant_kind == "fmu" else out / f"{plant_kind}_plant"
     plant: Plant | None = None  # built on the first case that has to run
     table: dict = {c: {} for c in conditions}
     cases: dict = {c: {} for c in conditions}
@@ -162,7 +212,7 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
         for name in names or list(forms):
             solver = D.solver_options(forms[name], max_cpu_time)
             settings = run_settings(solver, N, mapping, max_cpu_time, seed if w is not None else None)
-            path = out / condition / f"{_slug(name)}.json"
+            path = cases_dir / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
             if report_only and record is None:
                 continue
@@ -181,10 +231,11 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
                               "not_run": f"first solve not reached: {failed['case']} {failed['status']}"}
                 else:
                     print(f"running {name} ({condition}) ...", flush=True)
-                    plant = plant or FMUPlant(build_fmu(distillation.definition()))
+                    plant = plant or make_plant(plant_kind)
                     with closed_loop_progress(f"{name} ({condition})", quiet) as progress:
                         record = run_case(plant, forms[name], w, solver, N, progress, start)
-                record.update(settings=settings, condition=condition, first_solve_continuation=start_record)
+                record.update(settings=settings, condition=condition, first_solve_continuation=start_record,
+                              plant_kind=plant_kind)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_json_atomic(path, record)
             table[condition][name], cases[condition][name] = record["cost"], record
@@ -217,11 +268,49 @@ def print_table4(table: dict) -> None:
             print(line)
 
 
+def plant_bounds_of(cases: dict, plant_kind: str = "fmu") -> dict:
+    """{condition: {case: the worst of plant_bounds over t_1..t_K+1}} for the cases that ran.
+
+    From each record, or by `replay` (with the record's own seed) for records stored before plant_bounds.
+    """
+    plant: Plant | None = None
+    out: dict = {}
+    for condition, records in cases.items():
+        out[condition] = {}
+        for name, record in records.items():
+            if record.get("cost") is None:
+                continue
+            bounds = record.get("plant_bounds")
+            if bounds is None:
+                plant = plant or make_plant(plant_kind)
+                seed = record["settings"]["seed"]
+                bounds = plant_bounds(replay(plant, record, noise(seed) if seed is not None else None))
+            out[condition][name] = {"M_max": max(bounds["M_max"]), "purity_min": min(bounds["purity_min"]),
+                                    "violation_max": max(bounds["violation_max"])}
+    return out
+
+
+def print_plant_bounds(bounds: dict) -> None:
+    """Per case and condition: the plant's largest holdup, smallest purity and largest bound violation."""
+    conditions = list(bounds)
+    print("Plant at t_1..t_10 against the soft bounds: max M (<= 0.75), min purity (>= 0.95), max violation")
+    print(f"{'case':<16}" + "".join(f"{c + ' max M':>18}{'min purity':>11}{'violation':>10}" for c in conditions))
+    for name in D.PAPER_TABLE4:
+        cells = [bounds[c].get(name) for c in conditions]
+        if any(cells):
+            print(f"{name:<16}" + "".join(f"{b['M_max']:18.4f}{b['purity_min']:11.4f}{b['violation_max']:10.4f}"
+                                          if b else f"{'-':>18}{'':21}" for b in cells))
+
+
 def _run_table4(args: argparse.Namespace) -> int:
     conditions = tuple(args.conditions.split(","))
     out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
-                     args.max_cpu_time, args.N, conditions, quiet=args.quiet, report_only=args.report)
+                     args.max_cpu_time, args.N, conditions, quiet=args.quiet, report_only=args.report,
+                     plant_kind=args.plant)
+    print(f"plant: {args.plant}")
     print_table4(out["table4"])
+    bounds = plant_bounds_of(out["cases"], args.plant)
+    print_plant_bounds(bounds)
     for c, rows in out["stale"].items():
         for n, diff in rows.items():
             changes = ", ".join(f"{k} {old} (now {new})" for k, (old, new) in diff.items())
@@ -232,7 +321,7 @@ def _run_table4(args: argparse.Namespace) -> int:
         reason = record.get("not_run") or f"IPOPT did not succeed at every step: {record['status']}"
         print(f"warning: {n} ({c}): {reason}", file=sys.stderr)
     if args.json is not None:
-        write_json_atomic(args.json, {"table4": out["table4"], "paper": D.PAPER_TABLE4})
+        write_json_atomic(args.json, {"table4": out["table4"], "paper": D.PAPER_TABLE4, "plant_bounds": bounds})
         print(f"wrote {args.json}")
     return 1 if any(out["cases"][c][n].get("not_run") for c, n in failed) else 0
 
@@ -257,6 +346,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="index mapping of the 979 regularization weights (facts Sec. 3.3 (a)/(b))")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
+    parser.add_argument("--plant", choices=PLANTS, default="fmu", help="fmu: our FMU (CVODE, the true process); "
+                        "collocation: the authors' plant, one Radau element per sample (cases under OUT/collocation_plant)")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
     parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
                         "stored under --out (and name those computed with other settings)")

@@ -113,3 +113,54 @@ def test_a_row_whose_first_solve_is_not_reached_is_recorded_not_run(tmp_path, mo
     record = json.loads((tmp_path / "nominal" / "Economic.json").read_text())
     assert record["cost"] is None and "eMPC-reg 1% Maximum_CpuTime_Exceeded" in record["not_run"]
     assert "Economic (nominal): first solve not reached" in capsys.readouterr().err
+
+
+def test_plant_bounds_names_the_worst_holdup_purity_and_violation():
+    from cosim.results import Result
+    from fmus import distillation
+
+    names = distillation.definition().state_names
+    x0 = distillation.initial_state()
+    low, high = x0.copy(), x0.copy()
+    low[names.index("col2.M[1]")] = 0.20          # 0.05 under the weir holdup 0.25
+    high[names.index("col1.M[10]")] = 0.76        # 0.01 over 0.75
+    X = np.vstack([x0, low, high])
+    res = Result(time=np.arange(3.0), output_names=tuple(names), outputs=X, input_names=(), inputs=np.zeros((2, 0)))
+    bounds = T4.plant_bounds(res)
+    assert bounds["violation_max"] == pytest.approx([0.05, 0.01], abs=1e-12)  # t_0 (x0) is not counted
+    assert bounds["M_max"][1] == pytest.approx(0.76)
+    assert min(bounds["purity_min"]) == pytest.approx(float(np.min(D.purities(x0))))  # x0's purities, unchanged
+
+
+def test_the_plant_bounds_are_stored_and_a_replay_of_the_inputs_gives_them_again(tracking_run, distillation_fmu):
+    from cosim.plants.fmu import FMUPlant
+
+    out, table = tracking_run
+    plant = FMUPlant(distillation_fmu)
+    for condition, w in (("nominal", None), ("uncertain", T4.noise(7))):
+        record = table["cases"][condition]["Tracking"]
+        stored = record["plant_bounds"]
+        assert len(stored["violation_max"]) == T4.K + 1
+        again = T4.plant_bounds(T4.replay(plant, record, w))
+        for key in stored:
+            assert again[key] == pytest.approx(stored[key], rel=1e-9, abs=1e-12)
+    # the report falls back to the replay for records stored before plant_bounds existed
+    old = {c: {"Tracking": {k: v for k, v in table["cases"][c]["Tracking"].items() if k != "plant_bounds"}}
+           for c in T4.CONDITIONS}
+    worst = T4.plant_bounds_of(old)
+    for c in T4.CONDITIONS:
+        assert worst[c]["Tracking"]["violation_max"] == pytest.approx(
+            max(table["cases"][c]["Tracking"]["plant_bounds"]["violation_max"]), abs=1e-12)
+
+
+def test_the_collocation_plant_rows_are_kept_apart_from_the_fmu_rows(tracking_run, capsys):
+    out, table = tracking_run
+    fmu_record = (out / "nominal" / "Tracking.json").read_text()
+    assert T4.main(["--table4", "--cases", "Tracking", "--conditions", "nominal", "--N", str(N_FAST),
+                    "--out", str(out), "--plant", "collocation", "--quiet"]) == 0
+    record = json.loads((out / "collocation_plant" / "nominal" / "Tracking.json").read_text())
+    assert record["plant_kind"] == "collocation" and record["all_success"]
+    assert (out / "nominal" / "Tracking.json").read_text() == fmu_record  # the FMU row is untouched
+    # the same controller on the authors' plant: a different closed loop (the FMU integrates the ODE exactly)
+    assert record["cost"] != pytest.approx(table["table4"]["nominal"]["Tracking"], abs=1e-6)
+    assert "plant: collocation" in capsys.readouterr().out

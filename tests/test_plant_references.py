@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-import pytest
 
 from controllers.steady_state import solve_steady_state
 from cosim.master import ConstantInput, InputSequence, run_closed_loop
