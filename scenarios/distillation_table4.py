@@ -25,6 +25,7 @@ from controllers import distillation as D
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, SolverOptions
+from controllers.radau import radau_step
 from controllers.steady_state import SteadyState, solve_steady_state
 from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
 from cosim.errors import OptionError
@@ -136,7 +137,8 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     per_step.update({key: [float(v) for v in d[key]] for key in ("S", "descent_margin") if key in d})
     return {"case": form.name, "cost": cost, "stage_costs": terms, "status": [str(s) for s in d["status"]],
             "all_success": bool(np.all(d["success"])), "build_time": build, **per_step,
-            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}, "plant_bounds": plant_bounds(res)}
+            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}, "plant_bounds": plant_bounds(res),
+            "prediction_error": prediction_error(res)}
 
 
 def _x0() -> dict[str, float]:
@@ -159,6 +161,23 @@ def plant_bounds(res: Result) -> dict[str, list[float]]:
                                         np.zeros(len(X))]), axis=1)
     return {"M_max": X[:, np.isfinite(hi)].max(axis=1).tolist(), "purity_min": purity.min(axis=1).tolist(),
             "violation_max": violation.tolist()}
+
+
+def prediction_error(res: Result) -> dict[str, list]:
+    """Per step: the largest |x_k+1 of the plant - one 3-point Radau element of h from (x_k, u_k, d_k)| and its state.
+
+    The controllers predict with that element, so on the FMU plant (CVODE) this is their discretization error;
+    on the collocation plant it is zero.
+    """
+    model = distillation.definition()
+    step = radau_step(model.ode_function(), D.H)
+    names = model.state_names
+    X = np.column_stack([res.output(n) for n in names])
+    U = np.column_stack([res.input(n) if n in res.input_names else np.full(res.n_steps, model.u0[i])
+                         for i, n in enumerate(model.input_names)])  # F, zA, zB: applied, or their start values
+    err = np.array([np.abs(np.asarray(step(X[k], U[k], model.p0)[0]).ravel() - X[k + 1])
+                    for k in range(res.n_steps)])
+    return {"max": err.max(axis=1).tolist(), "state": [names[j] for j in err.argmax(axis=1)]}
 
 
 def replay(plant: Plant, record: dict, w: Realization | None) -> Result:
@@ -269,9 +288,9 @@ def print_table4(table: dict) -> None:
 
 
 def plant_bounds_of(cases: dict, plant_kind: str = "fmu") -> dict:
-    """{condition: {case: the worst of plant_bounds over t_1..t_K+1}} for the cases that ran.
+    """{condition: {case: the worst of plant_bounds and prediction_error over the run}} for the cases that ran.
 
-    From each record, or by `replay` (with the record's own seed) for records stored before plant_bounds.
+    From each record, or by `replay` (with the record's own seed) for records stored before these existed.
     """
     plant: Plant | None = None
     out: dict = {}
@@ -280,26 +299,35 @@ def plant_bounds_of(cases: dict, plant_kind: str = "fmu") -> dict:
         for name, record in records.items():
             if record.get("cost") is None:
                 continue
-            bounds = record.get("plant_bounds")
-            if bounds is None:
+            bounds, error = record.get("plant_bounds"), record.get("prediction_error")
+            if bounds is None or error is None:
                 plant = plant or make_plant(plant_kind)
                 seed = record["settings"]["seed"]
-                bounds = plant_bounds(replay(plant, record, noise(seed) if seed is not None else None))
+                res = replay(plant, record, noise(seed) if seed is not None else None)
+                bounds, error = plant_bounds(res), prediction_error(res)
+            k = int(np.argmax(error["max"]))
             out[condition][name] = {"M_max": max(bounds["M_max"]), "purity_min": min(bounds["purity_min"]),
-                                    "violation_max": max(bounds["violation_max"])}
+                                    "violation_max": max(bounds["violation_max"]),
+                                    "prediction_error_max": error["max"][k], "prediction_error_state": error["state"][k],
+                                    "prediction_error_k": k}
     return out
 
 
 def print_plant_bounds(bounds: dict) -> None:
-    """Per case and condition: the plant's largest holdup, smallest purity and largest bound violation."""
+    """Per case and condition: the plant's largest holdup, smallest purity and largest bound violation, and the
+    largest one-step prediction error (its state and step)."""
     conditions = list(bounds)
-    print("Plant at t_1..t_10 against the soft bounds: max M (<= 0.75), min purity (>= 0.95), max violation")
-    print(f"{'case':<16}" + "".join(f"{c + ' max M':>18}{'min purity':>11}{'violation':>10}" for c in conditions))
+    print("Plant at t_1..t_10 against the soft bounds: max M (<= 0.75), min purity (>= 0.95), max violation;"
+          " largest |plant - one Radau element| over a step")
+    print(f"{'case':<16}" + "".join(f"{c + ' max M':>18}{'min purity':>11}{'violation':>10}{'prediction error':>28}"
+                                    for c in conditions))
     for name in D.PAPER_TABLE4:
         cells = [bounds[c].get(name) for c in conditions]
         if any(cells):
-            print(f"{name:<16}" + "".join(f"{b['M_max']:18.4f}{b['purity_min']:11.4f}{b['violation_max']:10.4f}"
-                                          if b else f"{'-':>18}{'':21}" for b in cells))
+            print(f"{name:<16}" + "".join(
+                f"{b['M_max']:18.4f}{b['purity_min']:11.4f}{b['violation_max']:10.4f}"
+                f"{b['prediction_error_max']:9.4f} {b['prediction_error_state']:>11} k={b['prediction_error_k']}"
+                if b else f"{'-':>18}{'':49}" for b in cells))
 
 
 def _run_table4(args: argparse.Namespace) -> int:

@@ -141,12 +141,14 @@ def test_the_plant_bounds_are_stored_and_a_replay_of_the_inputs_gives_them_again
         record = table["cases"][condition]["Tracking"]
         stored = record["plant_bounds"]
         assert len(stored["violation_max"]) == T4.K + 1
-        again = T4.plant_bounds(T4.replay(plant, record, w))
+        res = T4.replay(plant, record, w)
+        again = T4.plant_bounds(res)
         for key in stored:
             assert again[key] == pytest.approx(stored[key], rel=1e-9, abs=1e-12)
+        assert T4.prediction_error(res)["max"] == pytest.approx(record["prediction_error"]["max"], rel=1e-6)
     # the report falls back to the replay for records stored before plant_bounds existed
-    old = {c: {"Tracking": {k: v for k, v in table["cases"][c]["Tracking"].items() if k != "plant_bounds"}}
-           for c in T4.CONDITIONS}
+    old = {c: {"Tracking": {k: v for k, v in table["cases"][c]["Tracking"].items()
+                            if k not in ("plant_bounds", "prediction_error")}} for c in T4.CONDITIONS}
     worst = T4.plant_bounds_of(old)
     for c in T4.CONDITIONS:
         assert worst[c]["Tracking"]["violation_max"] == pytest.approx(
@@ -160,6 +162,9 @@ def test_the_collocation_plant_rows_are_kept_apart_from_the_fmu_rows(tracking_ru
                     "--out", str(out), "--plant", "collocation", "--quiet"]) == 0
     record = json.loads((out / "collocation_plant" / "nominal" / "Tracking.json").read_text())
     assert record["plant_kind"] == "collocation" and record["all_success"]
+    # the authors' plant is the controllers' own element: no prediction error; the FMU integrates the ODE
+    assert max(record["prediction_error"]["max"]) < 1e-9
+    assert max(table["cases"]["nominal"]["Tracking"]["prediction_error"]["max"]) > 1e-4
     assert (out / "nominal" / "Tracking.json").read_text() == fmu_record  # the FMU row is untouched
     # the same controller on the authors' plant: a different closed loop (the FMU integrates the ODE exactly)
     assert record["cost"] != pytest.approx(table["table4"]["nominal"]["Tracking"], abs=1e-6)
