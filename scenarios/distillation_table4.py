@@ -221,6 +221,8 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
     unknown = sorted(set(names or ()) - set(forms))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; valid: {', '.join(forms)}")
+    if plant_kind not in PLANTS:
+        raise OptionError(f"plant kind {plant_kind!r}; valid: {', '.join(PLANTS)}")
     cases_dir = out if plant_kind == "fmu" else out / f"{plant_kind}_plant"
     plant: Plant | None = None  # built on the first case that has to run
     table: dict = {c: {} for c in conditions}

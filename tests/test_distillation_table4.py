@@ -63,9 +63,14 @@ def test_report_runs_nothing_and_names_cases_of_other_settings(tracking_run, tmp
     assert "note: Tracking (uncertain) was computed with max_cpu_time 120.0 (now 60.0)" in capsys.readouterr().err
 
 
-def test_unknown_case_names_are_refused_with_the_valid_ones(tmp_path):
+def test_unknown_case_names_and_plant_kinds_are_refused_with_the_valid_ones(tmp_path):
+    from cosim.errors import OptionError
+
     with pytest.raises(SystemExit, match="unknown case.*valid: Tracking"):
         T4.run_table4(["eMPC-sc 0.42"], tmp_path, seed=7, mapping="literal", max_cpu_time=1.0, N=N_FAST)
+    with pytest.raises(OptionError, match="plant kind 'euler'; valid: fmu, collocation"):
+        T4.run_table4(["Tracking"], tmp_path, seed=7, mapping="literal", max_cpu_time=1.0, N=N_FAST,
+                      plant_kind="euler")
     assert not any(tmp_path.iterdir())
 
 
