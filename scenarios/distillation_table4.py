@@ -328,7 +328,9 @@ def print_plant_bounds(bounds: dict) -> None:
         if any(cells):
             print(f"{name:<16}" + "".join(
                 f"{b['M_max']:18.4f}{b['purity_min']:11.4f}{b['violation_max']:10.4f}"
-                f"{b['prediction_error_max']:9.4f} {b['prediction_error_state']:>11} k={b['prediction_error_k']}"
+                f"{b['prediction_error_max']:9.4f} "
+                + (f"{b['prediction_error_state']:>11} k={b['prediction_error_k']}" if b['prediction_error_max'] > 0
+                   else f"{'':>15}")
                 if b else f"{'-':>18}{'':49}" for b in cells))
 
 
