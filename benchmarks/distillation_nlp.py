@@ -135,7 +135,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate |
     try:
         run_closed_loop(plant, controller, sample_time=D.H, n_steps=steps,
                         disturbances=nominal.realize(steps, D.H, seed=None),
-                        start_values=dict(zip(distillation.definition().state_names, distillation.initial_state())))
+                        start_values=T4.start_values())
     finally:
         plant.close()
     # k >= 1 only: eMPC-sc's k = 0 restarts at its own start; after a failed first solve, k = 1 is cold again

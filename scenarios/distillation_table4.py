@@ -128,8 +128,8 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     t0 = time.perf_counter()
     ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
-    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w, start_values=_x0(),
-                          progress=progress)
+    res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=K + 1, disturbances=w,
+                          start_values=start_values(), progress=progress)
     cost, terms = accumulated_cost(res)
     d = res.diagnostics
     per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
@@ -141,7 +141,7 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
             "prediction_error": prediction_error(res)}
 
 
-def _x0() -> dict[str, float]:
+def start_values() -> dict[str, float]:
     """The paper's initial state by state name (the plant's start values)."""
     return dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
 
@@ -188,7 +188,8 @@ def replay(plant: Plant, record: dict, w: Realization | None) -> Result:
     u = record["u"]
     steps = [(k * D.H, {n: u[n][k] for n in distillation.MANIPULATED}) for k in range(len(u["D1"]))]
     seq = InputSequence(steps, measurement_names=distillation.definition().state_names)
-    return run_closed_loop(plant, seq, sample_time=D.H, n_steps=len(steps), disturbances=w, start_values=_x0())
+    return run_closed_loop(plant, seq, sample_time=D.H, n_steps=len(steps), disturbances=w,
+                           start_values=start_values())
 
 
 def _slug(name: str) -> str:
@@ -310,8 +311,8 @@ def plant_bounds_of(cases: dict, plant_kind: str = "fmu") -> dict:
             k = int(np.argmax(error["max"]))
             out[condition][name] = {"M_max": max(bounds["M_max"]), "purity_min": min(bounds["purity_min"]),
                                     "violation_max": max(bounds["violation_max"]),
-                                    "prediction_error_max": error["max"][k], "prediction_error_state": error["state"][k],
-                                    "prediction_error_k": k}
+                                    "prediction_error_max": error["max"][k],
+                                    "prediction_error_state": error["state"][k], "prediction_error_k": k}
     return out
 
 
@@ -378,8 +379,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="index mapping of the 979 regularization weights (facts Sec. 3.3 (a)/(b))")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
-    parser.add_argument("--plant", choices=PLANTS, default="fmu", help="fmu: our FMU (CVODE, the true process); "
-                        "collocation: the authors' plant, one Radau element per sample (cases under OUT/collocation_plant)")
+    parser.add_argument("--plant", choices=PLANTS, default="fmu",
+                        help="fmu: our FMU (CVODE, the true process); collocation: the authors' plant, one Radau "
+                        "element per sample (cases under OUT/collocation_plant)")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
     parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
                         "stored under --out (and name those computed with other settings)")
