@@ -6,8 +6,6 @@ differences. The manipulated inputs are chosen by the user; the FMU's other inpu
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +18,7 @@ import numpy as np
 from cosim.errors import FMUFileError, VariableError
 from cosim.plants.base import Plant
 from cosim.plants.fmu import check_archive
+from cosim.tempdirs import WorkDir
 from cosim.variables import check_names
 from fmus.model import ModelDefinition, Variable
 
@@ -32,12 +31,13 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
     """
     path = Path(path)
     check_archive(path)
-    unzipdir = Path(tempfile.mkdtemp(prefix="empc-import-"))
+    workdir = WorkDir(prefix="empc-import-")
+    unzipdir = workdir.path
     fmpy.extract(str(path), str(unzipdir))
     try:
         dae = ca.DaeBuilder(path.stem, str(unzipdir), {})
     except RuntimeError as e:
-        shutil.rmtree(unzipdir, ignore_errors=True)
+        workdir.remove()
         raise FMUFileError(f"CasADi cannot import {path.name} as a Model Exchange FMU: {e}") from e
     fmu_inputs = list(dae.u())
     check_names(inputs, fmu_inputs, f"manipulated input of {path.name}")
@@ -66,7 +66,7 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
         rhs=f, time_unit=time_unit, symbolic=symbolic,
     ).with_parameters({n: held.get(n, start(n)) for n in fixed})
     definition._cache["dae"] = dae  # the FmuFunction loads the binary from unzipdir: keep both alive
-    weakref.finalize(definition, shutil.rmtree, unzipdir, True)
+    weakref.finalize(definition, workdir.remove)
     return definition
 
 

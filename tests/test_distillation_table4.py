@@ -134,7 +134,7 @@ def test_plant_bounds_names_the_worst_holdup_purity_and_violation():
     bounds = T4.plant_bounds(res)
     assert bounds["violation_max"] == pytest.approx([0.05, 0.01], abs=1e-12)  # t_0 (x0) is not counted
     assert bounds["M_max"][1] == pytest.approx(0.76)
-    assert min(bounds["purity_min"]) == pytest.approx(float(np.min(D.purities(x0))))  # x0's purities, unchanged
+    assert min(bounds["purity_min"]) == pytest.approx(float(np.asarray(D.purities(x0)).min()))  # x0's purities, unchanged
 
 
 def test_the_plant_bounds_are_stored_and_a_replay_of_the_inputs_gives_them_again(tracking_run, distillation_fmu):

@@ -12,7 +12,6 @@ import os
 import shutil
 import stat
 import subprocess
-import tempfile
 import weakref
 import zipfile
 import zlib
@@ -42,6 +41,7 @@ from fmpy.util import sha256_checksum
 
 from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
                           ValueRangeError, VariableError)
+from cosim.tempdirs import WorkDir
 from cosim.variables import suggest
 
 Interface = Literal["auto", "ModelExchange", "CoSimulation"]
@@ -203,8 +203,9 @@ class FMUPlant:
         self._needs_reinit = False
         self._x = np.zeros(self._nx)
 
-        unzipdir = Path(tempfile.mkdtemp(prefix=f"fmu-{self.path.stem}-"))
-        self._res = _Resources(unzipdir)
+        workdir = WorkDir(prefix=f"fmu-{self.path.stem}-")  # removed on close, or after a crash by the next
+        unzipdir = workdir.path
+        self._res = _Resources(workdir)
         self._finalizer = weakref.finalize(self, self._res.release)
         try:
             _extract(self.path, unzipdir, _needed_at_run_time)  # sources/ only if they must be built
@@ -819,8 +820,9 @@ class _LogBuffer:
 class _Resources:
     """What an FMUPlant owns outside Python (instance, CVODE memory, FMU states, extracted files), for release."""
 
-    def __init__(self, unzipdir: Path) -> None:
-        self.unzipdir = unzipdir
+    def __init__(self, workdir: WorkDir) -> None:
+        self.workdir = workdir
+        self.unzipdir = workdir.path
         self.fmu: FMU2Model | FMU2Slave | FMU3Model | FMU3Slave | None = None
         self.solver: CVodeSolver | None = None
         self.fmu_states: dict[int, tuple[FMUStateHandle, float]] = {}  # id(handle) -> (handle, its time)
@@ -842,7 +844,7 @@ class _Resources:
             with contextlib.suppress(FMICallException):
                 fmu.terminate()
             fmu.freeInstance()
-        shutil.rmtree(self.unzipdir, ignore_errors=True)
+        self.workdir.remove()
 
 
 def _free_solver(solver: CVodeSolver) -> None:

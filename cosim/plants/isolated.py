@@ -12,7 +12,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
-import shutil
 import signal
 import sys
 import tempfile
@@ -29,6 +28,7 @@ from fmpy.util import sha256_checksum
 
 from cosim.errors import CosimError, OptionError, SimulationError
 from cosim.plants.fmu import LOG_LENGTH, FMUPlant, Logger
+from cosim.tempdirs import WorkDir
 
 CLOSE_TIMEOUT = 10.0   # seconds the worker gets to free the FMU and exit before it is killed
 
@@ -78,7 +78,8 @@ class IsolatedPlant:
         self._closed = False
         self.time = 0.0
         # the worker extracts the FMU under a folder of ours, removed here even when the worker could not
-        self._tempdir = tempfile.mkdtemp(prefix=f"isolated-{self.path.stem}-")
+        self._workdir = WorkDir(prefix=f"isolated-{self.path.stem}-")
+        self._tempdir = str(self._workdir.path)
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(child, str(self.path), options, logger is not None,
@@ -88,12 +89,12 @@ class IsolatedPlant:
             self._proc.start()
         except AssertionError as e:  # multiprocessing: "daemonic processes are not allowed to have children"
             self._conn.close()
-            shutil.rmtree(self._tempdir, ignore_errors=True)
+            self._workdir.remove()
             raise OptionError(f"IsolatedPlant({self.path.name}) cannot start its worker process from here: {e}. "
                               f"Run it in the main process or in cosim.sweep.run_sweep's workers") from None
         finally:
             child.close()
-        self._finalizer = weakref.finalize(self, _shutdown, self._conn, self._proc, self._tempdir)
+        self._finalizer = weakref.finalize(self, _shutdown, self._conn, self._proc, self._workdir)
         try:
             info = self._call("opening the FMU (instantiate and initialize)", "open")
         except BaseException:
@@ -270,7 +271,7 @@ def _cause_of_death(exitcode: int | None) -> str:
     return f"exited with code {exitcode}"
 
 
-def _shutdown(conn: Connection, proc: mp.process.BaseProcess, tempdir: str) -> None:
+def _shutdown(conn: Connection, proc: mp.process.BaseProcess, workdir: WorkDir) -> None:
     """Ask the worker to close its plant and exit; kill it if it does not; remove what it extracted."""
     try:
         if proc.is_alive():
@@ -286,7 +287,7 @@ def _shutdown(conn: Connection, proc: mp.process.BaseProcess, tempdir: str) -> N
         if proc.is_alive():
             proc.kill()
             proc.join()
-        shutil.rmtree(tempdir, ignore_errors=True)
+        workdir.remove()
 
 
 # -- the worker ------------------------------------------------------------------------------------------
