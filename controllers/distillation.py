@@ -4,6 +4,8 @@ Resolved as in distillation-facts: the controller manipulates the 8 flows with F
 Lec uses the nominal F (Sec. 3.1); three Ltr: unit-weight quadratic for tracking (3) (Sec. 3.2), the 979
 weights of the regularization (8) on states, inputs and the algebraic y, V, L, y_num, y_den (Sec. 3.3), and
 the smoothed 1-norm of (10)/(11g) with B2 - B2ref (Sec. 3.4; the authors' code has B2 - B1ref, quirk Q2).
+Those two are the code's unit weights; ltr="gershgorin" gives both the paper's x'Qx + u'Ru instead, with the
+regularization weights of the states and inputs on diag(Q, R) (ambiguity A2; README "Table 4").
 Bounds: 0 <= LT, VB <= 10 and D, B >= 0 hard (11e); x >= 0, 0.25 <= M <= 0.75 and the three purities >= 0.95
 soft (11d) at the element ends z_1..z_N. The authors penalize z_0..z_{N-1}: z_0 is the measured state (a
 constant) and z_N, left to their terminal condition, is driven to x_ss by (11f), where the bounds hold.
@@ -38,6 +40,7 @@ DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
 OMEGAS = (1.0, 0.75, 0.5, 0.25)
 CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (README)
 WeightMapping = Literal["literal", "semantic"]
+LtrWeights = Literal["unit", "gershgorin"]
 
 PAPER_TABLE4 = {  # case: (nominal, w/ uncertainty), Table 4
     "Tracking": (-20.903, -20.736),
@@ -84,6 +87,20 @@ def descent_cost(x: ca.SX, u: ca.SX) -> ca.SX:
     """
     a = ca.vertcat(x - X_SS, u - U_SS)
     return ca.sum1(ca.sqrt(a ** 2 + SMT ** 2) - SMT)
+
+
+def gershgorin_cost(mapping: WeightMapping = "literal") -> ca.Function:
+    """The paper's Ltr = (x - x_ss)'Q(x - x_ss) + (u - u_ss)'R(u - u_ss), diag(Q, R) the Gershgorin weights.
+
+    Sec. 6.2: "these weights are on the diagonals of matrices Q and R"; they are the regularization weights
+    of the 246 states and 8 inputs (the algebraic quantities of (8) have no place in Q, R).
+    """
+    w = regularization_weights(mapping)
+    q = np.concatenate([w[n] for n in ("x1A", "x1B", "M1", "x2A", "x2B", "M2")])  # the order of the states
+    r = np.concatenate([w[n] for n in dist.MANIPULATED])
+    x, u = ca.SX.sym("x", dist.N_STATES), ca.SX.sym("u", len(dist.MANIPULATED))
+    Ltr = ca.dot(ca.DM(q), (x - X_SS) ** 2) + ca.dot(ca.DM(r), (u - U_SS) ** 2)
+    return ca.Function("Ltr_gershgorin", [x, u], [Ltr])
 
 
 def algebraic(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
@@ -209,11 +226,22 @@ def first_solve_options(max_cpu_time: float = 1800.0) -> SolverOptions:
                    warm_start_push=default.warm_start_push)
 
 
-def table4_formulations(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:
+def ltr_costs(ltr: LtrWeights = "unit", mapping: WeightMapping = "literal") -> tuple[Fm.StageCost, Fm.StageCost]:
+    """(Ltr of tracking (3), Ltr of (10)/(11g)): the code's unit weights, or the paper's Gershgorin x'Qx + u'Ru."""
+    if ltr == "unit":
+        return tracking_cost, descent_cost
+    if ltr == "gershgorin":
+        Ltr = gershgorin_cost(mapping)
+        return Ltr, Ltr
+    raise ValueError(f"Ltr weights {ltr!r}; valid: 'unit' (the authors' code), 'gershgorin' (the paper's text)")
+
+
+def table4_formulations(mapping: WeightMapping = "literal", ltr: LtrWeights = "unit") -> list[Fm.Formulation]:
     """The rows of Table 4 in the paper's order, each with its own Ltr (module docstring)."""
     reg = regularization(mapping)
-    return [Fm.tracking(tracking_cost), *(Fm.regularized(w, reg) for w in OMEGAS),
-            *(Fm.stabilizing(d, descent_cost) for d in DELTAS), Fm.economic()]
+    tracking_ltr, descent_ltr = ltr_costs(ltr, mapping)
+    return [Fm.tracking(tracking_ltr), *(Fm.regularized(w, reg) for w in OMEGAS),
+            *(Fm.stabilizing(d, descent_ltr) for d in DELTAS), Fm.economic()]
 
 
 def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation]:

@@ -17,7 +17,7 @@ import numpy as np
 
 from cosim.errors import FMUFileError, VariableError
 from cosim.plants.base import Plant
-from cosim.plants.fmu import check_archive
+from cosim.plants.archive import check_archive
 from cosim.tempdirs import WorkDir
 from cosim.variables import check_names
 from fmus.model import ModelDefinition, Variable

@@ -8,7 +8,8 @@ settings skips it. The first solve of Economic and eMPC-sc (one NLP at k = 0, wh
 reached by continuation from eMPC-reg (D.economic_first_solve), once, and stored under --out as well.
 `--plant collocation` closes the loops on the authors' own plant (one Radau element per sample) instead of the
 FMU, to separate the plant's discretization from the controllers. Both print the plant's holdups and purities
-against their bounds.
+against their bounds. `--ltr gershgorin` gives Tracking and eMPC-sc the paper's Ltr = x'Qx + u'Ru with the
+Gershgorin weights instead of the authors' code's unit weights (ambiguity A2).
 """
 from __future__ import annotations
 
@@ -43,6 +44,8 @@ K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
 CONDITIONS = ("nominal", "uncertain")
 PLANTS = ("fmu", "collocation")
+LTR_WEIGHTS = ("unit", "gershgorin")
+SETTINGS_ADDED = {"ltr": "unit"}  # settings recorded since a later session, with the value older cases used
 
 
 def steady_state() -> SteadyState:
@@ -192,6 +195,11 @@ def replay(plant: Plant, record: dict, w: Realization | None) -> Result:
                            start_values=start_values())
 
 
+def stored_settings(record: dict) -> dict:
+    """A stored case's settings, completed with SETTINGS_ADDED where it predates a setting."""
+    return {**SETTINGS_ADDED, **record.get("settings", {})}
+
+
 def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "_", name).strip("_")
 
@@ -208,7 +216,7 @@ def make_plant(kind: str) -> Plant:
 
 def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_cpu_time: float,
                N: int = D.N, conditions: tuple[str, ...] = CONDITIONS, quiet: bool = False,
-               report_only: bool = False, plant_kind: str = "fmu") -> dict:
+               report_only: bool = False, plant_kind: str = "fmu", ltr: str = "unit") -> dict:
     """The chosen Table 4 rows (default all) under `conditions`; finished cases are read back, not rerun.
 
     Returns {"table4": {condition: {case: cost}}, "cases": {condition: {case: record}}, "stale": {condition:
@@ -217,14 +225,18 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
     (cosim.progress; off with `quiet` or $COSIM_QUIET). `report_only`: run nothing; stored cases of other
     settings are returned with their differences in "stale", missing ones are left out. `plant_kind`: see
     make_plant; the collocation plant's cases are kept under out/collocation_plant (the first solve is shared).
+    `ltr`: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); "gershgorin" cases go under .../ltr_gershgorin.
     """
-    forms = {f.name: f for f in D.table4_formulations(mapping)}
+    if ltr not in LTR_WEIGHTS:
+        raise OptionError(f"Ltr weights {ltr!r}; valid: {', '.join(LTR_WEIGHTS)}")
+    forms = {f.name: f for f in D.table4_formulations(mapping, ltr)}
     unknown = sorted(set(names or ()) - set(forms))
     if unknown:
         raise SystemExit(f"unknown case(s) {unknown}; valid: {', '.join(forms)}")
     if plant_kind not in PLANTS:
         raise OptionError(f"plant kind {plant_kind!r}; valid: {', '.join(PLANTS)}")
     cases_dir = out if plant_kind == "fmu" else out / f"{plant_kind}_plant"
+    cases_dir = cases_dir if ltr == "unit" else cases_dir / f"ltr_{ltr}"
     plant: Plant | None = None  # built on the first case that has to run
     table: dict = {c: {} for c in conditions}
     cases: dict = {c: {} for c in conditions}
@@ -233,15 +245,15 @@ def run_table4(names: list[str] | None, out: Path, seed: int, mapping: str, max_
         w = noise(seed) if condition == "uncertain" else None
         for name in names or list(forms):
             solver = D.solver_options(forms[name], max_cpu_time)
-            settings = run_settings(solver, N, mapping, max_cpu_time, seed if w is not None else None)
+            settings = {**run_settings(solver, N, mapping, max_cpu_time, seed if w is not None else None), "ltr": ltr}
             path = cases_dir / condition / f"{_slug(name)}.json"
             record = json.loads(path.read_text()) if path.exists() else None
             if report_only and record is None:
                 continue
-            if report_only and record.get("settings") != settings:
-                stored = record.get("settings", {})
+            if report_only and stored_settings(record) != settings:
+                stored = stored_settings(record)
                 stale[condition][name] = {k: [stored.get(k), v] for k, v in settings.items() if stored.get(k) != v}
-            elif record is None or record.get("settings") != settings:
+            elif record is None or stored_settings(record) != settings:
                 start, start_record = None, None
                 if forms[name].omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
                     start, start_record = economic_start(out, max_cpu_time, N, mapping)
@@ -339,8 +351,8 @@ def _run_table4(args: argparse.Namespace) -> int:
     conditions = tuple(args.conditions.split(","))
     out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
                      args.max_cpu_time, args.N, conditions, quiet=args.quiet, report_only=args.report,
-                     plant_kind=args.plant)
-    print(f"plant: {args.plant}")
+                     plant_kind=args.plant, ltr=args.ltr)
+    print(f"plant: {args.plant}; Ltr of Tracking and eMPC-sc: {args.ltr} weights")
     print_table4(out["table4"])
     bounds = plant_bounds_of(out["cases"], args.plant)
     print_plant_bounds(bounds)
@@ -382,6 +394,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plant", choices=PLANTS, default="fmu",
                         help="fmu: our FMU (CVODE, the true process); collocation: the authors' plant, one Radau "
                         "element per sample (cases under OUT/collocation_plant)")
+    parser.add_argument("--ltr", choices=LTR_WEIGHTS, default="unit",
+                        help="Ltr of Tracking and eMPC-sc: unit (the authors' code) or gershgorin (the paper's "
+                        "x'Qx + u'Ru; cases under OUT/ltr_gershgorin)")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
     parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
                         "stored under --out (and name those computed with other settings)")

@@ -71,6 +71,33 @@ def test_regularization_weights_semantic_mapping():
             np.testing.assert_array_equal(w[f"x{c}{j}"][1:40], w[f"y{c}{j}"][:39])
 
 
+@pytest.mark.parametrize("mapping", ["literal", "semantic"])
+def test_gershgorin_ltr_puts_the_state_and_input_weights_on_diag_q_r(mapping):
+    w, Ltr = D.regularization_weights(mapping), D.gershgorin_cost(mapping)
+    x, u = D.X_SS.copy(), D.U_SS.copy()
+    assert float(Ltr(x, u)) == 0.0
+    names = dist.definition().state_names
+    for state, weight in (("col2.M[41]", w["M2"][40]), ("col1.xB[3]", w["x1B"][2]), ("col2.xA[1]", w["x2A"][0])):
+        dx = np.zeros_like(x)
+        dx[names.index(state)] = 0.1
+        assert float(Ltr(x + dx, u)) == pytest.approx(0.01 * weight, rel=1e-12)
+    du = np.zeros_like(u)
+    du[dist.MANIPULATED.index("D2")] = 2.0
+    assert float(Ltr(x, u + du)) == pytest.approx(4 * w["D2"][0], rel=1e-12)
+
+
+def test_table4_rows_take_the_chosen_ltr_weights():
+    unit, gershgorin = ({f.name: f for f in D.table4_formulations(ltr=ltr)} for ltr in ("unit", "gershgorin"))
+    assert unit["Tracking"].Ltr is D.tracking_cost and unit["eMPC-sc 0.9"].Ltr is D.descent_cost
+    x, u = ca.DM(D.X_SS * 1.01), ca.DM(D.U_SS)
+    expected = float(D.gershgorin_cost()(x, u))
+    assert float(gershgorin["Tracking"].Ltr(x, u)) == float(gershgorin["eMPC-sc 0.01"].Ltr(x, u)) == expected
+    assert float(gershgorin["eMPC-reg 50%"].Ltr(x, u)) == float(unit["eMPC-reg 50%"].Ltr(x, u))  # (8): the 979
+    assert gershgorin["Economic"].Ltr is None
+    with pytest.raises(ValueError, match="'unit'.*'gershgorin'"):
+        D.ltr_costs("diagonal")
+
+
 def test_problem_bounds_and_sizes():
     pb = D.problem(N=2)
     np.testing.assert_array_equal(pb.u_lb, np.zeros(8))

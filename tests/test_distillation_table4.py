@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from controllers import distillation as D
+from cosim.errors import OptionError
 from scenarios import distillation_table4 as T4
 
 N_FAST = 3
@@ -64,7 +65,6 @@ def test_report_runs_nothing_and_names_cases_of_other_settings(tracking_run, tmp
 
 
 def test_unknown_case_names_and_plant_kinds_are_refused_with_the_valid_ones(tmp_path):
-    from cosim.errors import OptionError
 
     with pytest.raises(SystemExit, match="unknown case.*valid: Tracking"):
         T4.run_table4(["eMPC-sc 0.42"], tmp_path, seed=7, mapping="literal", max_cpu_time=1.0, N=N_FAST)
@@ -174,3 +174,23 @@ def test_the_collocation_plant_rows_are_kept_apart_from_the_fmu_rows(tracking_ru
     # the same controller on the authors' plant: a different closed loop (the FMU integrates the ODE exactly)
     assert record["cost"] != pytest.approx(table["table4"]["nominal"]["Tracking"], abs=1e-6)
     assert "plant: collocation" in capsys.readouterr().out
+
+
+def test_gershgorin_rows_are_kept_apart_and_older_records_count_as_unit_weights(tracking_run, tmp_path):
+    out, table = tracking_run
+    record = json.loads((out / "nominal" / "Tracking.json").read_text())
+    assert record["settings"]["ltr"] == "unit"
+    old = tmp_path / "old"  # a case stored before the setting existed is not rerun
+    (old / "nominal").mkdir(parents=True)
+    del record["settings"]["ltr"]
+    (old / "nominal" / "Tracking.json").write_text(json.dumps(record))
+    again = T4.run_table4(["Tracking"], old, seed=7, mapping="literal", N=N_FAST, conditions=("nominal",),
+                          max_cpu_time=record["settings"]["max_cpu_time"], report_only=True)
+    assert again["stale"] == {"nominal": {}} and again["table4"]["nominal"] == {"Tracking": record["cost"]}
+    assert T4.main(["--table4", "--cases", "Tracking", "--conditions", "nominal", "--N", str(N_FAST),
+                    "--out", str(out), "--ltr", "gershgorin", "--quiet"]) == 0
+    gershgorin = json.loads((out / "ltr_gershgorin" / "nominal" / "Tracking.json").read_text())
+    assert gershgorin["settings"]["ltr"] == "gershgorin" and gershgorin["all_success"]
+    assert gershgorin["cost"] != pytest.approx(table["table4"]["nominal"]["Tracking"], abs=1e-6)
+    with pytest.raises(OptionError, match="Ltr weights 'diag'; valid: unit, gershgorin"):
+        T4.run_table4(["Tracking"], out, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST, ltr="diag")

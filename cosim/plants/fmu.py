@@ -1,7 +1,8 @@
 """`FMUPlant`: any FMI 2.0 or 3.0 FMU (Model Exchange or Co-Simulation) as a `Plant`, driven by FMPy's classes.
 
 Model Exchange FMUs are integrated with FMPy's CVODE (`fmpy.sundials.CVodeSolver`) with time, state and step
-events; Co-Simulation FMUs are advanced with `doStep`. Files are checked before anything is extracted.
+events; Co-Simulation FMUs are advanced with `doStep`. The file itself is checked before anything is
+extracted (`cosim.plants.archive`).
 """
 from __future__ import annotations
 
@@ -9,29 +10,23 @@ import contextlib
 import ctypes
 import math
 import os
-import shutil
-import stat
-import subprocess
 import weakref
-import zipfile
-import zlib
 from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Callable, Iterator, Literal, Mapping, Sequence
 
 import numpy as np
 import fmpy.fmi2
 import fmpy.fmi3
-from fmpy import calloc, extract, free, platform, platform_tuple, sharedLibraryExtension
-from fmpy.build import build_platform_binary
+from fmpy import calloc, free, platform
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2LastSuccessfulTime, fmi2Terminated)
 from fmpy.fmi3 import FMU3Model, FMU3Slave
 from fmpy.logging import addLoggerProxy
-from fmpy.model_description import InterfaceType, ModelDescription, ModelVariable, read_model_description
+from fmpy.model_description import InterfaceType, ModelDescription, ModelVariable
 from fmpy.simulation import settable_in_initialization_mode, settable_in_instantiated
 from fmpy.sundials import CVodeSolver
 from fmpy.sundials.cvode import CVodeFree
@@ -41,6 +36,8 @@ from fmpy.util import sha256_checksum
 
 from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
                           ValueRangeError, VariableError)
+from cosim.plants.archive import (check_archive, ensure_binary, extract_entries, needed_at_run_time, platforms,
+                                  read_description)
 from cosim.tempdirs import WorkDir
 from cosim.variables import suggest
 
@@ -48,7 +45,6 @@ Interface = Literal["auto", "ModelExchange", "CoSimulation"]
 Logger = Callable[[str], None]
 FMUStateHandle = ctypes.c_void_p  # fmi2FMUstate / fmi3FMUState as fmpy returns them
 
-SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
 MAX_NUM_STEPS = 100_000       # CVODE internal steps per communication interval (fmpy's default is 500)
 LOG_LENGTH = 20               # FMU log messages kept for error reports
 _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
@@ -110,7 +106,7 @@ def describe(path: str | os.PathLike) -> str:
     """
     path = Path(path)
     names = check_archive(path)
-    md = _read_model_description(path)
+    md = read_description(path)
     lines = [f"{path.name}: {md.modelName} (FMI {md.fmiVersion}, {md.generationTool or 'unknown tool'})"]
     if md.description:
         lines.append(f"  {md.description}")
@@ -119,7 +115,7 @@ def describe(path: str | os.PathLike) -> str:
         if itf is not None:
             lines.append(f"  {kind}: modelIdentifier={itf.modelIdentifier} "
                          f"canGetAndSetFMUstate={itf.canGetAndSetFMUstate}")
-    lines.append(f"  platforms: {', '.join(_platforms(names)) or 'none'}")
+    lines.append(f"  platforms: {', '.join(platforms(names)) or 'none'}")
     lines.append(f"  continuous states: {md.numberOfContinuousStates}, "
                  f"event indicators: {md.numberOfEventIndicators}")
     if md.defaultExperiment is not None:
@@ -171,7 +167,7 @@ class FMUPlant:
             raise OptionError(f"max_step={max_step!r}; it must be positive or None")
         self.path = Path(path)
         names = check_archive(self.path)
-        self.model_description: ModelDescription = _read_model_description(self.path)
+        self.model_description: ModelDescription = read_description(self.path)
         md = self.model_description
         self.fmi_version: str = md.fmiVersion
         self.interface: str = _choose_interface(self.path, md, interface)
@@ -208,8 +204,8 @@ class FMUPlant:
         self._res = _Resources(workdir)
         self._finalizer = weakref.finalize(self, self._res.release)
         try:
-            _extract(self.path, unzipdir, _needed_at_run_time)  # sources/ only if they must be built
-            self._library = _ensure_binary(self.path, md, self._identifier, unzipdir, names)
+            extract_entries(self.path, unzipdir, needed_at_run_time)  # sources/ only if they must be built
+            self._library = ensure_binary(self.path, md, self._identifier, unzipdir, names)
             self.reset()
         except BaseException:
             self.close()
@@ -874,88 +870,6 @@ def _converted(type_: str, value: float) -> float | int | bool:
     return int(value)
 
 
-def check_archive(path: Path) -> list[str]:
-    """Refuse a missing, unreadable or truncated file, a non-zip, or any entry that could land outside the
-    extraction folder; return the entry names."""
-    if not path.exists():
-        raise FMUFileError(f"FMU file {str(path)!r} does not exist")
-    if path.is_dir():
-        raise FMUFileError(f"FMU {str(path)!r} is a directory; give the .fmu file itself (a zip archive), "
-                           f"not an extracted FMU folder")
-    if not path.is_file():
-        raise FMUFileError(f"FMU {str(path)!r} is not a regular file (an .fmu is a zip archive)")
-    if not os.access(path, os.R_OK):
-        raise FMUFileError(f"FMU file {str(path)!r} is not readable by this process (mode "
-                           f"{stat.filemode(path.stat().st_mode)}, owner uid {path.stat().st_uid}); it must be "
-                           f"readable, e.g. chmod u+r")
-    try:
-        with open(path, "rb") as f:
-            head = f.read(4)
-    except OSError as e:
-        raise FMUFileError(f"FMU file {str(path)!r} cannot be read: {e}") from e
-    if not zipfile.is_zipfile(path):
-        if head == b"PK\x03\x04":
-            raise FMUFileError(f"{str(path)!r} is truncated or corrupt: it starts like a zip archive but has no "
-                               f"central directory at its end ({path.stat().st_size} bytes); copy or build the FMU "
-                               f"again")
-        raise FMUFileError(f"{str(path)!r} is not an FMU: not a zip archive")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            infos = zf.infolist()
-    except (zipfile.BadZipFile, OSError) as e:
-        raise FMUFileError(f"{str(path)!r}: cannot read the zip archive: {e}") from e
-    for info in infos:
-        name = info.filename
-        parts = PurePosixPath(name).parts
-        if name.startswith("/") or "\\" in name or (len(name) > 1 and name[1] == ":"):
-            raise FMUFileError(f"{path}: unsafe entry {name!r} (absolute path or drive letter); nothing extracted")
-        if ".." in parts:
-            raise FMUFileError(f"{path}: unsafe entry {name!r} points outside the FMU folder; nothing extracted")
-        if stat.S_ISLNK(info.external_attr >> 16):
-            raise FMUFileError(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
-    names = [i.filename for i in infos]
-    if "modelDescription.xml" not in names:
-        raise FMUFileError(f"{path}: no modelDescription.xml at the top level of the archive")
-    return names
-
-
-def _extract(path: Path, unzipdir: Path, include: Callable[[str], bool]) -> None:
-    """fmpy's extract, with a corrupt entry (bad CRC, broken deflate stream) an FMUFileError naming the file."""
-    try:
-        extract(path, unzipdir, include=include)
-    except (zipfile.BadZipFile, zlib.error, EOFError) as e:
-        raise FMUFileError(f"{path}: the archive is corrupt, extracting {_bad_entry(path, include) or 'it'} "
-                           f"failed: {e}; copy or build the FMU again") from e
-    except OSError as e:
-        raise FMUFileError(f"{path}: extracting to {unzipdir} failed: {e}") from e
-
-
-def _bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
-    """The first entry (of those `include` selects) that cannot be read back intact, as 'entry NAME'."""
-    with zipfile.ZipFile(path) as zf:
-        for info in zf.infolist():
-            if include(info.filename) and not info.is_dir():
-                try:
-                    with zf.open(info) as f:
-                        while f.read(1 << 20):
-                            pass
-                except (zipfile.BadZipFile, zlib.error, EOFError):
-                    return f"entry {info.filename!r}"
-    return None
-
-
-def _read_model_description(path: Path) -> ModelDescription:
-    """fmpy's read_model_description (schema-validated) with errors naming the file; FMI 2.0 and 3.x only."""
-    try:
-        md = read_model_description(path, validate=True)
-    except Exception as e:  # lxml syntax errors, fmpy ValidationError and plain Exception all land here
-        raise FMUFileError(f"{path}: invalid modelDescription.xml: {e}") from e
-    if not (md.fmiVersion == "2.0" or md.fmiVersion.startswith("3.")):
-        raise FMUFileError(f"{path}: fmiVersion={md.fmiVersion!r} is not supported; supported FMI versions: "
-                           f"{', '.join(SUPPORTED_FMI_VERSIONS)}")
-    return md
-
-
 def _interface_of(md: ModelDescription, kind: str) -> InterfaceType | None:
     return md.modelExchange if kind == "ModelExchange" else md.coSimulation
 
@@ -969,45 +883,6 @@ def _choose_interface(path: Path, md: ModelDescription, requested: Interface) ->
     if requested not in offered:
         raise OptionError(f"interface={requested!r}, but {path.name} offers only {', '.join(offered)}")
     return requested
-
-
-def _platforms(names: Sequence[str]) -> list[str]:
-    """The binaries/<platform> folders holding a file, plus 'sources' when C sources are present."""
-    found = sorted({n.split("/")[1] for n in names
-                    if n.startswith("binaries/") and n.count("/") >= 2 and not n.endswith("/")})
-    if any(n.startswith("sources/") and n.endswith((".c", ".cpp")) for n in names):
-        found.append("sources")
-    return found
-
-
-def _ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: Path, names: list[str]) -> Path:
-    """The shared library for this platform, built from `sources/` with fmpy (CMake) when it is missing."""
-    folder = platform_tuple if not md.fmiVersion.startswith("2.") else platform
-    library = unzipdir / "binaries" / folder / f"{identifier}{sharedLibraryExtension}"
-    if library.is_file():
-        return library
-    have = ", ".join(_platforms(names)) or "none"
-    if md.buildConfigurations and any(n.startswith("sources/") for n in names):
-        _extract(path, unzipdir, lambda n: n.startswith("sources/"))
-    if not md.buildConfigurations or not (unzipdir / "sources").is_dir():
-        raise FMUPlatformError(f"{path}: no binary for this platform (binaries/{folder}/{library.name}); the FMU "
-                               f"has: {have}")
-    if shutil.which("cmake") is None:
-        raise FMUPlatformError(f"{path}: no binary for binaries/{folder}; it has sources, but building them needs "
-                               f"cmake on PATH (pip install cmake) and a C compiler. The FMU has: {have}")
-    try:
-        build_platform_binary(unzipdir)
-    except (subprocess.CalledProcessError, OSError) as e:
-        raise FMUPlatformError(f"{path}: building binaries/{folder} from sources with fmpy/cmake failed: {e}") from e
-    if not library.is_file():
-        raise FMUPlatformError(f"{path}: building from sources did not produce binaries/{folder}/{library.name}")
-    return library
-
-
-def _needed_at_run_time(name: str) -> bool:
-    """The archive entries an instance may use: binaries, resources and the model description (not sources/,
-    documentation/, ...; FMI 3 keeps extra/ for tools, also skipped)."""
-    return name.startswith(("binaries/", "resources/")) or name == "modelDescription.xml"
 
 
 def _state_names(md: ModelDescription) -> tuple[str, ...]:
