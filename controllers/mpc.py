@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 
 from controllers.formulations import Formulation
-from controllers.ocp import CollocationOCP, Iterate, OCPProblem, Outcome, Plan
+from controllers.ocp import CollocationOCP, Iterate, IterationCallback, OCPProblem, Outcome, Plan
 from cosim.errors import ControllerError, OptionError
 
 DESCENT_TOL = 1e-6  # descent certificate tolerance: 100 x IPOPT tol, which bounds the violation of (11g)
@@ -27,12 +27,14 @@ class MPC:
     "fallback"; before any successful solve, `safe_input` is applied, or ControllerError is raised.
     `start`: the warm start of the first solve (after every reset), e.g. another formulation's solution
     from `controllers.continuation` (`CollocationOCP.adopt` fits it in); None: the OCP's cold guess.
+    `iteration_callback(w, f)`: sees every IPOPT iterate (CollocationOCP).
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, *,
                  safe_input: np.ndarray | None = None, descent_tol: float = DESCENT_TOL,
-                 measurements: Sequence[str] | None = None, start: Iterate | None = None) -> None:
-        self.ocp = CollocationOCP(problem, formulation)
+                 measurements: Sequence[str] | None = None, start: Iterate | None = None,
+                 iteration_callback: IterationCallback | None = None) -> None:
+        self.ocp = CollocationOCP(problem, formulation, iteration_callback=iteration_callback)
         self._start = None if start is None else self.ocp.adopt(start)
         self.formulation = formulation
         self.input_names: tuple[str, ...] = tuple(problem.model.input_names)

@@ -23,6 +23,7 @@ from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
 StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
+IterationCallback = Callable[[np.ndarray, float], None]  # (w, f) of every IPOPT iterate
 SUCCESS = "Solve_Succeeded"
 ACCEPTABLE = "Solved_To_Acceptable_Level"
 
@@ -202,6 +203,35 @@ class _Builder:
         return sum(len(b) for b in self.lbg)
 
 
+class _IterationObserver(ca.Callback):
+    """IPOPT's iteration callback as a casadi Callback: hands (w, f) of every iterate to a Python callable."""
+
+    def __init__(self, callback: IterationCallback, n_w: int, n_g: int) -> None:
+        ca.Callback.__init__(self)
+        self._callback, self._sizes = callback, {"x": n_w, "lam_x": n_w, "g": n_g, "lam_g": n_g, "f": 1}
+        self.construct("iteration_observer", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = self._sizes.get(ca.nlpsol_out(i), 0)
+        return ca.Sparsity.dense(n) if n else ca.Sparsity(0, 0)
+
+    def eval(self, arg: list) -> list:
+        self._callback(np.asarray(arg[0]).ravel().copy(), float(arg[ca.nlpsol_out().index("f")]))
+        return [0]
+
+
 class CollocationOCP:
     """The NLP of one formulation, transcribed once; `solve` takes x_k, a guess and the (11g) data.
 
@@ -209,11 +239,14 @@ class CollocationOCP:
     then the endpoint slacks and, for eMPC-sc, S. Ltr: the formulation's own, else the problem's.
     Constraints per element: collocation, then soft bounds; then endpoint and (11g). Two IPOPT instances
     share the derivative functions: `cold_solver` (first solve) and `solver` (every warm-started solve). The
-    Jacobian of the dense row (11g) is formed on its own.
+    Jacobian of the dense row (11g) is formed on its own. `iteration_callback(w, f)`, when given, sees
+    every IPOPT iterate of both (e.g. to trace where a solve's iterations go).
     """
 
-    def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3) -> None:
+    def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3,
+                 iteration_callback: IterationCallback | None = None) -> None:
         self.problem, self.formulation, self.degree = problem, formulation, degree
+        self._observer = iteration_callback
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)
         self.Ltr: StageCost = formulation.Ltr or problem.Ltr
@@ -294,12 +327,19 @@ class CollocationOCP:
         jac = ca.vertcat(ca.jacobian(g_sparse, w), ca.jacobian(g_sc, w))
         jac_g = ca.Function("nlp_jac_g", [w, p], [nlp["g"], jac], ["x", "p"], ["g", "jac_g_x"])
         base = {"print_time": False, "record_time": True, "error_on_fail": False, "jac_g": jac_g}
+        if self._observer is not None:  # kept on self: casadi holds the callback by reference only
+            self._observer = _IterationObserver(self._observer, w.numel(), nlp["g"].numel())
+            base["iteration_callback"] = self._observer
         cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
         shared = {"grad_f": cold.get_function("nlp_grad_f")}
         if cold.has_function("nlp_hess_l"):  # absent under a quasi-Newton Hessian approximation
             shared["hess_lag"] = cold.get_function("nlp_hess_l")
         warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, **shared, "ipopt": self.problem.solver.ipopt(warm=True)})
         return cold, warm
+
+    def input_indices(self) -> np.ndarray:
+        """Where v_0 ... v_{N-1} sit in w: an (N, nu) index array."""
+        return self._iw[:, :self.nu]
 
     def params(self, x: np.ndarray, sc: tuple[float, float] | None = None) -> np.ndarray:
         """NLP parameters: x_k, then (V_{k-1}, Ltr(x_{k-1}, u_{k-1})) for eMPC-sc (zeros when dropped)."""

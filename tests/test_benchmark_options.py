@@ -1,8 +1,10 @@
-"""The distillation benchmark's --variant: parsing and how a variant changes the solver settings."""
+"""The distillation benchmarks' helpers: --variant parsing and settings; the iterate trace's settling points."""
 import argparse
 
+import numpy as np
 import pytest
 
+from benchmarks.distillation_iterates import settled_at, trace_summary
 from benchmarks.distillation_nlp import _variant, with_variant
 from controllers.ocp import SolverOptions
 
@@ -25,3 +27,18 @@ def test_variant_sets_fields_and_adds_ipopt_options():
     assert s.extra == {"neg_curv_test_tol": 1e-11, "mumps_pivot_order": 6}
     assert s.ipopt(warm=True)["mumps_pivot_order"] == 6 and s.ipopt(warm=True)["mu_init"] == 1e-4
     assert with_variant(own, {}) == own
+
+
+def test_settled_at_is_the_first_iteration_that_stays_within():
+    assert settled_at(np.array([1.0, 0.1, 0.5, 0.01, 0.0]), 0.2) == 3  # 0.1 is within, but 0.5 follows
+    assert settled_at(np.array([0.0, 0.0]), 0.1) == 0
+
+
+def test_trace_summary_tells_a_settled_objective_from_a_moving_plan():
+    # five iterates of a two-element, one-input plan: the objective settles at iteration 1, v_0 at 2, v_1 at 4
+    f = [-10.0, -11.0, -11.0, -11.0, -11.0]
+    u = [[0.0, 0.0], [0.5, 0.3], [1.0, 0.6], [1.0, 0.9], [1.0, 1.0]]
+    s = trace_summary([(fj, np.array(uj, dtype=float).reshape(2, 1)) for fj, uj in zip(f, u)])
+    assert s["iterates"] == 5 and s["objective_settled_at"] == 1
+    assert s["v0_settled_at_0.01"] == 2 and s["plan_settled_at_0.01"] == 4
+    assert s["plan_move_after_objective_settled"] == pytest.approx(0.7)

@@ -81,6 +81,24 @@ def test_solver_is_built_once():
     assert ctrl.ocp.cold_solver is cold and ctrl.ocp.solver is warm
 
 
+def test_iteration_callback_sees_every_iterate_of_every_solve():
+    seen: list[tuple[np.ndarray, float]] = []
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5), iteration_callback=lambda w, f: seen.append((w, f)))
+    plant = CollocationPlant(cstr.definition(), C.H)
+    plant.reset(dict(zip(plant.state_names, C.X0)))
+    for k in range(3):  # the cold solve, then two warm ones
+        n_seen = len(seen)
+        u, d = ctrl.control(k, k * C.H, plant.get_state())
+        assert len(seen) - n_seen >= d["iterations"] + 1  # iterations 0 ... n (IPOPT may report more)
+        w_last, f_last = seen[-1]
+        assert w_last.shape == (ctrl.ocp.n_w,) and w_last[:1] == pytest.approx(u, abs=1e-6)
+        # the returned point is projected onto the original bounds (honor_original_bounds): its L1 slacks,
+        # up to 1e-8 below zero in the last iterate, times rho = 1e4, move the objective by ~1e-4
+        assert f_last == pytest.approx(d["objective"], rel=1e-4)
+        plant.set_inputs(dict(zip(plant.input_names, u)))
+        plant.advance((k + 1) * C.H)
+
+
 def test_failed_first_solve_applies_the_safe_input():
     problem = C.problem(N=N_SHORT, solver=SolverOptions(max_iter=1))
     ctrl = MPC(problem, F.economic(), safe_input=C.U_SS)

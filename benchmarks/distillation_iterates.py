@@ -1,0 +1,121 @@
+"""Benchmark: where a warm eMPC-sc step of the distillation train spends its IPOPT iterations.
+
+Runs eMPC-sc (delta 0.9, N = 25) in closed loop on the FMU plant from the stored first solve, records every
+IPOPT iterate of each warm step (CollocationOCP's iteration callback) and reports, per step, at which
+iteration the objective, the applied input v_0 and the whole input plan come within given distances of
+their final values. An objective that settles long before the plan does marks a flat optimum: the
+iterations go to moving the plan along directions that barely change the cost.
+
+    python benchmarks/distillation_iterates.py --start-dir results/table4 [--steps 2] [--delta 0.9] [--json FILE]
+
+--start-dir: the --out of scenarios/distillation_table4.py, where its first solve is stored (else computed
+there, 16 min).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from controllers import distillation as D
+from controllers import formulations as F
+from controllers.mpc import MPC
+from cosim.disturbances import DisturbanceModel, InputDisturbance
+from cosim.master import run_closed_loop
+from cosim.plants.fmu import FMUPlant
+from fmus import build, distillation
+from scenarios import distillation_table4 as T4
+
+OBJECTIVE_RTOL = 1e-4   # |f_j - f*| <= 1e-4 |f*|: the cost is settled
+INPUT_ATOLS = (1e-2, 1e-3)  # |v - v*|_inf [kmol/min]: the inputs are settled
+
+
+class _Traced:
+    """Wraps an MPC: opens one trace per solve, filled by the iteration callback with (f, inputs of every element)."""
+
+    def __init__(self, mpc: MPC, traces: list[list[tuple[float, np.ndarray]]]):
+        self.mpc, self.traces = mpc, traces
+        self.input_names, self.measurement_names = mpc.input_names, mpc.measurement_names
+
+    def reset(self) -> None:
+        self.mpc.reset()
+
+    def control(self, k, t, y):
+        self.traces.append([])
+        u, diag = self.mpc.control(k, t, y)
+        print(f"  k={k} {diag['status']} {diag['iterations']} it {diag['solve_time']:.1f} s", flush=True)
+        return u, diag
+
+
+def settled_at(distance: np.ndarray, tol: float) -> int:
+    """The first iteration from which `distance` stays within tol."""
+    above = np.flatnonzero(distance > tol)
+    return int(above[-1]) + 1 if above.size else 0
+
+
+def trace_summary(trace: list[tuple[float, np.ndarray]]) -> dict:
+    """Per-iteration distances to the last iterate and the iterations at which each settles."""
+    f = np.array([t[0] for t in trace])
+    U = np.stack([t[1] for t in trace])  # iterations x N x nu
+    d_f = np.abs(f - f[-1]) / max(abs(f[-1]), 1e-12)
+    d_u0 = np.abs(U[:, 0] - U[-1, 0]).max(axis=1)
+    d_u = np.abs(U - U[-1]).max(axis=(1, 2))
+    late = np.abs(U[settled_at(d_f, OBJECTIVE_RTOL)] - U[-1])
+    return {"iterates": len(f), "objective_settled_at": settled_at(d_f, OBJECTIVE_RTOL),
+            **{f"v0_settled_at_{tol:g}": settled_at(d_u0, tol) for tol in INPUT_ATOLS},
+            **{f"plan_settled_at_{tol:g}": settled_at(d_u, tol) for tol in INPUT_ATOLS},
+            "plan_move_after_objective_settled": float(late.max()),
+            "plan_move_per_input": dict(zip(distillation.MANIPULATED, late.max(axis=0).tolist())),
+            "objective_rel_distance": d_f.tolist(), "v0_distance": d_u0.tolist(), "plan_distance": d_u.tolist()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--start-dir", type=Path, required=True, help="the --out of scenarios/distillation_table4.py")
+    ap.add_argument("--steps", type=int, default=2, help="closed-loop steps k = 0, 1, ...; k >= 1 are reported")
+    ap.add_argument("--delta", type=float, default=0.9)
+    ap.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    if args.steps < 2:
+        ap.error(f"--steps {args.steps}: need at least 2 (k = 0 starts from the stored solve; k >= 1 is traced)")
+    start, _ = T4.economic_start(args.start_dir, args.max_cpu_time, D.N, "literal")
+    form = F.stabilizing(args.delta)
+    traces: list[list[tuple[float, np.ndarray]]] = []
+    inputs: list[np.ndarray] = []  # the OCP's input_indices, known once it is built
+
+    def record(w: np.ndarray, f: float) -> None:
+        traces[-1].append((f, w[inputs[0]]))
+
+    mpc = MPC(D.problem(solver=D.solver_options(form, args.max_cpu_time)), form, safe_input=D.U_SS, start=start,
+              iteration_callback=record)
+    inputs.append(mpc.ocp.input_indices())
+    plant = FMUPlant(build.build_fmu(distillation.definition()), rtol=1e-8, atol=1e-10)
+    nominal = DisturbanceModel(inputs={k: InputDisturbance(0.0, nominal=v) for k, v in D.NOMINAL.items()})
+    try:
+        res = run_closed_loop(plant, _Traced(mpc, traces), sample_time=D.H, n_steps=args.steps,
+                              disturbances=nominal.realize(args.steps, D.H, seed=None), start_values=T4.start_values())
+    finally:
+        plant.close()
+    report = {"formulation": form.name, "steps": []}
+    for k, trace in enumerate(traces[1:], start=1):
+        s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace)}
+        report["steps"].append(s)
+        print(f"{form.name} k={k}: {s['iterations']} iterations; objective within {OBJECTIVE_RTOL:g} (relative) "
+              f"from iteration {s['objective_settled_at']}; v_0 within {INPUT_ATOLS[0]:g} / {INPUT_ATOLS[1]:g} from "
+              f"{s['v0_settled_at_0.01']} / {s['v0_settled_at_0.001']}; the whole plan from {s['plan_settled_at_0.01']} / "
+              f"{s['plan_settled_at_0.001']}; after the objective settled the plan still moved by up to "
+              f"{s['plan_move_after_objective_settled']:.3f} kmol/min", flush=True)
+        every = max(1, len(trace) // 12)
+        for j in range(0, len(trace), every):
+            print(f"    iteration {j:3d}: |f - f*|/|f*| {s['objective_rel_distance'][j]:.1e}  |v0 - v0*| "
+                  f"{s['v0_distance'][j]:.1e}  max |v - v*| {s['plan_distance'][j]:.1e}")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()
