@@ -100,15 +100,20 @@ def economic_start(out: Path, max_cpu_time: float, N: int, mapping: str) -> tupl
     """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
 
     Its economic solve has D.first_solve_options. Stored as out/economic_start.npz + .json and read back when
-    the settings match, so it runs once per study.
+    the settings match, so it runs once per study; the budget max_cpu_time only counts when the stored solve
+    failed within a smaller one (a converged start does not depend on it).
     """
     settings = run_settings(D.first_solve_options(max_cpu_time), N, mapping, max_cpu_time, None)
     meta_path, data_path = out / "economic_start.json", out / "economic_start.npz"
-    if meta_path.exists() and data_path.exists():
+    if meta_path.exists():
         meta = json.loads(meta_path.read_text())
-        if meta["settings"] == settings:
-            with np.load(data_path) as z:
-                return (Iterate(z["w"], z["lam_x"], z["lam_g"]) if meta["success"] else None), meta
+        stored = meta["settings"]
+        if {**stored, "max_cpu_time": max_cpu_time} == settings:
+            if not meta["success"] and stored["max_cpu_time"] >= max_cpu_time:
+                return None, meta
+            if meta["success"] and data_path.exists():
+                with np.load(data_path) as z:
+                    return Iterate(z["w"], z["lam_x"], z["lam_g"]), meta
     print("first solve of Economic / eMPC-sc: continuation from eMPC-reg ...", flush=True)
     start, steps = D.economic_first_solve(N, max_cpu_time, mapping)
     meta = {"settings": settings, "success": start is not None,
