@@ -1,9 +1,9 @@
 """Benchmark: where a warm eMPC-sc step of the distillation train spends its IPOPT iterations.
 
-Runs eMPC-sc (delta 0.9, N = 25) in closed loop on the FMU plant from the stored first solve, records every
-IPOPT iterate of each warm step (CollocationOCP's iteration callback) and reports, per step, at which
-iteration the objective, the applied input v_0 and the whole input plan come within given distances of
-their final values. An objective that settles long before the plan does marks a flat optimum: the
+Runs eMPC-sc (delta 0.9, N = 25) on the FMU plant as a nominal Table 4 row does, from its first solve,
+records every IPOPT iterate of each warm step (CollocationOCP's iteration callback) and reports, per step,
+at which iteration the objective, the applied input v_0 and the whole input plan come within given
+distances of their final values. An objective that settles long before the plan does marks a flat optimum: the
 iterations go to moving the plan along directions that barely change the cost.
 
     python benchmarks/distillation_iterates.py --start-dir results/table4 [--steps 2] [--delta 0.9] [--json FILE]
@@ -22,10 +22,8 @@ import numpy as np
 from controllers import distillation as D
 from controllers import formulations as F
 from controllers.mpc import MPC
-from cosim.disturbances import DisturbanceModel, InputDisturbance
 from cosim.master import run_closed_loop
-from cosim.plants.fmu import FMUPlant
-from fmus import build, distillation
+from fmus import distillation
 from scenarios import distillation_table4 as T4
 
 OBJECTIVE_RTOL = 1e-4   # |f_j - f*| <= 1e-4 |f*|: the cost is settled
@@ -92,11 +90,10 @@ def main(argv: list[str] | None = None) -> dict:
     mpc = MPC(D.problem(solver=D.solver_options(form, args.max_cpu_time)), form, safe_input=D.U_SS, start=start,
               iteration_callback=record)
     inputs.append(mpc.ocp.input_indices())
-    plant = FMUPlant(build.build_fmu(distillation.definition()), rtol=1e-8, atol=1e-10)
-    nominal = DisturbanceModel(inputs={k: InputDisturbance(0.0, nominal=v) for k, v in D.NOMINAL.items()})
+    plant = T4.make_plant("fmu")  # as in the scenario's nominal rows
     try:
         res = run_closed_loop(plant, _Traced(mpc, traces), sample_time=D.H, n_steps=args.steps,
-                              disturbances=nominal.realize(args.steps, D.H, seed=None), start_values=T4.start_values())
+                              start_values=T4.start_values())
     finally:
         plant.close()
     report = {"formulation": form.name, "steps": []}
