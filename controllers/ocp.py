@@ -246,7 +246,6 @@ class CollocationOCP:
     def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3,
                  iteration_callback: IterationCallback | None = None) -> None:
         self.problem, self.formulation, self.degree = problem, formulation, degree
-        self._observer = iteration_callback
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)
         self.Ltr: StageCost = formulation.Ltr or problem.Ltr
@@ -257,6 +256,8 @@ class CollocationOCP:
         self._soft_ub = np.concatenate([problem.x_ub[self._soft], problem.c_ub])
         self._points = list(range(degree)) if problem.soft_bounds_at == "collocation" else [degree - 1]
         b, nlp, g_sparse, g_sc, V, Lec_sum, end_dev = self._transcribe()
+        # kept on self: casadi holds the callback by reference only
+        self._observer = None if iteration_callback is None else _IterationObserver(iteration_callback, b.n_w, b.n_g)
         self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
         self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum, end_dev])
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
@@ -327,8 +328,7 @@ class CollocationOCP:
         jac = ca.vertcat(ca.jacobian(g_sparse, w), ca.jacobian(g_sc, w))
         jac_g = ca.Function("nlp_jac_g", [w, p], [nlp["g"], jac], ["x", "p"], ["g", "jac_g_x"])
         base = {"print_time": False, "record_time": True, "error_on_fail": False, "jac_g": jac_g}
-        if self._observer is not None:  # kept on self: casadi holds the callback by reference only
-            self._observer = _IterationObserver(self._observer, w.numel(), nlp["g"].numel())
+        if self._observer is not None:
             base["iteration_callback"] = self._observer
         cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
         shared = {"grad_f": cold.get_function("nlp_grad_f")}
