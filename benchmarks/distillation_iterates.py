@@ -31,7 +31,7 @@ INPUT_ATOLS = (1e-2, 1e-3)  # |v - v*|_inf [kmol/min]: the inputs are settled
 
 
 class _Traced:
-    """Wraps an MPC: opens one trace per solve, filled by the iteration callback with (f, inputs of every element)."""
+    """Wraps an MPC: opens one trace per solve, which the iteration callback fills with (f, w)."""
 
     def __init__(self, mpc: MPC, traces: list[list[tuple[float, np.ndarray]]]):
         self.mpc, self.traces = mpc, traces
@@ -81,15 +81,9 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--steps {args.steps}: need at least 2 (k = 0 starts from the stored solve; k >= 1 is traced)")
     start, _ = T4.economic_start(args.start_dir, args.max_cpu_time, D.N, "literal")
     form = F.stabilizing(args.delta)
-    traces: list[list[tuple[float, np.ndarray]]] = []
-    inputs: list[np.ndarray] = []  # the OCP's input_indices, known once it is built
-
-    def record(w: np.ndarray, f: float) -> None:
-        traces[-1].append((f, w[inputs[0]]))
-
+    traces: list[list[tuple[float, np.ndarray]]] = []  # per solve: (f, w) of every iterate
     mpc = MPC(D.problem(solver=D.solver_options(form, args.max_cpu_time)), form, safe_input=D.U_SS, start=start,
-              iteration_callback=record)
-    inputs.append(mpc.ocp.input_indices())
+              iteration_callback=lambda w, f: traces[-1].append((f, w)))
     plant = T4.make_plant("fmu")  # as in the scenario's nominal rows
     try:
         res = run_closed_loop(plant, _Traced(mpc, traces), sample_time=D.H, n_steps=args.steps,
@@ -97,7 +91,9 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         plant.close()
     report = {"formulation": form.name, "steps": []}
-    for k, trace in enumerate(traces[1:], start=1):
+    inputs = mpc.ocp.input_indices()
+    for k, iterates in enumerate(traces[1:], start=1):
+        trace = [(f, w[inputs]) for f, w in iterates]
         s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace)}
         report["steps"].append(s)
         print(f"{form.name} k={k}: {s['iterations']} iterations; objective within {OBJECTIVE_RTOL:g} (relative) "
