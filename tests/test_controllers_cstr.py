@@ -115,8 +115,9 @@ def test_failed_warm_solve_applies_the_shifted_plan():
     plant = CollocationPlant(cstr.definition(), C.H)
     u0, d0 = ctrl.control(0, 0.0, plant.get_state())
     ctrl.ocp.solver = failing.solver  # the same NLP, stopped after one iteration
+    u = u0
     for k in (1, 2):
-        plant.set_inputs({"q": (u0 if k == 1 else u)[0]})
+        plant.set_inputs({"q": u[0]})
         plant.advance(k * C.H)
         u, d = ctrl.control(k, k * C.H, plant.get_state())
         assert d["fallback"] and d["status"] == "Maximum_Iterations_Exceeded"
