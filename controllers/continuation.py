@@ -7,7 +7,7 @@ every solve close to the previous solution (README, "Table 4"). The result seeds
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -24,11 +24,13 @@ class ContinuationStep:
 
 
 def continuation(problem: OCPProblem, path: Sequence[Formulation], target: Formulation,
-                 x: np.ndarray, target_solver: SolverOptions | None = None
+                 x: np.ndarray, target_solver: SolverOptions | None = None,
+                 on_step: Callable[[ContinuationStep], None] | None = None
                  ) -> tuple[Iterate | None, list[ContinuationStep]]:
     """Solve `path` then `target` at state x (no (11g): a first solve), each from the previous solution.
 
-    path[0] starts from the cold guess; `target_solver` replaces problem.solver for the target's solve.
+    path[0] starts from the cold guess; `target_solver` replaces problem.solver for the target's solve;
+    `on_step` sees each step as it finishes (progress of a path that can take many minutes).
     Returns the target's solution in the target's NLP layout (None when a solve fails; the steps say which)
     and every step's outcome.
     """
@@ -40,6 +42,8 @@ def continuation(problem: OCPProblem, path: Sequence[Formulation], target: Formu
         guess = ocp.cold_guess(x) if previous is None else ocp.adopt(previous)
         outcome, plan = ocp.solve(x, guess, None, cold=previous is None)
         steps.append(ContinuationStep(form.name, outcome))
+        if on_step is not None:
+            on_step(steps[-1])
         if not outcome.success:
             return None, steps
         previous = plan.iterate

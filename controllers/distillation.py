@@ -19,7 +19,7 @@ starts on the line from x_0 to x_ss (simulating u_ss from x_0 overflows the drum
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Literal
+from typing import Callable, Literal
 
 import casadi as ca
 import numpy as np
@@ -254,12 +254,14 @@ def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation
     return [Fm.regularized(w, reg) for w in CONTINUATION]
 
 
-def economic_first_solve(N: int = N, max_cpu_time: float = 1800.0, mapping: WeightMapping = "literal"
+def economic_first_solve(N: int = N, max_cpu_time: float = 1800.0, mapping: WeightMapping = "literal",
+                         on_step: Callable[[ContinuationStep], None] | None = None
                          ) -> tuple[Iterate | None, list[ContinuationStep]]:
     """The pure economic NLP at the paper's x0 (the first solve of Economic and eMPC-sc), by continuation.
 
     The path with eMPC-reg's settings, the economic solve with first_solve_options; None when one fails.
+    `on_step` sees each solve of the path as it finishes.
     """
     path = continuation_path(mapping)
     return continuation(problem(N=N, solver=solver_options(path[0], max_cpu_time)), path, Fm.economic(),
-                        dist.initial_state(), first_solve_options(max_cpu_time))
+                        dist.initial_state(), first_solve_options(max_cpu_time), on_step)

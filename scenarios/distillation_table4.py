@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers import distillation as D
+from controllers.continuation import ContinuationStep
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, SolverOptions
@@ -96,6 +97,12 @@ def run_settings(solver: SolverOptions, N: int, mapping: str, max_cpu_time: floa
             "warm_start_push": solver.warm_start_push, "seed": seed}
 
 
+def print_continuation_step(step: ContinuationStep) -> None:
+    """One line per finished solve of the continuation, which takes minutes per step at N = 25."""
+    o = step.outcome
+    print(f"  {step.name}: {o.status}, {o.iterations} iterations, {o.solve_time:.0f} s", flush=True)
+
+
 def economic_start(out: Path, max_cpu_time: float, N: int, mapping: str) -> tuple[Iterate | None, dict]:
     """The first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path, with its record.
 
@@ -114,8 +121,9 @@ def economic_start(out: Path, max_cpu_time: float, N: int, mapping: str) -> tupl
             if meta["success"] and data_path.exists():
                 with np.load(data_path) as z:
                     return Iterate(z["w"], z["lam_x"], z["lam_g"]), meta
-    print("first solve of Economic / eMPC-sc: continuation from eMPC-reg ...", flush=True)
-    start, steps = D.economic_first_solve(N, max_cpu_time, mapping)
+    print(f"first solve of Economic / eMPC-sc: continuation from eMPC-reg, once (stored as {data_path}) ...",
+          flush=True)
+    start, steps = D.economic_first_solve(N, max_cpu_time, mapping, on_step=print_continuation_step)
     meta = {"settings": settings, "success": start is not None,
             "steps": [{"case": st.name, "status": st.outcome.status, "iterations": st.outcome.iterations,
                        "solve_time": st.outcome.solve_time} for st in steps]}

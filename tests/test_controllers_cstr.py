@@ -153,8 +153,10 @@ def test_interpolated_cold_start_is_the_line_from_x_to_x_ss():
 def test_continuation_reaches_the_direct_solution_and_seeds_the_mpc():
     """eMPC-reg 50% -> eMPC-sc: the target's first solve from the path equals the direct cold solve."""
     pb, target = C.problem(N=N_SHORT), F.stabilizing(0.5)
-    start, steps = continuation(pb, [F.regularized(0.5)], target, C.X0)
+    seen: list = []
+    start, steps = continuation(pb, [F.regularized(0.5)], target, C.X0, on_step=seen.append)
     assert [s.name for s in steps] == ["eMPC-reg 50%", "eMPC-sc 0.5"] and all(s.outcome.success for s in steps)
+    assert seen == steps  # each step reported as it finished
     direct = CollocationOCP(pb, target)
     outcome, plan = direct.solve(C.X0, direct.cold_guess(C.X0), None, cold=True)
     np.testing.assert_allclose(direct.decode(start, C.X0).u, plan.u, atol=1e-6)

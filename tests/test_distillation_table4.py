@@ -105,27 +105,31 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     assert again["cases"]["nominal"]["Economic"]["first_solve_continuation"] == record["first_solve_continuation"]
 
 
-def test_a_stored_first_solve_is_reused_under_any_budget_but_a_failed_one_only_under_its_own(tmp_path, monkeypatch):
+def test_a_stored_first_solve_is_reused_under_any_budget_but_a_failed_one_only_under_its_own(tmp_path, monkeypatch,
+                                                                                             capsys):
     from controllers.continuation import ContinuationStep
     from controllers.ocp import Iterate, Outcome
 
     calls: list[float] = []
     results = {"ok": Iterate(np.arange(3.0), np.zeros(3), np.zeros(2)), "failed": None}
 
-    def fake_first_solve(N, max_cpu_time, mapping, outcome="ok"):
+    def fake_first_solve(N, max_cpu_time, mapping, outcome="ok", on_step=None):
         calls.append(max_cpu_time)
         status = "Solve_Succeeded" if outcome == "ok" else "Maximum_CpuTime_Exceeded"
-        return results[outcome], [ContinuationStep("Economic", Outcome(status, outcome == "ok", 3, 1.0))]
+        steps = [ContinuationStep("Economic", Outcome(status, outcome == "ok", 3, 1.0))]
+        on_step(steps[0])
+        return results[outcome], steps
 
     monkeypatch.setattr(D, "economic_first_solve", fake_first_solve)
     start, _ = T4.economic_start(tmp_path, 1800.0, N_FAST, "literal")
+    assert "  Economic: Solve_Succeeded, 3 iterations, 1 s\n" in capsys.readouterr().out  # progress as it goes
     again, _ = T4.economic_start(tmp_path, 400.0, N_FAST, "literal")  # a benchmark's smaller budget: read back
     assert calls == [1800.0] and np.array_equal(again.w, start.w)
     T4.economic_start(tmp_path, 1800.0, N_FAST + 1, "literal")  # another horizon: computed
     assert calls == [1800.0, 1800.0]
 
     failed_dir = tmp_path / "failed"
-    monkeypatch.setattr(D, "economic_first_solve", lambda *a: fake_first_solve(*a, outcome="failed"))
+    monkeypatch.setattr(D, "economic_first_solve", lambda *a, **k: fake_first_solve(*a, **k, outcome="failed"))
     assert T4.economic_start(failed_dir, 100.0, N_FAST, "literal")[0] is None
     assert T4.economic_start(failed_dir, 50.0, N_FAST, "literal")[0] is None  # no more budget: not redone
     assert calls == [1800.0, 1800.0, 100.0]
