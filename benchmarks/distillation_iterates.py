@@ -4,7 +4,9 @@ Runs eMPC-sc (delta 0.9, N = 25) on the FMU plant as a nominal Table 4 row does,
 records every IPOPT iterate of each warm step (CollocationOCP's iteration callback) and reports, per step,
 at which iteration the objective, the applied input v_0 and the whole input plan come within given
 distances of their final values. An objective that settles long before the plan does marks a flat optimum: the
-iterations go to moving the plan along directions that barely change the cost.
+iterations go to moving the plan along directions that barely change the cost. It also names, per iteration, the
+bound that stopped the step: a bound reached to within 1e-6 of its distance (IPOPT's fraction to the boundary
+tau = 1 - mu at the warm mu of 1e-9) is one active-set change taken in that iteration.
 
     python benchmarks/distillation_iterates.py --start-dir results/table4 [--steps 2] [--delta 0.9] [--json FILE]
 
@@ -28,12 +30,14 @@ from scenarios import distillation_table4 as T4
 
 OBJECTIVE_RTOL = 1e-4   # |f_j - f*| <= 1e-4 |f*|: the cost is settled
 INPUT_ATOLS = (1e-2, 1e-3)  # |v - v*|_inf [kmol/min]: the inputs are settled
+REACHED = 1e-6          # a step that leaves a bound less than 1e-6 of its distance has run into that bound
+BOUND_RELAX = 1e-8      # IPOPT's bound_relax_factor: the bounds it works with lie this far (relative) outside
 
 
 class _Traced:
-    """Wraps an MPC: opens one trace per solve, which the iteration callback fills with (f, w)."""
+    """Wraps an MPC: opens one trace per solve, which the iteration callback fills with (f, w, g)."""
 
-    def __init__(self, mpc: MPC, traces: list[list[tuple[float, np.ndarray]]]):
+    def __init__(self, mpc: MPC, traces: list[list[tuple[float, np.ndarray, np.ndarray]]]):
         self.mpc, self.traces = mpc, traces
         self.input_names, self.measurement_names = mpc.input_names, mpc.measurement_names
 
@@ -69,6 +73,63 @@ def trace_summary(trace: list[tuple[float, np.ndarray]]) -> dict:
             "objective_rel_distance": d_f.tolist(), "v0_distance": d_u0.tolist(), "plan_distance": d_u.tolist()}
 
 
+def bound_kinds(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
+    """A name per variable and per constraint row for the blocking report: inputs, slacks, (11g), soft bounds."""
+    ocp = mpc.ocp
+    lbw, _, lbg, ubg = ocp.bounds()
+    kind_w = np.full(lbw.shape, "slack", dtype=object)  # eps and S; the collocation states are unbounded
+    kind_w[ocp.input_indices().ravel()] = "input"
+    kind_g = np.where(lbg == ubg, "equality", "soft bound").astype(object)
+    if ocp.formulation.stabilizing:
+        kind_g[-1] = "(11g)"  # the last row (CollocationOCP's layout)
+    return kind_w, kind_g
+
+
+def blocking_bounds(W: np.ndarray, G: np.ndarray, bounds: tuple[np.ndarray, ...], kind_w: np.ndarray,
+                    kind_g: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Per step j -> j+1 of a trace (W, G: iterates x n_w, n_g): the least fraction of its distance to a bound
+    that any bounded variable or inequality row keeps, and the kind of the one that keeps it.
+
+    Distances are to IPOPT's relaxed bounds; a row's distance is g(w)'s, which equals IPOPT's slack for the
+    linear soft-bound rows (their Newton steps are exact). Equality rows have no distance.
+    """
+    lbw, ubw, lbg, ubg = bounds
+    ineq = kind_g != "equality"
+    sides = []  # (values per iterate, bound, sign, kinds) with sign * (value - bound) >= 0 inside
+    for values, lb, ub, kinds, keep in ((W, lbw, ubw, kind_w, np.ones(lbw.shape, bool)), (G, lbg, ubg, kind_g, ineq)):
+        for bound, sign in ((lb, 1.0), (ub, -1.0)):
+            idx = np.flatnonzero(keep & np.isfinite(bound))
+            sides.append((values[:, idx], bound[idx], sign, kinds[idx]))
+    ratios, kinds = [], []
+    for j in range(len(W) - 1):
+        best, best_kind = np.inf, ""
+        for values, bound, sign, names in sides:
+            if not bound.size:
+                continue
+            relax = BOUND_RELAX * np.maximum(1.0, np.abs(bound))
+            before, after = sign * (values[j] - bound) + relax, sign * (values[j + 1] - bound) + relax
+            r = after / np.where(before > 0, before, np.inf)
+            i = int(np.argmin(r))
+            if r[i] < best:
+                best, best_kind = float(r[i]), str(names[i])
+        ratios.append(best)
+        kinds.append(best_kind)
+    return np.array(ratios), kinds
+
+
+def blocking_summary(ratios: np.ndarray, kinds: list[str]) -> dict:
+    """How many steps ran into a bound (kept < REACHED of its distance), by the kind of bound."""
+    hit = [k for r, k in zip(ratios, kinds) if r < REACHED]
+    return {"steps": len(ratios), "steps_into_a_bound": len(hit),
+            "by_kind": {k: hit.count(k) for k in sorted(set(hit))}}
+
+
+def _left(ratio: float) -> str:
+    """The fraction of its distance a step left to the bound that stopped it; g(w) of the nonlinear row (11g)
+    can pass its bound where IPOPT's own slack for it does not."""
+    return f"{ratio:.0e} of its distance left" if ratio > 0 else "reached: g(w) at or past the bound"
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--start-dir", type=Path, required=True, help="the --out of scenarios/distillation_table4.py")
@@ -81,9 +142,9 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--steps {args.steps}: need at least 2 (k = 0 starts from the stored solve; k >= 1 is traced)")
     start, _ = T4.economic_start(args.start_dir, args.max_cpu_time, D.N, "literal")
     form = F.stabilizing(args.delta)
-    traces: list[list[tuple[float, np.ndarray]]] = []  # per solve: (f, w) of every iterate
+    traces: list[list[tuple[float, np.ndarray, np.ndarray]]] = []  # per solve: (f, w, g) of every iterate
     mpc = MPC(D.problem(solver=D.solver_options(form, args.max_cpu_time)), form, safe_input=D.U_SS, start=start,
-              iteration_callback=lambda w, f: traces[-1].append((f, w)))
+              iteration_callback=lambda w, f, g: traces[-1].append((f, w, g)))
     plant = T4.make_plant("fmu")  # as in the scenario's nominal rows
     try:
         res = run_closed_loop(plant, _Traced(mpc, traces), sample_time=D.H, n_steps=args.steps,
@@ -91,20 +152,25 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         plant.close()
     report = {"formulation": form.name, "steps": []}
-    inputs = mpc.ocp.input_indices()
+    inputs, bounds, (kind_w, kind_g) = mpc.ocp.input_indices(), mpc.ocp.bounds(), bound_kinds(mpc)
     for k, iterates in enumerate(traces[1:], start=1):
-        trace = [(f, w[inputs]) for f, w in iterates]
-        s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace)}
+        trace = [(f, w[inputs]) for f, w, _ in iterates]
+        ratios, kinds = blocking_bounds(np.stack([it[1] for it in iterates]), np.stack([it[2] for it in iterates]),
+                                        bounds, kind_w, kind_g)
+        s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace),
+             "blocking": {**blocking_summary(ratios, kinds), "ratio": ratios.tolist(), "kind": kinds}}
         report["steps"].append(s)
         print(f"{form.name} k={k}: {s['iterations']} iterations; objective within {OBJECTIVE_RTOL:g} (relative) "
               f"from iteration {s['objective_settled_at']}; v_0 within {INPUT_ATOLS[0]:g} / {INPUT_ATOLS[1]:g} from "
               f"{s['v0_settled_at_0.01']} / {s['v0_settled_at_0.001']}; the whole plan from {s['plan_settled_at_0.01']} / "
               f"{s['plan_settled_at_0.001']}; after the objective settled the plan still moved by up to "
-              f"{s['plan_move_after_objective_settled']:.3f} kmol/min", flush=True)
+              f"{s['plan_move_after_objective_settled']:.3f} kmol/min; {s['blocking']['steps_into_a_bound']} of "
+              f"{s['blocking']['steps']} steps ran into a bound ({s['blocking']['by_kind']})", flush=True)
         every = max(1, len(trace) // 12)
         for j in range(0, len(trace), every):
             print(f"    iteration {j:3d}: |f - f*|/|f*| {s['objective_rel_distance'][j]:.1e}  |v0 - v0*| "
-                  f"{s['v0_distance'][j]:.1e}  max |v - v*| {s['plan_distance'][j]:.1e}")
+                  f"{s['v0_distance'][j]:.1e}  max |v - v*| {s['plan_distance'][j]:.1e}"
+                  + (f"  step stopped by: {kinds[j]} ({_left(ratios[j])})" if j < len(kinds) else ""))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
     return report

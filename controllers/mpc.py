@@ -27,7 +27,7 @@ class MPC:
     "fallback"; before any successful solve, `safe_input` is applied, or ControllerError is raised.
     `start`: the warm start of the first solve (after every reset), e.g. another formulation's solution
     from `controllers.continuation` (`CollocationOCP.adopt` fits it in); None: the OCP's cold guess.
-    `iteration_callback(w, f)`: sees every IPOPT iterate (CollocationOCP).
+    `iteration_callback(w, f, g)`: sees every IPOPT iterate (CollocationOCP).
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, *,

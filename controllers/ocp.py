@@ -23,7 +23,7 @@ from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
 StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
-IterationCallback = Callable[[np.ndarray, float], None]  # (w, f) of every IPOPT iterate
+IterationCallback = Callable[[np.ndarray, float, np.ndarray], None]  # (w, f, g) of every IPOPT iterate
 SUCCESS = "Solve_Succeeded"
 ACCEPTABLE = "Solved_To_Acceptable_Level"
 
@@ -204,7 +204,7 @@ class _Builder:
 
 
 class _IterationObserver(ca.Callback):
-    """IPOPT's iteration callback as a casadi Callback: hands (w, f) of every iterate to a Python callable."""
+    """IPOPT's iteration callback as a casadi Callback: hands (w, f, g) of every iterate to a Python callable."""
 
     def __init__(self, callback: IterationCallback, n_w: int, n_g: int) -> None:
         ca.Callback.__init__(self)
@@ -228,7 +228,9 @@ class _IterationObserver(ca.Callback):
         return ca.Sparsity.dense(n) if n else ca.Sparsity(0, 0)
 
     def eval(self, arg: list) -> list:
-        self._callback(np.asarray(arg[0]).ravel().copy(), float(arg[ca.nlpsol_out().index("f")]))
+        out = ca.nlpsol_out()
+        self._callback(np.asarray(arg[out.index("x")]).ravel().copy(), float(arg[out.index("f")]),
+                       np.asarray(arg[out.index("g")]).ravel().copy())
         return [0]
 
 
@@ -239,7 +241,7 @@ class CollocationOCP:
     then the endpoint slacks and, for eMPC-sc, S. Ltr: the formulation's own, else the problem's.
     Constraints per element: collocation, then soft bounds; then endpoint and (11g). Two IPOPT instances
     share the derivative functions: `cold_solver` (first solve) and `solver` (every warm-started solve). The
-    Jacobian of the dense row (11g) is formed on its own. `iteration_callback(w, f)`, when given, sees
+    Jacobian of the dense row (11g) is formed on its own. `iteration_callback(w, f, g)`, when given, sees
     every IPOPT iterate of both (e.g. to trace where a solve's iterations go).
     """
 
@@ -336,6 +338,10 @@ class CollocationOCP:
             shared["hess_lag"] = cold.get_function("nlp_hess_l")
         warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, **shared, "ipopt": self.problem.solver.ipopt(warm=True)})
         return cold, warm
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lbw, ubw, lbg, ubg) as IPOPT gets them at k >= 1 (at k = 0 `solve` lifts (11g), the last row)."""
+        return self._lbw.copy(), self._ubw.copy(), self._lbg.copy(), self._ubg.copy()
 
     def input_indices(self) -> np.ndarray:
         """Where v_0 ... v_{N-1} sit in w: an (N, nu) index array."""

@@ -4,7 +4,7 @@ import argparse
 import numpy as np
 import pytest
 
-from benchmarks.distillation_iterates import settled_at, trace_summary
+from benchmarks.distillation_iterates import blocking_bounds, blocking_summary, settled_at, trace_summary
 from benchmarks.distillation_nlp import _variant, with_variant
 from controllers.ocp import SolverOptions
 
@@ -42,3 +42,18 @@ def test_trace_summary_tells_a_settled_objective_from_a_moving_plan():
     assert s["iterates"] == 5 and s["objective_settled_at"] == 1
     assert s["v0_settled_at_0.01"] == 2 and s["plan_settled_at_0.01"] == 4
     assert s["plan_move_after_objective_settled"] == pytest.approx(0.7)
+
+
+def test_blocking_bounds_names_the_bound_each_step_ran_into():
+    # variables: an input and a slack with lower bounds 0, an unbounded state; rows: an equality, an
+    # inequality g <= 1. Step 1 takes the input to its bound, step 2 the row, step 3 halves the row's distance.
+    bounds = (np.array([0.0, 0.0, -np.inf]), np.full(3, np.inf), np.array([0.0, -np.inf]), np.array([0.0, 1.0]))
+    kind_w, kind_g = np.array(["input", "slack", "slack"], object), np.array(["equality", "soft bound"], object)
+    W = np.array([[1.0, 1.0, 5.0], [1e-9, 0.5, 7.0], [0.2, 0.4, 7.0], [0.3, 0.3, 9.0]])
+    G = np.array([[0.0, 0.5], [3.0, 0.6], [0.0, 1.0 - 1e-9], [0.0, 1.0 + 1e-8 - 0.5 * 1.1e-8]])
+    ratios, kinds = blocking_bounds(W, G, bounds, kind_w, kind_g)
+    assert kinds == ["input", "soft bound", "soft bound"]
+    assert ratios[0] == pytest.approx((1e-9 + 1e-8) / (1 + 1e-8))  # to the bound relaxed by 1e-8
+    assert ratios[1] == pytest.approx(1.1e-8 / 0.4) and ratios[2] == pytest.approx(0.5)
+    assert blocking_summary(ratios, kinds) == {"steps": 3, "steps_into_a_bound": 2,
+                                               "by_kind": {"input": 1, "soft bound": 1}}

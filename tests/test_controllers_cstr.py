@@ -82,16 +82,27 @@ def test_solver_is_built_once():
 
 
 def test_iteration_callback_sees_every_iterate_of_every_solve():
-    seen: list[tuple[np.ndarray, float]] = []
-    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5), iteration_callback=lambda w, f: seen.append((w, f)))
+    seen: list[tuple[np.ndarray, float, np.ndarray]] = []
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5), iteration_callback=lambda w, f, g: seen.append((w, f, g)))
+    lbw, ubw, lbg, ubg = ctrl.ocp.bounds()
+    equality = lbg == ubg
     plant = CollocationPlant(cstr.definition(), C.H)
     plant.reset(dict(zip(plant.state_names, C.X0)))
     for k in range(3):  # the cold solve, then two warm ones
         n_seen = len(seen)
         u, d = ctrl.control(k, k * C.H, plant.get_state())
         assert len(seen) - n_seen >= d["iterations"] + 1  # iterations 0 ... n (IPOPT may report more)
-        w_last, f_last = seen[-1]
+        w_last, f_last, g_last = seen[-1]
         assert w_last.shape == (ctrl.ocp.n_w,) and w_last[:1] == pytest.approx(u, abs=1e-6)
+        assert g_last.shape == (ctrl.ocp.n_g,) and lbw.shape == ubw.shape == w_last.shape
+        assert np.abs(g_last[equality]).max() < 1e-6  # the collocation equations hold at the solution
+        if k == 0:  # g is the constraints at the iterate's own w (at k = 0 the (11g) data are zeros)
+            w_1, _, g_1 = seen[n_seen + 1]
+            g_of_w = ctrl.ocp.solver.get_function("nlp_g")(w_1, ctrl.ocp.params(C.X0))
+            np.testing.assert_allclose(g_1, np.asarray(g_of_w).ravel(), rtol=0, atol=1e-12)
+        ineq = ~equality
+        ineq[-1] = k > 0  # (11g), the last row, is left out at k = 0
+        assert np.all(g_last[ineq] <= ubg[ineq] + 1e-6) and np.all(g_last[ineq] >= lbg[ineq] - 1e-6)
         # the returned point is projected onto the original bounds (honor_original_bounds): its L1 slacks,
         # up to 1e-8 below zero in the last iterate, times rho = 1e4, move the objective by ~1e-4
         assert f_last == pytest.approx(d["objective"], rel=1e-4)
