@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -73,37 +74,25 @@ def trace_summary(trace: list[tuple[float, np.ndarray]]) -> dict:
             "objective_rel_distance": d_f.tolist(), "v0_distance": d_u0.tolist(), "plan_distance": d_u.tolist()}
 
 
-def bound_kinds(mpc: MPC) -> tuple[np.ndarray, np.ndarray]:
-    """A name per variable and per constraint row for the blocking report: inputs, slacks, (11g), soft bounds."""
-    ocp = mpc.ocp
-    lbw, _, lbg, ubg = ocp.bounds()
-    kind_w = np.full(lbw.shape, "slack", dtype=object)  # eps and S; the collocation states are unbounded
-    kind_w[ocp.input_indices().ravel()] = "input"
-    kind_g = np.where(lbg == ubg, "equality", "soft bound").astype(object)
-    if ocp.formulation.stabilizing:
-        kind_g[-1] = "(11g)"  # the last row (CollocationOCP's layout)
-    return kind_w, kind_g
-
-
-def blocking_bounds(W: np.ndarray, G: np.ndarray, bounds: tuple[np.ndarray, ...], kind_w: np.ndarray,
-                    kind_g: np.ndarray) -> tuple[np.ndarray, list[str]]:
+def blocking_bounds(W: np.ndarray, G: np.ndarray, bounds: tuple[np.ndarray, ...], w_labels: Sequence[str],
+                    g_labels: Sequence[str]) -> tuple[np.ndarray, list[str]]:
     """Per step j -> j+1 of a trace (W, G: iterates x n_w, n_g): the least fraction of its distance to a bound
-    that any bounded variable or inequality row keeps, and the kind of the one that keeps it.
+    that any bounded variable or inequality row keeps, and the label of the one that keeps it.
 
     Distances are to IPOPT's relaxed bounds; a row's distance is g(w)'s, which equals IPOPT's slack for the
-    linear soft-bound rows (their Newton steps are exact). Equality rows have no distance.
+    linear soft-bound rows (their Newton steps are exact). Equality rows (lbg = ubg) have no distance.
     """
     lbw, ubw, lbg, ubg = bounds
-    ineq = kind_g != "equality"
-    sides = []  # (values per iterate, bound, sign, kinds) with sign * (value - bound) >= 0 inside
-    for values, lb, ub, kinds, keep in ((W, lbw, ubw, kind_w, np.ones(lbw.shape, bool)), (G, lbg, ubg, kind_g, ineq)):
+    sides = []  # (values per iterate, bound, sign, labels) with sign * (value - bound) >= 0 inside
+    for values, lb, ub, labels, keep in ((W, lbw, ubw, w_labels, np.ones(lbw.shape, bool)),
+                                         (G, lbg, ubg, g_labels, lbg != ubg)):
         for bound, sign in ((lb, 1.0), (ub, -1.0)):
             idx = np.flatnonzero(keep & np.isfinite(bound))
-            sides.append((values[:, idx], bound[idx], sign, kinds[idx]))
-    ratios, kinds = [], []
+            sides.append((values[:, idx], bound[idx], sign, [labels[i] for i in idx]))
+    ratios, blocking = [], []
     for j in range(len(W) - 1):
-        best, best_kind = np.inf, ""
-        for values, bound, sign, names in sides:
+        best, best_label = np.inf, ""
+        for values, bound, sign, labels in sides:
             if not bound.size:
                 continue
             relax = BOUND_RELAX * np.maximum(1.0, np.abs(bound))
@@ -111,17 +100,25 @@ def blocking_bounds(W: np.ndarray, G: np.ndarray, bounds: tuple[np.ndarray, ...]
             r = after / np.where(before > 0, before, np.inf)
             i = int(np.argmin(r))
             if r[i] < best:
-                best, best_kind = float(r[i]), str(names[i])
+                best, best_label = float(r[i]), labels[i]
         ratios.append(best)
-        kinds.append(best_kind)
-    return np.array(ratios), kinds
+        blocking.append(best_label)
+    return np.array(ratios), blocking
 
 
-def blocking_summary(ratios: np.ndarray, kinds: list[str]) -> dict:
+def bound_kind(label: str) -> str:
+    """A CollocationOCP label without its element and Radau point: "lb_17.col1.M[41]@2" -> "lb col1.M[41]"."""
+    head, _, name = label.partition(".")
+    stem, _, element = head.rpartition("_")
+    kind = stem if element.isdigit() else head
+    return f"{kind} {name.split('@')[0]}" if name else kind
+
+
+def blocking_summary(ratios: np.ndarray, labels: list[str]) -> dict:
     """How many steps ran into a bound (kept < REACHED of its distance), by the kind of bound."""
-    hit = [k for r, k in zip(ratios, kinds) if r < REACHED]
+    hit = [bound_kind(lab) for r, lab in zip(ratios, labels) if r < REACHED]
     return {"steps": len(ratios), "steps_into_a_bound": len(hit),
-            "by_kind": {k: hit.count(k) for k in sorted(set(hit))}}
+            "by_kind": {k: hit.count(k) for k in sorted(set(hit), key=lambda k: -hit.count(k))}}
 
 
 def _left(ratio: float) -> str:
@@ -152,13 +149,13 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         plant.close()
     report = {"formulation": form.name, "steps": []}
-    inputs, bounds, (kind_w, kind_g) = mpc.ocp.input_indices(), mpc.ocp.bounds(), bound_kinds(mpc)
+    ocp = mpc.ocp
     for k, iterates in enumerate(traces[1:], start=1):
-        trace = [(f, w[inputs]) for f, w, _ in iterates]
-        ratios, kinds = blocking_bounds(np.stack([it[1] for it in iterates]), np.stack([it[2] for it in iterates]),
-                                        bounds, kind_w, kind_g)
+        trace = [(f, w[ocp.input_indices()]) for f, w, _ in iterates]
+        ratios, blocked = blocking_bounds(np.stack([it[1] for it in iterates]), np.stack([it[2] for it in iterates]),
+                                          ocp.bounds(), ocp.w_labels, ocp.g_labels)
         s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace),
-             "blocking": {**blocking_summary(ratios, kinds), "ratio": ratios.tolist(), "kind": kinds}}
+             "blocking": {**blocking_summary(ratios, blocked), "ratio": ratios.tolist(), "bound": blocked}}
         report["steps"].append(s)
         print(f"{form.name} k={k}: {s['iterations']} iterations; objective within {OBJECTIVE_RTOL:g} (relative) "
               f"from iteration {s['objective_settled_at']}; v_0 within {INPUT_ATOLS[0]:g} / {INPUT_ATOLS[1]:g} from "
@@ -170,7 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
         for j in range(0, len(trace), every):
             print(f"    iteration {j:3d}: |f - f*|/|f*| {s['objective_rel_distance'][j]:.1e}  |v0 - v0*| "
                   f"{s['v0_distance'][j]:.1e}  max |v - v*| {s['plan_distance'][j]:.1e}"
-                  + (f"  step stopped by: {kinds[j]} ({_left(ratios[j])})" if j < len(kinds) else ""))
+                  + (f"  step stopped by {blocked[j]} ({_left(ratios[j])})" if j < len(blocked) else ""))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
     return report

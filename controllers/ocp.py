@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Mapping
+from typing import Callable, Literal, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -175,24 +175,30 @@ class Outcome:
 
 
 class _Builder:
-    """Accumulates variables and constraints with their bounds, in order."""
+    """Accumulates variables and constraints with their bounds and a label per entry, in order."""
 
     def __init__(self, sym: type) -> None:
         self.sym = sym
         self.w, self.lbw, self.ubw, self.g, self.lbg, self.ubg = [], [], [], [], [], []
+        self.w_labels: list[str] = []
+        self.g_labels: list[str] = []
 
-    def var(self, name: str, n: int, lb, ub) -> ca.SX:
+    def var(self, name: str, n: int, lb, ub, labels: Sequence[str]) -> ca.SX:
         v = self.sym.sym(name, n)
         self.w.append(v)
         self.lbw.append(np.broadcast_to(np.asarray(lb, float), (n,)))
         self.ubw.append(np.broadcast_to(np.asarray(ub, float), (n,)))
+        assert len(labels) == n, f"{name}: {len(labels)} labels for {n} entries"
+        self.w_labels += labels
         return v
 
-    def con(self, expr: ca.SX, lb, ub) -> None:
+    def con(self, expr: ca.SX, lb, ub, labels: Sequence[str]) -> None:
         n = expr.numel()
         self.g.append(expr)
         self.lbg.append(np.broadcast_to(np.asarray(lb, float), (n,)))
         self.ubg.append(np.broadcast_to(np.asarray(ub, float), (n,)))
+        assert len(labels) == n, f"{len(labels)} labels for {n} rows"
+        self.g_labels += labels
 
     @property
     def n_w(self) -> int:
@@ -242,7 +248,8 @@ class CollocationOCP:
     Constraints per element: collocation, then soft bounds; then endpoint and (11g). Two IPOPT instances
     share the derivative functions: `cold_solver` (first solve) and `solver` (every warm-started solve). The
     Jacobian of the dense row (11g) is formed on its own. `iteration_callback(w, f, g)`, when given, sees
-    every IPOPT iterate of both (e.g. to trace where a solve's iterations go).
+    every IPOPT iterate of both (e.g. to trace where a solve's iterations go). `w_labels`, `g_labels` name
+    every variable and row, e.g. "v_3.D1", "lb_3.col1.M[41]@2" (element 3, Radau point 2), "(11g)".
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3,
@@ -265,6 +272,7 @@ class CollocationOCP:
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
         self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
         self.n_w, self.n_g = b.n_w, b.n_g
+        self.w_labels, self.g_labels = tuple(b.w_labels), tuple(b.g_labels)
         self.n_eq = int(np.sum(self._lbg == self._ubg))  # equality rows; the other n_g - n_eq are inequalities
         self._iw = np.arange(self.N * self._block_w).reshape(self.N, self._block_w)  # per-element indices
         self._ig = np.arange(self.N * self._block_g).reshape(self.N, self._block_g)
@@ -282,39 +290,46 @@ class CollocationOCP:
         hi, lo = np.flatnonzero(np.isfinite(self._soft_ub)), np.flatnonzero(np.isfinite(self._soft_lb))
         x_k = sym.sym("x_k", nx)                                         # (11c) z_0 = x_k
         sc_data = sym.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
+        states, inputs = pb.model.state_names, pb.model.input_names
+        soft_names = [states[j] for j in soft] + [f"c[{j}]" for j in range(n_soft - len(soft))]
         b = _Builder(sym)
         obj, V, Lec_sum, slacks, z = 0, 0, 0, [], x_k
         for i in range(pb.N):
-            v = b.var(f"v_{i}", nu, pb.u_lb, pb.u_ub)                    # (11e) hard input bounds
-            Zc = ca.reshape(b.var(f"Z_{i}", nx * d, -np.inf, np.inf), nx, d)
-            E = ca.reshape(b.var(f"eps_{i}", n_soft * n_pts, 0.0, np.inf), n_soft, n_pts)  # (11h)
+            v = b.var(f"v_{i}", nu, pb.u_lb, pb.u_ub, [f"v_{i}.{u}" for u in inputs])  # (11e) hard input bounds
+            Zc = ca.reshape(b.var(f"Z_{i}", nx * d, -np.inf, np.inf,
+                                  [f"Z_{i}.{x}@{r}" for r in range(d) for x in states]), nx, d)
+            E = ca.reshape(b.var(f"eps_{i}", n_soft * n_pts, 0.0, np.inf,  # (11h)
+                                 [f"eps_{i}.{n}@{r}" for r in self._points for n in soft_names]), n_soft, n_pts)
             l_ec, l_tr = pb.Lec(z, v), self.Ltr(z, v)  # stage costs at the element start (facts Sec. 4)
             obj += form.omega_ec * l_ec + form.omega_tr * l_tr         # (3a) (7a) (8a) (11a)
             V += l_tr                                                   # (10)
             Lec_sum += l_ec
-            b.con(residual(z, ca.vec(Zc), v, pb.p), 0.0, 0.0)           # (11b), collocated
+            b.con(residual(z, ca.vec(Zc), v, pb.p), 0.0, 0.0,           # (11b), collocated
+                  [f"collocation_{i}[{j}]" for j in range(nx * d)])
             for col, r in enumerate(self._points):                     # (11d): x_lb - eps <= z <= x_ub + eps
                 zs, e = ca.vertcat(Zc[soft.tolist(), r], self._c(Zc[:, r])), E[:, col]
                 if hi.size:
-                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, self._soft_ub[hi])
+                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, self._soft_ub[hi],
+                          [f"ub_{i}.{soft_names[j]}@{r}" for j in hi])
                 if lo.size:
-                    b.con(zs[lo.tolist()] + e[lo.tolist()], self._soft_lb[lo], np.inf)
+                    b.con(zs[lo.tolist()] + e[lo.tolist()], self._soft_lb[lo], np.inf,
+                          [f"lb_{i}.{soft_names[j]}@{r}" for j in lo])
             slacks.append(ca.vec(E))
             z = Zc[:, d - 1]  # Radau's last point is the element end: z_{i+1}
         self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
         obj += pb.rho * ca.sum1(ca.vertcat(*slacks))
         if pb.endpoint == "l1":
-            s_end = b.var("s_end", nx, 0.0, np.inf)  # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
-            b.con(z - pb.x_ss - s_end, -np.inf, 0.0)
-            b.con(z - pb.x_ss + s_end, 0.0, np.inf)
+            s_end = b.var("s_end", nx, 0.0, np.inf, [f"s_end.{x}" for x in states])  # (11f) as |z_N - x_ss| <= s_end
+            b.con(z - pb.x_ss - s_end, -np.inf, 0.0, [f"end_ub.{x}" for x in states])
+            b.con(z - pb.x_ss + s_end, 0.0, np.inf, [f"end_lb.{x}" for x in states])
             obj += pb.rho * ca.sum1(s_end)
         else:  # (11f) as rho ||z_N - x_ss||^2: its multiplier shrinks with the deviation instead of sitting at rho
             obj += pb.rho * ca.sumsqr(z - pb.x_ss)
         g_sparse, g_sc = ca.vertcat(*b.g), sym(0, 1)
         if form.stabilizing:
-            S = b.var("S", 1, 0.0, np.inf)
+            S = b.var("S", 1, 0.0, np.inf, ["S"])
             g_sc = V - sc_data[0] + form.delta * sc_data[1] - S        # (11g), <= 0
-            b.con(g_sc, -np.inf, 0.0)  # upper bound set to +inf when (11g) is dropped (k = 0)
+            b.con(g_sc, -np.inf, 0.0, ["(11g)"])  # upper bound set to +inf when (11g) is dropped (k = 0)
             obj += pb.rho * S
         nlp = {"x": ca.vertcat(*b.w), "p": ca.vertcat(x_k, sc_data), "f": obj, "g": ca.vertcat(g_sparse, g_sc)}
         return b, nlp, g_sparse, g_sc, V, Lec_sum, ca.sumsqr(z - pb.x_ss)

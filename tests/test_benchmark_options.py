@@ -4,7 +4,8 @@ import argparse
 import numpy as np
 import pytest
 
-from benchmarks.distillation_iterates import blocking_bounds, blocking_summary, settled_at, trace_summary
+from benchmarks.distillation_iterates import (blocking_bounds, blocking_summary, bound_kind, settled_at,
+                                              trace_summary)
 from benchmarks.distillation_nlp import _variant, with_variant
 from controllers.ocp import SolverOptions
 
@@ -48,12 +49,18 @@ def test_blocking_bounds_names_the_bound_each_step_ran_into():
     # variables: an input and a slack with lower bounds 0, an unbounded state; rows: an equality, an
     # inequality g <= 1. Step 1 takes the input to its bound, step 2 the row, step 3 halves the row's distance.
     bounds = (np.array([0.0, 0.0, -np.inf]), np.full(3, np.inf), np.array([0.0, -np.inf]), np.array([0.0, 1.0]))
-    kind_w, kind_g = np.array(["input", "slack", "slack"], object), np.array(["equality", "soft bound"], object)
+    w_labels, g_labels = ["v_0.D1", "eps_0.x@2", "Z_0.x@2"], ["collocation_0[0]", "ub_0.col1.M[41]@2"]
     W = np.array([[1.0, 1.0, 5.0], [1e-9, 0.5, 7.0], [0.2, 0.4, 7.0], [0.3, 0.3, 9.0]])
     G = np.array([[0.0, 0.5], [3.0, 0.6], [0.0, 1.0 - 1e-9], [0.0, 1.0 + 1e-8 - 0.5 * 1.1e-8]])
-    ratios, kinds = blocking_bounds(W, G, bounds, kind_w, kind_g)
-    assert kinds == ["input", "soft bound", "soft bound"]
+    ratios, blocked = blocking_bounds(W, G, bounds, w_labels, g_labels)
+    assert blocked == ["v_0.D1", "ub_0.col1.M[41]@2", "ub_0.col1.M[41]@2"]
     assert ratios[0] == pytest.approx((1e-9 + 1e-8) / (1 + 1e-8))  # to the bound relaxed by 1e-8
     assert ratios[1] == pytest.approx(1.1e-8 / 0.4) and ratios[2] == pytest.approx(0.5)
-    assert blocking_summary(ratios, kinds) == {"steps": 3, "steps_into_a_bound": 2,
-                                               "by_kind": {"input": 1, "soft bound": 1}}
+    assert blocking_summary(ratios, blocked) == {"steps": 3, "steps_into_a_bound": 2,
+                                                 "by_kind": {"v D1": 1, "ub col1.M[41]": 1}}
+
+
+@pytest.mark.parametrize("label, kind", [("lb_17.col1.M[41]@2", "lb col1.M[41]"), ("v_3.D1", "v D1"),
+                                         ("(11g)", "(11g)"), ("s_end.col1.M[1]", "s_end col1.M[1]"), ("S", "S")])
+def test_bound_kind_drops_element_and_point(label, kind):
+    assert bound_kind(label) == kind

@@ -110,6 +110,21 @@ def test_iteration_callback_sees_every_iterate_of_every_solve():
         plant.advance((k + 1) * C.H)
 
 
+def test_labels_name_every_variable_and_row_where_their_bounds_are():
+    ocp = CollocationOCP(C.problem(N=3), F.stabilizing(0.5))
+    lbw, ubw, lbg, ubg = ocp.bounds()
+    assert len(ocp.w_labels) == ocp.n_w and len(ocp.g_labels) == ocp.n_g
+    assert [ocp.w_labels[i] for i in ocp.input_indices().ravel()] == ["v_0.q", "v_1.q", "v_2.q"]
+    assert (ocp.w_labels[-1], ocp.g_labels[-1]) == ("S", "(11g)")
+    # collocation rows: = 0; lb_i, end_lb: a lower bound; ub_i, end_ub, (11g): an upper bound
+    for label, lo, hi in zip(ocp.g_labels, lbg, ubg):
+        if label.startswith("collocation"):
+            assert lo == hi == 0, label
+        else:
+            assert np.isfinite(lo if label.startswith(("lb_", "end_lb")) else hi) and lo != hi, label
+    assert "lb_2.cB@2" in ocp.g_labels and "Z_1.cA@0" in ocp.w_labels and "eps_0.cB@2" in ocp.w_labels  # cB is soft
+
+
 def test_failed_first_solve_applies_the_safe_input():
     problem = C.problem(N=N_SHORT, solver=SolverOptions(max_iter=1))
     ctrl = MPC(problem, F.economic(), safe_input=C.U_SS)
