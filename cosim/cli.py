@@ -90,7 +90,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise OptionError(f"unknown scenario {args.scenario!r}{suggest(args.scenario, names)}; "
                           f"available: {', '.join(names)}")
     module = importlib.import_module(f"scenarios.{args.scenario}")
-    code = module.main(list(args.args))
+    argv0, sys.argv[0] = sys.argv[0], f"cosim run {args.scenario}"  # the scenario's usage names this command
+    try:
+        code = module.main(list(args.args))
+    finally:
+        sys.argv[0] = argv0
     return EXIT_OK if code is None else int(code)
 
 

@@ -75,7 +75,7 @@ def test_sweep_records_cases_and_exit_code(tmp_path):
 
 def test_run_and_plot(tmp_path):
     out = cosim("run", "cstr_closed_loop", "--help")
-    assert out.returncode == 0 and "usage" in out.stdout
+    assert out.returncode == 0 and out.stdout.startswith("usage: cosim run cstr_closed_loop [-h]")
     wrong = cosim("run", "cstr_tabels")
     assert wrong.returncode == 2 and "did you mean 'cstr_tables'" in wrong.stderr
     missing = cosim("plot", str(tmp_path / "none.npz"))
