@@ -319,7 +319,8 @@ class CollocationOCP:
         self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
         obj += pb.rho * ca.sum1(ca.vertcat(*slacks))
         if pb.endpoint == "l1":
-            s_end = b.var("s_end", nx, 0.0, np.inf, [f"s_end.{x}" for x in states])  # (11f) as |z_N - x_ss| <= s_end
+            # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
+            s_end = b.var("s_end", nx, 0.0, np.inf, [f"s_end.{x}" for x in states])
             b.con(z - pb.x_ss - s_end, -np.inf, 0.0, [f"end_ub.{x}" for x in states])
             b.con(z - pb.x_ss + s_end, 0.0, np.inf, [f"end_lb.{x}" for x in states])
             obj += pb.rho * ca.sum1(s_end)
