@@ -83,27 +83,17 @@ def blocking_bounds(W: np.ndarray, G: np.ndarray, bounds: tuple[np.ndarray, ...]
     linear soft-bound rows (their Newton steps are exact). Equality rows (lbg = ubg) have no distance.
     """
     lbw, ubw, lbg, ubg = bounds
-    sides = []  # (values per iterate, bound, sign, labels) with sign * (value - bound) >= 0 inside
-    for values, lb, ub, labels, keep in ((W, lbw, ubw, w_labels, np.ones(lbw.shape, bool)),
-                                         (G, lbg, ubg, g_labels, lbg != ubg)):
+    kept, labels = [], []  # per bounded side: the fraction of its distance each step keeps (steps x entries)
+    for values, lb, ub, names, keep in ((W, lbw, ubw, w_labels, np.ones(lbw.shape, bool)),
+                                        (G, lbg, ubg, g_labels, lbg != ubg)):
         for bound, sign in ((lb, 1.0), (ub, -1.0)):
             idx = np.flatnonzero(keep & np.isfinite(bound))
-            sides.append((values[:, idx], bound[idx], sign, [labels[i] for i in idx]))
-    ratios, blocking = [], []
-    for j in range(len(W) - 1):
-        best, best_label = np.inf, ""
-        for values, bound, sign, labels in sides:
-            if not bound.size:
-                continue
-            relax = BOUND_RELAX * np.maximum(1.0, np.abs(bound))
-            before, after = sign * (values[j] - bound) + relax, sign * (values[j + 1] - bound) + relax
-            r = after / np.where(before > 0, before, np.inf)
-            i = int(np.argmin(r))
-            if r[i] < best:
-                best, best_label = float(r[i]), labels[i]
-        ratios.append(best)
-        blocking.append(best_label)
-    return np.array(ratios), blocking
+            dist = sign * (values[:, idx] - bound[idx]) + BOUND_RELAX * np.maximum(1.0, np.abs(bound[idx]))
+            kept.append(dist[1:] / np.where(dist[:-1] > 0, dist[:-1], np.inf))
+            labels += [names[i] for i in idx]
+    ratio = np.hstack(kept)
+    least = np.argmin(ratio, axis=1)
+    return ratio[np.arange(len(ratio)), least], [labels[i] for i in least]
 
 
 def bound_kind(label: str) -> str:
@@ -150,8 +140,9 @@ def main(argv: list[str] | None = None) -> dict:
         plant.close()
     report = {"formulation": form.name, "steps": []}
     ocp = mpc.ocp
+    inputs = ocp.input_indices()
     for k, iterates in enumerate(traces[1:], start=1):
-        trace = [(f, w[ocp.input_indices()]) for f, w, _ in iterates]
+        trace = [(f, w[inputs]) for f, w, _ in iterates]
         ratios, blocked = blocking_bounds(np.stack([it[1] for it in iterates]), np.stack([it[2] for it in iterates]),
                                           ocp.bounds(), ocp.w_labels, ocp.g_labels)
         s = {"k": k, "iterations": int(res.diagnostics["iterations"][k]), **trace_summary(trace),
