@@ -79,7 +79,7 @@ def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[It
         record = [{"case": s["case"], "status": s["status"], "iterations": s["iterations"],
                    "wall_s": s["solve_time"]} for s in meta["steps"]]
     else:
-        start, steps = D.economic_first_solve(N, max_cpu_time)
+        start, steps = D.economic_first_solve(N, max_cpu_time, on_step=T4.print_continuation_step)
         record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
                    "wall_s": s.outcome.solve_time} for s in steps]
     for r in record:
