@@ -30,6 +30,7 @@ from controllers import formulations as F
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, SolverOptions
 from cosim.disturbances import DisturbanceModel, InputDisturbance
+from cosim.errors import OptionError
 from cosim.master import run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from fmus import build, distillation
@@ -113,6 +114,11 @@ def with_variant(solver: SolverOptions, variant: dict) -> SolverOptions:
                    extra={**solver.extra, **{k: v for k, v in variant.items() if k not in own}})
 
 
+def formulation(kind: str) -> F.Formulation:
+    """The benchmarked formulation: "sc" eMPC-sc with delta = 0.9, "reg" eMPC-reg 100 % (weights mapping (a))."""
+    return F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
+
+
 def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate | None = None,
             variant: dict | None = None) -> dict:
     """Build one controller, run `steps` closed-loop steps on the FMU plant from the paper's x0.
@@ -120,7 +126,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate |
     `start`: eMPC-sc's first warm start (first_solve); without one its k = 0 is cold. `variant`: settings in
     place of the formulation's own (D.solver_options), see with_variant.
     """
-    form = F.stabilizing(0.9) if kind == "sc" else F.regularized(1.0, D.regularization("literal"))
+    form = formulation(kind)
     solver = with_variant(D.solver_options(form, max_cpu_time), variant or {})
     problem = D.problem(N=N, solver=solver)
     t0 = time.perf_counter()
@@ -178,6 +184,11 @@ def main(argv: list[str] | None = None) -> dict:
     unknown = sorted(set(kinds) - set(PAPER))
     if unknown:
         ap.error(f"--formulations: unknown {unknown}; valid: {', '.join(PAPER)}")
+    for kind, variant in ((k, v) for k in kinds for v in args.variant):
+        try:  # before the first solve (minutes), not when this variant's turn comes
+            with_variant(D.solver_options(formulation(kind), args.max_cpu_time), variant).check()
+        except OptionError as e:
+            ap.error(f"--variant {','.join(f'{k}={v}' for k, v in variant.items())}: {e}")
     start, path = first_solve(args.max_cpu_time, args.N, args.start_dir) if "sc" in kinds else (None, [])
     report: dict = {"first_solve_continuation": path}
     for kind, round_, variant in ((k, i, v) for k in kinds for i in range(args.repeat) for v in variants):

@@ -63,6 +63,35 @@ class SolverOptions:
                                                               "slack_bound_frac", "mult_bound_push")}})
         return {**opts, **self.extra}
 
+    def check(self) -> None:
+        """Refuse option names and values IPOPT does not accept (OptionError naming them), by a one-variable solve.
+
+        Without it a misspelt name fails only after the NLP is built, and a bad value at every step's solve,
+        each of which would then apply the fallback input.
+        """
+        for warm in (False, True):
+            opts = self.ipopt(warm)
+            bad = _refused(opts)
+            if bad is not None:
+                culprits = [k for k in opts if _refused({k: opts[k]}) is not None] or sorted(opts)
+                raise OptionError(f"SolverOptions: IPOPT refuses {', '.join(f'{k}={opts[k]!r}' for k in culprits)}"
+                                  f" ({bad}); see IPOPT's option list for valid names and values")
+
+
+def _refused(ipopt: dict) -> str | None:
+    """Why IPOPT refuses these options on a one-variable NLP (an unknown name or an invalid value), or None."""
+    x = ca.SX.sym("x")
+    quiet = {**ipopt, "print_level": 0, "sb": "yes"}
+    quiet.pop("output_file", None)  # the check must not overwrite the real solve's log
+    try:
+        solver = ca.nlpsol("option_check", "ipopt", {"x": x, "f": (x - 1) ** 2},
+                           {"ipopt": quiet, "print_time": False, "error_on_fail": False})
+    except RuntimeError as e:
+        return str(e).strip().splitlines()[-1].split(": ", 1)[-1]
+    solver(x0=0.0)
+    status = solver.stats()["return_status"]
+    return "an invalid value, or a solver library IPOPT cannot load" if status == "Invalid_Option" else None
+
 
 @dataclass(frozen=True)
 class OCPProblem:
@@ -254,6 +283,7 @@ class CollocationOCP:
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3,
                  iteration_callback: IterationCallback | None = None) -> None:
+        problem.solver.check()  # before the transcription, which takes seconds on a large model
         self.problem, self.formulation, self.degree = problem, formulation, degree
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)

@@ -6,7 +6,7 @@ import pytest
 
 from benchmarks.distillation_iterates import (blocking_bounds, blocking_summary, bound_kind, settled_at,
                                               trace_summary)
-from benchmarks.distillation_nlp import _variant, with_variant
+from benchmarks.distillation_nlp import _variant, main, with_variant
 from controllers.ocp import SolverOptions
 
 
@@ -19,6 +19,14 @@ def test_variant_values_are_typed():
 def test_variant_without_name_value_is_refused(text):
     with pytest.raises(argparse.ArgumentTypeError, match="NAME=VALUE"):
         _variant(text)
+
+
+def test_a_variant_ipopt_refuses_ends_the_run_before_the_first_solve(capsys):
+    with pytest.raises(SystemExit) as e:  # a first solve would take minutes: it must not start
+        main(["--formulations", "sc", "--variant", "mu_strategy=adaptive", "--variant", "spral_ordering=metis"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--variant spral_ordering=metis" in err and "No such IPOPT option" in err
 
 
 def test_variant_sets_fields_and_adds_ipopt_options():
