@@ -5,7 +5,8 @@ environment variable ``COSIM_QUIET`` is set to anything but ``""``/``"0"``. The 
 ``cosim --quiet`` sets that variable for the duration of the command (:func:`quiet_env`), so
 ``cosim --quiet run SCENARIO ...`` silences the scenario's bars too; since it is an environment variable,
 worker processes started meanwhile inherit it, and ``COSIM_QUIET=1 python scenarios/...`` works as well.
-Bars go to stderr, so stdout (tables, paths) stays clean either way.
+Bars go to stderr, so stdout (tables, paths) stays clean either way, and only when stderr is a terminal
+(as tqdm's own ``disable=None``): a log file or a pipe gets the results without hundreds of bar redraws.
 """
 from __future__ import annotations
 
@@ -41,9 +42,10 @@ def quiet_env(quiet: bool = True) -> Iterator[None]:
 
 def progress_bar(total: int | None, unit: str, quiet: bool = False, desc: str | None = None,
                  leave: bool = True):
-    """A tqdm bar on stderr, disabled if :func:`is_quiet` (`quiet` or $COSIM_QUIET)."""
+    """A tqdm bar on stderr, disabled if :func:`is_quiet` (`quiet` or $COSIM_QUIET) or stderr is no terminal."""
     from tqdm import tqdm
-    return tqdm(total=total, unit=unit, desc=desc, disable=is_quiet(quiet), file=sys.stderr,
+    disable = is_quiet(quiet) or not sys.stderr.isatty()
+    return tqdm(total=total, unit=unit, desc=desc, disable=disable, file=sys.stderr,
                 dynamic_ncols=True, leave=leave)
 
 
