@@ -6,6 +6,7 @@ It satisfies the master's Controller protocol: `input_names`, `measurement_names
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 from typing import Sequence
 
 import casadi as ca
@@ -53,6 +54,13 @@ class MPC:
     def name(self) -> str:
         """The formulation's table label, e.g. "eMPC-sc 0.99"."""
         return self.formulation.name
+
+    @property
+    def manifest(self) -> dict:
+        """What decides this controller's numbers besides the plant, for the run's manifest.json."""
+        pb = self.ocp.problem
+        return {"formulation": self.name, "N": pb.N, "h": pb.h, "rho": pb.rho, "solver": asdict(pb.solver),
+                "casadi_openblas_threads": self.ocp.blas_threads}
 
     def reset(self) -> None:
         """Forget the recursion state and the warm start: the next call is a k = 0 solve without (11g)."""

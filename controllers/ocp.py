@@ -17,6 +17,7 @@ from typing import Callable, Literal, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from controllers.blas import pin_threads
 from controllers.formulations import Formulation, StageCost
 from controllers.radau import element_residual, radau_step, symbol_type
 from cosim.errors import OptionError
@@ -284,6 +285,7 @@ class CollocationOCP:
     def __init__(self, problem: OCPProblem, formulation: Formulation, degree: int = 3,
                  iteration_callback: IterationCallback | None = None) -> None:
         problem.solver.check()  # before the transcription, which takes seconds on a large model
+        self.blas_threads = pin_threads()  # MUMPS' BLAS threads: the same path on any machine (controllers.blas)
         self.problem, self.formulation, self.degree = problem, formulation, degree
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)

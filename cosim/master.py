@@ -24,7 +24,8 @@ class Controller(Protocol):
     """A sampled-data controller: at t_k it reads `measurement_names` and returns the inputs u_k.
 
     `control` returns u_k (shape (len(input_names),)) or (u_k, diagnostics) with scalar values and
-    arrays under keys starting with "pred_".
+    arrays under keys starting with "pred_". An optional `manifest` attribute (a dict of its settings, as
+    `controllers.mpc.MPC` has) is recorded as the run manifest's `controller_settings`.
     """
 
     input_names: Sequence[str]
@@ -176,7 +177,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
                 start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
                 fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
-                controller=type(controller).__name__, start_values=dict(start_values or {}))
+                controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
+                start_values=dict(start_values or {}))
     writer = ResultWriter(out_dir, meta) if out_dir is not None else None
 
     times, outs, applied, dists = [], [], [], []
