@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers import blas
 from controllers import distillation as D
 from controllers.continuation import ContinuationStep
 from controllers.formulations import Formulation
@@ -154,7 +155,8 @@ def run_case(plant: Plant, form: Formulation, w: Realization | None, solver: Sol
     return {"case": form.name, "cost": cost, "stage_costs": terms, "status": [str(s) for s in d["status"]],
             "all_success": bool(np.all(d["success"])), "build_time": build, **per_step,
             "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}, "plant_bounds": plant_bounds(res),
-            "prediction_error": prediction_error(res)}
+            "prediction_error": prediction_error(res),
+            "casadi_openblas_threads": ctrl.manifest["casadi_openblas_threads"]}
 
 
 def start_values() -> dict[str, float]:
@@ -360,6 +362,24 @@ def print_plant_bounds(bounds: dict) -> None:
                 if b else f"{'-':>18}{'':49}" for b in cells))
 
 
+def blas_thread_notes(cases: dict) -> list[str]:
+    """A note per stored case whose casadi OpenBLAS thread count is not what a run would use now (or unrecorded).
+
+    The thread count changes the factorizations' rounding and so the path on the flat Economic / eMPC-sc
+    optima (README "The BLAS thread count decides the path"); it is not a setting that forces a rerun.
+    """
+    now = blas.pin_threads()
+    notes = []
+    for c, records in cases.items():
+        for n, r in records.items():
+            ran = r.get("casadi_openblas_threads")
+            if r.get("cost") is not None and ran != now:
+                how = f"{ran} threads" if ran is not None else "an unrecorded thread count (before the pin: one per core)"
+                notes.append(f"note: {n} ({c}) ran with casadi's OpenBLAS at {how} (now {now}); "
+                             f"OPENBLAS_NUM_THREADS reproduces its path")
+    return notes
+
+
 def _run_table4(args: argparse.Namespace) -> int:
     conditions = tuple(args.conditions.split(","))
     out = run_table4(args.cases.split(",") if args.cases else None, args.out, args.seed, args.mapping,
@@ -373,6 +393,8 @@ def _run_table4(args: argparse.Namespace) -> int:
         for n, diff in rows.items():
             changes = ", ".join(f"{k} {old} (now {new})" for k, (old, new) in diff.items())
             print(f"note: {n} ({c}) was computed with {changes}", file=sys.stderr)
+    for note in blas_thread_notes(out["cases"]):
+        print(note, file=sys.stderr)
     failed = [(c, n) for c, recs in out["cases"].items() for n, r in recs.items() if not r["all_success"]]
     for c, n in failed:
         record = out["cases"][c][n]

@@ -64,6 +64,20 @@ def test_report_runs_nothing_and_names_cases_of_other_settings(tracking_run, tmp
     assert "note: Tracking (uncertain) was computed with max_cpu_time 120.0 (now 60.0)" in capsys.readouterr().err
 
 
+def test_the_blas_thread_count_is_recorded_and_other_counts_are_noted(tracking_run, monkeypatch):
+    out, table = tracking_run
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    assert {table["cases"][c]["Tracking"]["casadi_openblas_threads"] for c in T4.CONDITIONS} == {1}
+    assert T4.blas_thread_notes(table["cases"]) == []
+    old = {c: {"Tracking": {k: v for k, v in table["cases"][c]["Tracking"].items()
+                            if k != "casadi_openblas_threads"}} for c in T4.CONDITIONS}
+    old["nominal"]["Tracking"]["casadi_openblas_threads"] = 2
+    assert T4.blas_thread_notes(old) == [
+        "note: Tracking (nominal) ran with casadi's OpenBLAS at 2 threads (now 1); OPENBLAS_NUM_THREADS reproduces its path",
+        "note: Tracking (uncertain) ran with casadi's OpenBLAS at an unrecorded thread count (before the pin: one "
+        "per core) (now 1); OPENBLAS_NUM_THREADS reproduces its path"]
+
+
 def test_unknown_case_names_and_plant_kinds_are_refused_with_the_valid_ones(tmp_path):
 
     with pytest.raises(SystemExit, match="unknown case.*valid: Tracking"):
