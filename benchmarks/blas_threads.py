@@ -7,7 +7,7 @@ variable is set ("unset" below is therefore empc-cosim's default). Each setting 
 and each process reports its wall, user and system time, the time inside the controller's IPOPT calls and
 the iterations (the same iterations mean the same path). Workload: `--steps` eMPC-sc (delta = 0.9)
 steps at N = 25 from the reference steady state, on the FMU plant or the authors' collocation plant (the
-`-m slow` test's loop).
+loop of tests/test_controllers_distillation.py at N = 25).
 
     python benchmarks/blas_threads.py [--steps 2] [--rounds 2] [--plant fmu|collocation] [--threads CORES,1] [--json FILE]
 """

@@ -124,7 +124,7 @@ def test_soft_state_functions_match_state_bounds():
     assert sols[1].objective == pytest.approx(sols[0].objective, rel=1e-8)
 
 
-@pytest.mark.parametrize("N", [N_FAST, pytest.param(D.N, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("N", [N_FAST, D.N])  # N = 25: the paper's horizon, 3 min with one BLAS thread
 def test_train_stabilizing_steps_from_the_steady_state(N):
     """Two eMPC-sc steps of the train on the paper's plant: success, hard bounds, soft bounds, descent at k = 1."""
     pb = D.problem(N=N, solver=SolverOptions(tol=1e-6, max_cpu_time=1800.0))
