@@ -206,24 +206,23 @@ def solver_options(formulation: Fm.Formulation, max_cpu_time: float = 1800.0) ->
     """IPOPT settings of a Table 4 row, chosen by measurement (README "Table 4"); tol 1e-6 as the authors'.
 
     Tracking and eMPC-reg: no NLP scaling and neg_curv_test_tol 1e-11 (half the time per iteration). Economic
-    and eMPC-sc: the authors' own (gradient-based scaling, inertia-based Hessian correction; facts Sec. 6),
-    with which eMPC-sc's steps converge where the former stall, and warm solves at mu 1e-9: on their flat
-    optimum a warm mu of 1e-4 moves the iterate off the converged plan and IPOPT creeps back (README).
+    and eMPC-sc: the authors' own (gradient-based scaling, inertia-based Hessian correction), with which
+    eMPC-sc's steps converge where the former stall, and warm solves under IPOPT's adaptive mu from mu 1e-6 with
+    bound pushes 1e-6: 0.60-0.65 of the time per warm step of the monotone mu 1e-9 (docs/notes/solver.md).
     """
     if formulation.omega_tr == 0:
         return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, nlp_scaling_method="gradient-based",
-                             warm_mu_init=1e-9, warm_start_push=1e-9)
+                             warm_mu_init=1e-6, warm_start_push=1e-6, extra={"mu_strategy": "adaptive"})
     return SolverOptions(tol=1e-6, max_cpu_time=max_cpu_time, extra={"neg_curv_test_tol": 1e-11})
 
 
 def first_solve_options(max_cpu_time: float = 1800.0) -> SolverOptions:
-    """The economic solve that ends the continuation: Economic's settings with the default warm mu (1e-4).
-
-    It starts from the omega = 0.03 plan, which is not near the economic optimum.
+    """The economic solve that ends the continuation: Economic's settings with IPOPT's monotone mu from the
+    default warm mu (1e-4). It starts from the omega = 0.03 plan, which is not near the economic optimum.
     """
     default = SolverOptions()
     return replace(solver_options(Fm.economic(), max_cpu_time), warm_mu_init=default.warm_mu_init,
-                   warm_start_push=default.warm_start_push)
+                   warm_start_push=default.warm_start_push, extra={})
 
 
 def ltr_costs(ltr: LtrWeights = "unit", mapping: WeightMapping = "literal") -> tuple[Fm.StageCost, Fm.StageCost]:
