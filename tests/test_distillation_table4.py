@@ -110,8 +110,9 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     assert all(m <= 1e-6 for m in record["descent_margin"][1:])  # the certificate of (11g) for k >= 1
     assert record["settings"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings (README)
     assert record["first_solve_continuation"]["settings"]["nlp_scaling_method"] == "gradient-based"
-    # warm at mu 1e-9 from the converged economic start: k = 0 (same x0, (11g) left out) is already solved
-    assert record["settings"]["warm_mu_init"] == 1e-9 and record["iterations"][0] <= 2
+    # warm under adaptive mu from 1e-6 (D.solver_options): k = 0 (same x0, (11g) left out) starts solved
+    assert record["settings"]["warm_mu_init"] == 1e-6 and record["settings"]["ipopt_extra"]["mu_strategy"] == "adaptive"
+    assert record["iterations"][0] <= 5  # measured 3 at this N (the monotone mu 1e-9 took 0-2)
     assert record["first_solve_continuation"]["settings"]["warm_mu_init"] == 1e-4  # from the omega = 0.03 plan
     monkeypatch.setattr(D, "economic_first_solve", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
     again = T4.run_table4(["Economic"], tmp_path, seed=7, mapping="literal", max_cpu_time=120.0, N=N_FAST,
