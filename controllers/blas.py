@@ -3,7 +3,7 @@
 OpenBLAS starts one thread per core by default, and the thread count changes the summation order inside the
 factorizations, so on the distillation train's flat optima IPOPT takes another path (other iterations, other
 closed-loop numbers) on a machine with other cores. One thread makes the numbers the machine's core count
-does not decide, and was faster here as well (`benchmarks/blas_threads.py`, README "Speed").
+does not decide, and was faster here as well (`benchmarks/blas_threads.py`, docs/notes/solver.md).
 """
 from __future__ import annotations
 

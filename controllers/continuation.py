@@ -2,7 +2,7 @@
 
 The pure economic NLP of the distillation train (Economic, and eMPC-sc at k = 0 where (11g) is left out)
 stalls from a cold start, while eMPC-reg (8) converges; lowering omega from eMPC-reg to 0 in steps keeps
-every solve close to the previous solution (README, "Table 4"). The result seeds `MPC(start=...)`.
+every solve close to the previous solution (docs/notes/solver.md). The result seeds `MPC(start=...)`.
 """
 from __future__ import annotations
 

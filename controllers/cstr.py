@@ -1,7 +1,7 @@
 """Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1) and the paper's table values.
 
-Costs and settings as resolved in cstr-facts: Ltr with the Gershgorin weights as they stand (Sec. 3),
-rho = 1e4 and no IPOPT scaling (Sec. 7), h = 1 min, N = 100, x0 = (0.1, 1).
+Costs and settings as docs/models.md (CSTR) gives them: Ltr (30) with the Gershgorin weights as they stand,
+rho = 1e4 and no IPOPT scaling, h = 1 min, N = 100, x0 = (0.1, 1).
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def Lec(x: ca.SX, u: ca.SX) -> ca.SX:
 
 
 def Ltr(x: ca.SX, u: ca.SX) -> ca.SX:
-    """Tracking stage cost (30): the Gershgorin weights (1.01, 0.01, 1.01) as they stand (facts Sec. 3).
+    """Tracking stage cost (30): the Gershgorin weights (1.01, 0.01, 1.01) as they stand (docs/models.md).
 
     No factor 1/2: with it the eMPC-reg rows miss the paper by 0.36 to 2.0.
     """
@@ -50,7 +50,7 @@ def Ltr(x: ca.SX, u: ca.SX) -> ca.SX:
 def problem(N: int = N, **overrides) -> OCPProblem:
     """The CSTR OCP: 10 <= q <= 20 hard, 0.45 <= cB <= 1 soft at every collocation point, rho = 1e4.
 
-    Softening at every Radau point (facts Sec. 7) puts the eMPC-sc rows within 0.040 of the paper; at the
+    Softening at every Radau point (docs/models.md) puts the eMPC-sc rows within 0.040 of the paper; at the
     element ends only they are within 0.047. `overrides` replace any OCPProblem field (solver, rho, ...).
     """
     data = dict(model=cstr.definition(), h=H, N=N, x_ss=X_SS, u_ss=U_SS, Lec=Lec, Ltr=Ltr,

@@ -1,19 +1,19 @@
 """Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2) and the paper's Table 4.
 
-Resolved as in distillation-facts: the controller manipulates the 8 flows with F, zA, zB held nominal (Sec. 5);
-Lec uses the nominal F (Sec. 3.1); three Ltr: unit-weight quadratic for tracking (3) (Sec. 3.2), the 979
-weights of the regularization (8) on states, inputs and the algebraic y, V, L, y_num, y_den (Sec. 3.3), and
-the smoothed 1-norm of (10)/(11g) with B2 - B2ref (Sec. 3.4; the authors' code has B2 - B1ref, quirk Q2).
+As docs/models.md (distillation) describes: the controller manipulates the 8 flows with F, zA, zB held nominal;
+Lec uses the nominal F; three Ltr: unit-weight quadratic for tracking (3), the 979 weights of the
+regularization (8) on states, inputs and the algebraic y, V, L, y_num, y_den, and the smoothed 1-norm of
+(10)/(11g) with B2 - B2ref (the authors' code has B2 - B1ref).
 Those two are the code's unit weights; ltr="gershgorin" gives both the paper's x'Qx + u'Ru instead, with the
-regularization weights of the states and inputs on diag(Q, R) (ambiguity A2; README "Table 4").
+regularization weights of the states and inputs on diag(Q, R) (docs/results/distillation.md, Ltr weights).
 Bounds: 0 <= LT, VB <= 10 and D, B >= 0 hard (11e); x >= 0, 0.25 <= M <= 0.75 and the three purities >= 0.95
 soft (11d) at the element ends z_1..z_N. The authors penalize z_0..z_{N-1}: z_0 is the measured state (a
 constant) and z_N, left to their terminal condition, is driven to x_ss by (11f), where the bounds hold.
 Hard D, B >= 0 equal the authors' soft ones whenever the l1 penalty is exact (multiplier < rho = 1e4) and keep
-the FMU plant's flows physical. Model as the paper describes it: LT1[f] in every element (no quirk Q1).
-Endpoint (11f) as the authors' termeps row, i.e. the penalty rho ||z_N - x_ss||^2 (facts Sec. 3.5), not L1
+the FMU plant's flows physical. Model as the paper describes it: LT1[f] in every element (docs/models.md).
+Endpoint (11f) as the authors' termeps row, i.e. the penalty rho ||z_N - x_ss||^2 (docs/models.md), not L1
 slacks: 246 states cannot be steered exactly onto x_ss by 8 inputs, so L1 endpoint multipliers sit at +-rho
-and every shifted warm start begins far from dual feasibility (measured in the README). The first solve
+and every shifted warm start begins far from dual feasibility (measured: docs/notes/solver.md). The first solve
 starts on the line from x_0 to x_ss (simulating u_ss from x_0 overflows the drums).
 """
 from __future__ import annotations
@@ -38,7 +38,7 @@ RHO = 1e4
 NOMINAL = {"F": 1.41, "zA": 0.4, "zB": 0.2}  # held inputs of the controller model (kmol/min, 1, 1)
 DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
 OMEGAS = (1.0, 0.75, 0.5, 0.25)
-CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (README)
+CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (docs/notes/solver.md)
 WeightMapping = Literal["literal", "semantic"]
 LtrWeights = Literal["unit", "gershgorin"]
 
@@ -64,7 +64,7 @@ def controller_model() -> ModelDefinition:
 
 
 def Lec(x: ca.SX, u: ca.SX) -> ca.SX:
-    """Economic stage cost of Sec. 6.2 at the nominal feed F = 1.41 (the controller's, facts Sec. 3.1)."""
+    """Economic stage cost of Sec. 6.2 at the nominal feed F = 1.41 (the controller's, docs/models.md)."""
     return dist.Lec(u, NOMINAL["F"])
 
 
@@ -76,14 +76,14 @@ def purities(x: ca.SX) -> ca.SX:
 
 
 def tracking_cost(x: ca.SX, u: ca.SX) -> ca.SX:
-    """Ltr of the tracking row (3): unit-weight squares of the 246 states and 8 inputs (facts Sec. 3.2)."""
+    """Ltr of the tracking row (3): unit-weight squares of the 246 states and 8 inputs (docs/models.md)."""
     return ca.sumsqr(x - X_SS) + ca.sumsqr(u - U_SS)
 
 
 def descent_cost(x: ca.SX, u: ca.SX) -> ca.SX:
     """Ltr of (10)/(11g): sum of phi(a) = sqrt(a^2 + smt^2) - smt over the 246 states and 8 inputs.
 
-    Unit weights as in the authors' code; B2 - B2ref where their code has B2 - B1ref (quirk Q2).
+    Unit weights as in the authors' code; B2 - B2ref where their code has B2 - B1ref (docs/models.md).
     """
     a = ca.vertcat(x - X_SS, u - U_SS)
     return ca.sum1(ca.sqrt(a ** 2 + SMT ** 2) - SMT)
@@ -104,7 +104,7 @@ def gershgorin_cost(mapping: WeightMapping = "literal") -> ca.Function:
 
 
 def algebraic(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
-    """The regularized quantities of each column c = 1, 2 (facts Sec. 3.3), by name with the column suffix.
+    """The regularized quantities of each column c = 1, 2 (docs/models.md), by name with the column suffix.
 
     x{c}A, x{c}B, M{c} (41); y{c}A, y{c}B, ynum{c}A, ynum{c}B, yden{c} (stages 1..40); V{c} (1..40); L{c} (2..41).
     """
@@ -126,7 +126,7 @@ def algebraic(x: ca.SX, u: ca.SX) -> dict[str, ca.SX]:
 
 
 def _semantic(w: np.ndarray) -> dict[str, np.ndarray]:
-    """Mapping (b): newd.dat in the order column2_dynamic.dat reads the *_w (facts Sec. 3.3), pairs interleaved.
+    """Mapping (b): newd.dat in the order column2_dynamic.dat reads the *_w (docs/models.md), pairs interleaved.
 
     Column 2 repeats column 1's layout 443 entries later; the end-stage holdups, VB, LT and TC come last.
     """
@@ -203,7 +203,7 @@ def problem(N: int = N, **overrides) -> OCPProblem:
 
 
 def solver_options(formulation: Fm.Formulation, max_cpu_time: float = 1800.0) -> SolverOptions:
-    """IPOPT settings of a Table 4 row, chosen by measurement (README "Table 4"); tol 1e-6 as the authors'.
+    """IPOPT settings of a Table 4 row, chosen by measurement (docs/notes/solver.md); tol 1e-6 as the authors'.
 
     Tracking and eMPC-reg: no NLP scaling and neg_curv_test_tol 1e-11 (half the time per iteration). Economic
     and eMPC-sc: the authors' own (gradient-based scaling, inertia-based Hessian correction), with which
@@ -247,7 +247,7 @@ def continuation_path(mapping: WeightMapping = "literal") -> list[Fm.Formulation
     """eMPC-reg with falling omega (CONTINUATION): the way to the first solve of Economic and eMPC-sc.
 
     From a cold start that NLP creeps without converging; each step of this path converges warm from the
-    previous, and the economic NLP from the last with solver_options(economic) (README).
+    previous, and the economic NLP from the last with solver_options(economic) (docs/notes/solver.md).
     """
     reg = regularization(mapping)
     return [Fm.regularized(w, reg) for w in CONTINUATION]

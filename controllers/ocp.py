@@ -3,7 +3,7 @@
 Transcription: N finite elements of length h, 3-point Radau collocation, piecewise-constant inputs with
 hard bounds (11e), state bounds and bounds on functions c(x) of the state softened with L1 slacks (11d),
 soft endpoint z_N = x_ss (11f: L1 slacks or a quadratic penalty), stage costs at the start of each element
-L(z_i, v_i) (cstr-facts Sec. 4).
+L(z_i, v_i) (docs/models.md, shared transcription).
 NLP parameters: the measured state x_k and, for eMPC-sc, V_{k-1} and Ltr(x_{k-1}, u_{k-1}) of (11g); (11g) is
 dropped at k = 0 by an infinite bound.
 """
@@ -31,7 +31,7 @@ ACCEPTABLE = "Solved_To_Acceptable_Level"
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """IPOPT settings; the defaults are the measured ones (cstr-facts Sec. 7, tech-notes Sec. 6).
+    """IPOPT settings; the defaults are the measured ones (docs/models.md, CSTR settings).
 
     max_cpu_time: budget per solve [s]. A cold solve (k = 0) uses IPOPT's own starting point rules
     (mu_init 0.1); warm solves start from the shifted primal-dual solution with `warm_mu_init` and
@@ -105,7 +105,7 @@ class OCPProblem:
     c_lb <= c(z) <= c_ub of (11d) on functions of the state (e.g. product purities), at the same points.
     soft_bounds_at: "collocation" (every Radau point) or "boundaries" (element ends z_1..z_N only).
     endpoint: (11f) as "l1" (slacks s_end >= |z_N - x_ss|, penalty rho) or "quadratic" (the penalty
-    rho ||z_N - x_ss||^2, the authors' termeps row of the distillation code, distillation-facts Sec. 3.5).
+    rho ||z_N - x_ss||^2, the authors' termeps row of the distillation code, docs/notes/solver.md).
     cold_start: the first solve's state guess (`CollocationOCP.cold_guess`).
     rho: penalty on every slack (11a). p: model parameters (p0).
     """
@@ -332,7 +332,7 @@ class CollocationOCP:
                                   [f"Z_{i}.{x}@{r}" for r in range(d) for x in states]), nx, d)
             E = ca.reshape(b.var(f"eps_{i}", n_soft * n_pts, 0.0, np.inf,  # (11h)
                                  [f"eps_{i}.{n}@{r}" for r in self._points for n in soft_names]), n_soft, n_pts)
-            l_ec, l_tr = pb.Lec(z, v), self.Ltr(z, v)  # stage costs at the element start (facts Sec. 4)
+            l_ec, l_tr = pb.Lec(z, v), self.Ltr(z, v)  # stage costs at the element start (docs/models.md)
             obj += form.omega_ec * l_ec + form.omega_tr * l_tr         # (3a) (7a) (8a) (11a)
             V += l_tr                                                   # (10)
             Lec_sum += l_ec

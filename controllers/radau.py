@@ -1,7 +1,7 @@
 """Radau IIA collocation on one finite element: the coefficients, the element equations and an exact step.
 
 The OCP (`controllers.ocp`) and the paper's own plant (`cosim.plants.collocation`) share this code, so
-the plant advances exactly the discrete model the controller predicts with (cstr-facts Sec. 5).
+the plant advances exactly the discrete model the controller predicts with (docs/models.md, CSTR plants).
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Table 2: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss) from the plant's data, nominal and with additive state
 noise w_k ~ N(0, 0.01^2) (one seeded realization for every case). Table 1: the predicted
-sum_i (Lec(z_i, v_i) - Lss) of the eMPC-sc NLP solved at k = 4 of the nominal run (cstr-facts Sec. 8).
+sum_i (Lec(z_i, v_i) - Lss) of the eMPC-sc NLP solved at k = 4 of the nominal run (docs/results/cstr.md).
 --plant collocation reproduces the paper's own plant (Sec. 5); the default FMU plant is the true ODE.
 """
 from __future__ import annotations

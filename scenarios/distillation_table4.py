@@ -9,7 +9,7 @@ reached by continuation from eMPC-reg (D.economic_first_solve), once, and stored
 `--plant collocation` closes the loops on the authors' own plant (one Radau element per sample) instead of the
 FMU, to separate the plant's discretization from the controllers. Both print the plant's holdups and purities
 against their bounds. `--ltr gershgorin` gives Tracking and eMPC-sc the paper's Ltr = x'Qx + u'Ru with the
-Gershgorin weights instead of the authors' code's unit weights (ambiguity A2).
+Gershgorin weights instead of the authors' code's unit weights (docs/models.md).
 """
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def noise(seed: int) -> Realization:
 
 
 def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]:
-    """Table 4's sum_{k=0}^{last} (Lec(u_k) - Lss) with the nominal F (facts Sec. 5), and its terms."""
+    """Table 4's sum_{k=0}^{last} (Lec(u_k) - Lss) with the nominal F (docs/models.md), and its terms."""
     u = np.vstack([result.input(n) for n in distillation.MANIPULATED])
     terms = [float(D.Lec(None, u[:, k])) - D.LSS for k in range(min(last + 1, u.shape[1]))]
     return float(np.sum(terms)), terms
@@ -221,7 +221,7 @@ def _slug(name: str) -> str:
 
 def make_plant(kind: str) -> Plant:
     """The train as plant: "fmu" (our FMU, CVODE: the true process) or "collocation" (the authors' plant: one
-    3-point Radau element of 1 min per sample, the controller's own discretization; facts Sec. 5)."""
+    3-point Radau element of 1 min per sample, the controller's own discretization; docs/models.md)."""
     if kind == "fmu":
         return FMUPlant(build_fmu(distillation.definition()))
     if kind == "collocation":
@@ -366,7 +366,7 @@ def blas_thread_notes(cases: dict) -> list[str]:
     """A note per stored case whose casadi OpenBLAS thread count is not what a run would use now (or unrecorded).
 
     The thread count changes the factorizations' rounding and so the path on the flat Economic / eMPC-sc
-    optima (README "The BLAS thread count decides the path"); it is not a setting that forces a rerun.
+    optima (docs/notes/solver.md, BLAS threads); it is not a setting that forces a rerun.
     """
     now = blas.pin_threads()
     notes = []
@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/table4"), help="directory of the per-case JSON")
     parser.add_argument("--seed", type=int, default=7, help="seed of the noise realization (default 7)")
     parser.add_argument("--mapping", choices=("literal", "semantic"), default="literal",
-                        help="index mapping of the 979 regularization weights (facts Sec. 3.3 (a)/(b))")
+                        help="index mapping of the 979 regularization weights ((a)/(b) of docs/models.md)")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
     parser.add_argument("--plant", choices=PLANTS, default="fmu",

@@ -243,7 +243,7 @@ def assert_nominal_descent(tables: dict) -> None:
 
 @pytest.mark.slow
 def test_table2_with_the_collocation_plant():
-    """Table 2 (nominal) within 0.04 of the paper, except the pure-economic row (cstr-facts Sec. 9)."""
+    """Table 2 (nominal) within 0.04 of the paper, except the pure-economic row (docs/results/cstr.md)."""
     from scenarios.cstr_common import make_plant
     from scenarios.cstr_tables import run_tables
     tables = run_tables(make_plant("collocation"), seed=0)
@@ -258,7 +258,7 @@ def test_table2_with_the_collocation_plant():
 
 @pytest.mark.slow
 def test_tables_with_the_fmu_plant(cstr_fmu, fmu_plant):
-    """The true ODE moves Table 2 by +0.025..+0.1 (cstr-facts Sec. 5): rows within 0.12, Table 1 within 0.5.
+    """The true ODE moves Table 2 by +0.025..+0.1 (docs/models.md): rows within 0.12, Table 1 within 0.5.
 
     Accumulated cost ordered Tracking > every eMPC-reg > every eMPC-sc, nominal and noisy (seed 0).
     """

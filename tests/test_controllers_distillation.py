@@ -1,6 +1,6 @@
 """The distillation OCP data (controllers.distillation): held inputs, purities, the three Ltr, the 979 weights.
 
-Weight references: distillation-facts Sec. 3.3 (mapping (a) as the run file executes it, (b) in the read
+Weight references: docs/models.md (mapping (a) as the run file executes it, (b) in the read
 order of column2_dynamic.dat). Soft constraints on functions of the state are checked on the CSTR, where
 c(x) = cB must reproduce the state-bound solution exactly. The train's eMPC-sc steps run on N = 3 (N = 25 slow).
 """
@@ -65,7 +65,7 @@ def test_regularization_weights_semantic_mapping():
     assert DB == pytest.approx([0.55429748, 0.39035604, 1.6958581, 1.0847023])
     assert w["VB1"][0] == w["VB2"][0] == 1.0 and w["LT1"][0] == w["LT2"][0] == 0.0
     assert w["M1"][1:40].max() < 1e-10 and w["M1"][0] == w["M1"][40] == 0.0
-    for c in (1, 2):  # the fingerprints of the read order (facts Sec. 3.3)
+    for c in (1, 2):  # the fingerprints of the read order (docs/models.md)
         np.testing.assert_array_equal(w[f"V{c}"], w[f"L{c}"])
         for j in "AB":  # x_w[i+1, j] = y_w[i, j], i = 1..39
             np.testing.assert_array_equal(w[f"x{c}{j}"][1:40], w[f"y{c}{j}"][:39])

@@ -1,6 +1,6 @@
 """The Table 4 scenario on a short horizon (N = 3): per-case records, the JSON layout, resume, bad case names.
 
-Same FMU plant, formulations, noise realization and accumulated cost as the N = 25 study (README), where
+Same FMU plant, formulations, noise realization and accumulated cost as the N = 25 study (docs/results), where
 one row takes minutes; here a row takes seconds, so the default suite checks the machinery for real.
 """
 from __future__ import annotations
@@ -108,7 +108,7 @@ def test_economic_rows_start_from_the_continuation_once(tmp_path, distillation_f
     assert [s["case"] for s in steps] == [f.name for f in D.continuation_path()] + ["Economic"]
     assert all(s["status"] == "Solve_Succeeded" for s in steps) and record["all_success"]
     assert all(m <= 1e-6 for m in record["descent_margin"][1:])  # the certificate of (11g) for k >= 1
-    assert record["settings"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings (README)
+    assert record["settings"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings (docs/notes/solver.md)
     assert record["first_solve_continuation"]["settings"]["nlp_scaling_method"] == "gradient-based"
     # warm under adaptive mu from 1e-6 (D.solver_options): k = 0 (same x0, (11g) left out) starts solved
     assert record["settings"]["warm_mu_init"] == 1e-6 and record["settings"]["ipopt_extra"]["mu_strategy"] == "adaptive"

@@ -41,7 +41,7 @@ def _cstr_reference(q: list[float], k: list[float], kick: dict[int, float]) -> n
 def test_cstr_matches_casadi_cvodes(cstr_fmu_file: Path) -> None:
     """30 min of 1-min steps, q changing every few minutes, k changed at 12 min, cA kicked at 20 min.
 
-    Tolerance 1e-6 relative: the plant runs CVODE at rtol 1e-8/atol 1e-10 (error ~5e-8 in the notes), the
+    Tolerance 1e-6 relative: the plant runs CVODE at rtol 1e-8/atol 1e-10 (100x tighter than the check), the
     reference at 1e-12; the inputs jump only at sample times, where the plant re-initializes CVODE.
     """
     q = [12.0] * 4 + [20.0] * 5 + [8.0] * 6 + [15.0] * 7 + [10.0] * 8

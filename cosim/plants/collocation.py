@@ -1,6 +1,6 @@
 """`CollocationPlant`: the paper's own plant, one 3-point Radau element per sample solved exactly.
 
-Griffith et al. simulate the process with the controller's discretized model (cstr-facts Sec. 5); this
+Griffith et al. simulate the process with the controller's discretized model (docs/models.md); this
 plant reproduces that, so the printed closed-loop numbers can be matched. An FMU plant is the honest
 "true process"; this one exists to compare against the paper.
 """
