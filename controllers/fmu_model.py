@@ -17,7 +17,7 @@ import numpy as np
 
 from cosim.errors import FMUFileError, VariableError
 from cosim.plants.base import Plant
-from cosim.plants.archive import check_archive
+from cosim.plants.archive import check_archive, read_description
 from cosim.tempdirs import WorkDir
 from cosim.variables import check_names
 from fmus.model import ModelDefinition, Variable
@@ -31,6 +31,7 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
     """
     path = Path(path)
     check_archive(path)
+    read_description(path)  # refuses a modelIdentifier that would load a library from outside the FMU
     workdir = WorkDir(prefix="empc-import-")
     unzipdir = workdir.path
     fmpy.extract(str(path), str(unzipdir))

@@ -6,14 +6,18 @@ Exit codes: 0 the job finished; 1 it ran but something failed (a sweep case, an 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import math
+import os
 import pkgutil
 import sys
+import warnings
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
-from cosim.errors import CosimError, OptionError
+from cosim.errors import CosimError, OptionError, SimulationError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -37,6 +41,36 @@ def _positive(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
+
+
+def _fmu_limit(text: str) -> tuple[str, str]:
+    """Parse NAME=VALUE of --fmu-limit into (environment variable, value), NAME one of size, ratio, entries."""
+    from cosim.plants.archive import LIMIT_ENV
+    name, sep, value = text.partition("=")
+    if not sep or name.strip() not in LIMIT_ENV:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(LIMIT_ENV)}, got {text!r}")
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not (math.isfinite(number) and number > 0):
+        raise argparse.ArgumentTypeError(f"{name.strip()} must be a positive finite number, got {value!r}")
+    return LIMIT_ENV[name.strip()], value.strip()
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Set environment variables for the command (and the processes it starts), then restore them."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def cmd_build_fmus(args: argparse.Namespace) -> int:
@@ -163,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     parser.add_argument("--quiet", action="store_true",
                         help="print only results and errors; no progress bars (sets COSIM_QUIET=1)")
+    parser.add_argument("--fmu-limit", type=_fmu_limit, action="append", default=[], metavar="NAME=VALUE",
+                        help="raise an FMU archive limit checked before extraction (repeatable): size (bytes "
+                             "unpacked, default 2 GiB), ratio (per entry, default 200), entries (default 10000)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("build-fmus", help="build the CSTR and distillation FMUs (cached)",
@@ -221,19 +258,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(command: str) -> Any:
+    """A warnings.showwarning that prints 'cosim COMMAND: warning: ...' as one line on stderr."""
+    def show(message: Warning | str, category: type, *args: Any, **kwargs: Any) -> None:
+        print(f"cosim {command}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+    return show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cosim` console script; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     from cosim.progress import quiet_env
     try:
-        with quiet_env(args.quiet):  # scenarios run by `cosim --quiet run` see it too (cosim.progress)
+        with quiet_env(args.quiet), _environment(dict(args.fmu_limit)), warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning(args.command)  # scenarios and workers see the environment
             return args.func(args)
-    except CosimError as e:
+    except CosimError as e:  # bad input, or (SimulationError) a run that failed: the FMU, not the user
         if args.debug:
             raise
         print(f"cosim {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_FAILED if isinstance(e, SimulationError) else EXIT_USAGE
     except Exception as e:  # a bug or a foreign library's error: still one line for the user
         if args.debug:
             raise

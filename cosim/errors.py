@@ -39,3 +39,7 @@ class ControllerError(CosimError):
 
 class OptionError(CosimError, ValueError):
     """A scenario, sweep or CLI option has the wrong type or value."""
+
+
+class ModelDescriptionWarning(UserWarning):
+    """The model description is usable but suspect (e.g. a start value outside the variable's [min, max])."""

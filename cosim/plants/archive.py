@@ -1,28 +1,96 @@
 """The FMU file itself: checked before anything is written, extracted with fmpy (only what an instance needs),
-its model description read and validated, its binary for this platform found or built from sources/."""
+its model description read and validated, its binary for this platform found or built from sources/.
+
+Archive limits (`ArchiveLimits`) guard against archive bombs: the zip directory's declared sizes are checked
+before anything is extracted, and Python's zipfile never inflates an entry past its declared size (a lying
+directory ends in a CRC error, not a full disk). Defaults: 2 GiB uncompressed in all, a compression ratio of
+at most 200 for any entry over 1 MiB, 10 000 entries; raise them with `FMUPlant(archive_limits=...)`, the
+environment variables EMPC_COSIM_FMU_MAX_SIZE (bytes), EMPC_COSIM_FMU_MAX_RATIO, EMPC_COSIM_FMU_MAX_ENTRIES,
+or `cosim --fmu-limit size=...,ratio=...,entries=...`.
+"""
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import stat
 import subprocess
 import zipfile
 import zlib
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 from fmpy import extract, platform, platform_tuple, sharedLibraryExtension
 from fmpy.build import build_platform_binary
-from fmpy.model_description import ModelDescription, read_model_description
+from fmpy.model_description import ModelDescription, ValidationError, read_model_description
 
-from cosim.errors import FMUFileError, FMUPlatformError
+from cosim.errors import FMUFileError, FMUPlatformError, OptionError
+from cosim.plants.description import check_references, check_semantics
 
 SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
+RATIO_FLOOR = 1 << 20         # bytes: smaller entries are not held to max_ratio (their damage is bounded)
+LIMIT_ENV = {"size": "EMPC_COSIM_FMU_MAX_SIZE", "ratio": "EMPC_COSIM_FMU_MAX_RATIO",
+             "entries": "EMPC_COSIM_FMU_MAX_ENTRIES"}
 
 
-def check_archive(path: Path) -> list[str]:
-    """Refuse a missing, unreadable or truncated file, a non-zip, or any entry that could land outside the
-    extraction folder; return the entry names."""
+@dataclass(frozen=True)
+class ArchiveLimits:
+    """What an FMU archive may unpack to, checked against its zip directory before anything is extracted.
+
+    max_size: bytes of all entries together, uncompressed. max_ratio: uncompressed / compressed size of any
+    one entry larger than RATIO_FLOOR (1 MiB). max_entries: entries in the archive (folders included).
+    """
+
+    max_size: int = 2 << 30
+    max_ratio: float = 200.0
+    max_entries: int = 10_000
+
+    def __post_init__(self) -> None:
+        for name in ("max_size", "max_ratio", "max_entries"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value)
+                                                                                     and value > 0):
+                raise OptionError(f"ArchiveLimits {name}={value!r}; it must be a positive finite number")
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] = os.environ) -> ArchiveLimits:
+        """The defaults, each replaced by its environment variable when set (see the module docstring)."""
+        fields = {"size": ("max_size", int), "ratio": ("max_ratio", float), "entries": ("max_entries", int)}
+        values = {}
+        for key, variable in LIMIT_ENV.items():
+            text = environ.get(variable)
+            if text:
+                name, kind = fields[key]
+                try:
+                    values[name] = kind(float(text)) if kind is int else kind(text)
+                except (ValueError, OverflowError):
+                    raise OptionError(f"{variable}={text!r} is not a number; it sets ArchiveLimits.{name}") from None
+        return cls(**values)
+
+    def check(self, path: Path, infos: Sequence[zipfile.ZipInfo]) -> None:
+        """FMUFileError naming the entry (or the count) that exceeds a limit, and how to raise it."""
+        how = "; if the FMU is trusted, raise the limit with cosim --fmu-limit or $"
+        if len(infos) > self.max_entries:
+            raise FMUFileError(f"{path}: {len(infos)} archive entries, more than the limit of {self.max_entries}"
+                               f"{how}{LIMIT_ENV['entries']}; nothing extracted")
+        total = 0
+        for info in infos:
+            if info.file_size > RATIO_FLOOR and info.file_size > self.max_ratio * max(info.compress_size, 1):
+                raise FMUFileError(f"{path}: entry {info.filename!r} unpacks {info.compress_size} bytes to "
+                                   f"{info.file_size} (ratio {info.file_size / max(info.compress_size, 1):.0f}, "
+                                   f"limit {self.max_ratio:g}): an archive bomb?{how}{LIMIT_ENV['ratio']}; "
+                                   f"nothing extracted")
+            total += info.file_size
+            if total > self.max_size:
+                raise FMUFileError(f"{path}: the entries unpack to more than {self.max_size} bytes (the limit; "
+                                   f"reached at entry {info.filename!r}){how}{LIMIT_ENV['size']}; nothing "
+                                   f"extracted")
+
+
+def check_archive(path: Path, limits: ArchiveLimits | None = None) -> list[str]:
+    """Refuse a missing, unreadable or truncated file, a non-zip, any entry that could land outside the
+    extraction folder, or one beyond `limits` (default: ArchiveLimits.from_env()); return the entry names."""
     if not path.exists():
         raise FMUFileError(f"FMU file {str(path)!r} does not exist")
     if path.is_dir():
@@ -59,6 +127,7 @@ def check_archive(path: Path) -> list[str]:
             raise FMUFileError(f"{path}: unsafe entry {name!r} points outside the FMU folder; nothing extracted")
         if stat.S_ISLNK(info.external_attr >> 16):
             raise FMUFileError(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
+    (limits or ArchiveLimits.from_env()).check(path, infos)
     names = [i.filename for i in infos]
     if "modelDescription.xml" not in names:
         raise FMUFileError(f"{path}: no modelDescription.xml at the top level of the archive")
@@ -91,15 +160,34 @@ def bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
 
 
 def read_description(path: Path) -> ModelDescription:
-    """fmpy's read_model_description (schema-validated) with errors naming the file; FMI 2.0 and 3.x only."""
+    """fmpy's read_model_description (schema-validated) with one-line errors naming the file, plus our checks
+    (cosim.plants.description) and plain-file-name modelIdentifiers; FMI 2.0 and 3.x only."""
+    check_references(path)
     try:
         md = read_model_description(path, validate=True)
-    except Exception as e:  # lxml syntax errors, fmpy ValidationError and plain Exception all land here
-        raise FMUFileError(f"{path}: invalid modelDescription.xml: {e}") from e
+    except ValidationError as e:
+        raise FMUFileError(f"{path}: invalid modelDescription.xml: {'; '.join(e.problems)}") from e
+    except Exception as e:  # lxml syntax errors and plain Exception land here
+        detail = " ".join(str(e).split()) or type(e).__name__
+        raise FMUFileError(f"{path}: invalid modelDescription.xml: {detail}") from e
     if not (md.fmiVersion == "2.0" or md.fmiVersion.startswith("3.")):
         raise FMUFileError(f"{path}: fmiVersion={md.fmiVersion!r} is not supported; supported FMI versions: "
                            f"{', '.join(SUPPORTED_FMI_VERSIONS)}")
+    for kind, itf in (("ModelExchange", md.modelExchange), ("CoSimulation", md.coSimulation)):
+        if itf is not None:
+            check_identifier(path, kind, itf.modelIdentifier)
+    check_semantics(path, md)
     return md
+
+
+def check_identifier(path: Path, kind: str, identifier: str | None) -> None:
+    """The modelIdentifier names the shared library inside the FMU: a plain file name, nothing that could
+    point elsewhere (a path, '..', a drive)."""
+    text = identifier or ""
+    if not text or text in (".", "..") or any(c in text for c in "/\\:\0") or text != text.strip():
+        raise FMUFileError(f"{path}: <{kind} modelIdentifier={text!r}> is not a plain file name; it names the "
+                           f"shared library binaries/<platform>/<modelIdentifier> inside the FMU (letters, digits, "
+                           f"'_', as a C identifier)")
 
 
 def platforms(names: Sequence[str]) -> list[str]:
@@ -114,9 +202,10 @@ def platforms(names: Sequence[str]) -> list[str]:
 def ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: Path, names: list[str]) -> Path:
     """The shared library for this platform, built from `sources/` with fmpy (CMake) when it is missing."""
     folder = platform_tuple if not md.fmiVersion.startswith("2.") else platform
+    check_identifier(path, "modelIdentifier", identifier)
     library = unzipdir / "binaries" / folder / f"{identifier}{sharedLibraryExtension}"
     if library.is_file():
-        return library
+        return inside(path, library, unzipdir)
     have = ", ".join(platforms(names)) or "none"
     if md.buildConfigurations and any(n.startswith("sources/") for n in names):
         extract_entries(path, unzipdir, lambda n: n.startswith("sources/"))
@@ -132,6 +221,14 @@ def ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: P
         raise FMUPlatformError(f"{path}: building binaries/{folder} from sources with fmpy/cmake failed: {e}") from e
     if not library.is_file():
         raise FMUPlatformError(f"{path}: building from sources did not produce binaries/{folder}/{library.name}")
+    return inside(path, library, unzipdir)
+
+
+def inside(path: Path, library: Path, unzipdir: Path) -> Path:
+    """`library` if it resolves (symbolic links followed) to a file in the extraction folder, else FMUFileError."""
+    if not library.resolve().is_relative_to(unzipdir.resolve()):
+        raise FMUFileError(f"{path}: the shared library {library} resolves to {library.resolve()}, outside the "
+                           f"FMU's extraction folder; refused")
     return library
 
 

@@ -36,7 +36,7 @@ from fmpy.util import sha256_checksum
 
 from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
                           ValueRangeError, VariableError)
-from cosim.plants.archive import (check_archive, ensure_binary, extract_entries, needed_at_run_time, platforms,
+from cosim.plants.archive import (ArchiveLimits, check_archive, ensure_binary, extract_entries, needed_at_run_time, platforms,
                                   read_description)
 from cosim.tempdirs import WorkDir
 from cosim.variables import suggest
@@ -149,7 +149,7 @@ class FMUPlant:
     def __init__(self, path: str | os.PathLike, *, interface: Interface = "auto", rtol: float = 1e-8,
                  atol: float = 1e-10, start_values: Mapping[str, float] | None = None,
                  instance_name: str = "plant", max_step: float | None = None,
-                 logger: Logger | None = None) -> None:
+                 logger: Logger | None = None, archive_limits: ArchiveLimits | None = None) -> None:
         """Open, check, extract and initialize the FMU at `path` (time 0, `start_values` applied).
 
         interface: "auto" takes ModelExchange when the FMU offers it (integrated here with CVODE at
@@ -157,6 +157,8 @@ class FMUPlant:
             units; rtol is also the FMI2/FMI3 CS `tolerance`). max_step: CVODE's largest internal step in the
             model's time unit (None: unbounded). logger: receives every FMU log message as one line; when
             given the FMU is instantiated with loggingOn. The last 20 messages are kept in `log` regardless.
+        archive_limits: what the archive may unpack to (default: ArchiveLimits.from_env(), see
+            cosim.plants.archive); a trusted large FMU may need higher ones.
         """
         if interface not in ("auto", "ModelExchange", "CoSimulation"):
             raise OptionError(f"interface={interface!r}; valid: 'auto', 'ModelExchange', 'CoSimulation'")
@@ -166,7 +168,7 @@ class FMUPlant:
         if max_step is not None and not max_step > 0:
             raise OptionError(f"max_step={max_step!r}; it must be positive or None")
         self.path = Path(path)
-        names = check_archive(self.path)
+        names = check_archive(self.path, archive_limits)
         self.model_description: ModelDescription = read_description(self.path)
         md = self.model_description
         self.fmi_version: str = md.fmiVersion
@@ -257,7 +259,9 @@ class FMUPlant:
         self._held.update((n, v) for n, v in values.items() if self._mv[n].causality in ("input", "parameter"))
         if self._me:
             if self._res.solver is None:
-                self._res.solver = self._new_solver()
+                with self._failure(f"creating the CVODE solver for the {self._nx} continuous states the model "
+                                   f"description declares"):
+                    self._res.solver = self._new_solver()
             else:
                 self._res.solver.reset(self.time)
             self._needs_reinit = False
@@ -460,12 +464,14 @@ class FMUPlant:
                 res.callback_error = e
                 np.ctypeslib.as_array(dx, (nx,))[:] = np.nan
 
-        solver = CVodeSolver(nx=self._nx, nz=self.model_description.numberOfEventIndicators,
-                             get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates, get_dx=derivatives,
-                             get_z=fmu.getEventIndicators, get_nominals=fmu.getNominalsOfContinuousStates,
-                             set_time=fmu.setTime, input=_HeldInputs(), startTime=self.time,
-                             maxStep=self.max_step if self.max_step is not None else math.inf,
-                             relativeTolerance=self.rtol, maxNumSteps=MAX_NUM_STEPS)
+        solver = CVodeSolver.__new__(CVodeSolver)
+        solver.cvode_mem = None  # fmpy's __del__ reads it: set before __init__ can fail (an FMI error in it)
+        solver.__init__(nx=self._nx, nz=self.model_description.numberOfEventIndicators,
+                        get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates, get_dx=derivatives,
+                        get_z=fmu.getEventIndicators, get_nominals=fmu.getNominalsOfContinuousStates,
+                        set_time=fmu.setTime, input=_HeldInputs(), startTime=self.time,
+                        maxStep=self.max_step if self.max_step is not None else math.inf,
+                        relativeTolerance=self.rtol, maxNumSteps=MAX_NUM_STEPS)
         if _CVodeSStolerances(solver.cvode_mem, self.rtol, self.atol) != 0:
             raise SimulationError(f"CVodeSStolerances(rtol={self.rtol}, atol={self.atol}) failed")
         return solver
