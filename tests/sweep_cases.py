@@ -36,3 +36,21 @@ def slow_sum(n: int, seed: int, seconds: float) -> dict:
     import time
     time.sleep(seconds)
     return {"value": float(np.random.default_rng(seed).normal(size=n).sum())}
+
+
+def crash_once(marker: str) -> dict:
+    """Killed by SIGKILL (as by the OOM killer) the first time, while `marker` does not exist; then completes."""
+    from pathlib import Path
+    if not Path(marker).exists():
+        Path(marker).touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"pid": os.getpid()}
+
+
+def fail_once(marker: str) -> dict:
+    """Raises the first time, while `marker` does not exist; then completes."""
+    from pathlib import Path
+    if not Path(marker).exists():
+        Path(marker).touch()
+        raise RuntimeError("first attempt fails")
+    return {"pid": os.getpid()}

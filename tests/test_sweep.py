@@ -35,13 +35,13 @@ def test_a_crashing_case_fails_alone(tmp_path):
     cases.append(Case("tests.sweep_cases:fail", {"n": 7, "seed": 0}))
     records = run_sweep(cases, tmp_path, workers=2)
     status = {c.function.split(":")[1] + str(c.config["seed"]): records[c.case_id]["status"] for c in cases}
-    assert status == {"noisy_sum0": "completed", "crash0": "failed", "noisy_sum1": "completed",
+    assert status == {"noisy_sum0": "completed", "crash0": "crashed", "noisy_sum1": "completed",
                       "noisy_sum2": "completed", "fail0": "failed"}
     crash = records[cases[1].case_id]
     assert "signal 11" in crash["error"]
     assert "case n=7 is invalid" in records[cases[-1].case_id]["error"]
     stored = json.loads((tmp_path / "cases" / f"{cases[1].case_id}.json").read_text())
-    assert stored["status"] == "failed"
+    assert stored["status"] == "crashed"
 
 
 def test_bad_case_function_is_reported(tmp_path):
