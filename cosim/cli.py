@@ -28,18 +28,32 @@ def _name_value(text: str) -> tuple[str, float]:
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
     try:
-        return name.strip(), float(value)
+        number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"value of {name!r} is not a number: {value!r}") from None
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"value of {name!r} must be a finite number, got {value!r}")
+    return name.strip(), number
 
 
 def _positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    """argparse type: a number in (0, 1)."""
+    value = _positive(text)
+    if not value < 1:
+        raise argparse.ArgumentTypeError(f"must be < 1, got {text}")
     return value
 
 
@@ -75,7 +89,10 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
 
 def cmd_build_fmus(args: argparse.Namespace) -> int:
     """Export, compile and pack the CSTR and distillation FMUs; print each path."""
+    from cosim.paths import check_output_dir
     from fmus import build, cstr, distillation
+    if args.out is not None:
+        check_output_dir(args.out)
     for model in (cstr.definition(), distillation.definition()):
         print(build.build_fmu(model, args.out))
     return EXIT_OK
@@ -88,25 +105,40 @@ def cmd_info(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-steps raises it
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """Open-loop run of any FMU with held inputs; writes time and every output to a CSV."""
+    """Open-loop run of any FMU with held inputs; writes time and every output to a CSV.
+
+    The FMU runs in a worker process (IsolatedPlant) unless --in-process, so a native crash is an error here.
+    """
     from cosim.master import ConstantInput, run_closed_loop
-    from cosim.plants.fmu import FMUPlant
+    from cosim.paths import check_output_file
     from cosim.results import write_outputs_csv
 
-    n_steps = round(args.stop_time / args.step)
+    out = check_output_file(args.out)
+    ratio = args.stop_time / args.step
+    if not ratio <= args.max_steps + 0.5:
+        raise OptionError(f"--stop-time {args.stop_time:g} / --step {args.step:g} is {ratio:.3g} steps, more than "
+                          f"--max-steps {args.max_steps}; use a larger --step or raise --max-steps")
+    n_steps = round(ratio)
     if abs(n_steps * args.step - args.stop_time) > 1e-9 * args.stop_time:
         raise OptionError(f"--stop-time {args.stop_time:g} is not a multiple of --step {args.step:g}")
-    plant = FMUPlant(args.fmu, interface=args.interface, rtol=args.rtol)
+    if args.in_process:
+        from cosim.plants.fmu import FMUPlant as Plant
+    else:
+        from cosim.plants.isolated import IsolatedPlant as Plant
+    plant = Plant(args.fmu, interface=args.interface, rtol=args.rtol)
     try:
         plant.set_inputs(dict(args.input))  # the plant's check names the causality of a wrong name
         result = run_closed_loop(plant, ConstantInput(dict(args.input)), sample_time=args.step,
                                  n_steps=n_steps, start_values=dict(args.start))
     finally:
         plant.close()
-    write_outputs_csv(result, args.out)
+    write_outputs_csv(result, out)
     if not args.quiet:
-        print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs to {args.out}")
+        print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs to {out}")
     return EXIT_OK
 
 
@@ -149,51 +181,83 @@ def _grid_axis(text: str) -> tuple[str, list[Any]]:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the grid of cases of a case function locally (worker processes) or on Dask; skip finished ones."""
     from cosim.progress import progress_bar
-    from cosim.sweep import grid, resolve, run_sweep
-    resolve(args.function)  # fail before starting workers
-    cases = grid(args.function, **dict(args.grid))
+    from cosim.paths import check_output_dir
+    from cosim.sweep import grid, resolve, run_sweep, write_summary
+    check_output_dir(args.out)  # fail before importing or starting anything
+    resolve(args.function)
+    axes = dict(args.grid)
+    if len(axes) != len(args.grid):
+        twice = sorted({n for n, _ in args.grid if [m for m, _ in args.grid].count(n) > 1})
+        raise OptionError(f"--grid axis {', '.join(twice)} given more than once; give each axis once as NAME=V1,V2")
+    cases = grid(args.function, max_cases=args.max_cases, **axes)
     bar = progress_bar(len(cases), "cases", args.quiet)
 
     def progress(done: int, total: int, record: dict) -> None:
         bar.update(1)
         if record["status"] != "completed":
-            bar.write(f"case {record['case_id']} failed: {record.get('error', '')}")
+            bar.write(f"case {record['case_id']} {record['status']}: {record.get('error', '')}")
 
     bar.update(0)
     records = run_sweep(cases, args.out, workers=args.workers, dask=args.dask, retry_failed=args.retry_failed,
-                        progress=progress)
+                        progress=progress, max_cases=args.max_cases, dask_timeout=args.dask_timeout)
     bar.close()
-    failed = [r for r in records.values() if r["status"] != "completed"]
-    summary = args.out / "summary.json"
-    summary.write_text(json.dumps({"cases": len(records), "failed": len(failed), "records": records},
-                                  indent=2, default=str))
+    summary = write_summary(args.out, records)
+    bad = [r for r in records.values() if r["status"] != "completed"]
     if not args.quiet:
-        print(f"{len(records) - len(failed)}/{len(records)} cases completed; records in {args.out}/cases, "
+        print(f"{len(records) - len(bad)}/{len(records)} cases completed; records in {args.out}/cases, "
               f"summary in {summary}")
-    return EXIT_FAILED if failed else EXIT_OK
+    return EXIT_FAILED if bad else EXIT_OK
+
+
+def _count(minimum: int) -> Any:
+    """argparse type: an integer >= minimum."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    return parse
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """Draw the standard closed-loop figure of a result.npz (written by the master's out_dir)."""
+    from cosim.paths import check_output_file
     from cosim.plots import plot_closed_loop
     from cosim.results import Result
-    if not args.result.exists():
-        raise OptionError(f"result file {str(args.result)!r} does not exist")
+    if not args.result.is_file():
+        raise OptionError(f"result file {str(args.result)!r} "
+                          f"{'is a directory' if args.result.is_dir() else 'does not exist'}")
+    out = check_output_file(args.out or args.result.with_suffix(".png"))
+    from matplotlib.backend_bases import FigureCanvasBase
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if out.suffix.lower().lstrip(".") not in formats:
+        raise OptionError(f"--out {str(out)!r}: matplotlib writes {', '.join('.' + f for f in sorted(formats))} "
+                          f"files, not {out.suffix or 'files without a suffix'}")
     result = Result.from_npz(args.result)
     outputs = args.outputs.split(",") if args.outputs else None
     if outputs:
         from cosim.variables import check_names
         check_names(outputs, result.output_names, "output")
-    out = args.out or args.result.with_suffix(".png")
     plot_closed_loop(result, out, outputs=outputs, title=args.title or str(result.manifest.get("scenario", "")))
     if not args.quiet:
         print(out)
     return EXIT_OK
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2), like every other error of the command."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse tree of `cosim` and its subcommands."""
-    parser = argparse.ArgumentParser(prog="cosim", description="Economic NMPC against FMU plants.")
+    from cosim.sweep import DASK_TIMEOUT, MAX_CASES
+    parser = _Parser(prog="cosim", description="Economic NMPC against FMU plants.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     parser.add_argument("--quiet", action="store_true",
                         help="print only results and errors; no progress bars (sets COSIM_QUIET=1)")
@@ -223,8 +287,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
                    help="start value of a parameter or state (repeatable)")
     p.add_argument("--interface", choices=["auto", "ModelExchange", "CoSimulation"], default="auto")
-    p.add_argument("--rtol", type=_positive, default=1e-8, help="CVode relative tolerance (ME)")
-    p.add_argument("--out", type=Path, required=True, help="CSV file to write")
+    p.add_argument("--rtol", type=_fraction, default=1e-8, help="CVode relative tolerance (ME), in (0, 1)")
+    p.add_argument("--out", type=Path, required=True, help="CSV file to write (its folder must exist)")
+    p.add_argument("--max-steps", type=_count(1), default=MAX_STEPS,
+                   help=f"refuse runs of more communication steps (default {MAX_STEPS})")
+    p.add_argument("--in-process", action="store_true",
+                   help="step the FMU in this process (faster per step; a native crash of the FMU then ends "
+                        "cosim itself) instead of a worker process")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("run", help="run a scenario of scenarios/ by name (arguments pass through)",
@@ -242,11 +311,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=_grid_axis, action="append", default=[], metavar="NAME=V1,V2",
                    help="one axis of the grid (repeatable)")
     p.add_argument("--out", type=Path, required=True, help="sweep folder (created)")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (0: serial; default: "
-                                                             "one per core)")
+    p.add_argument("--workers", type=_count(0), default=None, help="local worker processes, >= 1 (0: serially "
+                                                                   "in this process; default: one per core)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="Dask scheduler address instead of local "
                                                                    "workers (needs the dask extra)")
-    p.add_argument("--retry-failed", action="store_true", help="rerun cases stored as failed")
+    p.add_argument("--dask-timeout", type=_positive, default=DASK_TIMEOUT, metavar="SECONDS",
+                   help=f"how long to wait for the Dask scheduler to answer (default {DASK_TIMEOUT:g})")
+    p.add_argument("--max-cases", type=_count(1), default=MAX_CASES,
+                   help=f"refuse grids of more cases than this (default {MAX_CASES})")
+    p.add_argument("--retry-failed", action="store_true", help="rerun cases stored as failed (crashed cases, "
+                                                               "whose worker died, are always rerun)")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("plot", help="standard figure of a closed-loop result (result.npz)")
@@ -266,25 +340,44 @@ def _one_line_warning(command: str) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `cosim` console script; returns the process exit code."""
+    """Entry point of the `cosim` console script; returns the process exit code.
+
+    `--debug` may stand anywhere before a `--` (also after the subcommand or a scenario's name); a closed
+    stdout (`cosim info X | head`) ends the command quietly.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    end = argv.index("--") if "--" in argv else len(argv)
+    debug = "--debug" in argv[:end]
+    argv = [a for a in argv[:end] if a != "--debug"] + argv[end:]
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.debug = args.debug or debug
     from cosim.progress import quiet_env
     try:
         with quiet_env(args.quiet), _environment(dict(args.fmu_limit)), warnings.catch_warnings():
             warnings.showwarning = _one_line_warning(args.command)  # scenarios and workers see the environment
-            return args.func(args)
+            code = args.func(args)
+            sys.stdout.flush()  # a closed pipe shows here, not at exit
+            return code
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to say to a closed pipe
+        return EXIT_FAILED
     except CosimError as e:  # bad input, or (SimulationError) a run that failed: the FMU, not the user
         if args.debug:
             raise
-        print(f"cosim {args.command}: error: {e}", file=sys.stderr)
+        print(f"cosim {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_FAILED if isinstance(e, SimulationError) else EXIT_USAGE
     except Exception as e:  # a bug or a foreign library's error: still one line for the user
         if args.debug:
             raise
-        print(f"cosim {args.command}: internal error ({type(e).__name__}): {e} (rerun with --debug)",
+        print(f"cosim {args.command}: internal error ({type(e).__name__}): {_one_line(e)} (rerun with --debug)",
               file=sys.stderr)
         return EXIT_FAILED
+
+
+def _one_line(error: BaseException) -> str:
+    """The message on one line: the FMU log lines some errors carry are joined with ' | '."""
+    return " | ".join(line.strip() for line in str(error).splitlines() if line.strip())
 
 
 if __name__ == "__main__":

@@ -41,5 +41,9 @@ class OptionError(CosimError, ValueError):
     """A scenario, sweep or CLI option has the wrong type or value."""
 
 
+class ResultFileError(CosimError):
+    """A result file given as input is missing, damaged or of another kind."""
+
+
 class ModelDescriptionWarning(UserWarning):
     """The model description is usable but suspect (e.g. a start value outside the variable's [min, max])."""

@@ -106,8 +106,9 @@ def plot_comparison(results: Mapping[str, Result], path: str | Path, *, variable
 
 
 def _hold(ax: plt.Axes, t: np.ndarray, u: np.ndarray, **style) -> list:
-    """Draw u_k held on [t_k, t_k+1) for every k, the last interval included."""
-    return ax.step(t[:len(u) + 1], np.append(u, u[-1:]), where="post", **style)
+    """Draw u_k held on [t_k, t_k+1) for every k, the last interval included (nothing for a run of no steps)."""
+    held = np.append(u, u[-1:])
+    return ax.step(t[:len(held)], held, where="post", **style)
 
 
 def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: str) -> None:

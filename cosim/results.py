@@ -9,8 +9,11 @@ import csv
 import json
 import os
 import platform
+import shutil
 import sys
 import time
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -67,9 +70,21 @@ class Result:
 
     @classmethod
     def from_npz(cls, path: str | Path) -> "Result":
-        """Read a result written by `to_npz`."""
+        """Read a result written by `to_npz`; a ResultFileError names a file that is missing, damaged or not one
+        (arrays holding Python objects are never unpickled)."""
+        try:
+            return cls._from_npz(path)
+        except (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile, zlib.error) as e:
+            from cosim.errors import ResultFileError
+            detail = "holds Python objects (refused: never unpickled)" if "allow_pickle" in str(e) else \
+                f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
+            raise ResultFileError(f"{str(path)!r} is not a readable result.npz (written by Result.to_npz): "
+                                  f"{detail}") from e
+
+    @classmethod
+    def _from_npz(cls, path: str | Path) -> "Result":
         with np.load(path, allow_pickle=False) as z:
-            return cls(time=z["time"], outputs=z["outputs"], inputs=z["inputs"],
+            result = cls(time=z["time"], outputs=z["outputs"], inputs=z["inputs"],
                        disturbances=z["disturbances"],
                        output_names=tuple(str(s) for s in z["output_names"]),
                        input_names=tuple(str(s) for s in z["input_names"]),
@@ -77,6 +92,13 @@ class Result:
                        manifest=json.loads(str(z["manifest"])),
                        diagnostics={k[5:]: z[k] for k in z.files if k.startswith("diag:")},
                        predictions={k[5:]: z[k] for k in z.files if k.startswith("pred:")})
+        k = len(result.time)
+        for name, array, names, rows in (("outputs", result.outputs, result.output_names, k),
+                                         ("inputs", result.inputs, result.input_names, k - 1)):
+            if array.ndim != 2 or array.shape != (rows, len(names)):
+                raise ValueError(f"{name} has shape {array.shape}, not ({rows}, {len(names)}) for {k} times "
+                                 f"and {len(names)} names")
+        return result
 
 
 def _index(names: tuple[str, ...], name: str, kind: str) -> int:
@@ -109,15 +131,23 @@ class ResultWriter:
     """Streams a run into `out_dir`: result.csv (a row per step, flushed), manifest.json, result.npz.
 
     The manifest's `status` is "running" until `finish`, then "completed" or "failed" with the error.
+    The run is written beside, in `out_dir/.partial-run/`, and its files replace those of a previous run in
+    `out_dir` only at `finish` (the manifest last), so a killed rerun leaves the previous run whole and its own
+    rows in `.partial-run/`: never the two mixed.
     """
 
+    FILES = ("result.csv", "result.npz", "manifest.json")  # moved into out_dir in this order at finish
+
     def __init__(self, out_dir: str | Path, manifest: Mapping[str, Any]):
-        self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        from cosim.paths import check_output_dir
+        self.out_dir = check_output_dir(out_dir, "out_dir")
+        self.partial = self.out_dir / ".partial-run"
+        shutil.rmtree(self.partial, ignore_errors=True)  # what a killed run left: superseded by this one
+        self.partial.mkdir(parents=True)
         self.manifest = dict(manifest, status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S"),
                              versions=package_versions())
-        write_json_atomic(self.out_dir / "manifest.json", self.manifest)
-        self._file = open(self.out_dir / "result.csv", "w", newline="")
+        write_json_atomic(self.partial / "manifest.json", self.manifest)
+        self._file = open(self.partial / "result.csv", "w", newline="")
         self._csv = csv.writer(self._file)
         self._header: list[str] | None = None
 
@@ -130,15 +160,18 @@ class ResultWriter:
         self._file.flush()
 
     def finish(self, result: Result, error: BaseException | None = None) -> None:
-        """Close the CSV, write the NPZ, and mark the manifest completed or failed."""
+        """Close the CSV, write the NPZ, mark the manifest completed or failed, and move the run into out_dir."""
         self._file.close()
         self.manifest.update(status="failed" if error else "completed",
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S"), steps_done=result.n_steps)
         if error is not None:
             self.manifest["error"] = f"{type(error).__name__}: {error}"
         result.manifest = self.manifest
-        result.to_npz(self.out_dir / "result.npz")
-        write_json_atomic(self.out_dir / "manifest.json", self.manifest)
+        result.to_npz(self.partial / "result.npz")
+        write_json_atomic(self.partial / "manifest.json", self.manifest)
+        for name in self.FILES:
+            os.replace(self.partial / name, self.out_dir / name)
+        self.partial.rmdir()
 
 
 def _fmt(v: Any) -> Any:
@@ -149,10 +182,14 @@ def write_outputs_csv(result: Result, path: str | Path) -> Path:
     """Write `time` and every output at the sampling instants (the `cosim simulate` format)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["time", *result.output_names])
-        for t, row in zip(result.time, result.outputs):
-            w.writerow([repr(float(t)), *(repr(float(v)) for v in row)])
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["time", *result.output_names])
+            for t, row in zip(result.time, result.outputs):
+                w.writerow([repr(float(t)), *(repr(float(v)) for v in row)])
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing stray left behind (a full disk, an interrupt)
+        raise
     return path

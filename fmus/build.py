@@ -18,6 +18,7 @@ import casadi as ca
 import fmpy
 
 from cosim.errors import FMUBuildError
+from cosim.paths import check_output_dir
 from fmus.model import ModelDefinition
 
 DEFAULT_BUILD_DIR = Path(os.environ.get("EMPC_COSIM_FMU_DIR", Path(__file__).resolve().parent / "build"))
@@ -33,6 +34,7 @@ def fmi_headers_dir() -> Path:
 def build_fmu(model: ModelDefinition, out_dir: Path | str | None = None, force: bool = False) -> Path:
     """Return the path of `model`'s FMU in `out_dir`, exporting and compiling it unless cached."""
     out = Path(out_dir) if out_dir is not None else DEFAULT_BUILD_DIR
+    check_output_dir(out, "out_dir")
     out.mkdir(parents=True, exist_ok=True)
     target = out / f"{model.name}.fmu"
     stamp = out / f"{model.name}.build.json"
@@ -42,7 +44,7 @@ def build_fmu(model: ModelDefinition, out_dir: Path | str | None = None, force: 
             if json.loads(stamp.read_text()) == key:
                 return target
     with tempfile.TemporaryDirectory(prefix=f"fmu-{model.name}-", dir=out) as tmp:
-        packed = _export_compile_pack(model, Path(tmp))
+        packed = _export_compile_pack(model, Path(tmp).resolve())  # absolute: the export runs in that folder
         os.replace(packed, target)
     tmp_stamp = stamp.with_suffix(".tmp")
     tmp_stamp.write_text(json.dumps(key))

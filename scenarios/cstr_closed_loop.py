@@ -45,8 +45,8 @@ def summarize(result: Result, delta: float, noisy: bool) -> dict:
 
     The certificate (10)+(11g): margin_k <= DESCENT_TOL and S_k <= DESCENT_TOL for k >= 1.
     """
-    d = result.diagnostics
-    last = min(K, result.n_steps - 1)
+    d = {k: result.diagnostics.get(k, np.empty(0)) for k in ("descent_margin", "S", "descent_ok", "fallback")}
+    last = min(K, result.n_steps - 1)  # -1 for a run of no steps: nothing summed, nothing certified
     paper = C.PAPER_TABLE2.get(F.stabilizing(delta).name)
     warm = slice(1, None)
     return {"accumulated": accumulated_cost(result, last), "last_k": last,

@@ -19,6 +19,7 @@ from cosim.errors import FMUFileError, ModelDescriptionWarning, OptionError
 from cosim.plants import FMUPlant
 from cosim.plants.archive import ArchiveLimits, check_archive
 from cosim.plants.fmu import describe
+from cosim.plants.isolated import IsolatedPlant
 from tests.fmu_factory import rezip
 
 
@@ -162,6 +163,8 @@ def test_start_outside_min_max_warns(cstr_fmu_file: Path, scratch: Path) -> None
                          timeout=120)
     assert out.returncode == 0 and out.stderr == ("cosim info: warning: start.fmu: variable 'V' (valueReference 2): "
                                                   "start 10 is outside [min, max] = [0, 5]\n")
+    with pytest.warns(ModelDescriptionWarning, match="start 10 is outside"):  # from the worker process, here
+        IsolatedPlant(path).close()
 
 
 def test_duplicate_value_reference_fmi3(cstr_fmu_file: Path, scratch: Path) -> None:

@@ -16,6 +16,7 @@ import signal
 import sys
 import tempfile
 import traceback
+import warnings
 import weakref
 from collections import deque
 from functools import cached_property
@@ -223,6 +224,9 @@ class IsolatedPlant:
                 if self.timeout is not None and not conn.poll(self.timeout):
                     raise self._lost(what, f"did not answer within timeout={self.timeout!r} s and was killed")
                 kind, value, t = conn.recv()
+                if kind == "warning":  # e.g. a ModelDescriptionWarning: raised here, where the caller sees it
+                    warnings.warn(value[0], value[1], stacklevel=3)
+                    continue
                 if kind != "log":
                     break
                 self._log.append(value)
@@ -277,7 +281,7 @@ def _shutdown(conn: Connection, proc: mp.process.BaseProcess, workdir: WorkDir) 
         if proc.is_alive():
             conn.send(("close", ()))
             if conn.poll(CLOSE_TIMEOUT):
-                while conn.recv()[0] == "log":
+                while conn.recv()[0] in ("log", "warning"):
                     pass
     except (EOFError, OSError):
         pass
@@ -296,6 +300,8 @@ def _serve(conn: Connection, path: str, options: dict[str, Any], logging_on: boo
     """Worker main: open the FMUPlant, then answer (method, args) requests until "close" or a closed pipe."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (it kills this process)
     tempfile.tempdir = tempdir  # FMUPlant extracts here; the parent removes the folder whatever happens
+    warnings.showwarning = lambda message, category, *_, **__: conn.send(("warning", (str(message), category),
+                                                                          None))
     plant: FMUPlant | None = None
     states: dict[int, Any] = {}
     try:
