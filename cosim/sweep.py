@@ -169,6 +169,9 @@ def folder_lock(out_dir: Path) -> Iterator[None]:
         os.close(fd)
 
 
+Progress = Callable[[int, int, dict], None]
+
+
 def run_sweep(cases: Iterable[Case], out_dir: str | Path, *, workers: int | None = None,
               dask: Any = None, retry_failed: bool = False,
               progress: Progress | None = None, max_cases: int = MAX_CASES,

@@ -9,7 +9,6 @@ and manifest.json as the run goes, then summary.json and closed_loop.png (cosim.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -21,7 +20,7 @@ from controllers import cstr as C
 from controllers import formulations as F
 from controllers.mpc import DESCENT_TOL, MPC
 from cosim.progress import closed_loop_progress
-from cosim.results import Result
+from cosim.results import Result, write_json_atomic
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, plot, run, stage_cost
 
 HEADER = (f"{'k':>3} {'t':>5} {'cA':>7} {'cB':>7} {'q':>7} {'Lec-Lss':>8} {'accum':>9} {'V_k':>10} "
@@ -115,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     png = plot(result, args.out / "closed_loop.png",
                f"CSTR {form.name}, N = {args.N}, {args.plant} plant, {case}")
     summary["wall_time_s"] = time.perf_counter() - t0
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json_atomic(args.out / "summary.json", summary)
     print(f"wrote {args.out}/ (result.csv, result.npz, manifest.json, summary.json) and {png}; "
           f"wall time {summary['wall_time_s']:.1f} s")
     return 0

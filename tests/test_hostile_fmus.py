@@ -3,7 +3,6 @@ Each is refused before anything is extracted or loaded, in one line naming the e
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
