@@ -87,7 +87,7 @@ def run_case(case: Case) -> dict[str, Any]:
     try:
         result = dict(resolve(case.function)(**case.config))
         record = {"status": "completed", "result": result}
-    except Exception as e:  # the case's failure is data for the sweep, not the sweep's failure
+    except (Exception, SystemExit) as e:  # the case's failure is data for the sweep, not the sweep's failure
         record = {"status": "failed", "error": f"{type(e).__name__}: {e}",
                   "traceback": traceback.format_exc(limit=8)}
     record.update(case_id=case.case_id, function=case.function, config=dict(case.config),

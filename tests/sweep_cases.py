@@ -54,3 +54,9 @@ def fail_once(marker: str) -> dict:
         Path(marker).touch()
         raise RuntimeError("first attempt fails")
     return {"pid": os.getpid()}
+
+
+def exits(code: int) -> dict:
+    """Calls sys.exit, as a careless script might."""
+    import sys
+    sys.exit(code)

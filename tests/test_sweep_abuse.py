@@ -132,3 +132,10 @@ def test_cli_summary_counts_crashed_cases(tmp_path: Path) -> None:
                   "--out", str(tmp_path / "s"), "--workers", "1")
     assert again.returncode == 0, again.stderr
     assert json.loads((tmp_path / "s" / "summary.json").read_text())["completed"] == 1
+
+
+def test_a_case_calling_sys_exit_fails_alone_in_serial_runs(tmp_path: Path) -> None:
+    cases = [Case("tests.sweep_cases:exits", {"code": 3}), Case("tests.sweep_cases:noisy_sum", {"n": 2, "seed": 0})]
+    records = run_sweep(cases, tmp_path, workers=0)
+    assert [records[c.case_id]["status"] for c in cases] == ["failed", "completed"]
+    assert records[cases[0].case_id]["error"] == "SystemExit: 3"
