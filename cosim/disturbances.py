@@ -64,6 +64,8 @@ class DisturbanceModel:
         """
         if not isinstance(n_steps, int) or n_steps < 0:
             raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise OptionError(f"seed must be an integer >= 0 (or None), got {seed!r}")
         rng = np.random.default_rng(seed)
         states = {n: rng.normal(0.0, s, n_steps) for n, s in self.states.items()}
         inputs = {n: rng.normal(0.0, d.std, n_steps) + (d.nominal or 0.0) for n, d in self.inputs.items()}

@@ -19,6 +19,7 @@ import numpy as np
 from controllers import cstr as C
 from controllers import formulations as F
 from controllers.mpc import DESCENT_TOL, MPC
+from cosim.paths import check_output_dir
 from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, plot, run, stage_cost
@@ -94,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="output directory (default results/cstr_closed_loop)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
+    check_output_dir(args.out)  # before the NLP is built
     form = F.stabilizing(args.delta)
     t0 = time.perf_counter()
     ctrl = MPC(C.problem(N=args.N), form)

@@ -17,6 +17,7 @@ import numpy as np
 from controllers import cstr as C
 from controllers import formulations as F
 from controllers.mpc import MPC
+from cosim.paths import check_output_dir
 from cosim.plots import plot_comparison
 from cosim.progress import closed_loop_progress
 from cosim.results import Result
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the Fig. 2 noise (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars on stderr")
     args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(args.out).mkdir(parents=True, exist_ok=True)
     form = F.stabilizing(args.delta)
     controllers = {N: MPC(C.problem(N=N), form) for N in args.horizons}
     plant = make_plant(args.plant)

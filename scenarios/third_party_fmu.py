@@ -25,6 +25,7 @@ from controllers.mpc import MPC
 from controllers.ocp import OCPProblem, SolverOptions
 from cosim.errors import OptionError
 from cosim.master import run_closed_loop
+from cosim.paths import check_output_dir
 from cosim.plants.fmu import FMUPlant
 from cosim.results import Result
 from fmus.model import ModelDefinition, Variable
@@ -133,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", type=Path, default=Path("results") / "third_party_fmu")
     args = ap.parse_args(argv)
+    check_output_dir(args.out)
     result, summary = run(args.fmu or gemseo_fmus()[Path(FMU_IN_WHEEL).stem], args.model, args.steps, args.out)
     if summary:
         print(summary)

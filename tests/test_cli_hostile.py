@@ -188,3 +188,15 @@ def test_cstr_closed_loop_with_no_steps(tmp_path: Path) -> None:
     assert "accumulated cost sum_(k=0..-1) (Lec - Lss) = 0.0000" in out.stdout
     assert sorted(p.name for p in (tmp_path / "s0").iterdir()) == ["closed_loop.png", "manifest.json",
                                                                    "result.csv", "result.npz", "summary.json"]
+
+
+@pytest.mark.parametrize("scenario", ["cstr_closed_loop", "cstr_figures", "third_party_fmu"])
+def test_scenario_output_folder_checked_first(tmp_path: Path, scenario: str) -> None:
+    (tmp_path / "afile").write_text("")
+    one_line(cosim("run", scenario, "--out", tmp_path / "afile"), 2, f"--out '{tmp_path / 'afile'}' is a file")
+
+
+def test_negative_seed_refused() -> None:
+    from cosim.disturbances import DisturbanceModel
+    with pytest.raises(OptionError, match="seed must be an integer >= 0 .* got -5"):
+        DisturbanceModel(states={"x": 0.1}).realize(3, 1.0, -5)
