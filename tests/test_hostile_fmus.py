@@ -252,3 +252,34 @@ def test_no_destructor_traceback_when_the_binary_has_more_states(cstr_fmu_file: 
     assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
     assert "creating the CVODE solver for the 1 continuous states" in out.stderr
     assert "Exception ignored" not in out.stderr and not (tmp_path / "x.csv").exists()
+
+
+
+def _patch_entry(path: Path, name: str, *, flag_bits: int | None = None, method: int | None = None) -> None:
+    """Rewrite entry `name`'s general purpose flags or compression method in its local and central headers."""
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as zf:
+        local, record = zf.getinfo(name).header_offset, zf.start_dir
+    while data[record + 46:record + 46 + len(name)] != name.encode():  # central records, in order
+        n, m, k = (int.from_bytes(data[record + i:record + i + 2], "little") for i in (28, 30, 32))
+        record += 46 + n + m + k
+    for flags_at in (local + 6, record + 8):  # the method follows the flags in both headers
+        if flag_bits is not None:
+            data[flags_at:flags_at + 2] = flag_bits.to_bytes(2, "little")
+        if method is not None:
+            data[flags_at + 2:flags_at + 4] = method.to_bytes(2, "little")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("change, problem", [({"flag_bits": 1}, "is encrypted"),
+                                             ({"method": 99}, "uses zip compression method 99, which cannot be read")])
+def test_encrypted_or_unreadable_entries_refused(cstr_fmu_file: Path, scratch: Path, change: dict,
+                                                 problem: str) -> None:
+    for entry in ("modelDescription.xml", "binaries/x86_64-linux/cstr.so"):
+        path = rezip(cstr_fmu_file, scratch / "odd.fmu")
+        _patch_entry(path, entry, **change)
+        with pytest.raises(FMUFileError, match=rf"odd.fmu: entry '{re.escape(entry)}' {problem}.*nothing extracted"):
+            FMUPlant(path)
+        with pytest.raises(FMUFileError, match=problem):
+            describe(path)
+        assert _nothing_extracted(scratch)

@@ -29,6 +29,7 @@ from cosim.errors import FMUFileError, FMUPlatformError, OptionError
 from cosim.plants.description import check_references, check_semantics
 
 SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
+READABLE_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA)
 RATIO_FLOOR = 1 << 20         # bytes: smaller entries are not held to max_ratio (their damage is bounded)
 LIMIT_ENV = {"size": "EMPC_COSIM_FMU_MAX_SIZE", "ratio": "EMPC_COSIM_FMU_MAX_RATIO",
              "entries": "EMPC_COSIM_FMU_MAX_ENTRIES"}
@@ -127,6 +128,11 @@ def check_archive(path: Path, limits: ArchiveLimits | None = None) -> list[str]:
             raise FMUFileError(f"{path}: unsafe entry {name!r} points outside the FMU folder; nothing extracted")
         if stat.S_ISLNK(info.external_attr >> 16):
             raise FMUFileError(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
+        if info.flag_bits & 0x1:
+            raise FMUFileError(f"{path}: entry {name!r} is encrypted; an FMU's entries are plain; nothing extracted")
+        if info.compress_type not in READABLE_COMPRESSION:
+            raise FMUFileError(f"{path}: entry {name!r} uses zip compression method {info.compress_type}, which "
+                               f"cannot be read (readable: stored, deflate, bzip2, lzma); nothing extracted")
     (limits or ArchiveLimits.from_env()).check(path, infos)
     names = [i.filename for i in infos]
     if "modelDescription.xml" not in names:
