@@ -228,8 +228,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from cosim.plots import plot_closed_loop
     from cosim.results import Result
     if not args.result.is_file():
-        raise OptionError(f"result file {str(args.result)!r} "
-                          f"{'is a directory' if args.result.is_dir() else 'does not exist'}")
+        why = "is a directory" if args.result.is_dir() else "is not a regular file" if args.result.exists() else \
+            "does not exist"
+        raise OptionError(f"result file {str(args.result)!r} {why}; give a result.npz written by a closed loop")
     out = check_output_file(args.out or args.result.with_suffix(".png"))
     from matplotlib.backend_bases import FigureCanvasBase
     formats = FigureCanvasBase.get_supported_filetypes()

@@ -136,6 +136,11 @@ def test_plot_of_damaged_or_unexpected_files(tmp_path: Path, make, needle: str) 
     assert "allow_pickle" not in out.stderr and not (tmp_path / "p.png").exists()
 
 
+def test_plot_of_a_device_or_missing_file(tmp_path: Path) -> None:
+    one_line(cosim("plot", "/dev/zero"), 2, "'/dev/zero' is not a regular file")
+    one_line(cosim("plot", tmp_path / "none.npz"), 2, "none.npz' does not exist")
+
+
 def test_plot_output_checked_first(tmp_path: Path) -> None:
     from cosim.master import PIController, run_closed_loop
     from tests.doubles import FirstOrderPlant
