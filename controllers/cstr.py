@@ -1,4 +1,4 @@
-"""Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1) and the paper's table values.
+"""Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1); the paper's tables: scenarios.study.
 
 Costs and settings as docs/models.md (CSTR) gives them: Ltr (30) with the Gershgorin weights as they stand,
 rho = 1e4 and no IPOPT scaling, h = 1 min, N = 100, x0 = (0.1, 1).
@@ -20,18 +20,6 @@ H = 1.0                             # element length = sample time [min]
 N = 100                             # horizon [elements]
 DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)
 OMEGAS = (1.0, 0.75, 0.5, 0.25)
-
-PAPER_TABLE1 = dict(zip(DELTAS, (-28.0709, -28.4348, -28.461, -28.4872, -28.5134, -28.5396, -28.5514)))
-PAPER_TABLE2 = {  # case: (w/o uncertainty, w/ uncertainty)
-    "Tracking": (-14.0177, -12.689),
-    "eMPC-reg 100%": (-14.3527, -13.0301), "eMPC-reg 75%": (-14.4694, -13.1488),
-    "eMPC-reg 50%": (-14.7109, -13.3944), "eMPC-reg 25%": (-15.5087, -14.2052),
-    "eMPC-sc 0.99": (-20.8853, -19.3943), "eMPC-sc 0.9": (-20.8774, -19.3459),
-    "eMPC-sc 0.7": (-20.9073, -19.3292), "eMPC-sc 0.5": (-20.9122, -19.3692),
-    "eMPC-sc 0.3": (-20.9106, -19.3529), "eMPC-sc 0.1": (-20.9116, -19.389),
-    "eMPC-sc 0.01": (-20.9168, -19.4038),
-    "Economic": (-21.7259, -20.2366),
-}
 
 
 def Lec(x: ca.SX, u: ca.SX) -> ca.SX:

@@ -22,6 +22,7 @@ from controllers.mpc import DESCENT_TOL, MPC
 from cosim.paths import check_output_dir
 from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
+from scenarios import study
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, plot, run, stage_cost
 
 HEADER = (f"{'k':>3} {'t':>5} {'cA':>7} {'cB':>7} {'q':>7} {'Lec-Lss':>8} {'accum':>9} {'V_k':>10} "
@@ -47,7 +48,7 @@ def summarize(result: Result, delta: float, noisy: bool) -> dict:
     """
     d = {k: result.diagnostics.get(k, np.empty(0)) for k in ("descent_margin", "S", "descent_ok", "fallback")}
     last = min(K, result.n_steps - 1)  # -1 for a run of no steps: nothing summed, nothing certified
-    paper = C.PAPER_TABLE2.get(F.stabilizing(delta).name)
+    paper = study.CSTR_TABLE2.get(F.stabilizing(delta).name)
     warm = slice(1, None)
     return {"accumulated": accumulated_cost(result, last), "last_k": last,
             "paper": paper[int(noisy)] if paper is not None and last == K else None,

@@ -1,7 +1,8 @@
 """What the CSTR scenarios share (Griffith, Zavala & Biegler 2017, Sec. 6.1): plant, noise, loop, KPI, plot.
 
 Tables (`cstr_tables`), figures (`cstr_figures`) and the main job (`cstr_closed_loop`) all run the paper's
-closed loop x_0 = (0.1, 1), h = 1 min through the master, on the FMU plant or the paper's own Radau plant.
+closed loop x_0 = (0.1, 1), h = 1 min through the master, on the FMU plant or the paper's own Radau plant;
+the parts every study shares come from `scenarios.study`.
 """
 from __future__ import annotations
 
@@ -11,45 +12,29 @@ import numpy as np
 
 from controllers import cstr as C
 from cosim.disturbances import DisturbanceModel, Realization
-from cosim.errors import OptionError
 from cosim.master import Controller, run_closed_loop
 from cosim.plants.base import Plant
-from cosim.plants.collocation import CollocationPlant
-from cosim.plants.fmu import FMUPlant
 from cosim.plots import plot_closed_loop
 from cosim.results import Result
 from fmus import cstr
-from fmus.build import build_fmu
+from scenarios import study
 
 K = 9                  # last sampling instant of the Table 2 sum (10 terms)
 NOISE_STD = 0.01       # [mol/L] standard deviation of w_k on cA and cB (Sec. 6.1)
-PLANTS = ("fmu", "collocation")
+PLANTS = study.PLANTS
 START = dict(zip(cstr.definition().state_names, C.X0))
 BOUNDS = {"cB": (0.45, 1.0), "q": (10.0, 20.0)}  # (11d) soft state bounds, (11e) hard input bounds
 
 
 def make_plant(kind: str) -> Plant:
     """The CSTR plant: "fmu" (our FMU, built on first use; CVODE) or "collocation" (the paper's Radau plant)."""
-    model = cstr.definition()
-    if kind == "collocation":
-        return CollocationPlant(model, C.H)
-    if kind == "fmu":
-        return FMUPlant(build_fmu(model))
-    raise OptionError(f"plant kind {kind!r}; valid: {', '.join(map(repr, PLANTS))}")
+    return study.make_plant(cstr.definition(), C.H, kind)
 
 
 def noise(seed: int, n_steps: int = K + 1) -> Realization:
-    """Additive state noise w_k ~ N(0, NOISE_STD^2 I) for k < n_steps, one realization per seed.
-
-    Steps k = 0..K are always Table 2's draw for this seed; longer runs continue it with one stream per
-    state, so a longer run repeats a shorter one's noise.
-    """
-    head = DisturbanceModel(states={name: NOISE_STD for name in START}).realize(K + 1, C.H, seed)
-    if n_steps <= K + 1:
-        return head
-    states = {name: np.concatenate([head.states[name], DisturbanceModel(states={name: NOISE_STD}).realize(
-        n_steps - K - 1, C.H, seed + (i + 1) * 2**32).states[name]]) for i, name in enumerate(START)}
-    return Realization(seed=seed, n_steps=n_steps, states=states)
+    """Additive state noise w_k ~ N(0, NOISE_STD^2 I) for k < n_steps, one realization per seed; steps
+    k = 0..K are always Table 2's draw for this seed (study.noise)."""
+    return study.noise(DisturbanceModel(states={name: NOISE_STD for name in START}), K + 1, n_steps, C.H, seed)
 
 
 def run(plant: Plant, controller: Controller, n_steps: int, disturbances: Realization | None = None,
@@ -60,16 +45,13 @@ def run(plant: Plant, controller: Controller, n_steps: int, disturbances: Realiz
 
 
 def stage_cost(result: Result) -> np.ndarray:
-    """Lec(x_k, u_k) - Lss (29) for k = 0..K-1 from the plant's data and the applied inputs."""
-    n = result.n_steps
-    x = np.vstack([result.output(name)[:n] for name in START])
-    u = np.vstack([result.input(name) for name in cstr.definition().input_names])
-    return np.asarray(C.Lec(x, u)) - C.LSS
+    """Lec(x_k, u_k) - Lss (29) for each step, from the plant's data and the applied inputs."""
+    return study.stage_costs(result, C.Lec, C.LSS, list(START), cstr.definition().input_names)
 
 
 def accumulated_cost(result: Result, last: int = K) -> float:
     """Table 2's KPI sum_{k=0}^{last} (Lec(x_k, u_k) - Lss), over the steps the run has."""
-    return float(np.sum(stage_cost(result)[:last + 1]))
+    return study.accumulated_cost(stage_cost(result), last)
 
 
 def plot(result: Result, path: str | Path, title: str) -> Path:

@@ -19,6 +19,7 @@ from controllers import cstr as C
 from controllers.mpc import MPC
 from cosim.plants.base import Plant
 from cosim.progress import progress_bar
+from scenarios import study
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, run
 
 TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
@@ -31,7 +32,7 @@ def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False) -> di
     "timing": {...}, "results": {"nominal": {case: Result}, "uncertain": {...}}} with the paper's keys.
     One progress bar over the closed loops on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
     """
-    cases = {"nominal": None, "uncertain": noise(seed)}
+    cases = dict(zip(study.CONDITIONS, (None, noise(seed))))
     out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {},
                  "results": {c: {} for c in cases}}
     forms = C.table2_formulations()
@@ -60,18 +61,13 @@ def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False) -> di
 
 def print_tables(tables: dict) -> None:
     """The paper's layout: value printed in the paper, ours, and the difference (ours - paper)."""
-    print("Table 1: predicted sum_i (Lec(z_i, v_i) - Lss) of the NLP at k = 4, N = 100")
-    print(f"{'delta':>8} {'paper':>10} {'ours':>10} {'diff':>8}")
-    for delta, ours in tables["table1"].items():
-        paper = C.PAPER_TABLE1[float(delta)]
-        print(f"{delta:>8} {paper:10.4f} {ours:10.4f} {ours - paper:+8.4f}")
-    print("\nTable 2: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss), N = 100")
-    print(f"{'case':<15} {'paper':>9} {'ours':>9} {'diff':>8}   {'paper':>9} {'ours':>9} {'diff':>8}")
-    print(f"{'':<15} {'w/o uncertainty':^28}   {'w/ uncertainty':^28}")
-    for case, (p_nom, p_unc) in C.PAPER_TABLE2.items():
-        o_nom, o_unc = tables["table2"]["nominal"][case], tables["table2"]["uncertain"][case]
-        print(f"{case:<15} {p_nom:9.4f} {o_nom:9.4f} {o_nom - p_nom:+8.4f}   "
-              f"{p_unc:9.4f} {o_unc:9.4f} {o_unc - p_unc:+8.4f}")
+    table1 = [(f"delta {delta}", [(study.CSTR_TABLE1[float(delta)], ours)]) for delta, ours in tables["table1"].items()]
+    print(study.paper_table("Table 1: predicted sum_i (Lec(z_i, v_i) - Lss) of the NLP at k = 4, N = 100",
+                            ["predicted"], table1))
+    table2 = [(case, [(paper[j], tables["table2"][c].get(case)) for j, c in enumerate(study.CONDITIONS)])
+              for case, paper in study.CSTR_TABLE2.items()]
+    print("\n" + study.paper_table("Table 2: sum_{k=0}^{9} (Lec(x_k, u_k) - Lss), N = 100", study.CONDITIONS,
+                                   table2))
 
 
 def main(argv: list[str] | None = None) -> int:

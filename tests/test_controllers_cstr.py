@@ -18,6 +18,7 @@ from cosim.errors import ControllerError, OptionError
 from cosim.plants.collocation import CollocationPlant
 from cosim.pytest_plugin import assert_descent
 from fmus import cstr
+from scenarios import study
 
 N_SHORT = 15
 FORMULATIONS = [F.tracking(), F.economic(), F.regularized(0.5), F.stabilizing(0.5), F.stabilizing(0.01)]
@@ -248,7 +249,7 @@ def test_table2_with_the_collocation_plant():
     from scenarios.cstr_tables import run_tables
     tables = run_tables(make_plant("collocation"), seed=0)
     for case, ours in tables["table2"]["nominal"].items():
-        paper = C.PAPER_TABLE2[case][0]
+        paper = study.CSTR_TABLE2[case][0]
         if case == "Economic":
             assert ours == pytest.approx(-20.9183, abs=1e-3)  # every faithful formulation gives this
         else:
@@ -266,9 +267,9 @@ def test_tables_with_the_fmu_plant(cstr_fmu, fmu_plant):
     tables = run_tables(fmu_plant(cstr_fmu), seed=0)
     for case, ours in tables["table2"]["nominal"].items():
         if case != "Economic":
-            assert ours == pytest.approx(C.PAPER_TABLE2[case][0], abs=0.12), case
+            assert ours == pytest.approx(study.CSTR_TABLE2[case][0], abs=0.12), case
     for delta, ours in tables["table1"].items():
-        assert ours == pytest.approx(C.PAPER_TABLE1[float(delta)], abs=0.5), delta
+        assert ours == pytest.approx(study.CSTR_TABLE1[float(delta)], abs=0.5), delta
     for column in ("nominal", "uncertain"):
         t2 = tables["table2"][column]
         reg = [t2[F.regularized(w).name] for w in C.OMEGAS]

@@ -1,0 +1,128 @@
+"""What the paper's studies share (Griffith, Zavala & Biegler 2017, Sec. 6): plants, noise, KPI, the paper's tables.
+
+The CSTR (Tables 1-2) and the distillation train (Table 4) are run the same way: one plant built from the model
+definition, one seeded noise realization for every case, the accumulated cost sum_k (Lec(x_k, u_k) - Lss) from the
+plant's data, and a table of the paper's value, ours and the difference.
+"""
+from __future__ import annotations
+
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from cosim.disturbances import DisturbanceModel, Realization
+from cosim.errors import OptionError
+from cosim.plants.base import Plant
+from cosim.plants.collocation import CollocationPlant
+from cosim.plants.fmu import FMUPlant
+from cosim.results import Result
+from fmus.build import build_fmu
+from fmus.model import ModelDefinition
+
+PLANTS = ("fmu", "collocation")
+CONDITIONS = ("nominal", "uncertain")  # the two columns of Tables 2 and 4: w/o and w/ uncertainty
+
+# The paper's reference numbers. Table 1: predicted sum_i (Lec(z_i, v_i) - Lss) of the eMPC-sc NLP at k = 4 by delta.
+CSTR_TABLE1 = dict(zip((0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01),
+                       (-28.0709, -28.4348, -28.461, -28.4872, -28.5134, -28.5396, -28.5514)))
+CSTR_TABLE2 = {  # case: (w/o uncertainty, w/ uncertainty) of sum_{k=0}^{9} (Lec - Lss), Table 2
+    "Tracking": (-14.0177, -12.689),
+    "eMPC-reg 100%": (-14.3527, -13.0301), "eMPC-reg 75%": (-14.4694, -13.1488),
+    "eMPC-reg 50%": (-14.7109, -13.3944), "eMPC-reg 25%": (-15.5087, -14.2052),
+    "eMPC-sc 0.99": (-20.8853, -19.3943), "eMPC-sc 0.9": (-20.8774, -19.3459),
+    "eMPC-sc 0.7": (-20.9073, -19.3292), "eMPC-sc 0.5": (-20.9122, -19.3692),
+    "eMPC-sc 0.3": (-20.9106, -19.3529), "eMPC-sc 0.1": (-20.9116, -19.389),
+    "eMPC-sc 0.01": (-20.9168, -19.4038),
+    "Economic": (-21.7259, -20.2366),
+}
+DISTILLATION_LSS = -0.223  # Sec. 6.2, the offset of Table 4
+DISTILLATION_TABLE4 = {  # case: (w/o uncertainty, w/ uncertainty) of sum_{k=0}^{9} (Lec - Lss), Table 4
+    "Tracking": (-20.903, -20.736),
+    "eMPC-reg 100%": (-22.665, -21.662), "eMPC-reg 75%": (-22.675, -21.599),
+    "eMPC-reg 50%": (-22.676, -21.511), "eMPC-reg 25%": (-22.658, -21.361),
+    "eMPC-sc 0.99": (-25.876, -24.283), "eMPC-sc 0.9": (-28.933, -24.162),
+    "eMPC-sc 0.7": (-28.406, -24.947), "eMPC-sc 0.5": (-29.701, -24.234),
+    "eMPC-sc 0.3": (-27.481, -25.199), "eMPC-sc 0.1": (-29.453, -25.656),
+    "eMPC-sc 0.01": (-29.693, -24.039),
+    "Economic": (-27.081, -24.479),
+}
+DISTILLATION_AVERAGES = {"eMPC-reg": (-22.668, -21.534), "eMPC-sc": (-28.506, -24.646)}  # Table 4's average rows
+
+StageCost = Callable[[np.ndarray, np.ndarray], object]
+
+
+def make_plant(model: ModelDefinition, h: float, kind: str) -> Plant:
+    """The plant of a study: "fmu" (the model's FMU, built on first use; CVODE, the true process) or
+    "collocation" (the paper's own plant: one 3-point Radau element of length h [min] per sample)."""
+    if kind == "fmu":
+        return FMUPlant(build_fmu(model))
+    if kind == "collocation":
+        return CollocationPlant(model, h)
+    raise OptionError(f"plant kind {kind!r}; valid: {', '.join(PLANTS)}")
+
+
+def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, seed: int) -> Realization:
+    """One seeded realization of `disturbances` for k < n_steps, sampled every h [min].
+
+    Steps k < head are always the table's own draw for this seed (a shorter run gets all of them); a longer run
+    continues it with one stream per state (seeds seed + i 2^32), so a longer run repeats a shorter one's noise.
+    """
+    first = disturbances.realize(head, h, seed)
+    if n_steps <= head:
+        return first
+    if disturbances.inputs or disturbances.parameters:
+        raise OptionError(f"noise beyond the table's {head} steps is drawn for state noise only")
+    states = {name: np.concatenate([first.states[name], DisturbanceModel(states={name: std}).realize(
+        n_steps - head, h, seed + (i + 1) * 2**32).states[name]])
+        for i, (name, std) in enumerate(disturbances.states.items())}
+    return Realization(seed=seed, n_steps=n_steps, states=states)
+
+
+def stage_costs(result: Result, Lec: StageCost, Lss: float, states: Sequence[str],
+                inputs: Sequence[str]) -> np.ndarray:
+    """Lec(x_k, u_k) - Lss for k = 0..n_steps-1 from the plant's states and the applied inputs (not predictions)."""
+    n = result.n_steps
+    x = np.column_stack([result.output(name)[:n] for name in states]) if states else np.zeros((n, 0))
+    u = np.column_stack([result.input(name) for name in inputs])
+    return np.array([float(Lec(x[k], u[k])) for k in range(n)]) - Lss
+
+
+def accumulated_cost(costs: np.ndarray, last: int) -> float:
+    """The tables' KPI sum_{k=0}^{last} (Lec(x_k, u_k) - Lss), over the steps there are."""
+    return float(np.sum(costs[:last + 1]))
+
+
+def with_averages(paper: Mapping[str, tuple[float, ...]], averages: Mapping[str, tuple[float, ...]],
+                  ours: Mapping[str, Mapping[str, float]], columns: Sequence[str]
+                  ) -> list[tuple[str, list[tuple[float, float | None]]]]:
+    """The paper's rows with its average rows after their groups ("eMPC-sc average" after the last eMPC-sc row),
+    each cell (paper, ours or None) for the chosen `columns` of CONDITIONS; an average of ours needs its whole group."""
+    cols = [(CONDITIONS.index(c), c) for c in columns]
+    rows = []
+    names = list(paper)
+    for i, name in enumerate(names):
+        rows.append((name, [(paper[name][j], ours[c].get(name)) for j, c in cols]))
+        group = name.split()[0]
+        if group in averages and (i + 1 == len(names) or not names[i + 1].startswith(group)):
+            members = [r for r in names if r.startswith(group)]
+            cells = [(averages[group][j], float(np.mean([ours[c][r] for r in members]))
+                      if all(ours[c].get(r) is not None for r in members) else None) for j, c in cols]
+            rows.append((f"{group} average", cells))
+    return rows
+
+
+def paper_table(title: str, columns: Sequence[str], rows: Sequence[tuple[str, Sequence[tuple[float, float | None]]]],
+                digits: int = 4, width: int = 16) -> str:
+    """The paper's layout: per column the printed value, ours and the difference (ours - paper); rows that have
+    none of ours are left out."""
+    w = digits + 5
+    lines = [title, f"{'case':<{width}}" + "".join(f"{c + ' paper':>{w + 9}}{'ours':>{w}}{'diff':>{w - 1}}"
+                                                   for c in columns)]
+    for name, cells in rows:
+        if all(ours is None for _, ours in cells):
+            continue
+        lines.append(f"{name:<{width}}" + "".join(
+            f"{paper:{w + 9}.{digits}f}" + (f"{ours:{w}.{digits}f}{ours - paper:+{w - 1}.{digits}f}"
+                                             if ours is not None else f"{'-':>{w}}{'':{w - 1}}")
+            for paper, ours in cells))
+    return "\n".join(lines)
