@@ -37,13 +37,13 @@ def workload(steps: int, plant_kind: str) -> dict:
     from cosim.disturbances import DisturbanceModel, InputDisturbance
     from cosim.master import run_closed_loop
     from fmus import distillation
-    from scenarios import distillation_table4 as T4
+    from scenarios import distillation_study as S
 
     t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
     ctrl = MPC(D.problem(solver=SolverOptions(tol=1e-6, max_cpu_time=1800.0)), F.stabilizing(0.9, D.descent_cost))
     build_s = time.perf_counter() - t0
     nominal = DisturbanceModel(inputs={k: InputDisturbance(0.0, nominal=v) for k, v in D.NOMINAL.items()})
-    plant = T4.make_plant(plant_kind)
+    plant = S.make_plant(plant_kind)
     try:
         res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=steps,
                               disturbances=nominal.realize(steps, D.H, seed=None),

@@ -27,7 +27,7 @@ from controllers import formulations as F
 from controllers.mpc import MPC
 from cosim.master import run_closed_loop
 from fmus import distillation
-from scenarios import distillation_table4 as T4
+from scenarios import distillation_study as S
 
 OBJECTIVE_RTOL = 1e-4   # |f_j - f*| <= 1e-4 |f*|: the cost is settled
 INPUT_ATOLS = (1e-2, 1e-3)  # |v - v*|_inf [kmol/min]: the inputs are settled
@@ -127,15 +127,15 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     if args.steps < 2:
         ap.error(f"--steps {args.steps}: need at least 2 (k = 0 starts from the stored solve; k >= 1 is traced)")
-    start, _ = T4.economic_start(args.start_dir, args.max_cpu_time, D.N, "literal")
+    start, _ = S.stored_first_solve(args.start_dir, D.N, "literal", args.max_cpu_time)
     form = F.stabilizing(args.delta)
     traces: list[list[tuple[float, np.ndarray, np.ndarray]]] = []  # per solve: (f, w, g) of every iterate
     mpc = MPC(D.problem(solver=D.solver_options(form, args.max_cpu_time)), form, safe_input=D.U_SS, start=start,
               iteration_callback=lambda w, f, g: traces[-1].append((f, w, g)))
-    plant = T4.make_plant("fmu")  # as in the scenario's nominal rows
+    plant = S.make_plant("fmu")  # as in the scenario's nominal rows
     try:
         res = run_closed_loop(plant, _Traced(mpc, traces), sample_time=D.H, n_steps=args.steps,
-                              start_values=T4.start_values())
+                              start_values=S.start_values())
     finally:
         plant.close()
     report = {"formulation": form.name, "steps": []}

@@ -14,7 +14,7 @@ Each `--variant` runs every formulation once more, in the same run, with those s
 reported beside the wall time, because a shared machine stretches the latter.
 
 eMPC-sc's first solve is the continuation of scenarios/distillation_table4.py (16 min); --start-dir reads and
-writes it where that scenario's --out keeps it (economic_start.{npz,json}), so it is computed once.
+writes it in that scenario's sweep folder (its --out), so it is computed once.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from cosim.errors import OptionError
 from cosim.master import run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from fmus import build, distillation
-from scenarios import distillation_table4 as T4
+from scenarios import distillation_study as S
 
 EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
 PAPER = {"sc": (271.0, 188), "reg": (83.0, 70)}
@@ -73,16 +73,12 @@ def _print_step(name: str, s: dict) -> None:
 def first_solve(max_cpu_time: float, N: int, start_dir: Path | None) -> tuple[Iterate | None, list[dict]]:
     """eMPC-sc's first solve (the pure economic NLP) by continuation, as scenarios/distillation_table4 does.
 
-    With start_dir: the scenario's stored one when its settings match (else computed and stored there).
+    With start_dir: the one stored in the scenario's sweep folder for these settings (else computed and stored there).
     """
-    if start_dir is not None:
-        start, meta = T4.economic_start(start_dir, max_cpu_time, N, "literal")
-        record = [{"case": s["case"], "status": s["status"], "iterations": s["iterations"],
-                   "wall_s": s["solve_time"]} for s in meta["steps"]]
-    else:
-        start, steps = D.economic_first_solve(N, max_cpu_time, on_step=T4.print_continuation_step)
-        record = [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
-                   "wall_s": s.outcome.solve_time} for s in steps]
+    start, result = (S.stored_first_solve(start_dir, N, "literal", max_cpu_time) if start_dir is not None
+                     else S.iterate_of(S.first_solve(N, "literal", max_cpu_time)))
+    record = [{"case": s["case"], "status": s["status"], "iterations": s["iterations"], "wall_s": s["solve_time"]}
+              for s in result["steps"]]
     for r in record:
         print(f"  continuation {r['case']:<14} {r['status']:<28} {r['iterations']:4d} it {r['wall_s']:8.1f} s",
               flush=True)
@@ -141,7 +137,7 @@ def measure(kind: str, steps: int, max_cpu_time: float, N: int, start: Iterate |
     try:
         run_closed_loop(plant, controller, sample_time=D.H, n_steps=steps,
                         disturbances=nominal.realize(steps, D.H, seed=None),
-                        start_values=T4.start_values())
+                        start_values=S.start_values())
     finally:
         plant.close()
     # k >= 1 only: eMPC-sc's k = 0 restarts at its own start; after a failed first solve, k = 1 is cold again
@@ -166,7 +162,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--N", type=int, default=D.N)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--start-dir", type=Path, help="the --out of scenarios/distillation_table4.py: eMPC-sc's "
-                    "stored first solve (economic_start.npz) is read from there, or computed and stored")
+                    "stored first solve is read from there, or computed and stored")
     ap.add_argument("--variant", type=_variant, action="append", default=[], metavar="NAME=VALUE,...",
                     help="settings of one more run of each formulation (repeatable): SolverOptions fields, e.g. "
                     "warm_mu_init=1e-4,warm_start_push=1e-6, or IPOPT options, e.g. mumps_pivot_order=6")

@@ -1,4 +1,4 @@
-"""Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2) and the paper's Table 4.
+"""Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2); Table 4: scenarios.study.
 
 As docs/models.md (distillation) describes: the controller manipulates the 8 flows with F, zA, zB held nominal;
 Lec uses the nominal F; three Ltr: unit-weight quadratic for tracking (3), the 979 weights of the
@@ -41,18 +41,6 @@ OMEGAS = (1.0, 0.75, 0.5, 0.25)
 CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (docs/notes/solver.md)
 WeightMapping = Literal["literal", "semantic"]
 LtrWeights = Literal["unit", "gershgorin"]
-
-PAPER_TABLE4 = {  # case: (nominal, w/ uncertainty), Table 4
-    "Tracking": (-20.903, -20.736),
-    "eMPC-reg 100%": (-22.665, -21.662), "eMPC-reg 75%": (-22.675, -21.599),
-    "eMPC-reg 50%": (-22.676, -21.511), "eMPC-reg 25%": (-22.658, -21.361),
-    "eMPC-sc 0.99": (-25.876, -24.283), "eMPC-sc 0.9": (-28.933, -24.162),
-    "eMPC-sc 0.7": (-28.406, -24.947), "eMPC-sc 0.5": (-29.701, -24.234),
-    "eMPC-sc 0.3": (-27.481, -25.199), "eMPC-sc 0.1": (-29.453, -25.656),
-    "eMPC-sc 0.01": (-29.693, -24.039),
-    "Economic": (-27.081, -24.479),
-}
-PAPER_AVERAGES = {"eMPC-reg": (-22.668, -21.534), "eMPC-sc": (-28.506, -24.646)}
 
 _REF = dist.reference_steady_state()
 X_SS, U_SS = _REF["x"], _REF["u"]

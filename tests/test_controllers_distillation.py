@@ -18,6 +18,7 @@ from controllers.ocp import CollocationOCP, SolverOptions
 from cosim.errors import VariableError
 from cosim.plants.collocation import CollocationPlant
 from fmus import distillation as dist
+from scenarios import study
 
 # the real N = 25 NLP needs > 160 IPOPT iterations (~4 min) even from x_ss, so the default suite solves the
 # same transcription, costs and constraints on a 3-element horizon; N = 25 is the slow variant
@@ -106,7 +107,7 @@ def test_problem_bounds_and_sizes():
     M = [dist.state_index(c, "M", i) for c in dist.COLUMNS for i in range(1, 42)]
     assert set(pb.x_lb[M]) == {0.25} and set(pb.x_ub[M]) == {0.75}
     np.testing.assert_array_equal(pb.c_lb, [0.95] * 3)
-    assert [f.name for f in D.table4_formulations()] == list(D.PAPER_TABLE4)
+    assert [f.name for f in D.table4_formulations()] == list(study.DISTILLATION_TABLE4)
 
 
 def test_soft_state_functions_match_state_bounds():

@@ -1,0 +1,299 @@
+"""The distillation train study of Sec. 6.2 (Table 4) as sweep cases of `cosim.sweep`, resumable and distributable.
+
+A Table 4 row under one condition is one case (`case`): 10 NLP solves from the paper's x0, closed through the
+plant, sum_{k=0}^{9} (Lec(u_k) - Lss), nominal or with the additive feed noise (F: std 0.1, zA, zB: std 0.01; one
+seeded realization for every row). Economic and eMPC-sc start from the pure economic NLP at x0 (their first solve,
+(11g) left out), reached by continuation from eMPC-reg (D.economic_first_solve): a case of its own
+(`first_solve`), run once before the rows that read it (`table4`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from controllers import blas
+from controllers import distillation as D
+from controllers.continuation import ContinuationStep
+from controllers.mpc import MPC
+from controllers.ocp import Iterate
+from controllers.radau import radau_step
+from controllers.steady_state import SteadyState, solve_steady_state
+from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
+from cosim.errors import OptionError
+from cosim.master import run_closed_loop
+from cosim.plants.base import Plant
+from cosim.progress import closed_loop_progress
+from cosim.results import Result
+from cosim.sweep import Case, SweepStore, run_sweep
+from fmus import distillation
+from scenarios import study
+
+K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
+NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
+LTR_WEIGHTS = ("unit", "gershgorin")
+TIMINGS = ("ideal",)  # how the loop accounts for computation time (cosim.master); "ideal": none
+MODULE = "scenarios.distillation_study"
+
+
+@dataclass(frozen=True)
+class Table4Case(Case):
+    """A sweep case whose `first_solve_file` (where the stored first solve lies) is not part of its identity:
+    the first solve is named by its own case id, so records found by id survive a move of the sweep folder."""
+
+    @property
+    def case_id(self) -> str:
+        return Case(self.function, {k: v for k, v in self.config.items() if k != "first_solve_file"}).case_id
+
+
+def steady_state() -> SteadyState:
+    """Problem (6) for the train: Lec, the paper's bounds and purities, nominal F and zF, end-stage holdups fixed.
+
+    Started from the reference steady state; the optimum is unique (a flat start reaches the same point).
+    """
+    model = distillation.definition()
+    ref = distillation.reference_steady_state()
+    return solve_steady_state(model, distillation.economic_stage_cost, **distillation.bounds(),
+                              fixed=distillation.steady_state_fixed(),
+                              x_guess=ref["x"], u_guess=np.concatenate([ref["u"], ref["d"]]))
+
+
+def noise(seed: int) -> Realization:
+    """F = 1.41 + w_F, zA = 0.4 + w_zA, zB = 0.2 + w_zB held over each step k = 0..K, one draw per seed."""
+    inputs = {n: InputDisturbance(std, nominal=D.NOMINAL[n]) for n, std in NOISE_STD.items()}
+    return study.noise(DisturbanceModel(inputs=inputs), K + 1, K + 1, D.H, seed)
+
+
+def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]:
+    """Table 4's sum_{k=0}^{last} (Lec(u_k) - Lss) with the nominal F (the controller's Lec), and its terms."""
+    terms = study.stage_costs(result, D.Lec, D.LSS, (), distillation.MANIPULATED)[:last + 1]
+    return study.accumulated_cost(terms, last), terms.tolist()
+
+
+def start_values() -> dict[str, float]:
+    """The paper's initial state by state name (the plant's start values)."""
+    return dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
+
+
+def make_plant(kind: str) -> Plant:
+    """The train as plant: "fmu" (our FMU, CVODE: the true process) or "collocation" (the authors' plant, one
+    3-point Radau element of 1 min per sample: the controller's own discretization)."""
+    return study.make_plant(distillation.definition(), D.H, kind)
+
+
+def check_options(names: Sequence[str], conditions: Sequence[str], plant: str, ltr: str, timing: str) -> None:
+    """Refuse unknown rows, conditions, plant kinds, Ltr weights and timing modes (OptionError naming the valid)."""
+    for what, given, valid in (("case", names, list(study.DISTILLATION_TABLE4)),
+                               ("condition", conditions, study.CONDITIONS), ("plant kind", [plant], study.PLANTS),
+                               ("Ltr weights", [ltr], LTR_WEIGHTS), ("timing", [timing], TIMINGS)):
+        unknown = [g for g in given if g not in valid]
+        if unknown:
+            raise OptionError(f"{what} {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}")
+
+
+def first_solve(N: int = D.N, mapping: str = "literal", max_cpu_time: float = 1800.0) -> dict[str, Any]:
+    """Sweep case: the first solve of Economic and eMPC-sc at x0 by continuation along D.continuation_path.
+
+    Returns every step's outcome, the economic solve's IPOPT settings and the primal-dual iterate (None when a
+    step fails), which the rows read back exactly (JSON floats round-trip).
+    """
+    def on_step(step: ContinuationStep) -> None:  # minutes per solve at N = 25: one line as each finishes
+        o = step.outcome
+        print(f"  first solve, {step.name}: {o.status}, {o.iterations} iterations, {o.solve_time:.0f} s", flush=True)
+
+    start, steps = D.economic_first_solve(N, max_cpu_time, mapping, on_step=on_step)
+    return {"success": start is not None, "solver": asdict(D.first_solve_options(max_cpu_time)),
+            "steps": [{"case": s.name, "status": s.outcome.status, "iterations": s.outcome.iterations,
+                       "solve_time": s.outcome.solve_time} for s in steps],
+            "iterate": None if start is None else {"w": start.w.tolist(), "lam_x": start.lam_x.tolist(),
+                                                   "lam_g": start.lam_g.tolist()}}
+
+
+def first_solve_case(N: int = D.N, mapping: str = "literal", max_cpu_time: float = 1800.0) -> Case:
+    """The sweep case of `first_solve` for these settings (its id names the stored first solve)."""
+    return Case(f"{MODULE}:first_solve", {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time})
+
+
+def iterate_of(result: dict[str, Any]) -> tuple[Iterate | None, dict[str, Any]]:
+    """The iterate of a `first_solve` result (None if it failed), and the result without it."""
+    it = result["iterate"]
+    rest = {k: v for k, v in result.items() if k != "iterate"}
+    return (None if it is None else Iterate(*(np.array(it[k]) for k in ("w", "lam_x", "lam_g")))), rest
+
+
+def load_first_solve(path: str | Path) -> tuple[Iterate | None, dict[str, Any]]:
+    """The stored first solve (the sweep record of `first_solve` in file `path`): iterate_of its result."""
+    return iterate_of(json.loads(Path(path).read_text())["result"])
+
+
+def stored_first_solve(out: str | Path, N: int = D.N, mapping: str = "literal", max_cpu_time: float = 1800.0
+                       ) -> tuple[Iterate | None, dict[str, Any]]:
+    """The first solve as a Table 4 sweep folder `out` holds it: read back, or computed here and stored there
+    (for benchmarks that start from it); OptionError if its case raised."""
+    start = first_solve_case(N, mapping, max_cpu_time)
+    record = run_sweep([start], out, workers=0)[start.case_id]
+    if record["status"] != "completed":
+        raise OptionError(f"the first solve in {out} {record['status']}: {record.get('error')}")
+    return iterate_of(record["result"])
+
+
+def case(case: str, condition: str = "nominal", seed: int | None = None, N: int = D.N, mapping: str = "literal",
+         max_cpu_time: float = 1800.0, plant: str = "fmu", ltr: str = "unit", timing: str = "ideal",
+         first_solve_id: str | None = None, first_solve_file: str | None = None) -> dict[str, Any]:
+    """Sweep case: one Table 4 row under one condition from x0 (K + 1 solves), with per-step solver data.
+
+    seed: the feed noise realization (the "uncertain" condition only); max_cpu_time: IPOPT budget per solve [s];
+    plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: TIMINGS. Economic and
+    eMPC-sc rows read the stored record of `first_solve` (its case id, part of the row's identity, and its file).
+    A failed first solve of the loop applies u_ss (flagged in `status`); later failures apply the shifted plan.
+    """
+    check_options([case], [condition], plant, ltr, timing)
+    if (seed is None) != (condition == "nominal"):
+        raise OptionError(f"seed {seed!r} with condition {condition!r}: the uncertain condition needs a seed, "
+                          "the nominal one none")
+    form = {f.name: f for f in D.table4_formulations(mapping, ltr)}[case]
+    start, start_record = None, None
+    if form.omega_tr == 0:  # Economic, eMPC-sc: the pure economic first solve
+        if first_solve_file is None:
+            raise OptionError(f"case {case!r} starts from the stored first solve: give first_solve_file, the record "
+                              f"of {MODULE}:first_solve (table4 computes it before the rows)")
+        start, start_record = load_first_solve(first_solve_file)
+        if start is None:
+            raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
+    solver = D.solver_options(form, max_cpu_time)
+    t0 = time.perf_counter()
+    ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS, start=start)
+    build = time.perf_counter() - t0
+    p = make_plant(plant)
+    try:
+        with closed_loop_progress(f"{case} ({condition})") as progress:
+            res = run_closed_loop(p, ctrl, sample_time=D.H, n_steps=K + 1, start_values=start_values(),
+                                  disturbances=noise(seed) if seed is not None else None, progress=progress)
+    finally:
+        p.close()
+    cost, terms = accumulated_cost(res)
+    d = res.diagnostics
+    per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
+                                                            "slack_state_max", "slack_end_max", "S", "descent_margin")
+                if key in d}
+    return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
+            "stage_costs": terms, "status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])),
+            "build_time": build, **per_step, "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED},
+            "plant_bounds": plant_bounds(res), "prediction_error": prediction_error(res),
+            "controller": ctrl.manifest, "first_solve_continuation": start_record}
+
+
+def plant_bounds(res: Result) -> dict[str, list[float]]:
+    """The plant's states at t_1..t_K+1 against Sec. 6.2's bounds: per step the largest holdup, the smallest purity
+    and the largest violation of 0.25 <= M <= 0.75, x >= 0, purities >= 0.95.
+
+    The controllers hold these as soft constraints on their predictions; a disturbed plant can leave them.
+    """
+    names = distillation.definition().state_names
+    X = np.column_stack([res.output(n) for n in names])[1:]
+    x_bounds = distillation.bounds()["x_bounds"]
+    lo, hi = (np.array([x_bounds[n][j] for n in names]) for j in (0, 1))
+    purity = np.array([np.asarray(D.purities(x)).ravel() for x in X])
+    violation = np.max(np.column_stack([X - hi, lo - X, distillation.PURITY_MIN - purity,
+                                        np.zeros(len(X))]), axis=1)
+    return {"M_max": X[:, np.isfinite(hi)].max(axis=1).tolist(), "purity_min": purity.min(axis=1).tolist(),
+            "violation_max": violation.tolist()}
+
+
+def prediction_error(res: Result) -> dict[str, list]:
+    """Per step: the largest |x_k+1 of the plant - one 3-point Radau element of h from (x_k, u_k, d_k)| and its state.
+
+    The controllers predict with that element, so on the FMU plant (CVODE) this is their discretization error;
+    on the collocation plant it is zero.
+    """
+    model = distillation.definition()
+    step = radau_step(model.ode_function(), D.H)
+    names = model.state_names
+    X = np.column_stack([res.output(n) for n in names])
+    U = np.column_stack([res.input(n) if n in res.input_names else np.full(res.n_steps, model.u0[i])
+                         for i, n in enumerate(model.input_names)])  # F, zA, zB: applied, or their start values
+    err = np.array([np.abs(np.asarray(step(X[k], U[k], model.p0)[0]).ravel() - X[k + 1])
+                    for k in range(res.n_steps)])
+    return {"max": err.max(axis=1).tolist(), "state": [names[j] for j in err.argmax(axis=1)]}
+
+
+def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: int = D.N, mapping: str = "literal",
+           max_cpu_time: float = 1800.0, conditions: Sequence[str] = study.CONDITIONS, plant: str = "fmu",
+           ltr: str = "unit", timing: str = "ideal", workers: int = 1, dask: Any = None, report_only: bool = False,
+           progress: Any = None) -> dict[str, Any]:
+    """The chosen Table 4 rows (default all, in the order given) under `conditions`, as one sweep folder `out`.
+
+    First the rows that need no economic start and the first solve (if a chosen row needs it), then, once it is
+    stored, Economic and eMPC-sc; finished cases are read back, not rerun (cosim.sweep). `report_only` runs
+    nothing. Returns {"cases": {condition: {row: result}}, "failed": {condition: {row: why}}, "wall_time":
+    {condition: {row: s}}, "first_solve": its record or None}; rows neither finished nor failed are missing.
+    """
+    names = list(names or study.DISTILLATION_TABLE4)
+    check_options(names, conditions, plant, ltr, timing)
+    economic = {f.name for f in D.table4_formulations(mapping, ltr) if f.omega_tr == 0}
+    common = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "plant": plant, "ltr": ltr, "timing": timing}
+    start_case = first_solve_case(N, mapping, max_cpu_time)
+    start_file = str(Path(out).resolve() / "cases" / f"{start_case.case_id}.json")
+
+    def rows(chosen: list[str]) -> list[Case]:
+        return [Table4Case(f"{MODULE}:case", {"case": name, "condition": c, "seed": seed if c == "uncertain" else None,
+                                              **common, **({"first_solve_id": start_case.case_id,
+                                                            "first_solve_file": start_file} if name in economic else {})})
+                for name in chosen for c in conditions]
+
+    plain, second = rows([n for n in names if n not in economic]), rows([n for n in names if n in economic])
+
+    def run(cases: list[Case]) -> dict[str, dict | None]:
+        if report_only:
+            store = SweepStore(out)
+            return {c.case_id: store.load(c) for c in cases}
+        return run_sweep(cases, out, workers=workers, dask=dask, progress=progress)
+
+    records = run(plain + ([start_case] if second else []))
+    start = records.get(start_case.case_id)
+    start_ok = start is not None and start["status"] == "completed" and start["result"]["success"]
+    if start_ok or report_only:
+        records.update(run(second))
+    out_cases: dict = {c: {} for c in conditions}
+    failed: dict = {c: {} for c in conditions}
+    wall: dict = {c: {} for c in conditions}
+    for cs in plain + second:
+        record, name, c = records.get(cs.case_id), cs.config["case"], cs.config["condition"]
+        if record is not None and record["status"] == "completed":
+            out_cases[c][name], wall[c][name] = record["result"], record["wall_time"]
+        elif record is not None:
+            failed[c][name] = record.get("error", record["status"])
+        elif name in economic and start is not None and not start_ok:
+            failed[c][name] = first_solve_failure(start)
+    return {"cases": out_cases, "failed": failed, "wall_time": wall, "first_solve": start}
+
+
+def first_solve_failure(record: dict[str, Any]) -> str:
+    """Why the first solve of Economic / eMPC-sc was not reached: the error, or the step that stopped it."""
+    if record["status"] != "completed":
+        return f"first solve not reached: {record.get('error', record['status'])}"
+    last = record["result"]["steps"][-1]
+    return f"first solve not reached: {last['case']} {last['status']}"
+
+
+def setting_notes(cases: dict[str, dict[str, dict]], mapping: str = "literal") -> list[str]:
+    """A note per finished row whose IPOPT settings or casadi OpenBLAS thread count differ from what a run would
+    use now: the code's defaults moved since it ran (the thread count picks the path on the flat Economic /
+    eMPC-sc optima, docs/notes). Not a reason to rerun by itself: delete the record to recompute it."""
+    forms = {f.name: f for f in D.table4_formulations(mapping)}
+    threads = blas.pin_threads()
+    notes = []
+    for c, rows in cases.items():
+        for name, r in rows.items():
+            ran = r["controller"]
+            now = asdict(D.solver_options(forms[name], ran["solver"]["max_cpu_time"]))
+            changed = [f"{k} {ran['solver'].get(k)!r} (now {v!r})" for k, v in now.items() if ran["solver"].get(k) != v]
+            if ran.get("casadi_openblas_threads") != threads:
+                changed.append(f"casadi's OpenBLAS at {ran.get('casadi_openblas_threads')} threads (now {threads})")
+            if changed:
+                notes.append(f"note: {name} ({c}) was computed with {', '.join(changed)}")
+    return notes
