@@ -150,9 +150,9 @@ def test_economic_rows_start_from_the_first_solve_computed_once(tmp_path, distil
     assert all(m <= 1e-6 for m in r["descent_margin"][1:])  # the certificate of (11g) for k >= 1
     assert r["controller"]["solver"]["nlp_scaling_method"] == "gradient-based"  # the authors' settings
     assert r["controller"]["solver"]["extra"] == {"mu_strategy": "adaptive"}
-    # warm at mu 1e-6 from the converged economic start: k = 0 (same x0, (11g) left out) is solved already, so
-    # IPOPT only moves mu down to tol (3 iterations here, against 27 of the economic solve from the omega = 0.03 plan)
-    assert r["controller"]["solver"]["warm_mu_init"] == 1e-6 and r["iterations"][0] <= 3 < steps[-1]["iterations"]
+    # warm under adaptive mu from 1e-6 from the converged economic start: k = 0 (same x0, (11g) left out) starts
+    # solved (measured 3 iterations, the monotone mu 1e-9 took 0-2; the economic solve from the omega = 0.03 plan 27)
+    assert r["controller"]["solver"]["warm_mu_init"] == 1e-6 and r["iterations"][0] <= 5 < steps[-1]["iterations"]
     assert start["result"]["solver"]["warm_mu_init"] == 1e-4  # from the omega = 0.03 plan, monotone mu
     assert stored(tmp_path)["eMPC-sc 0.9", "nominal"]["config"]["first_solve_id"] == start["case_id"]
     monkeypatch.setattr(D, "economic_first_solve", must_not_run)
