@@ -2,7 +2,8 @@
 
 Closed loops use the paper's own plant (CollocationPlant), so the nominal prediction is exact and the
 descent certificate of Lemma 17 must hold with S = 0 (tolerance 1e-6 = DESCENT_TOL, 100 x IPOPT's tol);
-one runs on the FMU plant through the master. The full Tables 1-2 (N = 100) on both plants are slow tests.
+one runs on the FMU plant through the master. The full Tables 1-2 (N = 100) on both plants run by default
+(about 10 s each).
 """
 from __future__ import annotations
 
@@ -64,10 +65,14 @@ def test_stabilizing_constraint_certifies_descent(delta):
     rows = closed_loop(ctrl, 6)
     first = rows[0][2]
     assert np.isnan(first["descent_margin"]) and first["descent_ok"] and abs(first["lambda_sc"]) < 1e-6
+    def V(d):  # (10) from the prediction, Ltr evaluated on numpy arrays, outside the OCP
+        return float(sum(C.Ltr(z, v) for z, v in zip(d["pred_x"][:-1], d["pred_u"])))
+
     for k, (x, u, d) in enumerate(rows[1:], start=1):
         prev_x, prev_u, prev_d = rows[k - 1]
         ltr_prev = float(C.Ltr(prev_x, prev_u))
-        margin = d["V"] - prev_d["V"] + delta * ltr_prev - d["S"]  # (10) + (11g)
+        assert d["V"] == pytest.approx(V(d), rel=1e-10) and prev_d["V"] == pytest.approx(V(prev_d), rel=1e-10)
+        margin = V(d) - V(prev_d) + delta * ltr_prev - d["S"]  # (10) + (11g)
         assert d["S"] < 1e-6, "nominal: (11g) holds without its slack"
         assert d["descent_ok"] and d["descent_margin"] <= DESCENT_TOL
         assert d["descent_margin"] == pytest.approx(margin, abs=1e-9)
@@ -226,10 +231,10 @@ def test_invalid_definitions_are_refused():
 def test_descent_on_the_fmu_plant_through_the_master(cstr_fmu, fmu_plant, closed_loop):
     """On the FMU plant the prediction is not exact, yet (11g) still holds with S = 0 for k >= 1."""
     from scenarios.cstr_common import START
-    res = closed_loop(fmu_plant(cstr_fmu), MPC(C.problem(N=N_SHORT), F.stabilizing(0.5)), sample_time=C.H,
-                      n_steps=6, start_values=START)
+    ctrl = MPC(C.problem(N=N_SHORT), F.stabilizing(0.5))
+    res = closed_loop(fmu_plant(cstr_fmu), ctrl, sample_time=C.H, n_steps=6, start_values=START)
     assert res.diagnostics["success"].all()
-    assert_descent(res, tol=DESCENT_TOL)
+    assert_descent(res, tol=DESCENT_TOL, controller=ctrl)
     assert np.all(res.diagnostics["S"][1:] <= DESCENT_TOL)
 
 
@@ -238,11 +243,10 @@ def assert_nominal_descent(tables: dict) -> None:
     for delta in C.DELTAS:
         res = tables["results"]["nominal"][F.stabilizing(delta).name]
         assert res.diagnostics["success"].all(), delta
-        assert_descent(res, tol=DESCENT_TOL)
+        assert_descent(res, tol=DESCENT_TOL, Ltr=C.Ltr, delta=delta)
         assert np.all(res.diagnostics["S"][1:] <= DESCENT_TOL), delta
 
 
-@pytest.mark.slow
 def test_table2_with_the_collocation_plant():
     """Table 2 (nominal) within 0.04 of the paper, except the pure-economic row (docs/results/cstr.md)."""
     from scenarios.cstr_common import make_plant
@@ -257,7 +261,6 @@ def test_table2_with_the_collocation_plant():
     assert_nominal_descent(tables)
 
 
-@pytest.mark.slow
 def test_tables_with_the_fmu_plant(cstr_fmu, fmu_plant):
     """The true ODE moves Table 2 by +0.025..+0.1 (docs/models.md): rows within 0.12, Table 1 within 0.5.
 
