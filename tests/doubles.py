@@ -51,3 +51,35 @@ class FirstOrderPlant:
 
     def close(self) -> None:
         pass
+
+
+class RecordingPlant(FirstOrderPlant):
+    """FirstOrderPlant that records every call the master makes, in order: what the plant received and when.
+
+    `calls` holds (method, plant time at the call, argument): ("set_inputs", t, {name: value}),
+    ("advance", t, t_next), ("get_outputs", t, names), ("set_state", t, x), ("set_parameters", t, values).
+    """
+
+    def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+        super().reset(start_values, start_time)
+        self.calls: list[tuple[str, float, object]] = [("reset", start_time, dict(start_values or {}))]
+
+    def set_inputs(self, values: Mapping[str, float]) -> None:
+        self.calls.append(("set_inputs", self.time, dict(values)))
+        super().set_inputs(values)
+
+    def set_parameters(self, values: Mapping[str, float]) -> None:
+        self.calls.append(("set_parameters", self.time, dict(values)))
+        super().set_parameters(values)
+
+    def advance(self, t_next: float) -> None:
+        self.calls.append(("advance", self.time, t_next))
+        super().advance(t_next)
+
+    def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
+        self.calls.append(("get_outputs", self.time, tuple(names or self.output_names)))
+        return super().get_outputs(names)
+
+    def set_state(self, x: np.ndarray) -> None:
+        self.calls.append(("set_state", self.time, np.array(x)))
+        super().set_state(x)

@@ -5,6 +5,7 @@ import csv
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from cosim.cli import main
@@ -23,10 +24,17 @@ def test_build_fmus_prints_one_path_per_line(tmp_path):
 
 def test_info_lists_variables(cstr_fmu, capsys):
     assert main(["info", str(cstr_fmu)]) == 0
-    text = capsys.readouterr().out
-    assert "3.0" in text and "ModelExchange" in text
-    for needle in ("q", "input", "tunable", "L/min", "cA", "output"):
-        assert needle in text
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "cstr.fmu: cstr (FMI 3.0, CasADi)"
+    assert "ModelExchange: modelIdentifier=cstr" in lines[2] and "continuous states: 2, event indicators: 0" in lines[4]
+    header = next(i for i, line in enumerate(lines) if line.split()[:2] == ["name", "causality"])
+    rows = {line.split()[0]: line.split() for line in lines[header + 1:] if line.strip()}
+    # name, causality, variability, type, start, unit, description: the model's values (fmus/cstr.py)
+    assert rows["q"] == ["q", "input", "continuous", "Float64", "12", "L/min", "feed", "flow", "rate"]
+    assert rows["k"][:6] == ["k", "parameter", "tunable", "Float64", "1.2", "1/min"]
+    assert rows["V"][:6] == ["V", "parameter", "tunable", "Float64", "10", "L"]
+    assert rows["cA"][:6] == ["cA", "output", "continuous", "Float64", "0.1", "mol/L"]
+    assert rows["cB"][:6] == ["cB", "output", "continuous", "Float64", "1", "mol/L"]
 
 
 def test_simulate_writes_time_and_every_output(cstr_fmu, tmp_path):
@@ -35,9 +43,11 @@ def test_simulate_writes_time_and_every_output(cstr_fmu, tmp_path):
                  "--start", "cA=0.5", "--start", "cB=0.5", "--out", str(target)]) == 0
     rows = list(csv.reader(open(target)))
     assert rows[0] == ["time", "cA", "cB"]
-    assert len(rows) == 32 and float(rows[-1][0]) == 30.0
-    # (0.5, 0.5) is the steady state at q = 12 (cA = q / (q + kV))
-    assert float(rows[-1][1]) == pytest.approx(0.5, abs=1e-9)
+    assert [float(r[0]) for r in rows[1:]] == [float(t) for t in range(31)]
+    # (0.5, 0.5) is the steady state at q = 12 (cA = q / (q + kV)): every row stays there
+    values = np.array([[float(v) for v in r[1:]] for r in rows[1:]])
+    np.testing.assert_allclose(values, 0.5, rtol=0, atol=1e-9)
+    # the start and input values away from the defaults are checked in test_settings_end_to_end.py
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -82,13 +92,24 @@ def test_run_and_plot(tmp_path):
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
-def test_plot_writes_a_png_of_a_result(tmp_path):
+def test_plot_draws_the_result_data(tmp_path, monkeypatch):
+    """`cosim plot`: the figure's lines carry the result's outputs, held inputs and times (read before saving)."""
+    import cosim.plots as plots
     from cosim.master import PIController, run_closed_loop
     from tests.doubles import FirstOrderPlant
     pi = PIController(input="u", measurement="x", setpoint=2.0, Kp=0.3, Ti=2.0, sample_time=0.5, u0=0.0)
-    run_closed_loop(FirstOrderPlant(), pi, sample_time=0.5, n_steps=20, out_dir=tmp_path)
-    out = cosim("--quiet", "plot", str(tmp_path / "result.npz"), "--outputs", "x", "--out", str(tmp_path / "p.png"))
-    assert out.returncode == 0, out.stderr
+    res = run_closed_loop(FirstOrderPlant(), pi, sample_time=0.5, n_steps=20, out_dir=tmp_path)
+    figures = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path, title: (figures.append(fig), save(fig, path, title))[1])
+    assert main(["--quiet", "plot", str(tmp_path / "result.npz"), "--outputs", "x", "--out", str(tmp_path / "p.png")]) == 0
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    outputs_ax, inputs_ax = figures[0].axes[:2]
+    (x_line,) = [line for line in outputs_ax.get_lines() if line.get_label() == "x"]
+    np.testing.assert_array_equal(x_line.get_xdata(), res.time)
+    np.testing.assert_array_equal(x_line.get_ydata(), res.output("x"))
+    (u_line,) = [line for line in inputs_ax.get_lines() if line.get_label() == "u"]
+    np.testing.assert_array_equal(u_line.get_ydata(), np.append(res.input("u"), res.input("u")[-1]))
+    assert u_line.get_drawstyle() == "steps-post"  # zero-order hold
     wrong = cosim("plot", str(tmp_path / "result.npz"), "--outputs", "xx")
     assert wrong.returncode == 2 and "did you mean 'x'" in wrong.stderr

@@ -12,7 +12,7 @@ from cosim.disturbances import DisturbanceModel, InputDisturbance, ParameterDist
 from cosim.errors import ControllerError, OptionError, VariableError
 from cosim.master import ConstantInput, InputSequence, PIController, TimeBase, run_closed_loop
 from cosim.results import Result
-from tests.doubles import FirstOrderPlant
+from tests.doubles import FirstOrderPlant, RecordingPlant
 
 
 def exact(x, a, b, u, h):
@@ -138,3 +138,42 @@ def test_names_are_checked_before_the_first_step():
         run_closed_loop(FirstOrderPlant(), ConstantInput({"u": 1.0}), sample_time=-1.0, n_steps=3)
     with pytest.raises(OptionError, match="standard deviation"):
         DisturbanceModel(states={"x": float("nan")})
+
+
+class _EchoController:
+    """u_k = 10 k + (the measured x_k rounded to 1e-6): each input names the step and the measurement it saw."""
+
+    input_names = ("u",)
+    measurement_names = ("x",)
+
+    def reset(self):
+        self.seen = []
+
+    def control(self, k, t, y):
+        self.seen.append((k, t, float(y[0])))
+        return np.array([10.0 * k + round(float(y[0]), 6)])
+
+
+def test_the_plant_receives_u_k_on_the_interval_after_t_k_and_measures_before_it():
+    """What the plant was told and when (a recording double), not the master's own record: measure at t_k,
+    set u_k once, advance over the `substeps` ticks to t_{k+1} holding u_k, add w_k after the step."""
+    plant, ctrl = RecordingPlant(a=0.5, b=0.2, x0=2.0), _EchoController()
+    w = DisturbanceModel(states={"x": 0.1}).realize(3, 1.0, seed=1)
+    res = run_closed_loop(plant, ctrl, sample_time=1.0, n_steps=3, substeps=2, disturbances=w)
+    calls = [c for c in plant.calls if not (c[0] == "get_outputs" and c[2] == plant.output_names)]
+    expected = [("reset", 0.0, {})]
+    x = 2.0
+    for k in range(3):
+        u = 10.0 * k + round(x, 6)
+        x = exact(x, 0.5, 0.2, u, 1.0) + w.states["x"][k]
+        expected += [("get_outputs", float(k), ("x",)), ("set_inputs", float(k), {"u": u}),
+                     ("advance", float(k), k + 0.5), ("advance", k + 0.5, k + 1.0), ("set_state", k + 1.0, x)]
+    assert [c[:2] for c in calls] == [e[:2] for e in expected]
+    for got, want in zip(calls, expected):
+        if want[0] in ("advance", "set_state"):
+            assert float(np.ravel(got[2])[0]) == pytest.approx(want[2], rel=1e-12), got
+        else:
+            assert got[2] == want[2], got
+    assert [u for _, _, u in plant.log] == [u for u in res.input("u") for _ in range(2)]  # held over both ticks
+    assert ctrl.seen == [(k, float(k), float(res.output("x")[k])) for k in range(3)]
+    assert res.output("x")[-1] == pytest.approx(x, rel=1e-12)
