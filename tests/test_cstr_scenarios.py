@@ -1,7 +1,7 @@
 """The CSTR scripts end to end on the FMU plant: the main job's files and numbers, the figures, the noise.
 
 Short runs only (the main job at its default N = 100 for 5 steps; the figures at N = 10 and 5); the full
-studies are the slow tests in test_controllers_cstr.py.
+studies are the Tables 1-2 tests in test_controllers_cstr.py.
 """
 from __future__ import annotations
 
