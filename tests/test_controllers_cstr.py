@@ -216,6 +216,11 @@ def test_sampling_must_match_the_element_length():
 def test_invalid_definitions_are_refused():
     with pytest.raises(OptionError, match="delta"):
         F.stabilizing(1.5)
+    with pytest.raises(OptionError, match="delta"):
+        F.stabilizing(0.0)
+    assert F.stabilizing(1.0).delta == 1.0  # (0, 1]: the upper end is valid
+    with pytest.raises(OptionError, match="omega=0"):
+        F.regularized(0.0)
     with pytest.raises(OptionError, match="x_lb"):
         C.problem(x_lb=np.array([0.45]))
     with pytest.raises(OptionError, match="soft_bounds_at"):

@@ -132,9 +132,15 @@ def test_train_stabilizing_steps_from_the_steady_state(N):
     ctrl = MPC(pb, F.stabilizing(0.9, D.descent_cost))
     plant = CollocationPlant(pb.model, D.H)
     plant.reset(dict(zip(plant.state_names, D.X_SS)))
+    x_sym, u_sym = ca.SX.sym("x", dist.N_STATES), ca.SX.sym("u", len(dist.MANIPULATED))
+    ltr = ca.Function("Ltr", [x_sym, u_sym], [D.descent_cost(x_sym, u_sym)])  # evaluated outside the OCP
+    Vs, ltrs = [], []
     for k in range(2):
         x = plant.get_state()
         u, d = ctrl.control(k, k * D.H, x)
+        Vs.append(sum(float(ltr(z, v)) for z, v in zip(d["pred_x"][:-1], d["pred_u"])))  # (10)
+        ltrs.append(float(ltr(x, u)))
+        assert d["V"] == pytest.approx(Vs[-1], rel=1e-9)
         assert d["status"] == "Solve_Succeeded"
         assert np.all(u >= pb.u_lb) and np.all(u <= pb.u_ub)
         assert d["slack_state_max"] < 1e-6 and d["slack_end_max"] < 1e-4
@@ -142,4 +148,5 @@ def test_train_stabilizing_steps_from_the_steady_state(N):
         assert purity.min() >= 0.95 - 1e-6
         plant.set_inputs(dict(zip(plant.input_names, u)))
         plant.advance((k + 1) * D.H)
-    assert d["descent_ok"] and d["descent_margin"] <= DESCENT_TOL
+    margin = Vs[1] - Vs[0] + 0.9 * ltrs[0] - d["S"]  # (11g) from the recomputed V and the applied u_0
+    assert d["descent_margin"] == pytest.approx(margin, abs=1e-9) and margin <= DESCENT_TOL and d["descent_ok"]

@@ -8,10 +8,15 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
+
+from controllers import cstr as C
+from controllers.mpc import DESCENT_TOL
+from cosim.pytest_plugin import assert_descent
 
 from cosim.results import Result
 from scenarios import cstr_closed_loop, cstr_figures
-from scenarios.cstr_common import K, noise
+from scenarios.cstr_common import K, accumulated_cost, noise
 
 
 def test_closed_loop_main_writes_its_files(tmp_path, capsys):
@@ -23,7 +28,10 @@ def test_closed_loop_main_writes_its_files(tmp_path, capsys):
     assert np.isfinite(res.outputs).all() and np.isfinite(res.inputs).all()
     assert np.isfinite(res.diagnostics["V"]).all() and np.isfinite(res.diagnostics["descent_margin"][1:]).all()
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert np.isfinite(summary["accumulated"]) and summary["last_k"] == 4 and summary["paper"] is None
+    assert summary["last_k"] == 4 and summary["paper"] is None
+    assert summary["accumulated"] == pytest.approx(accumulated_cost(res, 4), rel=1e-12)  # from the stored plant data
+    assert res.manifest["controller_settings"]["formulation"] == "eMPC-sc 0.99"  # the script's default delta
+    assert_descent(res, tol=DESCENT_TOL, Ltr=C.Ltr, delta=0.99)
     assert summary["descent_ok"] and summary["fallbacks"] == 0
     out = capsys.readouterr().out
     assert out.count("Solve_Succeeded") == 5 and "sum_(k=0..4)" in out
