@@ -120,6 +120,7 @@ def test_labels_name_every_variable_and_row_where_their_bounds_are():
     ocp = CollocationOCP(C.problem(N=3), F.stabilizing(0.5))
     lbw, ubw, lbg, ubg = ocp.bounds()
     assert len(ocp.w_labels) == ocp.n_w and len(ocp.g_labels) == ocp.n_g
+    assert ocp.n_eq == sum(label.startswith("collocation") for label in ocp.g_labels) == 3 * 2 * 3  # N nx d
     assert [ocp.w_labels[i] for i in ocp.input_indices().ravel()] == ["v_0.q", "v_1.q", "v_2.q"]
     assert (ocp.w_labels[-1], ocp.g_labels[-1]) == ("S", "(11g)")
     # collocation rows: = 0; lb_i, end_lb: a lower bound; ub_i, end_ub, (11g): an upper bound
