@@ -9,6 +9,7 @@ Survivors are printed with file, line and the changed line: each is a missing te
 
     python benchmarks/mutants.py --per-module 6 --seed 0
     python benchmarks/mutants.py --modules controllers/ocp.py --per-module 20 --tests tests/test_golden_loops.py
+    python benchmarks/mutants.py --only controllers/mpc.py:137:56 --tests tests/test_controllers_cstr.py
 """
 from __future__ import annotations
 
@@ -132,13 +133,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-module", type=int, default=6, help="mutants drawn per module (0: all candidates)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the draw")
     ap.add_argument("--timeout-factor", type=float, default=3.0, help="timeout per mutant, x the clean run's time")
+    ap.add_argument("--only", nargs="+", metavar="PATH:LINE:COL", default=None,
+                    help="run just these mutants (e.g. the survivors of a run, against another --tests)")
     ap.add_argument("--out", type=Path, help="write every mutant and its outcome to this JSON file")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     drawn: list[Mutant] = []
+    if args.only:
+        args.modules = sorted({spec.split(":")[0] for spec in args.only})
     for module in args.modules:
         pool = candidates(module)
-        drawn += pool if args.per_module == 0 else rng.sample(pool, min(args.per_module, len(pool)))
+        if args.only:
+            drawn += [m for m in pool if f"{m.path}:{m.line}:{m.col}" in args.only]
+        else:
+            drawn += pool if args.per_module == 0 else rng.sample(pool, min(args.per_module, len(pool)))
         print(f"{module}: {len(pool)} candidates", flush=True)
     with tempfile.TemporaryDirectory(prefix="mutants-") as tmp:
         copy = Path(tmp) / "repo"
@@ -174,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     survivors = [r for r in records if r["verdict"] == "survived"]
     print(f"\n{len(records)} mutants: {len(records) - len(survivors)} killed, {len(survivors)} survived")
     for r in survivors:
-        print(f"  survived {r['path']}:{r['line']} {r['old']!r} -> {r['new']!r}: {r['source']}")
+        print(f"  survived {r['path']}:{r['line']}:{r['col']} {r['old']!r} -> {r['new']!r}: {r['source']}")
     if args.out:
         args.out.write_text(json.dumps(records, indent=2))
     return 0

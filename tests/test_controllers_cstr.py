@@ -232,6 +232,10 @@ def test_invalid_definitions_are_refused():
         C.problem(cold_start="zeros")
     with pytest.raises(OptionError, match="safe_input"):
         MPC(C.problem(N=N_SHORT), F.tracking(), safe_input=np.array([25.0]))
+    for bad in ([5.0], [12.0, 12.0]):  # below u_lb; two values for one input
+        with pytest.raises(OptionError, match="safe_input"):
+            MPC(C.problem(N=3), F.tracking(), safe_input=np.array(bad))
+    assert MPC(C.problem(N=3), F.tracking(), safe_input=np.array([10.0])).safe_input.tolist() == [10.0]  # on u_lb
 
 
 def test_descent_on_the_fmu_plant_through_the_master(cstr_fmu, fmu_plant, closed_loop):
