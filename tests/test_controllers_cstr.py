@@ -201,6 +201,14 @@ def test_continuation_reaches_the_direct_solution_and_seeds_the_mpc():
     assert d1["success"] and d1["descent_ok"]
     tracking = MPC(pb, F.tracking(), start=start)  # eMPC-sc's S and (11g) are dropped
     assert tracking.ocp.n_w == direct.n_w - 1 and tracking.control(0, 0.0, C.X0)[1]["success"]
+    adopted = tracking.ocp.adopt(start)  # the elements' values and multipliers carry over unchanged
+    n_w, n_g = tracking.ocp.n_w, tracking.ocp.n_g
+    np.testing.assert_array_equal(adopted.w, start.w[:n_w])
+    np.testing.assert_array_equal(adopted.lam_x, start.lam_x[:n_w])
+    np.testing.assert_array_equal(adopted.lam_g, start.lam_g[:n_g])
+    back = direct.adopt(adopted)  # into eMPC-sc: S = 0 at its bound with the multiplier -rho
+    assert back.w[-1] == 0.0 and back.lam_x[-1] == -pb.rho
+    np.testing.assert_array_equal(back.lam_x[:-1], adopted.lam_x)
     with pytest.raises(OptionError, match="not of this problem"):
         CollocationOCP(C.problem(N=5), target).adopt(start)
 
@@ -222,6 +230,12 @@ def test_invalid_definitions_are_refused():
     assert F.stabilizing(1.0).delta == 1.0  # (0, 1]: the upper end is valid
     with pytest.raises(OptionError, match="omega=0"):
         F.regularized(0.0)
+    for weights in ((-1.0, 1.0), (1.0, -1.0), (0.0, 0.0)):
+        with pytest.raises(OptionError, match="must be >= 0 and not both 0"):
+            F.Formulation("bad", *weights)
+    assert C.problem(N=3, rho=0.0).rho == 0.0  # rho >= 0: no penalty is a valid (if unwise) choice
+    with pytest.raises(OptionError, match="rho >= 0"):
+        C.problem(N=3, rho=-1.0)
     with pytest.raises(OptionError, match="x_lb"):
         C.problem(x_lb=np.array([0.45]))
     with pytest.raises(OptionError, match="soft_bounds_at"):

@@ -133,3 +133,14 @@ def test_delta_sets_the_bound_of_the_stabilizing_constraint(delta):
     # binding up to IPOPT's complementarity (measured 1e-6 and 2e-6); a delta off by 0.01 moves it by 0.04
     assert V - V_prev + delta * ltr_prev - plan.S == pytest.approx(0.0, abs=1e-4)
     assert V < V_prev - 0.2 * ltr_prev  # and it moved the plan
+
+
+def test_the_slack_of_11g_takes_what_cannot_descend():
+    """With V_{k-1} = 0, (11g) cannot hold: S = V_k + delta Ltr(x_{k-1}, u_{k-1}) exactly (rho prices it)."""
+    delta, ltr_prev = 0.5, 4.0
+    ocp = CollocationOCP(C.problem(N=15), F.stabilizing(delta))
+    outcome, plan = ocp.solve(C.X0, ocp.cold_guess(C.X0), (0.0, ltr_prev), cold=True)
+    assert outcome.success
+    V = _costs(plan)[1]
+    assert plan.S > 1.0 and plan.S == pytest.approx(V + delta * ltr_prev, rel=1e-6)
+    assert plan.slack_end_max < 1e-6  # the endpoint slack is another variable
