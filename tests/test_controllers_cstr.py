@@ -206,6 +206,8 @@ def test_continuation_reaches_the_direct_solution_and_seeds_the_mpc():
     np.testing.assert_array_equal(adopted.w, start.w[:n_w])
     np.testing.assert_array_equal(adopted.lam_x, start.lam_x[:n_w])
     np.testing.assert_array_equal(adopted.lam_g, start.lam_g[:n_g])
+    again = tracking.ocp.adopt(adopted)  # same layout: nothing to add
+    np.testing.assert_array_equal(again.lam_x, adopted.lam_x)
     back = direct.adopt(adopted)  # into eMPC-sc: S = 0 at its bound with the multiplier -rho
     assert back.w[-1] == 0.0 and back.lam_x[-1] == -pb.rho
     np.testing.assert_array_equal(back.lam_x[:-1], adopted.lam_x)
@@ -230,7 +232,7 @@ def test_invalid_definitions_are_refused():
     assert F.stabilizing(1.0).delta == 1.0  # (0, 1]: the upper end is valid
     with pytest.raises(OptionError, match="omega=0"):
         F.regularized(0.0)
-    for weights in ((-1.0, 1.0), (1.0, -1.0), (0.0, 0.0)):
+    for weights in ((-1.0, 2.0), (2.0, -1.0), (0.0, 0.0)):  # one negative weight, though the sum is > 0
         with pytest.raises(OptionError, match="must be >= 0 and not both 0"):
             F.Formulation("bad", *weights)
     assert C.problem(N=3, rho=0.0).rho == 0.0  # rho >= 0: no penalty is a valid (if unwise) choice
