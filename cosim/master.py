@@ -181,18 +181,17 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 start_values=dict(start_values or {}))
     writer = ResultWriter(out_dir, meta) if out_dir is not None else None
 
-    times, outs, applied, dists = [], [], [], []
-    diags: dict[str, list] = {}
+    times, outs = _Rows(n_steps + 1), _Rows(n_steps + 1, len(plant.output_names))
+    applied, dists = _Rows(n_steps, len(applied_names)), _Rows(n_steps, len(dist_names))
+    diags: dict[str, np.ndarray] = {}
     preds: dict[str, list] = {}
 
     def result() -> Result:
-        return Result(time=np.array(times), output_names=plant.output_names,
-                      outputs=np.array(outs).reshape(len(outs), len(plant.output_names)),
-                      input_names=applied_names,
-                      inputs=np.array(applied).reshape(len(applied), len(applied_names)),
-                      disturbance_names=dist_names,
-                      disturbances=np.array(dists).reshape(len(dists), len(dist_names)),
-                      diagnostics={key: _column(v) for key, v in diags.items()},
+        done = len(applied)
+        return Result(time=times.array(), output_names=plant.output_names, outputs=outs.array(),
+                      input_names=applied_names, inputs=applied.array(),
+                      disturbance_names=dist_names, disturbances=dists.array(),
+                      diagnostics={key: _column(v[:done]) for key, v in diags.items()},
                       predictions={key: np.stack(v) for key, v in preds.items()}, manifest=meta)
 
     # everything that does not change from step to step, looked up once
@@ -295,8 +294,27 @@ def _normalize(out: Any, names: tuple[str, ...], k: int, t: float) -> tuple[np.n
     return u, dict(diag)
 
 
-def _append_diagnostics(diags: dict[str, list], preds: dict[str, list], diag: dict, k: int) -> None:
-    """Append step k's diagnostics, padding keys that appear or vanish between steps with None."""
+class _Rows:
+    """A float table of at most `capacity` rows, allocated once and filled a row per step (O(1) each)."""
+
+    def __init__(self, capacity: int, width: int | None = None) -> None:
+        self._data = np.empty((capacity,) if width is None else (capacity, width))
+        self._n = 0
+
+    def append(self, row: Sequence[float] | np.ndarray | float) -> None:
+        self._data[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def array(self) -> np.ndarray:
+        """The rows filled so far (a copy, so the Result does not pin the whole buffer)."""
+        return self._data[: self._n].copy()
+
+
+def _append_diagnostics(diags: dict[str, np.ndarray], preds: dict[str, list], diag: dict, k: int) -> None:
+    """Store step k's diagnostics; a key absent at a step reads None there (columns grow by doubling)."""
     for key, value in diag.items():
         if key.startswith("pred_"):
             value = np.asarray(value, dtype=float)
@@ -304,18 +322,21 @@ def _append_diagnostics(diags: dict[str, list], preds: dict[str, list], diag: di
                 raise ControllerError(f"diagnostic '{key}' changed shape at k={k}: "
                                       f"{preds[key][0].shape} -> {value.shape}")
             preds.setdefault(key, []).append(value)
-        else:
-            diags.setdefault(key, [None] * k).append(value)
-    for key, values in diags.items():
-        if len(values) == k:
-            values.append(None)
+            continue
+        column = diags.get(key)
+        if column is None or k >= len(column):
+            grown = np.full(max(16, 2 * k), None, dtype=object)
+            if column is not None:
+                grown[: len(column)] = column
+            column = diags[key] = grown
+        column[k] = value
 
 
-def _column(values: list) -> np.ndarray:
+def _column(values: np.ndarray) -> np.ndarray:
     """One diagnostics column: bool, str ('' for missing) or float (nan for missing)."""
     present = [v for v in values if v is not None]
     if present and all(isinstance(v, (bool, np.bool_)) for v in present) and len(present) == len(values):
-        return np.array(values, dtype=bool)
+        return np.array(values.tolist(), dtype=bool)
     if present and all(isinstance(v, str) for v in present):
         return np.array(["" if v is None else v for v in values], dtype=str)
     return np.array([np.nan if v is None else float(v) for v in values], dtype=float)
