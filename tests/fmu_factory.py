@@ -20,8 +20,8 @@ from xml.sax.saxutils import quoteattr
 import fmpy
 import pytest
 
-__all__ = ["c_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "crash_cs_fmu", "rezip",
-           "in_fresh_process", "C_MODELS"]
+__all__ = ["c_fmus", "c3_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "c3_fmu",
+           "crash_cs_fmu", "rezip", "in_fresh_process", "C_MODELS", "C3_MODELS"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
 
@@ -106,6 +106,82 @@ def c_fmu(name: str, out_dir: Path, binary: bool = True, sources: bool = False) 
     with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
         for f in sorted(work.rglob("*")):
             if f.is_file() and (sources or not f.is_relative_to(work / "sources")):
+                zf.write(f, f.relative_to(work).as_posix())
+    shutil.rmtree(work)
+    return fmu
+
+
+# FMI 3.0 models of fmu_sources/fmi3_models.c, ME and CS in one binary. Per variable: (name, type, value reference,
+# causality, variability, initial, start (space-separated for arrays), dimensions (int: fixed size, str: the name of
+# a structural parameter), extra attributes); value references are those of the C file.
+C3_MODELS: dict[str, dict] = {
+    "arrays": {"macro": "MODEL_ARRAYS", "vars": [
+        ("n", "UInt64", 0, "structuralParameter", "fixed", "exact", "2", (), {}),
+        ("x", "Float64", 1, "local", "continuous", "exact", "1 0.5", ("n",), {"unit": "m"}),
+        ("der(x)", "Float64", 2, "local", "continuous", "calculated", None, ("n",), {"derivative": "1"}),
+        ("A", "Float64", 3, "parameter", "tunable", "exact", "-1 0.5 0 -2", (2, 2), {}),
+        ("u", "Float64", 4, "input", "continuous", None, "0 0", ("n",), {}),
+        ("y", "Float64", 5, "output", "continuous", "calculated", None, (3,), {"unit": "m"})]},
+    "counter": {"macro": "MODEL_COUNTER", "vars": [
+        ("x", "Float64", 0, "output", "continuous", "exact", "0", (), {"unit": "s"}),
+        ("der(x)", "Float64", 1, "local", "continuous", "calculated", None, (), {"derivative": "0"}),
+        ("stop_at", "Float64", 2, "parameter", "fixed", "exact", "9", (), {}),
+        ("fail_at", "Float64", 3, "parameter", "fixed", "exact", "1e300", (), {}),
+        ("count", "Int32", 4, "output", "discrete", "calculated", None, (), {})]},
+    "feedthrough": {"macro": "MODEL_FEEDTHROUGH", "vars": [
+        ("x", "Float64", 0, "output", "continuous", "exact", "0", (), {}),
+        ("der(x)", "Float64", 1, "local", "continuous", "calculated", None, (), {"derivative": "0"}),
+        ("u", "Float64", 2, "input", "continuous", None, "0", (), {"unit": "m"}),
+        ("y", "Float64", 3, "output", "continuous", "calculated", None, (), {"unit": "m"})]},
+}
+
+
+def _model_description3(name: str, spec: dict) -> str:
+    """modelDescription.xml (FMI 3.0, ME and CS) of a C test model, valid against fmpy's schema."""
+    vrs = {v[0]: v[2] for v in spec["vars"]}
+    rows = ['    <Float64 name="time" valueReference="100" causality="independent" variability="continuous"/>']
+    for name_, type_, vr, causality, variability, initial, start, dims, extra in spec["vars"]:
+        attrs = f'name={quoteattr(name_)} valueReference="{vr}" causality="{causality}" ' \
+                f'variability="{variability}"' + (f' initial="{initial}"' if initial else "") + \
+                (f' start="{start}"' if start is not None else "") + "".join(f' {k}="{v}"' for k, v in extra.items())
+        inner = "".join(f'<Dimension start="{d}"/>' if isinstance(d, int) else f'<Dimension valueReference="{vrs[d]}"/>'
+                        for d in dims)
+        rows.append(f"    <{type_} {attrs}>{inner}</{type_}>" if inner else f"    <{type_} {attrs}/>")
+    units = sorted({v[8]["unit"] for v in spec["vars"] if "unit" in v[8]})
+    structure = [f'    <Output valueReference="{v[2]}"/>' for v in spec["vars"] if v[3] == "output"]
+    structure += [f'    <ContinuousStateDerivative valueReference="{v[2]}"/>' for v in spec["vars"]
+                  if "derivative" in v[8]]
+    structure += [f'    <InitialUnknown valueReference="{v[2]}"/>' for v in spec["vars"] if v[5] == "calculated"]
+    return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
+            f'<fmiModelDescription fmiVersion="3.0" modelName="{name}" '
+            f'instantiationToken="{{empc-cosim-test3-{name}}}" variableNamingConvention="structured" '
+            f'generationTool="tests">\n'
+            f'  <ModelExchange modelIdentifier="{name}"/>\n'
+            f'  <CoSimulation modelIdentifier="{name}" canHandleVariableCommunicationStepSize="true"/>\n'
+            + ("  <UnitDefinitions>" + "".join(f'<Unit name="{u}"/>' for u in units) + "</UnitDefinitions>\n"
+               if units else "")
+            + '  <DefaultExperiment startTime="0" stopTime="10" stepSize="1"/>\n'
+            + "  <ModelVariables>\n" + "\n".join(rows) + "\n  </ModelVariables>\n  <ModelStructure>\n"
+            + "\n".join(structure) + "\n  </ModelStructure>\n</fmiModelDescription>\n")
+
+
+def c3_fmu(name: str, out_dir: Path) -> Path:
+    """Pack the FMI 3.0 C test model `name` as `<out_dir>/<name>.fmu` with a gcc-built binary."""
+    spec = C3_MODELS[name]
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("gcc is needed to compile the C test FMUs")
+    work = out_dir / f"{name}-tree"
+    lib = work / "binaries" / fmpy.platform_tuple / f"{name}{fmpy.sharedLibraryExtension}"
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    (work / "modelDescription.xml").write_text(_model_description3(name, spec))
+    headers = Path(fmpy.__file__).parent / "c-code"
+    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", "-I", str(headers),
+                    str(SOURCES / "fmi3_models.c"), str(SOURCES / "fmi3_stubs.c"), "-o", str(lib), "-lm"], check=True)
+    fmu = out_dir / f"{name}.fmu"
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(work.rglob("*")):
+            if f.is_file():
                 zf.write(f, f.relative_to(work).as_posix())
     shutil.rmtree(work)
     return fmu
@@ -207,6 +283,13 @@ def c_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The C test FMUs with binaries (no sources), compiled once: name -> path."""
     out = tmp_path_factory.mktemp("c_fmus")
     return {name: c_fmu(name, out) for name in C_MODELS}
+
+
+@pytest.fixture(scope="session")
+def c3_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The FMI 3.0 C test FMUs (ME and CS), compiled once: name -> path."""
+    out = tmp_path_factory.mktemp("c3_fmus")
+    return {name: c3_fmu(name, out) for name in C3_MODELS}
 
 
 @pytest.fixture(scope="session")
