@@ -109,10 +109,15 @@ MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-st
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """Open-loop run of any FMU with held inputs; writes time and every output to a CSV.
+    """Open-loop run of any FMU with held inputs (constant or from a file); writes a CSV of outputs and inputs.
 
     The FMU runs in a worker process (IsolatedPlant) unless --in-process, so a native crash is an error here.
+    The FMU asking to terminate ends the run cleanly (exit 0, said on stderr); an FMU error is exit 1. Either
+    way the rows up to the last completed step are written.
     """
+    import numpy as np
+
+    from cosim.errors import SimulationError
     from cosim.master import ConstantInput, run_closed_loop
     from cosim.paths import check_output_file
     from cosim.results import write_outputs_csv
@@ -131,14 +136,35 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from cosim.plants.isolated import IsolatedPlant as Plant
     plant = Plant(args.fmu, interface=args.interface, rtol=args.rtol)
     try:
-        plant.set_inputs(dict(args.input))  # the plant's check names the causality of a wrong name
-        result = run_closed_loop(plant, ConstantInput(dict(args.input)), sample_time=args.step,
-                                 n_steps=n_steps, start_values=dict(args.start))
+        constants = dict(args.input)
+        plant.set_inputs(constants)  # the plant's check names the causality of a wrong name
+        if args.input_file is not None:
+            from cosim.inputs import read_input_file
+            controller = read_input_file(args.input_file, plant.input_names, plant.output_names, constants)
+        else:
+            controller = ConstantInput(constants)
+        # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does)
+        first = dict(zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist()))
+        result = run_closed_loop(plant, controller, sample_time=args.step, n_steps=n_steps,
+                                 start_values={**first, **dict(args.start)})
+    except CosimError as e:
+        partial = getattr(e, "partial_result", None)
+        if partial is None:
+            raise
+        write_outputs_csv(partial, out)
+        if isinstance(e, SimulationError):  # main says why (exit 1); here: what was kept
+            print(f"cosim simulate: wrote the {len(partial.time)} rows up to t={partial.time[-1]:g} to {out}",
+                  file=sys.stderr)
+        raise
     finally:
         plant.close()
     write_outputs_csv(result, out)
+    if result.manifest.get("status") == "terminated":
+        print(f"cosim simulate: stopped at t={result.time[-1]:g}: {result.manifest['termination']}",
+              file=sys.stderr)
     if not args.quiet:
-        print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs to {out}")
+        print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs and "
+              f"{len(result.input_names)} inputs to {out}")
     return EXIT_OK
 
 
@@ -279,12 +305,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="open-loop run of an FMU with held inputs",
                        description="Step an FMU from t=0 to --stop-time in steps of --step with inputs "
-                                   "held; write a CSV with time and every output.")
+                                   "held; write a CSV with time, every output and the applied inputs (u:NAME). "
+                                   "If the FMU asks to terminate, the run ends there (exit 0).")
     p.add_argument("fmu", type=Path)
     p.add_argument("--stop-time", type=_positive, required=True, help="end time (model time unit)")
     p.add_argument("--step", type=_positive, required=True, help="communication step")
     p.add_argument("--input", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
                    help="hold input NAME at VALUE (repeatable)")
+    p.add_argument("--input-file", type=Path, default=None, metavar="F.csv",
+                   help="inputs over time: a 'time' column and input columns, each value held until the next "
+                        "row (a CSV this command wrote replays); combinable with --input")
     p.add_argument("--start", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
                    help="start value of a parameter or state (repeatable)")
     p.add_argument("--interface", choices=["auto", "ModelExchange", "CoSimulation"], default="auto")

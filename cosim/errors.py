@@ -33,6 +33,20 @@ class SimulationError(CosimError):
     """Stepping the FMU failed (doStep or CVode error, NaN/inf outputs); carries time and FMU log."""
 
 
+class TerminationRequested(CosimError):
+    """The FMU asked to end the simulation (FMI terminateSimulation / fmi2Terminated) at `time`: not a failure.
+
+    The master ends the run there and keeps every row up to the last completed sampling step.
+    """
+
+    def __init__(self, message: str, time: float) -> None:
+        super().__init__(message)
+        self.time = time
+
+    def __reduce__(self) -> tuple:  # pickled with its time (an isolated plant sends it across processes)
+        return type(self), (str(self), self.time)
+
+
 class ControllerError(CosimError):
     """A controller returned an input of the wrong shape, or a non-finite value."""
 

@@ -5,6 +5,7 @@ of MPC: any object with `input_names`, `measurement_names`, `reset()` and `contr
 """
 from __future__ import annotations
 
+import bisect
 import time as wallclock
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from cosim.disturbances import Realization
-from cosim.errors import ControllerError, OptionError, VariableError
+from cosim.errors import ControllerError, OptionError, TerminationRequested, VariableError
 from cosim.plants.base import Plant
 from cosim.results import Result, ResultWriter
 from cosim.variables import check_names
@@ -56,12 +57,18 @@ class ConstantInput:
 
 @dataclass
 class InputSequence:
-    """Piecewise-constant inputs from a table of (time, {name: value}) rows, each held until the next."""
+    """Piecewise-constant inputs from a table of (time, {name: value}) rows, each held until the next.
+
+    A row may set only some inputs (the others keep their values); the first row's values also apply before
+    its time. Looked up by bisection, so a long table costs O(log rows) per step.
+    """
 
     table: Sequence[tuple[float, Mapping[str, float]]]
     measurement_names: Sequence[str] = ()
 
     def __post_init__(self) -> None:
+        if not self.table:
+            raise OptionError("InputSequence: the table is empty; give at least one (time, {name: value}) row")
         self.table = sorted(self.table, key=lambda row: row[0])
         names = {n for _, row in self.table for n in row}
         first = set(self.table[0][1]) if self.table else set()
@@ -69,6 +76,13 @@ class InputSequence:
             raise OptionError(f"InputSequence: the first row must set every input ({sorted(names)}), "
                               f"it sets {sorted(first)}")
         self._names = tuple(self.table[0][1])
+        self._times = [float(t) for t, _ in self.table]
+        current: dict[str, float] = {}
+        values = []
+        for _, row in self.table:
+            current.update(row)
+            values.append([float(current[n]) for n in self._names])
+        self._values = np.array(values, dtype=float).reshape(len(values), len(self._names))
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -78,11 +92,8 @@ class InputSequence:
         """Nothing to reset."""
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
-        current = dict(self.table[0][1])
-        for t_row, row in self.table:
-            if t_row <= t + 1e-9 * max(1.0, abs(t)):
-                current.update(row)
-        return np.array([current[n] for n in self._names], dtype=float)
+        i = bisect.bisect_right(self._times, t + 1e-9 * max(1.0, abs(t))) - 1
+        return self._values[max(i, 0)].copy()
 
 
 @dataclass
@@ -158,6 +169,9 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
 
     At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) until t_{k+1}, then add
     the state disturbance w_k. With `out_dir`, rows are written as the run goes (see ResultWriter).
+    When the plant raises TerminationRequested the run ends there: the Result holds the completed steps and
+    its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
+    steps as its `partial_result`.
     """
     if not isinstance(n_steps, int) or n_steps < 0:
         raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
@@ -250,10 +264,20 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 writer.write_row(row)
             if progress:
                 progress(k + 1, n_steps)
-    except BaseException as error:
+    except TerminationRequested as stop:  # the FMU ended the run: keep the completed steps, not a failure
+        meta.update(status="terminated", terminated_at=stop.time, termination=str(stop))
+        res = _trim(result())
         if writer:
-            partial = result()
-            writer.finish(_trim(partial), error)
+            if len(res.time) > len(res.inputs):  # the last instant's row (no input was applied from it)
+                writer.write_row({"time": float(res.time[-1]), **dict(zip(plant.output_names, res.outputs[-1]))})
+            writer.finish(res, stop)
+        return res
+    except BaseException as error:
+        partial = _trim(result())
+        if writer:
+            writer.finish(partial, error)
+        if isinstance(error, Exception):
+            error.partial_result = partial  # for callers that write what was done (cosim simulate)
         raise
     res = result()
     if writer:

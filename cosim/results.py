@@ -21,6 +21,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from cosim.errors import TerminationRequested
+
 
 @dataclass
 class Result:
@@ -134,7 +136,8 @@ def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
 class ResultWriter:
     """Streams a run into `out_dir`: result.csv (a row per step, flushed), manifest.json, result.npz.
 
-    The manifest's `status` is "running" until `finish`, then "completed" or "failed" with the error.
+    The manifest's `status` is "running" until `finish`, then "completed", "terminated" (the FMU asked to
+    end the run; with `terminated_at`) or "failed" with the error.
     The run is written beside, in `out_dir/.partial-run/`, and its files replace those of a previous run in
     `out_dir` only at `finish` (the manifest last), so a killed rerun leaves the previous run whole and its own
     rows in `.partial-run/`: never the two mixed.
@@ -168,7 +171,9 @@ class ResultWriter:
         self._file.close()
         self.manifest.update(status="failed" if error else "completed",
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S"), steps_done=result.n_steps)
-        if error is not None:
+        if isinstance(error, TerminationRequested):
+            self.manifest.update(status="terminated", terminated_at=error.time, termination=str(error))
+        elif error is not None:
             self.manifest["error"] = f"{type(error).__name__}: {error}"
         result.manifest = self.manifest
         result.to_npz(self.partial / "result.npz")
@@ -183,15 +188,20 @@ def _fmt(v: Any) -> Any:
 
 
 def write_outputs_csv(result: Result, path: str | Path) -> Path:
-    """Write `time` and every output at the sampling instants (the `cosim simulate` format)."""
+    """Write `time`, every output and then every applied input as `u:NAME` (the `cosim simulate` format).
+
+    Row k holds the outputs at t_k and the inputs applied on [t_k, t_k+1); the last row has no inputs (empty).
+    """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
+    n_inputs = len(result.input_names)
     try:
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["time", *result.output_names])
-            for t, row in zip(result.time, result.outputs):
-                w.writerow([repr(float(t)), *(repr(float(v)) for v in row)])
+            w.writerow(["time", *result.output_names, *(f"u:{n}" for n in result.input_names)])
+            for k, (t, row) in enumerate(zip(result.time.tolist(), result.outputs.tolist())):
+                applied = result.inputs[k].tolist() if k < len(result.inputs) else [""] * n_inputs
+                w.writerow([repr(t), *map(repr, row), *(repr(v) if v != "" else "" for v in applied)])
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)  # nothing stray left behind (a full disk, an interrupt)

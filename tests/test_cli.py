@@ -42,10 +42,11 @@ def test_simulate_writes_time_and_every_output(cstr_fmu, tmp_path):
     assert main(["--quiet", "simulate", str(cstr_fmu), "--stop-time", "30", "--step", "1", "--input", "q=12",
                  "--start", "cA=0.5", "--start", "cB=0.5", "--out", str(target)]) == 0
     rows = list(csv.reader(open(target)))
-    assert rows[0] == ["time", "cA", "cB"]
+    assert rows[0] == ["time", "cA", "cB", "u:q"]  # the applied inputs after the outputs
     assert [float(r[0]) for r in rows[1:]] == [float(t) for t in range(31)]
+    assert [float(r[3]) for r in rows[1:-1]] == [12.0] * 30 and rows[-1][3] == ""
     # (0.5, 0.5) is the steady state at q = 12 (cA = q / (q + kV)): every row stays there
-    values = np.array([[float(v) for v in r[1:]] for r in rows[1:]])
+    values = np.array([[float(v) for v in r[1:3]] for r in rows[1:]])
     np.testing.assert_allclose(values, 0.5, rtol=0, atol=1e-9)
     # the start and input values away from the defaults are checked in test_settings_end_to_end.py
 

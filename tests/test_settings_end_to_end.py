@@ -60,7 +60,7 @@ def test_simulate_start_input_and_rtol_reach_the_fmu(cstr_fmu, tmp_path):
     out = tmp_path / "run.csv"
     assert main(["--quiet", "simulate", str(cstr_fmu), "--stop-time", "5", "--step", "1", "--input", "q=17",
                  "--start", "cA=0.9", "--start", "cB=0.2", "--rtol", "1e-12", "--out", str(out)]) == 0
-    rows = np.array([[float(v) for v in r] for r in list(csv.reader(open(out)))[1:]])
+    rows = np.array([[float(v) for v in r[:3]] for r in list(csv.reader(open(out)))[1:]])  # time, cA, cB; u:q after
     np.testing.assert_array_equal(rows[:, 0], np.arange(6.0))
     ref = cvodes([0.9, 0.2], np.full((5, 1), 17.0))
     np.testing.assert_allclose(rows[:, 1:], ref, rtol=3e-9, atol=0)  # the default rtol 1e-8 gives ~3e-8

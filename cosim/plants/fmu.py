@@ -35,7 +35,7 @@ from fmpy.sundials.sundials_nvector import N_Vector
 from fmpy.util import sha256_checksum
 
 from cosim.errors import (CosimError, FMUFileError, FMUPlatformError, OptionError, SimulationError,
-                          ValueRangeError, VariableError)
+                          TerminationRequested, ValueRangeError, VariableError)
 from cosim.plants.archive import (ArchiveLimits, check_archive, ensure_binary, extract_entries, needed_at_run_time, platforms,
                                   read_description)
 from cosim.tempdirs import WorkDir
@@ -196,6 +196,7 @@ class FMUPlant:
         self._needs_step = self._me and bool(md.modelExchange.needsCompletedIntegratorStep)
         self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
         self.events: list[tuple[float, str]] = []  # ME events met while integrating: (time, "state"|"time"|"step")
+        self.terminated: TerminationRequested | None = None  # set once the FMU asks to end the simulation
         self.time = 0.0
         self._next_event_time: float | None = None
         self._needs_reinit = False
@@ -234,6 +235,7 @@ class FMUPlant:
         self._held.clear()
         self._y = None
         self.events.clear()
+        self.terminated = None
         self._next_event_time = None
         self.time = float(start_time)
         with self._failure("initialization"):
@@ -254,7 +256,10 @@ class FMUPlant:
             self._write(late)
             fmu.exitInitializationMode()
             if self._me:
-                self._update_discrete_states()
+                try:
+                    self._update_discrete_states()
+                except TerminationRequested as e:  # as fmpy: there is no step to keep, so it is a failure
+                    raise SimulationError(f"{e} (during initialization)") from None
                 fmu.enterContinuousTimeMode()
         self._held.update((n, v) for n, v in values.items() if self._mv[n].causality in ("input", "parameter"))
         if self._me:
@@ -272,6 +277,8 @@ class FMUPlant:
         Names are checked once per distinct tuple of names; values are checked (finite, declared min/max,
         integral for integer types) whenever one of them differs from the held value.
         """
+        if self.terminated is not None:
+            raise self.terminated
         batch = self._batch(tuple(values), "input")
         if self._unchanged(values):
             return
@@ -293,6 +300,8 @@ class FMUPlant:
 
     def set_parameters(self, values: Mapping[str, float]) -> None:
         """Change tunable parameters by name between communication points (ME: through Event Mode)."""
+        if self.terminated is not None:
+            raise self.terminated
         batch = self._batch(tuple(values), "parameter")
         if self._unchanged(values):
             return
@@ -310,11 +319,17 @@ class FMUPlant:
         self._needs_reinit = True
 
     def advance(self, t_next: float) -> None:
-        """Integrate (ME) or doStep (CS) from `self.time` to exactly `t_next`; then check the outputs."""
+        """Integrate (ME) or doStep (CS) from `self.time` to exactly `t_next`; then check the outputs.
+
+        When the FMU asks to terminate, the step that reached `t_next` is kept (its outputs read as the FMU
+        left them) and the next `advance` raises TerminationRequested; a request before `t_next` raises at once.
+        """
         t_next = float(t_next)
         if not t_next >= self.time:
             raise ValueRangeError(f"advance(t_next={t_next!r}) of {self.path.name}: t_next must not be before "
                                   f"the plant time {self.time!r}")
+        if self.terminated is not None:
+            raise self.terminated
         if t_next == self.time:
             return
         self._y = None
@@ -322,6 +337,9 @@ class FMUPlant:
             self._integrate(t_next)
         else:
             self._do_step(t_next)
+        if self.terminated is not None and self.terminated.time < t_next:
+            self.time = self.terminated.time
+            raise self.terminated
         self.time = t_next
         self._check_outputs()
 
@@ -507,15 +525,25 @@ class FMUPlant:
                 if needs_step:
                     step_event, terminate = fmu.completedIntegratorStep()
                 if terminate:
-                    raise SimulationError(f"{self.path.name} requested termination at t={t!r} "
-                                          f"(completedIntegratorStep){self._log.report()}")
+                    self._terminate(t, "completedIntegratorStep")
+                    return
                 if state_event or time_event or step_event:
                     self.time = t
                     self.events.append((t, "state" if state_event else "time" if time_event else "step"))
-                    self._event_update(None)
+                    before = self._read(self.output_names) if t == t_next else None
+                    try:
+                        self._event_update(None)
+                    except TerminationRequested as e:  # the outputs at t_next stay those before the event
+                        self.terminated, self._y = e, before
+                        return
                     solver.reset(t)
             except FMICallException as e:
                 raise self._fmi_error(e, f"the step to t={t!r}") from e
+
+    def _terminate(self, t: float, where: str) -> None:
+        """Record the FMU's request to end the simulation at t (raised by `advance`)."""
+        self.terminated = TerminationRequested(f"{self.path.name} requested termination at t={t!r} ({where})"
+                                               f"{self._log.report()}", t)
 
     def _event_update(self, action: Callable[[], None] | None) -> None:
         """Enter Event Mode, apply `action` (inputs/parameters), iterate discrete states, back to continuous."""
@@ -532,8 +560,8 @@ class FMUPlant:
         while True:
             needed, terminate, _, _, next_defined, next_time = update()
             if terminate:
-                raise SimulationError(f"{self.path.name} requested termination at t={self.time!r} "
-                                      f"(event update){self._log.report()}")
+                self._terminate(self.time, "event update")
+                raise self.terminated
             if not needed:
                 break
         self._next_event_time = float(next_time) if next_defined else None
@@ -545,24 +573,27 @@ class FMUPlant:
         if self._fmi3:
             with self._failure(where):
                 _, terminate, early_return, last_time = fmu.doStep(self.time, h)
-            if early_return or terminate:
-                why = "returned early (not allowed: earlyReturnAllowed=false)" if early_return else \
-                    "requested termination"
-                raise SimulationError(f"{self.path.name}: {where} {why} at t={last_time!r}{self._log.report()}")
+            if early_return:
+                raise SimulationError(f"{self.path.name}: {where} returned early (not allowed: "
+                                      f"earlyReturnAllowed=false) at t={last_time!r}{self._log.report()}")
+            if terminate:  # the step is complete (no early return): it ends at t_next
+                self._terminate(t_next, where)
             return
         try:
             fmu.doStep(self.time, h)
         except FMICallException as e:
-            detail = ""
+            last_time = None
             with contextlib.suppress(FMICallException):  # the status query itself may be refused
-                if fmu.getBooleanStatus(fmi2Terminated):
+                if e.status == fmpy.fmi2.fmi2Discard and fmu.getBooleanStatus(fmi2Terminated):
                     last_time = fmu.getRealStatus(fmi2LastSuccessfulTime)
-                    detail = f"; the FMU terminated, last successful time {last_time!r}"
-            raise SimulationError(f"{self.path.name}: {where} failed: {e}{detail}{self._log.report()}") from e
+            if last_time is None:
+                raise SimulationError(f"{self.path.name}: {where} failed: {e}{self._log.report()}") from e
+            self._terminate(t_next if math.isclose(last_time, t_next) else last_time,
+                            f"{where} returned fmi2Discard with fmi2Terminated")
 
     def _check_outputs(self) -> None:
         """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
-        y = self._read(self.output_names)
+        y = self._y if self._y is not None else self._read(self.output_names)
         if not np.isfinite(y).all():
             bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
             raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
