@@ -22,18 +22,19 @@ from cosim.errors import CosimError, OptionError, SimulationError
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
-def _name_value(text: str) -> tuple[str, float]:
-    """Parse NAME=VALUE with a float value (argparse type)."""
-    name, sep, value = text.partition("=")
+def _name_values(text: str) -> tuple[str, list[float]]:
+    """Parse NAME=V or NAME=V1,V2,... (an FMI 3.0 array, row-major) with float values (argparse type)."""
+    name, sep, values = text.partition("=")
     if not sep or not name:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE or NAME=V1,V2,..., got {text!r}")
     try:
-        number = float(value)
+        numbers = [float(v) for v in values.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"value of {name!r} is not a number: {value!r}") from None
-    if not math.isfinite(number):
-        raise argparse.ArgumentTypeError(f"value of {name!r} must be a finite number, got {value!r}")
-    return name.strip(), number
+        raise argparse.ArgumentTypeError(f"value of {name!r} is not a number or a comma-separated list of "
+                                         f"numbers: {values!r}") from None
+    if not all(math.isfinite(x) for x in numbers):
+        raise argparse.ArgumentTypeError(f"value of {name!r} must be a finite number, got {values!r}")
+    return name.strip(), numbers
 
 
 def _positive(text: str) -> float:
@@ -99,9 +100,10 @@ def cmd_build_fmus(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print an FMU's FMI version, interfaces and variables."""
+    """Print an FMU's FMI version, interfaces and variables (the interface, everything, or some causalities)."""
     from cosim.plants.fmu import describe
-    print(describe(args.fmu))
+    causalities = [c.strip() for text in args.causality for c in text.split(",") if c.strip()]
+    print(describe(args.fmu, everything=args.all, causalities=causalities))
     return EXIT_OK
 
 
@@ -136,7 +138,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from cosim.plants.isolated import IsolatedPlant as Plant
     plant = Plant(args.fmu, interface=args.interface, rtol=args.rtol)
     try:
-        constants = dict(args.input)
+        constants = _element_values(plant, args.input)
         plant.set_inputs(constants)  # the plant's check names the causality of a wrong name
         if args.input_file is not None:
             from cosim.inputs import read_input_file
@@ -146,7 +148,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does)
         first = dict(zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist()))
         result = run_closed_loop(plant, controller, sample_time=args.step, n_steps=n_steps,
-                                 start_values={**first, **dict(args.start)})
+                                 start_values={**first, **_element_values(plant, args.start)})
     except CosimError as e:
         partial = getattr(e, "partial_result", None)
         if partial is None:
@@ -166,6 +168,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs and "
               f"{len(result.input_names)} inputs to {out}")
     return EXIT_OK
+
+
+def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]]) -> dict[str, float]:
+    """NAME=V1,V2,... options as {element: value}: an array's values go to its elements y[1], y[2], ..."""
+    from cosim.plants.fmu import element_values
+    out: dict[str, float] = {}
+    for name, values in pairs:
+        if name not in plant.variables:
+            plant.set_inputs({name: values[0]})  # raises the plant's VariableError with suggestions
+        out.update(element_values(plant.variables, name, values, plant.path.name))
+    return out
 
 
 def _scenarios() -> list[str]:
@@ -299,8 +312,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="output folder (default: fmus/build)")
     p.set_defaults(func=cmd_build_fmus)
 
-    p = sub.add_parser("info", help="FMI version, interfaces and variables of an FMU")
+    p = sub.add_parser("info", help="FMI version, interfaces and variables of an FMU",
+                       description="Print the FMU's FMI version, interfaces, platforms and its interface "
+                                   "variables (inputs, outputs, parameters, continuous states) with causality, "
+                                   "variability, type and dimensions, start value and unit.")
     p.add_argument("fmu", type=Path)
+    p.add_argument("--all", action="store_true", help="list every variable (locals included)")
+    p.add_argument("--causality", action="append", default=[], metavar="NAME[,NAME]",
+                   help="list only variables of these causalities (input, output, parameter, "
+                        "calculatedParameter, structuralParameter, local, independent)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("simulate", help="open-loop run of an FMU with held inputs",
@@ -310,13 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("fmu", type=Path)
     p.add_argument("--stop-time", type=_positive, required=True, help="end time (model time unit)")
     p.add_argument("--step", type=_positive, required=True, help="communication step")
-    p.add_argument("--input", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
-                   help="hold input NAME at VALUE (repeatable)")
+    p.add_argument("--input", type=_name_values, action="append", default=[], metavar="NAME=VALUE",
+                   help="hold input NAME at VALUE (repeatable; an array takes comma-separated values, row-major)")
     p.add_argument("--input-file", type=Path, default=None, metavar="F.csv",
                    help="inputs over time: a 'time' column and input columns, each value held until the next "
                         "row (a CSV this command wrote replays); combinable with --input")
-    p.add_argument("--start", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
-                   help="start value of a parameter or state (repeatable)")
+    p.add_argument("--start", type=_name_values, action="append", default=[], metavar="NAME=VALUE",
+                   help="start value of a parameter or state (repeatable; an array takes comma-separated values)")
     p.add_argument("--interface", choices=["auto", "ModelExchange", "CoSimulation"], default="auto")
     p.add_argument("--rtol", type=_fraction, default=1e-8, help="CVode relative tolerance (ME), in (0, 1)")
     p.add_argument("--out", type=Path, required=True, help="CSV file to write (its folder must exist)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import math
 import os
 import weakref
@@ -99,12 +100,22 @@ class VariableInfo:
         return not self.shape and (self.type in _ACCESSORS_FMI2 or self.type in _ACCESSORS_FMI3)
 
 
-def describe(path: str | os.PathLike) -> str:
+CAUSALITIES = ("input", "output", "parameter", "calculatedParameter", "structuralParameter", "local",
+               "independent")
+
+
+def describe(path: str | os.PathLike, *, everything: bool = False, causalities: Sequence[str] = ()) -> str:
     """FMI version, interfaces, platforms and the variables table of an FMU, as text for `cosim info`.
 
-    Reads only the model description (after the same archive checks as `FMUPlant`); nothing is extracted.
+    The table lists the interface by default (inputs, outputs, parameters and the continuous states), every
+    variable with `everything`, or those of the given `causalities`. Reads only the model description (after
+    the same archive checks as `FMUPlant`); nothing is extracted.
     """
     path = Path(path)
+    unknown = [c for c in causalities if c not in CAUSALITIES]
+    if unknown:
+        raise OptionError(f"unknown causality {unknown[0]!r}{suggest(unknown[0], CAUSALITIES)}; valid: "
+                          f"{', '.join(CAUSALITIES)}")
     names = check_archive(path)
     md = read_description(path)
     lines = [f"{path.name}: {md.modelName} (FMI {md.fmiVersion}, {md.generationTool or 'unknown tool'})"]
@@ -122,13 +133,24 @@ def describe(path: str | os.PathLike) -> str:
         de = md.defaultExperiment
         lines.append(f"  default experiment: start={de.startTime} stop={de.stopTime} tolerance={de.tolerance} "
                      f"stepSize={de.stepSize}")
+    states = {unknown.variable.derivative.name for unknown in md.derivatives}
+    infos = list(_variable_infos(md).values())
+    if causalities:
+        shown = [v for v in infos if v.causality in causalities]
+    elif everything:
+        shown = infos
+    else:
+        shown = [v for v in infos if v.name in states or v.causality in ("input", "output", "parameter",
+                                                                          "structuralParameter")]
     header = ("name", "causality", "variability", "type", "start", "unit", "description")
-    rows = [(v.name, v.causality, v.variability, v.type + (str(list(v.shape)) if v.shape else ""),
-             v.start if v.start is not None else "", v.unit, v.description)
-            for v in _variable_infos(md).values() if v.causality != "independent"]
+    rows = [(v.name, v.causality + (" (state)" if v.name in states else ""), v.variability,
+             v.type + (str(list(v.shape)) if v.shape else ""), v.start if v.start is not None else "", v.unit,
+             v.description) for v in shown]
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header) - 1)]
     for row in (header, *rows):
         lines.append("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
+    if len(shown) < len(infos):
+        lines.append(f"  ({len(shown)} of {len(infos)} variables; --all lists every one)")
     return "\n".join(line.rstrip() for line in lines)
 
 
@@ -175,8 +197,20 @@ class FMUPlant:
         self.interface: str = _choose_interface(self.path, md, interface)
         self.rtol, self.atol, self.max_step = float(rtol), float(atol), max_step
         self.instance_name = instance_name
-        self.variables: Mapping[str, VariableInfo] = _variable_infos(md)
         self._mv: dict[str, ModelVariable] = {v.name: v for v in md.modelVariables}
+        # FMI 3.0 arrays are exchanged element by element, as y[1], y[2], ... (row-major, A[1,2] for matrices)
+        self._element: dict[str, tuple[str, int]] = {}    # element name -> (array name, row-major index)
+        self._arrays: dict[str, tuple[str, ...]] = {}     # array name -> its element names
+        infos: dict[str, VariableInfo] = {}
+        for name, info in _variable_infos(md).items():
+            infos[name] = info
+            elements = _elements(info) if info.shape else {}
+            if elements:
+                self._arrays[name] = tuple(elements)
+                for i, (element, element_info) in enumerate(elements.items()):
+                    infos[element], self._element[element] = element_info, (name, i)
+                    self._mv[element] = self._mv[name]
+        self.variables: Mapping[str, VariableInfo] = infos
         numeric = [v for v in self.variables.values() if v.numeric]
         self.input_names = tuple(v.name for v in numeric if v.causality == "input")
         self.output_names = tuple(v.name for v in numeric if v.causality == "output")
@@ -279,6 +313,7 @@ class FMUPlant:
         """
         if self.terminated is not None:
             raise self.terminated
+        values = self._whole_arrays(values)
         batch = self._batch(tuple(values), "input")
         if self._unchanged(values):
             return
@@ -302,6 +337,7 @@ class FMUPlant:
         """Change tunable parameters by name between communication points (ME: through Event Mode)."""
         if self.terminated is not None:
             raise self.terminated
+        values = self._whole_arrays(values)
         batch = self._batch(tuple(values), "parameter")
         if self._unchanged(values):
             return
@@ -632,7 +668,8 @@ class FMUPlant:
             if len(batches) >= MAX_CACHED_BATCHES:
                 batches.clear()
             batch = batches[(role, names)] = _Batch(fmu, self._fmi3, [self._mv[n] for n in names],
-                                                    [self.variables[n] for n in names], self._accessors)
+                                                    [self.variables[n] for n in names], self._accessors,
+                                                    [self._element.get(n, (n, None))[1] for n in names])
         return batch
 
     def _read(self, names: tuple[str, ...]) -> np.ndarray:
@@ -658,15 +695,29 @@ class FMUPlant:
         return x
 
     def _write(self, values: Mapping[str, float]) -> None:
-        """Set checked values (any mix of names) with one fmi*Set call per type, through fmpy's setters."""
-        by_setter: dict[str, tuple[list[int], list]] = {}
+        """Set checked values (any mix of names, array elements completed to whole arrays) with one raw fmi*Set
+        call per type."""
+        values = self._whole_arrays(values)
+        if values:
+            self._batch(tuple(values), None).write(np.fromiter(values.values(), dtype=float, count=len(values)))
+
+    def _whole_arrays(self, values: Mapping[str, float]) -> Mapping[str, float]:
+        """`values` with every array they touch complete (FMI sets an array as a whole): the other elements
+        keep their held values, or their start values."""
+        if not self._arrays or not any(n in self._element for n in values):
+            return values
+        out: dict[str, float] = {}
         for name, value in values.items():
-            var = self._mv[name]
-            vrs, vals = by_setter.setdefault(self._accessors[var.type][1], ([], []))
-            vrs.append(var.valueReference)
-            vals.append(_converted(var.type, value))
-        for setter, (vrs, vals) in by_setter.items():
-            getattr(self._res.fmu, setter)(vrs, vals)
+            array = self._element.get(name)
+            if array is None:
+                out[name] = value
+                continue
+            for element in self._arrays[array[0]]:
+                if element not in out:
+                    start = self.variables[element].start
+                    out[element] = values[element] if element in values else \
+                        self._held.get(element, float(start) if start is not None else 0.0)
+        return out
 
     def _checked(self, values: Mapping[str, float], role: str) -> dict[str, float]:
         """Validate names against `role` and values against finiteness and declared min/max."""
@@ -687,10 +738,14 @@ class FMUPlant:
             shown = ", ".join(valid[:12]) + (", ..." if len(valid) > 12 else "")
             raise VariableError(f"{self.path.name} has no variable {name!r}{suggest(name, self.variables)}; "
                                 f"{kind}: {shown or 'none'}")
+        if name in self._arrays:
+            elements = self._arrays[name]
+            raise VariableError(f"{name!r} of {self.path.name} is an array {list(info.shape)}; use its elements "
+                                f"{elements[0]} .. {elements[-1]} (row-major)")
         if not info.numeric:
             raise VariableError(f"{name!r} of {self.path.name} is a {info.type}"
                                 f"{str(list(info.shape)) if info.shape else ''} variable; FMUPlant exchanges "
-                                f"scalar numeric variables only")
+                                f"numeric variables only")
         problem = self._roles[role](self, info)
         if problem:
             raise VariableError(f"{name!r} of {self.path.name} has causality={info.causality!r}, "
@@ -721,6 +776,8 @@ class FMUPlant:
         return f"it is not a tunable parameter; tunable parameters: {', '.join(self.parameter_names) or 'none'}"
 
     def _start_role(self, v: VariableInfo) -> str | None:
+        if v.causality == "structuralParameter":
+            return "a structural parameter fixes array dimensions; FMUPlant uses its start value"
         mv = self._mv[v.name]
         if settable_in_instantiated(mv) or settable_in_initialization_mode(mv):
             return None
@@ -762,18 +819,21 @@ class _HeldInputs:
 class _Batch:
     """A fixed tuple of variables grouped by FMI type, with the value-reference arrays and value buffers built
     once, so that reading or writing all of them is one raw `fmi2Get*`/`fmi3Get*` (or Set) call per type,
-    without fmpy's per-call list <-> ctypes conversions. Holds fmpy's bound functions of one instance: it is
-    kept in `_Resources.batches`, which is emptied when the instance is freed.
+    without fmpy's per-call list <-> ctypes conversions. Array elements (FMI 3.0) share their array's value
+    reference; the buffer holds whole arrays (a write must cover every element: `FMUPlant._whole_arrays`).
+    Holds fmpy's bound functions of one instance: it is kept in `_Resources.batches`, which is emptied when the
+    instance is freed.
     """
 
     __slots__ = ("names", "n", "discrete", "_calls", "_lo", "_hi", "_integral", "_has_integral")
 
     def __init__(self, fmu: FMU2Model | FMU2Slave | FMU3Model | FMU3Slave, fmi3: bool,
                  variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
-                 accessors: Mapping[str, tuple[str, str]]) -> None:
-        self.names = tuple(v.name for v in variables)
+                 accessors: Mapping[str, tuple[str, str]], elements: Sequence[int | None] | None = None) -> None:
+        self.names = tuple(i.name for i in infos)
         self.n = len(variables)
         self.discrete = any(v.variability not in (None, "continuous") for v in variables)
+        elements = list(elements) if elements is not None else [None] * self.n
         module, prefix = (fmpy.fmi3, "fmi3") if fmi3 else (fmpy.fmi2, "fmi2")
         value_ref = module.fmi3ValueReference if fmi3 else module.fmi2ValueReference
         groups: dict[str, list[int]] = {}
@@ -783,13 +843,22 @@ class _Batch:
         for getter, positions in groups.items():
             suffix = getter[3:]  # "getFloat64" -> "Float64", "getReal" -> "Real"
             ctype = getattr(module, prefix + suffix)
-            m = len(positions)
-            vrs = (value_ref * m)(*(variables[i].valueReference for i in positions))
-            buffer = (ctype * m)()
-            args = (fmu.component, vrs, m, buffer) + ((m,) if fmi3 else ())
+            offsets: dict[int, int] = {}  # value reference -> its first value in the buffer
+            n_values = 0
+            index = []                    # position in the buffer of each name of this group
+            for i in positions:
+                v = variables[i]
+                if v.valueReference not in offsets:
+                    offsets[v.valueReference] = n_values
+                    n_values += _size(v)
+                index.append(offsets[v.valueReference] + (elements[i] or 0))
+            vrs, m = list(offsets), len(offsets)
+            buffer = (ctype * n_values)()
+            args = (fmu.component, (value_ref * m)(*vrs), m, buffer) + ((n_values,) if fmi3 else ())
             where = slice(None) if positions == list(range(self.n)) else np.array(positions, dtype=np.intp)
+            at = slice(None) if index == list(range(n_values)) else np.array(index, dtype=np.intp)
             self._calls.append((getattr(fmu, f"{prefix}Get{suffix}"), getattr(fmu, f"{prefix}Set{suffix}"), args,
-                                np.ctypeslib.as_array(buffer) if m else np.empty(0), where))
+                                np.ctypeslib.as_array(buffer) if n_values else np.empty(0), where, at))
         self._lo = np.array([i.min for i in infos], dtype=float)
         self._hi = np.array([i.max for i in infos], dtype=float)
         self._integral = np.array([i.type not in _FLOAT_TYPES for i in infos], dtype=bool)
@@ -798,15 +867,15 @@ class _Batch:
     def read(self) -> np.ndarray:
         """The current values as floats, in `names` order (FMICallException when the FMU refuses)."""
         out = np.empty(self.n)
-        for get, _, args, view, where in self._calls:
+        for get, _, args, view, where, at in self._calls:
             get(*args)
-            out[where] = view
+            out[where] = view[at]
         return out
 
     def write(self, x: np.ndarray) -> None:
         """Set checked values given in `names` order (converted to each type's C representation)."""
-        for _, set_, args, view, where in self._calls:
-            view[:] = x[where]
+        for _, set_, args, view, where, at in self._calls:
+            view[at] = x[where]
             set_(*args)
 
     def check(self, values: Mapping[str, float]) -> np.ndarray | None:
@@ -899,14 +968,6 @@ def _ptr(x: np.ndarray) -> ctypes.POINTER(ctypes.c_double):
     return x.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
 
-def _converted(type_: str, value: float) -> float | int | bool:
-    if type_ in _FLOAT_TYPES:
-        return value
-    if type_ == "Boolean":
-        return bool(value)
-    return int(value)
-
-
 def _interface_of(md: ModelDescription, kind: str) -> InterfaceType | None:
     return md.modelExchange if kind == "ModelExchange" else md.coSimulation
 
@@ -928,8 +989,47 @@ def _state_names(md: ModelDescription) -> tuple[str, ...]:
     for unknown in md.derivatives:
         state = unknown.variable.derivative
         size = int(np.prod(state.shape)) if state.shape else 1
-        names += [state.name] if size == 1 and not state.shape else [f"{state.name}[{i}]" for i in range(size)]
+        names += list(_element_names(state.name, tuple(state.shape))) if state.shape else [state.name]
     return tuple(names)
+
+
+def _size(v: ModelVariable) -> int:
+    """Number of values of a variable (1 for a scalar; the product of its dimensions for an FMI 3.0 array)."""
+    return int(np.prod(v.shape)) if v.shape else 1
+
+
+def _element_names(name: str, shape: tuple[int, ...]) -> Iterator[str]:
+    """name[1], name[2], ... in row-major order (FMI 3.0 serializes arrays so); name[1,2] for matrices."""
+    for index in np.ndindex(*shape):
+        yield f"{name}[{','.join(str(i + 1) for i in index)}]"
+
+
+def _elements(info: VariableInfo) -> dict[str, VariableInfo]:
+    """The scalar elements of an array variable, each with its own start value from the array's literal."""
+    size = int(np.prod(info.shape))
+    starts = info.start.split() if info.start is not None else []
+    if starts and len(starts) != size:  # a single start applies to every element
+        starts = starts[:1] * size
+    return {name: dataclasses.replace(info, name=name, shape=(), start=starts[i] if starts else None)
+            for i, name in enumerate(_element_names(info.name, info.shape))}
+
+
+def element_values(variables: Mapping[str, VariableInfo], name: str, values: Sequence[float],
+                   fmu: str) -> dict[str, float]:
+    """{name: value} for a scalar, {element: value} for an FMI 3.0 array given all its values (row-major).
+
+    `variables` is a plant's (`FMUPlant.variables`: arrays and their elements); `fmu` names it in errors.
+    """
+    shape = variables[name].shape
+    if not shape:
+        if len(values) != 1:
+            raise ValueRangeError(f"{name!r} of {fmu} is a scalar; got {len(values)} values")
+        return {name: values[0]}
+    elements = list(_element_names(name, shape))
+    if len(values) != len(elements):
+        raise ValueRangeError(f"{name!r} of {fmu} is an array {list(shape)}: give {len(elements)} "
+                              f"comma-separated values (row-major), got {len(values)}")
+    return dict(zip(elements, values))
 
 
 def _variable_infos(md: ModelDescription) -> dict[str, VariableInfo]:
