@@ -192,7 +192,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
                 fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
                 controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
-                start_values=dict(start_values or {}))
+                start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
     writer = ResultWriter(out_dir, meta) if out_dir is not None else None
 
     times, outs = _Rows(n_steps + 1), _Rows(n_steps + 1, len(plant.output_names))

@@ -22,17 +22,22 @@ MARKER_MAX = 60  # mark samples only on runs this short; longer ones read better
 
 def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str] | None = None,
                      bounds: Bounds | None = None, stage_cost: np.ndarray | None = None,
-                     cost_label: str = "stage cost", time_unit: str = "", title: str = "") -> Path:
+                     cost_label: str = "stage cost", time_unit: str = "", title: str = "",
+                     units: Mapping[str, str] | None = None) -> Path:
     """Write the standard closed-loop figure set of `result` to `path` (PNG) and return the path.
 
     `stage_cost` (length K) is the economic stage cost on the plant data, e.g. Lec(x_k, u_k) - Lss, shown
-    with its running sum; `time_unit` labels the time axis.
+    with its running sum; `time_unit` labels the time axis; `units` (name -> unit, as the FMU declares them)
+    label each curve, and a panel's axis when its curves share one.
     """
     outputs = list(outputs or result.output_names[:6])
     bounds = dict(bounds or {})
+    units = dict(units or {})
+    inputs = list(result.input_names[:8])
     diag = result.diagnostics
     panels = ["outputs", "inputs"] + (["cost"] if stage_cost is not None else [])
-    panels += (["lyapunov"] if "V" in diag else []) + ["time"]
+    panels += (["lyapunov"] if "V" in diag else [])
+    panels += ["time"] if "solve_time" in diag or "controller_time" in diag else []  # a simulate CSV has none
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.3 * len(panels) + 0.6), sharex=True,
                              squeeze=False)
     axes = axes[:, 0]
@@ -42,14 +47,14 @@ def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str]
         twin = None
         if panel == "outputs":
             for name in outputs:
-                line, = ax.plot(t, result.output(name), marker=marker, label=name)
+                line, = ax.plot(t, result.output(name), marker=marker, label=_labelled(name, units))
                 _bounds(ax, bounds.get(name), line.get_color(), f"{name} bounds")
-            ax.set_ylabel("outputs")
+            ax.set_ylabel(_axis_label("outputs", outputs, units))
         elif panel == "inputs":
-            for name in result.input_names[:8]:
-                line, = _hold(ax, t, result.input(name), label=name)
+            for name in inputs:
+                line, = _hold(ax, t, result.input(name), label=_labelled(name, units))
                 _bounds(ax, bounds.get(name), line.get_color(), f"{name} bounds")
-            ax.set_ylabel("inputs (ZOH)")
+            ax.set_ylabel(_axis_label("inputs (ZOH)", inputs, units))
         elif panel == "cost":
             _hold(ax, t, stage_cost, label=cost_label)
             ax.set_ylabel(cost_label)
@@ -103,6 +108,17 @@ def plot_comparison(results: Mapping[str, Result], path: str | Path, *, variable
         ax.invert_yaxis()
         ax.grid(alpha=0.3, axis="x")
     return _save(fig, path, title)
+
+
+def _labelled(name: str, units: Mapping[str, str]) -> str:
+    """'name [unit]', or the name alone when it has no unit."""
+    return f"{name} [{units[name]}]" if units.get(name) else name
+
+
+def _axis_label(what: str, names: Sequence[str], units: Mapping[str, str]) -> str:
+    """The panel's label, with the unit its curves share, if they do."""
+    shared = {units.get(n, "") for n in names}
+    return f"{what} [{shared.pop()}]" if len(shared) == 1 and "" not in shared else what
 
 
 def _hold(ax: plt.Axes, t: np.ndarray, u: np.ndarray, **style) -> list:

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from cosim.errors import TerminationRequested
+from cosim.errors import OptionError, TerminationRequested
 
 
 @dataclass
@@ -101,6 +101,82 @@ class Result:
                 raise ValueError(f"{name} has shape {array.shape}, not ({rows}, {len(names)}) for {k} times "
                                  f"and {len(names)} names")
         return result
+
+
+PER_STEP_PREFIXES = {"u:": "inputs", "w:": "disturbances", "d:": "disturbances", "p:": "disturbances"}
+
+
+def result_from_csv(path: str | Path) -> Result:
+    """A Result from a CSV written by `cosim simulate` (time, outputs, u:NAME) or the master (result.csv).
+
+    Columns left empty in the last row (the final instant, where no input is applied) are per-step data,
+    the others outputs; without such a row (a run that failed mid-step), the outputs are the columns before
+    the first prefixed one (u:, w:, d:, p:). Per-step columns: u: inputs, w:/d:/p: disturbances, the rest
+    diagnostics (floats, or strings where a value is not a number).
+    """
+    path = Path(path)
+    with open(path, newline="") as f:
+        rows = [r for r in csv.reader(f) if r]
+    if not rows or rows[0][:1] != ["time"] or len(rows) < 2:
+        raise OptionError(f"{path}: not a result CSV (expected a 'time' column and at least one row)")
+    header, data = rows[0], rows[1:]
+    if any(len(r) != len(header) for r in data):
+        bad = next(i for i, r in enumerate(data, start=2) if len(r) != len(header))
+        raise OptionError(f"{path} line {bad}: {len(data[bad - 2])} fields, the header has {len(header)}")
+    final = data[-1]
+    if any(v == "" for v in final[1:]):
+        per_step = [i for i in range(1, len(header)) if final[i] == ""]
+    else:
+        first = next((i for i, h in enumerate(header) if h[:2] in PER_STEP_PREFIXES), len(header))
+        per_step = list(range(first, len(header)))
+    steps = data[:-1]  # K steps between the K + 1 instants
+    outputs = [i for i in range(1, len(header)) if i not in per_step]
+    groups: dict[str, list[int]] = {"inputs": [], "disturbances": [], "diagnostics": []}
+    for i in per_step:
+        groups[PER_STEP_PREFIXES.get(header[i][:2], "diagnostics")].append(i)
+
+    def table(source: list[list[str]], columns: list[int]) -> np.ndarray:
+        values = np.array([[float(r[i]) if r[i] != "" else np.nan for i in columns] for r in source], dtype=float)
+        return values.reshape(len(source), len(columns))
+
+    try:
+        time_ = np.array([float(r[0]) for r in data])
+        out, inputs, dists = table(data, outputs), table(steps, groups["inputs"]), table(steps, groups["disturbances"])
+    except ValueError as e:
+        raise OptionError(f"{path}: a time, output, input or disturbance value is not a number ({e})") from None
+    diagnostics = {}
+    for i in groups["diagnostics"]:
+        column = [r[i] for r in steps]
+        try:
+            diagnostics[header[i]] = np.array([float(v) if v != "" else np.nan for v in column])
+        except ValueError:
+            diagnostics[header[i]] = np.array(column, dtype=str)
+    return Result(time=time_, output_names=tuple(header[i] for i in outputs), outputs=out,
+                  input_names=tuple(header[i][2:] for i in groups["inputs"]), inputs=inputs,
+                  disturbance_names=tuple(header[i] for i in groups["disturbances"]), disturbances=dists,
+                  diagnostics=diagnostics, manifest={"source": str(path)})
+
+
+def load_result(path: str | Path) -> Result:
+    """A Result from result.npz, a run folder (its result.npz, else its result.csv) or a result CSV."""
+    path = Path(path)
+    if path.is_dir():
+        for name in ("result.npz", "result.csv"):
+            if (path / name).is_file():
+                return load_result(path / name)
+        raise OptionError(f"{str(path)!r} is a directory with neither result.npz nor result.csv (a run folder "
+                          f"has them)")
+    if not path.exists():
+        raise OptionError(f"result file {str(path)!r} does not exist")
+    if not path.is_file():
+        raise OptionError(f"result file {str(path)!r} is not a regular file; give a result.npz, a run folder or "
+                          f"a result CSV")
+    if path.suffix == ".npz":
+        return Result.from_npz(path)
+    if path.suffix == ".csv":
+        return result_from_csv(path)
+    raise OptionError(f"{str(path)!r}: give a result.npz, a run folder or a CSV written by cosim simulate or "
+                      f"the master")
 
 
 def _index(names: tuple[str, ...], name: str, kind: str) -> int:

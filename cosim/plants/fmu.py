@@ -256,6 +256,13 @@ class FMUPlant:
         return tuple(self._log.messages)
 
     @cached_property
+    def units(self) -> dict[str, str]:
+        """Unit of each input, output, parameter and state that declares one (and of `time`), for figures."""
+        declared = variable_units(self.model_description)
+        names = (*self.input_names, *self.output_names, *self.parameter_names, *self.state_names, "time")
+        return {n: declared[n] for n in names if n in declared}
+
+    @cached_property
     def sha256(self) -> str:
         """sha256 of the .fmu file, for result manifests."""
         return sha256_checksum(self.path)
@@ -1030,6 +1037,18 @@ def element_values(variables: Mapping[str, VariableInfo], name: str, values: Seq
         raise ValueRangeError(f"{name!r} of {fmu} is an array {list(shape)}: give {len(elements)} "
                               f"comma-separated values (row-major), got {len(values)}")
     return dict(zip(elements, values))
+
+
+def variable_units(md: ModelDescription) -> dict[str, str]:
+    """Unit of every variable that declares one (array elements, y[1], ... too; `time` for the independent)."""
+    units = {}
+    for info in _variable_infos(md).values():
+        if info.unit:
+            names = _element_names(info.name, info.shape) if info.shape else [info.name]
+            units.update((n, info.unit) for n in names)
+            if info.causality == "independent":
+                units["time"] = info.unit
+    return units
 
 
 def _variable_infos(md: ModelDescription) -> dict[str, VariableInfo]:

@@ -348,7 +348,7 @@ def _quit(code: int) -> None:
 def _static(plant: FMUPlant) -> dict[str, Any]:
     """The attributes the parent mirrors once: names, interface, options."""
     keys = ("input_names", "output_names", "parameter_names", "fixed_parameter_names", "state_names",
-            "interface", "fmi_version", "rtol", "atol", "max_step", "instance_name", "variables")
+            "interface", "fmi_version", "rtol", "atol", "max_step", "instance_name", "variables", "units")
     out = {k: getattr(plant, k) for k in keys}
     out["variables"] = dict(out["variables"])
     return out
