@@ -190,7 +190,7 @@ def c3_fmu(name: str, out_dir: Path) -> Path:
 CRASH_XML = """<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="crash" guid="{empc-cosim-test-crash}"
   variableNamingConvention="flat" generationTool="tests"
-  description="x' = u; doStep from t >= crash_time dies of SIGSEGV">
+  description="x' = u; doStep from t >= crash_time dies of SIGSEGV, from t >= stop_time asks to terminate">
   <CoSimulation modelIdentifier="crash" canHandleVariableCommunicationStepSize="true"/>
   <ModelVariables>
     <ScalarVariable name="x" valueReference="0" causality="output" variability="continuous" initial="exact">
@@ -199,6 +199,8 @@ CRASH_XML = """<?xml version="1.0" encoding="UTF-8"?>
       <Real start="1"/></ScalarVariable>
     <ScalarVariable name="crash_time" valueReference="2" causality="parameter" variability="fixed"
       initial="exact"><Real start="5"/></ScalarVariable>
+    <ScalarVariable name="stop_time" valueReference="3" causality="parameter" variability="fixed"
+      initial="exact"><Real start="1e300"/></ScalarVariable>
   </ModelVariables>
   <ModelStructure><Outputs><Unknown index="1"/></Outputs></ModelStructure>
 </fmiModelDescription>
@@ -294,7 +296,8 @@ def c3_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="session")
 def crash_fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The FMI 2.0 CS FMU whose doStep segfaults from t >= crash_time (5 unless set), compiled once."""
+    """The FMI 2.0 CS FMU whose doStep segfaults from t >= crash_time (5 unless set) and asks to terminate from
+    t >= stop_time (never unless set), compiled once."""
     return crash_cs_fmu(tmp_path_factory.mktemp("crash"))
 
 

@@ -170,3 +170,15 @@ def test_an_input_both_in_the_file_and_constant_is_refused(c3_fmus, tmp_path, ca
     code = main(["simulate", str(c3_fmus["feedthrough"]), "--stop-time", "2", "--step", "1",
                  "--input-file", str(path), "--input", "u=2", "--out", str(tmp_path / "o.csv")])
     assert code == 2 and "both in the file and given by --input" in capsys.readouterr().err
+
+
+def test_fmi2_cs_termination_keeps_the_rows_fmpy_keeps(crash_fmu, tmp_path, capsys):
+    # FMI 2.0: doStep from t = 6 returns fmi2Discard with fmi2Terminated and fmi2LastSuccessfulTime = 6
+    out = tmp_path / "stop.csv"
+    code = main(["simulate", str(crash_fmu), "--stop-time", "10", "--step", "1", "--input", "u=1",
+                 "--start", "stop_time=6", "--start", "crash_time=100", "--out", str(out)])
+    assert code == 0 and "stopped at t=6" in capsys.readouterr().err
+    _, ours = read_csv(out)
+    ref = last_per_time(fmpy.simulate_fmu(str(crash_fmu), stop_time=10, output_interval=1,
+                                          start_values={"stop_time": 6, "crash_time": 100}))
+    np.testing.assert_array_equal(ours[:, :2], np.column_stack([ref["time"], ref["x"]]))  # 0..6, x = t

@@ -31,7 +31,7 @@ def _reference(path: Path, interface: str, names: tuple[str, ...]) -> np.ndarray
                                relative_tolerance=RTOL, output=list(names), record_events=False,
                                set_stop_time=False)
     np.testing.assert_allclose(result["time"], GRID, rtol=0, atol=1e-12)
-    return np.array([result[n] for n in names]).T
+    return np.column_stack([result[n] for n in names])  # an FMI 3.0 array adds a column per element
 
 
 @pytest.mark.parametrize("interface", ["ModelExchange", "CoSimulation"])
@@ -90,7 +90,7 @@ def _pythonfmu3_run(path: Path) -> dict:
         plant.reset({"increment": 2.0, "input": 1.0})
         plant.set_inputs({"int32": -4, "int64": 2**40, "boolean": 0, "enumeration": 3, "float64": 0.5})
         out["changed"] = _run(plant)
-    out["expected"] = _reference(path, "CoSimulation", ("output",))
+    out["expected"] = _reference(path, "CoSimulation", ("output", "vector"))
     return out
 
 
@@ -100,8 +100,8 @@ def test_pythonfmu3_cs_fmu(gemseo_fmus: dict[str, Path]) -> None:
     r = in_fresh_process(_pythonfmu3_run, gemseo_fmus["FMU3Model"])
     if "skip" in r:
         pytest.skip(f"FMU3Model (PythonFMU3, runs inside the host Python) cannot run here: {r['skip']}")
-    # scalar numeric variables only: the String input and the 5-vector output are listed but not exchanged
-    assert r["meta"] == ("3.0", "CoSimulation", ("output",),
+    # numeric variables: the String input is listed but not exchanged, the 5-vector output element by element
+    assert r["meta"] == ("3.0", "CoSimulation", ("output", *(f"vector[{i}]" for i in range(1, 6))),
                          {"input", "int32", "int64", "float64", "boolean", "enumeration"}, (5,))
     # output := 3 + increment*input at initialization, then += increment per doStep
     np.testing.assert_array_equal(r["changed"][[0, -1], 0], [5.0, 5.0 + 2.0 * 100])

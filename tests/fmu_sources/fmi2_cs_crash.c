@@ -1,8 +1,11 @@
 /* A tiny FMI 2.0 Co-Simulation FMU that dies of a real segmentation fault, for the IsolatedPlant tests.
  *   x' = u (explicit Euler inside doStep, exact for constant u), output x;
  *   doStep from a time t >= crash_time (fixed parameter, default 5) first logs "crashing at t = ..." and then
- *   writes through a NULL pointer the compiler cannot see (so it is a SIGSEGV, not a compile-time trap).
- * Value references: 0 x (output), 1 u (input), 2 crash_time (parameter). canGetAndSetFMUstate="false".
+ *   writes through a NULL pointer the compiler cannot see (so it is a SIGSEGV, not a compile-time trap);
+ *   doStep from a time t >= stop_time (fixed parameter, default 1e300) asks to terminate: fmi2Discard, with
+ *   fmi2Terminated true and fmi2LastSuccessfulTime t.
+ * Value references: 0 x (output), 1 u (input), 2 crash_time, 3 stop_time (parameters).
+ * canGetAndSetFMUstate="false".
  */
 #include <stdlib.h>
 #include <string.h>
@@ -10,16 +13,18 @@
 #include "fmi2Functions.h"
 
 typedef struct {
-    double time, x, u, crash_time;
+    double time, x, u, crash_time, stop_time;
+    int terminated;
     volatile int *nowhere;   /* NULL, set at run time */
     fmi2CallbackFunctions cb;
     char name[64];
 } Model;
 
 #define M ((Model *)c)
-enum { VR_X = 0, VR_U, VR_CRASH_TIME, NR };
+enum { VR_X = 0, VR_U, VR_CRASH_TIME, VR_STOP_TIME, NR };
 
-static void start(Model *m) { m->time = 0; m->x = 0; m->u = 1; m->crash_time = 5; m->nowhere = NULL; }
+static void start(Model *m) { m->time = 0; m->x = 0; m->u = 1; m->crash_time = 5; m->stop_time = 1e300; m->terminated = 0;
+                              m->nowhere = NULL; }
 
 static fmi2Status bad_vr(fmi2Component c, fmi2ValueReference vr) {
     M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Error, "logStatusError",
@@ -60,6 +65,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
             case VR_X: v[k] = M->x; break;
             case VR_U: v[k] = M->u; break;
             case VR_CRASH_TIME: v[k] = M->crash_time; break;
+            case VR_STOP_TIME: v[k] = M->stop_time; break;
             default: return bad_vr(c, vr[k]);
         }
     }
@@ -71,6 +77,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
             case VR_X: M->x = v[k]; break;
             case VR_U: M->u = v[k]; break;
             case VR_CRASH_TIME: M->crash_time = v[k]; break;
+            case VR_STOP_TIME: M->stop_time = v[k]; break;
             default: return bad_vr(c, vr[k]);
         }
     }
@@ -127,6 +134,10 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
         M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Warning, "logAll", "crashing at t = %g", t);
         *M->nowhere = 1;   /* SIGSEGV */
     }
+    if (t >= M->stop_time) {
+        M->terminated = 1;
+        return fmi2Discard;
+    }
     M->x += h * M->u;
     M->time = t + h;
     return fmi2OK;
@@ -136,13 +147,15 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *v)
     (void)c; (void)s; (void)v; return fmi2Discard;
 }
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *v) {
-    (void)c; (void)s; (void)v; return fmi2Discard;
+    if (s == fmi2LastSuccessfulTime) { *v = M->time; return fmi2OK; }
+    return fmi2Discard;
 }
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *v) {
     (void)c; (void)s; (void)v; return fmi2Discard;
 }
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *v) {
-    (void)c; (void)s; (void)v; return fmi2Discard;
+    if (s == fmi2Terminated) { *v = M->terminated ? fmi2True : fmi2False; return fmi2OK; }
+    return fmi2Discard;
 }
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *v) {
     (void)c; (void)s; (void)v; return fmi2Discard;
