@@ -7,7 +7,9 @@ instantiated FMU each, reused (fmpy through `fmu_instance=`); the same CVode set
 abstol = rtol, max_step = stop / 50, fmpy's cap); an output every `--step` min; constant input q; both
 record all outputs. The master also times the plant and the controller per step and keeps those columns.
 Reported per length: seconds, microseconds per step, master / fmpy, and per-step growth against the first
-length. Lengths run in increasing order, each once (the longest one takes minutes).
+length, in the process's CPU time (`time.process_time`: CVode and the FMU run in this process, and other
+processes on a shared machine do not count) with the wall times beside. Lengths run in increasing order,
+each once (the longest one takes minutes).
 
     python benchmarks/long_run.py [--lengths 10000,100000,1000000] [--step 0.01] [--json FILE]
 """
@@ -59,28 +61,29 @@ def main(argv: list[str] | None = None) -> dict:
             stop = n * args.step
             if i:
                 fmu.reset()  # simulate_fmu initializes the instance it is given and leaves it terminated
-            t0 = time.perf_counter()
+            c0, w0 = time.process_time(), time.perf_counter()
             ref = fmpy.simulate_fmu(unzipdir, fmu_instance=fmu, model_description=md, stop_time=stop,
                                     output_interval=args.step, relative_tolerance=args.rtol,
                                     start_values=inputs)
-            t_fmpy = time.perf_counter() - t0
+            t_fmpy, wall_fmpy = time.process_time() - c0, time.perf_counter() - w0
             with FMUPlant(path, rtol=args.rtol, atol=args.rtol, max_step=stop / 50) as plant:
-                t0 = time.perf_counter()
+                c0, w0 = time.process_time(), time.perf_counter()
                 res = run_closed_loop(plant, ConstantInput(inputs), sample_time=args.step, n_steps=n)
-                t_master = time.perf_counter() - t0
+                t_master, wall_master = time.process_time() - c0, time.perf_counter() - w0
             difference = max(float(np.max(np.abs(res.output(name) - ref[name]))) for name in plant.output_names)
-            rows.append({"steps": n, "fmpy_s": t_fmpy, "master_s": t_master, "ratio_master_over_fmpy":
-                         t_master / t_fmpy, "master_us_per_step": 1e6 * t_master / n,
-                         "fmpy_us_per_step": 1e6 * t_fmpy / n, "rows": len(ref), "max_abs_difference": difference})
+            rows.append({"steps": n, "fmpy_cpu_s": t_fmpy, "master_cpu_s": t_master, "fmpy_wall_s": wall_fmpy,
+                         "master_wall_s": wall_master, "ratio_master_over_fmpy": t_master / t_fmpy,
+                         "master_us_per_step": 1e6 * t_master / n, "fmpy_us_per_step": 1e6 * t_fmpy / n,
+                         "rows": len(ref), "max_abs_difference": difference})
             del ref, res
             r = rows[-1]
             r["master_growth"] = r["master_us_per_step"] / rows[0]["master_us_per_step"]
             r["fmpy_growth"] = r["fmpy_us_per_step"] / rows[0]["fmpy_us_per_step"]
-            print(f"{n:>9} steps: fmpy {t_fmpy:8.2f} s ({r['fmpy_us_per_step']:6.1f} us/step), master "
+            print(f"{n:>9} steps, CPU time: fmpy {t_fmpy:8.2f} s ({r['fmpy_us_per_step']:6.1f} us/step), master "
                   f"{t_master:8.2f} s ({r['master_us_per_step']:6.1f} us/step), master/fmpy "
                   f"{r['ratio_master_over_fmpy']:.3f} (goal <= 1.05), per-step growth master "
-                  f"{r['master_growth']:.3f} (goal <= 1.1) fmpy {r['fmpy_growth']:.3f}; outputs differ by "
-                  f"{difference:.1e}", flush=True)
+                  f"{r['master_growth']:.3f} (goal <= 1.1) fmpy {r['fmpy_growth']:.3f}; wall: fmpy "
+                  f"{wall_fmpy:.2f} s, master {wall_master:.2f} s; outputs differ by {difference:.1e}", flush=True)
     finally:
         fmu.terminate()
         fmu.freeInstance()
