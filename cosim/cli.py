@@ -154,9 +154,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if partial is None:
             raise
         write_outputs_csv(partial, out)
-        if isinstance(e, SimulationError):  # main says why (exit 1); here: what was kept
-            print(f"cosim simulate: wrote the {len(partial.time)} rows up to t={partial.time[-1]:g} to {out}",
-                  file=sys.stderr)
+        if isinstance(e, SimulationError):  # main prints it (exit 1), with what was kept, on one line
+            raise SimulationError(f"{e}; the {len(partial.time)} rows up to t={partial.time[-1]:g} are in "
+                                  f"{out}") from e
         raise
     finally:
         plant.close()

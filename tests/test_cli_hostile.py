@@ -106,8 +106,8 @@ def test_closed_stdout_ends_quietly(cstr_fmu: Path) -> None:
 def test_native_crash_is_a_run_failure(crash_fmu: Path, tmp_path: Path) -> None:
     """The FMU segfaults at t = 5: cosim simulate (FMU in a worker process) exits 1 naming the signal."""
     out = cosim("simulate", crash_fmu, "--stop-time", "8", "--step", "1", "--out", tmp_path / "x.csv")
-    one_line(out, 1, "crash.fmu: the FMU worker process", "SIGSEGV", "at t=5.0")
-    assert list(tmp_path.iterdir()) == []
+    one_line(out, 1, "crash.fmu: the FMU worker process", "SIGSEGV", "at t=5.0", "the 6 rows up to t=5 are in")
+    assert [float(r[1]) for r in list(csv.reader(open(tmp_path / "x.csv")))[1:]] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
     ok = cosim("--quiet", "simulate", crash_fmu, "--stop-time", "4", "--step", "1", "--in-process",
                "--out", tmp_path / "x.csv")
     assert ok.returncode == 0, ok.stderr

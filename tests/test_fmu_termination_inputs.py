@@ -75,7 +75,8 @@ def test_an_fmu_error_is_exit_1_with_the_rows_before_it(c3_fmus, tmp_path, capsy
                  "--start", "fail_at=5", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1
-    assert "fail_at reached" in err and "wrote the 5 rows up to t=4" in err
+    assert "fail_at reached" in err and "the 5 rows up to t=4 are in" in err
+    assert len(err.strip().splitlines()) == 1
     _, ours = read_csv(out)
     np.testing.assert_array_equal(ours[:, 0], [0, 1, 2, 3, 4])  # the step from 4 failed
     with FMUPlant(c3_fmus["counter"], interface=interface, start_values={"fail_at": 5}) as plant:
