@@ -107,9 +107,9 @@ CAUSALITIES = ("input", "output", "parameter", "calculatedParameter", "structura
 def describe(path: str | os.PathLike, *, everything: bool = False, causalities: Sequence[str] = ()) -> str:
     """FMI version, interfaces, platforms and the variables table of an FMU, as text for `cosim info`.
 
-    The table lists the interface by default (inputs, outputs, parameters and the continuous states), every
-    variable with `everything`, or those of the given `causalities`. Reads only the model description (after
-    the same archive checks as `FMUPlant`); nothing is extracted.
+    The table lists the interface by default (inputs, outputs, parameters and the continuous states, marked in
+    their description), every variable with `everything`, or those of the given `causalities`. Reads only the
+    model description (after the same archive checks as `FMUPlant`); nothing is extracted.
     """
     path = Path(path)
     unknown = [c for c in causalities if c not in CAUSALITIES]
@@ -143,9 +143,9 @@ def describe(path: str | os.PathLike, *, everything: bool = False, causalities: 
         shown = [v for v in infos if v.name in states or v.causality in ("input", "output", "parameter",
                                                                           "structuralParameter")]
     header = ("name", "causality", "variability", "type", "start", "unit", "description")
-    rows = [(v.name, v.causality + (" (state)" if v.name in states else ""), v.variability,
-             v.type + (str(list(v.shape)) if v.shape else ""), v.start if v.start is not None else "", v.unit,
-             v.description) for v in shown]
+    rows = [(v.name, v.causality, v.variability, v.type + (str(list(v.shape)) if v.shape else ""),
+             v.start if v.start is not None else "", v.unit,
+             f"{v.description} (continuous state)".lstrip() if v.name in states else v.description) for v in shown]
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header) - 1)]
     for row in (header, *rows):
         lines.append("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
