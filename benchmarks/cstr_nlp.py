@@ -113,7 +113,7 @@ def warm_stats(results: list[Result]) -> dict:
     """
     def pick(key: str) -> np.ndarray:
         return np.concatenate([r.diagnostics[key][1:] for r in results])
-    solve, step = 1e3 * pick("solve_time"), 1e3 * pick("controller_time")
+    solve, step = 1e3 * pick("solve_time"), 1e3 * pick("online_latency")
     return {"solve_ms_median": float(np.median(solve)), "solve_ms_max": float(np.max(solve)),
             "step_ms_median": float(np.median(step)), "step_ms_max": float(np.max(step)),
             "iterations_median": float(np.median(pick("iterations"))), "n_warm": int(solve.size),

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
         t0 = time.perf_counter()
         res = run_closed_loop(plant, controller, sample_time=1.0, n_steps=args.steps)
         wall = time.perf_counter() - t0
-        inside = float(np.sum(res.diagnostics["plant_time"]) + np.sum(res.diagnostics["controller_time"]))
+        inside = float(np.sum(res.diagnostics["plant_time"]) + np.sum(res.diagnostics["online_latency"]))
         overheads.append((wall - inside) / args.steps)
         return np.array([res.output(n)[-1] for n in CHECKED])
 

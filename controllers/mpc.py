@@ -62,6 +62,10 @@ class MPC:
         return {"formulation": self.name, "N": pb.N, "h": pb.h, "rho": pb.rho, "solver": asdict(pb.solver),
                 "casadi_openblas_threads": self.ocp.blas_threads}
 
+    def Ltr(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The tracking stage cost Ltr(x, u) of (10)/(11g) (the formulation's own, else the problem's)."""
+        return float(self._Ltr(x, u))
+
     def reset(self) -> None:
         """Forget the recursion state and the warm start: the next call is a k = 0 solve without (11g)."""
         self._guess: Iterate | None = self._start  # warm start of the next solve: the shifted plan

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Mapping, Sequence
+from typing import Callable, Literal, Mapping, NamedTuple, Sequence
 
 import casadi as ca
 import numpy as np
@@ -194,6 +194,16 @@ class Plan:
     lambda_sc: float
 
 
+class Transcription(NamedTuple):
+    """The NLP's symbols: variables w, parameters p = (x_k, (11g) data), the x_k part, objective f, constraints g."""
+
+    w: ca.SX | ca.MX
+    p: ca.SX | ca.MX
+    x_k: ca.SX | ca.MX
+    f: ca.SX | ca.MX
+    g: ca.SX | ca.MX
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What IPOPT reported for one solve: status string, success by the policy, iterations, wall time [s]."""
@@ -365,6 +375,7 @@ class CollocationOCP:
             b.con(g_sc, -np.inf, 0.0, ["(11g)"])  # upper bound set to +inf when (11g) is dropped (k = 0)
             obj += pb.rho * S
         nlp = {"x": ca.vertcat(*b.w), "p": ca.vertcat(x_k, sc_data), "f": obj, "g": ca.vertcat(g_sparse, g_sc)}
+        self.transcription = Transcription(nlp["x"], nlp["p"], x_k, nlp["f"], nlp["g"])
         return b, nlp, g_sparse, g_sc, V, Lec_sum, ca.sumsqr(z - pb.x_ss)
 
     def _solvers(self, nlp: dict, g_sparse: ca.SX, g_sc: ca.SX) -> tuple[ca.Function, ca.Function]:
@@ -391,6 +402,10 @@ class CollocationOCP:
         """(lbw, ubw, lbg, ubg) as IPOPT gets them at k >= 1 (at k = 0 `solve` lifts (11g), the last row)."""
         return self._lbw.copy(), self._ubw.copy(), self._lbg.copy(), self._ubg.copy()
 
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} of the controller's model: one Radau element of length h from x under the held input u."""
+        return np.asarray(self._step(x, u, self.problem.p)[0]).ravel()
+
     def input_indices(self) -> np.ndarray:
         """Where v_0 ... v_{N-1} sit in w: an (N, nu) index array."""
         return self._iw[:, :self.nu]
@@ -399,6 +414,13 @@ class CollocationOCP:
         """NLP parameters: x_k, then (V_{k-1}, Ltr(x_{k-1}, u_{k-1})) for eMPC-sc (zeros when dropped)."""
         x = np.asarray(x, dtype=float)
         return np.concatenate([x, (0.0, 0.0) if sc is None else sc]) if self.formulation.stabilizing else x
+
+    def upper_g(self, sc: tuple[float, float] | None) -> np.ndarray:
+        """The constraints' upper bounds of a solve with (11g) data sc; None lifts (11g) (k = 0)."""
+        ubg = self._ubg.copy()
+        if self._g_sc is not None and sc is None:
+            ubg[self._g_sc] = np.inf
+        return ubg
 
     def _element(self, u: np.ndarray, Zc: np.ndarray) -> np.ndarray:
         """One element block of w: [v, vec(Zc), the smallest slacks satisfying the soft bounds]."""
@@ -466,10 +488,7 @@ class CollocationOCP:
 
         Returns IPOPT's outcome and the decoded final iterate; the caller must not apply a failed one.
         """
-        ubg = self._ubg.copy()
-        if self._g_sc is not None and sc is None:
-            ubg[self._g_sc] = np.inf  # (11g) left out at k = 0
-        p = self.params(x, sc)
+        ubg, p = self.upper_g(sc), self.params(x, sc)
         solver = self.cold_solver if cold else self.solver
         t0 = time.perf_counter()
         out = solver(x0=guess.w, lam_x0=guess.lam_x, lam_g0=guess.lam_g, p=p,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import bisect
 import time as wallclock
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
@@ -17,6 +17,7 @@ from cosim.disturbances import Realization
 from cosim.errors import ControllerError, OptionError, TerminationRequested, VariableError
 from cosim.plants.base import Plant
 from cosim.results import Result, ResultWriter
+from cosim.timing import BackgroundController, Timing
 from cosim.variables import check_names
 
 
@@ -164,11 +165,14 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     disturbances: Realization | None = None, substeps: int = 1,
                     start_values: Mapping[str, float] | None = None, reset: bool = True,
                     out_dir: str | Path | None = None, manifest: Mapping[str, Any] | None = None,
-                    progress: ProgressCallback | None = None) -> Result:
+                    progress: ProgressCallback | None = None, timing: Timing | str | None = None) -> Result:
     """Run K = n_steps sampling intervals of `plant` under `controller` and return the Result.
 
-    At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) until t_{k+1}, then add
-    the state disturbance w_k. With `out_dir`, rows are written as the run goes (see ResultWriter).
+    At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) from t_k + its delay (`timing`,
+    cosim.timing) until t_{k+1}, then add the state disturbance w_k. A controller with a background call
+    (BackgroundController) is prepared before t_0 and gets its background call after each u_k is applied.
+    Per step: online_latency and background_time [wall s], applied_delay [model time] and, unless ideal,
+    deadline_met. With `out_dir`, rows are written as the run goes (see ResultWriter).
     When the plant raises TerminationRequested the run ends there: the Result holds the completed steps and
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
@@ -176,6 +180,11 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     if not isinstance(n_steps, int) or n_steps < 0:
         raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
     timebase = TimeBase(float(sample_time), substeps)
+    timing = Timing.of(timing)
+    background = isinstance(controller, BackgroundController)
+    if timing.mode == "advanced-step" and not background:
+        raise OptionError(f"timing 'advanced-step' needs a controller with prepare/background/drop_background "
+                          f"(e.g. controllers.advanced_step.AdvancedStepMPC); {type(controller).__name__} has none")
     w = disturbances if disturbances is not None else Realization.none(n_steps)
     _check_wiring(plant, controller, w, n_steps)
     u_names = tuple(controller.input_names)
@@ -188,7 +197,13 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     if reset:
         plant.reset(start_values, start_time=timebase.start_time)
     controller.reset()
+    prepare_time = None
+    if background:  # the first solve, made before the plant starts
+        t0 = wallclock.perf_counter()
+        controller.prepare(timebase.start_time, plant.get_outputs(y_names) if y_names else np.zeros(0))
+        prepare_time = wallclock.perf_counter() - t0
     meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
+                timing=asdict(timing), prepare_time=prepare_time,
                 start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
                 fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
                 controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
@@ -210,6 +225,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
 
     # everything that does not change from step to step, looked up once
     additive = [(i, w.inputs[name]) for i, name in enumerate(u_names) if name in w.additive_inputs]
+    wall_sample = timebase.sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
+    real_time = timing.mode != "ideal"
     d_input_cols = [w.inputs[n] for n in d_inputs]
     d_cols = [w.states[n] for n in w.states] + [w.inputs[n] for n in w.additive_inputs] + list(w.parameters.values())
     parameter_cols = list(w.parameters.items())
@@ -231,7 +248,9 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
             y = get_outputs(y_names) if y_names else no_measurement
             t0 = perf_counter()
             u, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
-            diag["controller_time"] = perf_counter() - t0
+            latency = perf_counter() - t0
+            delay = 0 if k == 0 else timing.delay_ticks(latency, timebase.tick, substeps)
+            diag["online_latency"], diag["applied_delay"] = latency, delay * timebase.tick
             u_applied = u.tolist()
             for i, wi in additive:
                 u_applied[i] += float(wi[k])
@@ -244,8 +263,14 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
             t1 = perf_counter()
             if parameter_cols:
                 plant.set_parameters({n: float(v[k]) for n, v in parameter_cols})
+            first = k * substeps + 1
+            if delay:  # u_{k-1} is held until the controller's input arrives; disturbances act from t_k
+                if d_input_cols:
+                    set_inputs({n: values[n] for n in d_inputs})
+                for n in range(first, first + delay):
+                    advance(timebase.at(n))
             set_inputs(values)
-            for n in range(k * substeps + 1, (k + 1) * substeps + 1):
+            for n in range(first + delay, (k + 1) * substeps + 1):
                 advance(timebase.at(n))
             if state_cols:
                 x = plant.get_state()
@@ -253,6 +278,16 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     x[i] += wk[k]
                 plant.set_state(x)
             diag["plant_time"] = perf_counter() - t1
+            if background:
+                t2, final = perf_counter(), k == n_steps - 1
+                diag.update(controller.background(k, t_k, final) or {})
+                diag["background_time"] = perf_counter() - t2
+                if real_time:  # the background work starts once the online call is done; its result is due at t_k+1
+                    diag["deadline_met"] = final or diag["background_time"] <= wall_sample - latency
+                    if not diag["deadline_met"] and timing.mode == "advanced-step":
+                        controller.drop_background()
+            elif real_time:
+                diag["deadline_met"] = latency <= wall_sample
             d_row = [col[k] for col in d_cols]
             applied.append(applied_row)
             dists.append(d_row)

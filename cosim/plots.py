@@ -136,7 +136,7 @@ def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: 
 
 def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -> None:
     """Bars of the solver's wall time per step, failed solves (fallback inputs) marked in red."""
-    solve = diag.get("solve_time", diag.get("controller_time"))
+    solve = diag.get("solve_time", diag.get("online_latency"))
     if solve is not None:
         solve = np.asarray(solve, dtype=float)
         ax.bar(tk, solve, width=0.8 * (tk[1] - tk[0] if len(tk) > 1 else 1.0), label="solve time")

@@ -1,0 +1,172 @@
+"""`AdvancedStepMPC`: any formulation, eMPC-sc (11) included, solved in the background at the predicted state.
+
+Zavala & Biegler (2009): after u_k is applied, predict x_hat_{k+1} with the controller's model (one Radau
+element), solve the NLP there warm (the (11g) data V_k, Ltr(x_k, u_k) are known by then) and factorize its
+barrier KKT system (controllers.sensitivity). When x_{k+1} is measured, the online call only corrects:
+u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0. The V recursion (10) runs on the applied
+plan: the solution moved to the measured state by the same sensitivity, with the applied input in v_0.
+The master (cosim.master, timing "advanced-step") times the background call against the next sample.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import numpy as np
+
+from controllers.formulations import Formulation
+from controllers.mpc import MPC
+from controllers.ocp import Iterate, IterationCallback, OCPProblem, Outcome, Plan
+from controllers.sensitivity import BarrierKKT, KKTFactorization
+from cosim.errors import ControllerError
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A background result: the plan solved at x_hat, its KKT factorization, the gain K (nu x nx), IPOPT's outcome.
+
+    `sc`: the (11g) data the NLP was solved with (None at k = 0).
+    """
+
+    x_hat: np.ndarray
+    plan: Plan
+    factorization: KKTFactorization | None
+    K: np.ndarray
+    outcome: Outcome
+    sc: tuple[float, float] | None
+
+
+class AdvancedStepMPC(MPC):
+    """Advanced-step NMPC of one formulation (module docstring); a BackgroundController for cosim.master.
+
+    Same arguments as MPC. A background solve that fails, or comes after the deadline (`drop_background`),
+    leaves the last applied plan shifted by one element, corrected with its own gain K (flagged "fallback").
+    Diagnostics per step: the online update (du_sensitivity = K dx, clipped), the NLP behind the input
+    (status, iterations, solve_time, factor_time), and from the background call the applied plan's V,
+    objective, S and descent_margin of (10)-(11g), predictions included.
+    """
+
+    def __init__(self, problem: OCPProblem, formulation: Formulation, *,
+                 safe_input: np.ndarray | None = None, descent_tol: float | None = None,
+                 measurements: Sequence[str] | None = None, start: Iterate | None = None,
+                 iteration_callback: IterationCallback | None = None) -> None:
+        options = {} if descent_tol is None else {"descent_tol": descent_tol}
+        super().__init__(problem, formulation, safe_input=safe_input, measurements=measurements, start=start,
+                         iteration_callback=iteration_callback, **options)
+        self.kkt = BarrierKKT(self.ocp)
+        self._u_rows = self.ocp.input_indices()[0]
+
+    @property
+    def manifest(self) -> dict:
+        return {**super().manifest, "controller": "advanced-step", "sensitivity": "barrier KKT, scipy splu"}
+
+    @property
+    def prepared(self) -> Prepared | None:
+        """The background result the next online call will correct (None before `prepare`, after a drop)."""
+        return self._prepared
+
+    def reset(self) -> None:
+        """Forget the background result and the applied plan as well (the next run starts with `prepare`)."""
+        super().reset()
+        self._prepared: Prepared | None = None
+        self._last: Prepared | None = None   # the background result the last corrected input came from
+        self._applied: tuple[np.ndarray, np.ndarray, np.ndarray, Plan] | None = None  # x_k, u_k, dx, base plan
+        self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
+
+    def prepare(self, t: float, y: np.ndarray) -> None:
+        """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
+        x = self._measured(y)
+        guess, cold = (self._guess, False) if self._guess is not None else (self.ocp.cold_guess(x), True)
+        self._prepared = self._solve_at(x, guess, None, cold)
+        if self._prepared.factorization is None:
+            raise ControllerError(f"AdvancedStepMPC {self.name!r}: the first solve at x_0 failed "
+                                  f"({self._prepared.outcome.status}); there is no plan to start from")
+
+    def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Online: u = clip(u_0* + K (x - x_hat)) from the background result, or the shifted plan when it is missing."""
+        x = self._measured(y)
+        self._check_sampling(t)
+        pb, prep = self.ocp.problem, self._prepared
+        if prep is not None and prep.factorization is not None:
+            base = self._last = prep
+            u_ref, x_ref, plan, fallback = prep.plan.u[0], prep.x_hat, prep.plan, False
+        elif self._applied_last is None or self._last is None:
+            raise ControllerError(f"AdvancedStepMPC {self.name!r}: control(k={k}) before prepare()")
+        else:  # the background NLP failed or missed its deadline: the applied plan shifted, with its own gain
+            base = self._last
+            plan = self.ocp.decode(self.ocp.shift(self._applied_last.iterate), self._applied_last.x[1])
+            u_ref, x_ref, fallback = plan.u[0], plan.x[0], True
+        outcome = prep.outcome if prep is not None else Outcome("deadline_missed", False, 0, math.nan)
+        dx = x - x_ref
+        du = base.K @ dx
+        u = np.clip(u_ref + du, pb.u_lb, pb.u_ub)
+        self._applied = (x, u, np.zeros_like(dx) if fallback else dx, plan)
+        self._prepared = None
+        self._t_prev = t
+        return u.copy(), {"status": outcome.status, "success": outcome.success, "fallback": fallback,
+                          "iterations": outcome.iterations, "solve_time": outcome.solve_time, "cold": False,
+                          "factor_time": math.nan if fallback else base.factorization.factor_time,
+                          "du_sensitivity": float(np.max(np.abs(du))) if du.size else 0.0,
+                          "clipped": bool(np.any(u != u_ref + du))}
+
+    def background(self, k: int, t: float, final: bool) -> dict:
+        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + 1."""
+        if self._applied is None:
+            raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
+        x, u, dx, plan = self._applied
+        applied = self._applied_last = self._applied_plan(x, u, dx, plan)
+        V_prev, sc_prev = self._V, self._sc_of_step()
+        d = self._diagnostics(Outcome("", True, 0, 0.0), applied, V_prev, sc_prev)
+        d = {key: d[key] for key in d if key not in ("status", "success", "fallback", "iterations", "solve_time")}
+        self._V, self._Ltr_prev = applied.V, float(self._Ltr(x, u))
+        if not final:
+            sc = (self._V, self._Ltr_prev) if self.formulation.stabilizing else None
+            self._prepared = self._solve_at(self.ocp.predict(x, u), self.ocp.shift(applied.iterate), sc, False)
+        return d
+
+    def drop_background(self) -> None:
+        """The background result came after its deadline: the next input comes from the shifted applied plan."""
+        self._prepared = None
+
+    def _sc_of_step(self) -> tuple[float, float] | None:
+        """The (11g) data the current step was certified against: (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None at k = 0."""
+        return (self._V, self._Ltr_prev) if self._V is not None else None
+
+    def _applied_plan(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, plan: Plan) -> Plan:
+        """The plan moved to the measured state by the sensitivity (first order), with the applied input as v_0."""
+        w = plan.iterate.w.copy()
+        if self._last is not None and self._last.factorization is not None and np.any(dx):
+            try:
+                w += self._last.factorization.dw(dx)
+            except ControllerError:
+                pass  # an ill-conditioned solve leaves the unmoved plan; V is then that of the base plan
+        w[self._u_rows] = u
+        return self.ocp.decode(replace(plan.iterate, w=w), x)
+
+    def _solve_at(self, x_hat: np.ndarray, guess: Iterate, sc: tuple[float, float] | None,
+                  cold: bool) -> Prepared:
+        """Solve at x_hat and factorize there. Without a factorization (IPOPT failed, or the KKT system is singular
+        or ill-conditioned) the result is not usable: the next input falls back on the applied plan."""
+        outcome, plan = self.ocp.solve(x_hat, guess, sc, cold=cold)
+        fac, K = None, np.zeros((self.ocp.nu, self.ocp.nx))
+        if outcome.success:
+            try:
+                fac = self.kkt.factorize(plan.iterate, self.ocp.params(x_hat, sc), self.ocp.upper_g(sc))
+                K = fac.gain(self._u_rows)
+            except ControllerError as e:
+                fac, outcome = None, replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
+        return Prepared(x_hat, plan, fac, K, outcome, sc)
+
+    def _measured(self, y: np.ndarray) -> np.ndarray:
+        x = np.asarray(y, dtype=float).reshape(-1)
+        if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
+            raise ControllerError(f"AdvancedStepMPC {self.name!r}: measurement {x} must be {self.ocp.nx} finite "
+                                  f"values ordered as {self.measurement_names}")
+        return x
+
+    def _check_sampling(self, t: float) -> None:
+        h = self.ocp.problem.h
+        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
+            raise ControllerError(f"AdvancedStepMPC {self.name!r}: called at t={t} after t={self._t_prev}; the "
+                                  f"sampling interval must equal the element length h={h}")

@@ -1,0 +1,134 @@
+"""NLP sensitivity dw/dx_k of a solved CollocationOCP from IPOPT's barrier KKT system at its final iterate.
+
+The advanced-step controller (controllers.advanced_step) solves the OCP at a predicted state and corrects
+the first input with this sensitivity when the measurement arrives (Zavala & Biegler 2009; docs/advanced_step.md).
+The system is the one IPOPT's last Newton step factorized, with the bound terms of the barrier kept:
+
+    [ H + Sigma_w    J^T ] [dw  ]     [ d(grad_w L)/dx_k ]
+    [ Sigma_g J      -I_s] [dlam] = - [ Sigma_g dg/dx_k  ] dx_k
+
+H: Hessian of L = f + lam_g'g; Sigma_w = z_L/(w - l) + z_U/(u - w) per bounded variable; inequality rows
+(with slack s) scaled by Sigma_g = z_L/(g - lbg) + z_U/(ubg - g) and -I_s on their multipliers, equality rows
+plain (Sigma_g = 1, no -I). A fixed-active-set system instead (multipliers thresholded) is degenerate on the
+flat economic optima and was measured to make the update worse than none (docs/notes/advanced_step.md).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from controllers.ocp import CollocationOCP, Iterate
+from cosim.errors import ControllerError
+
+BOUND_RELAX = 1e-8     # IPOPT's bound_relax_factor: its bounds sit this far (relative) outside the given ones
+RESIDUAL_TOL = 1e-8    # largest accepted ||M d - b|| / ||b|| of a solve, after one step of iterative refinement
+
+
+def _csc(dm: ca.DM) -> sp.csc_matrix:
+    """A casadi sparse matrix as scipy CSC (casadi stores column-compressed too)."""
+    s = dm.sparsity()
+    return sp.csc_matrix((np.asarray(dm.nonzeros(), dtype=float), s.row(), s.colind()), shape=dm.shape)
+
+
+class BarrierKKT:
+    """The derivative functions of the KKT system of one OCP, built once; `factorize` at each solution.
+
+    Uses the warm IPOPT instance's Hessian of the Lagrangian and the OCP's constraint Jacobian, plus the
+    cross derivatives with respect to x_k (the only parameters the sensitivity is taken for).
+    """
+
+    def __init__(self, ocp: CollocationOCP) -> None:
+        if not ocp.solver.has_function("nlp_hess_l"):
+            raise ControllerError("BarrierKKT: the OCP has no exact Hessian (a quasi-Newton approximation is in "
+                                  "use), so its KKT sensitivity is not available")
+        self.ocp = ocp
+        self._hess = ocp.solver.get_function("nlp_hess_l")
+        self._jac = ocp.solver.get_function("nlp_jac_g")
+        tr = ocp.transcription
+        lam_g = type(tr.w).sym("lam_g", ocp.n_g)
+        lagrangian = tr.f + ca.dot(lam_g, tr.g)
+        self._cross = ca.Function("kkt_cross", [tr.w, tr.p, lam_g],
+                                  [ca.jacobian(ca.gradient(lagrangian, tr.w), tr.x_k), ca.jacobian(tr.g, tr.x_k)])
+        _, _, lbg, ubg = ocp.bounds()
+        self._eq = lbg == ubg
+
+    def factorize(self, it: Iterate, p: np.ndarray, ubg: np.ndarray | None = None) -> "KKTFactorization":
+        """LU of the barrier KKT matrix at the primal-dual point `it` with NLP parameters p.
+
+        `ubg`: the constraint upper bounds of the solve (the k = 0 solve lifts (11g) to +inf).
+        """
+        t0 = time.perf_counter()
+        ocp = self.ocp
+        lbw, ubw, lbg, ubg0 = ocp.bounds()
+        ubg = ubg0 if ubg is None else ubg
+        H = _csc(self._hess(it.w, p, 1.0, it.lam_g))
+        H = H + sp.triu(H, 1).T                      # casadi returns the upper triangle
+        g, J = self._jac(it.w, p)
+        g, J = np.asarray(g).ravel(), _csc(J)
+        Lx, gx = (_csc(m) for m in self._cross(it.w, p, it.lam_g))
+        sigma_w = _barrier_weights(it.w, lbw, ubw, it.lam_x)
+        sigma_g = np.where(self._eq, 1.0, _barrier_weights(g, lbg, ubg, it.lam_g))
+        ineq = (~self._eq).astype(float)
+        Sg = sp.diags(sigma_g)
+        M = sp.bmat([[H + sp.diags(sigma_w), J.T], [Sg @ J, -sp.diags(ineq)]], format="csc")
+        N = sp.vstack([Lx, Sg @ gx], format="csc")
+        try:
+            lu = splu(M)
+        except RuntimeError as e:  # exactly singular
+            raise ControllerError(f"BarrierKKT: the KKT matrix ({M.shape[0]} rows) is singular at this solution: {e}")
+        return KKTFactorization(M, N, lu, ocp.n_w, time.perf_counter() - t0)
+
+
+def _barrier_weights(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """z_L/(v - lo) + z_U/(hi - v) from casadi's net multiplier (negative: lower bound, positive: upper).
+
+    Distances are floored at IPOPT's relaxation of the bound, where its iterate actually sits.
+    """
+    z_lo, z_hi = np.maximum(-lam, 0.0), np.maximum(lam, 0.0)
+    out = np.zeros_like(v)
+    for z, dist, bound in ((z_lo, v - lo, lo), (z_hi, hi - v, hi)):
+        finite = np.isfinite(bound) & (z > 0)
+        floor = BOUND_RELAX * np.maximum(1.0, np.abs(bound[finite]))
+        out[finite] += z[finite] / np.maximum(dist[finite], floor)
+    return out
+
+
+@dataclass
+class KKTFactorization:
+    """One factorized KKT system: forward sensitivities for a given dx_k and gains of chosen variables."""
+
+    M: sp.csc_matrix
+    N: sp.csc_matrix
+    lu: object
+    n_w: int
+    factor_time: float
+
+    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        """M d = b (trans "N") or M' d = b ("T"), one refinement step, residual checked (ControllerError)."""
+        A = self.M if trans == "N" else self.M.T
+        d = self.lu.solve(b, trans=trans)
+        r = b - A @ d
+        d += self.lu.solve(r, trans=trans)
+        scale = max(np.linalg.norm(b), 1e-300)
+        rel = np.linalg.norm(b - A @ d) / scale
+        if not np.isfinite(rel) or rel > RESIDUAL_TOL:
+            raise ControllerError(f"KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g} (ill-conditioned system)")
+        return d
+
+    def dw(self, dx: np.ndarray) -> np.ndarray:
+        """First-order change of the primal solution w for a change dx of x_k (one forward solve)."""
+        rhs = -(self.N @ np.asarray(dx, dtype=float))
+        return self._solve(rhs, "N")[: self.n_w]
+
+    def gain(self, rows: np.ndarray) -> np.ndarray:
+        """d w[rows] / d x_k as a (len(rows), nx) matrix by len(rows) adjoint solves: -Y' N with M'Y = E."""
+        rows = np.asarray(rows).ravel()
+        E = np.zeros((self.M.shape[0], rows.size))
+        E[rows, np.arange(rows.size)] = 1.0
+        Y = self._solve(E, "T")
+        return -np.asarray((self.N.T @ Y).T)

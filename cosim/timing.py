@@ -1,0 +1,73 @@
+"""Computation time in the loop: when the controller's input reaches the plant, and the background deadline.
+
+`ideal`: u_k is applied at t_k (the paper's tables). `delayed`: at t_k + tau_k, tau_k the measured wall time of
+the controller's call (or a fixed latency), rounded up to the master's tick, u_{k-1} held until then.
+`advanced-step`: as `delayed` for the online call, plus a background call after u_k is applied whose result
+is dropped when it is not ready by t_{k+1} (the deadline). The first input, u_0, is applied at t_0 in every mode:
+the first solve is made before the plant starts (docs/advanced_step.md).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol, runtime_checkable
+
+from cosim.errors import OptionError
+
+TimingMode = Literal["ideal", "delayed", "advanced-step"]
+MODES: tuple[str, ...] = ("ideal", "delayed", "advanced-step")
+
+
+@runtime_checkable
+class BackgroundController(Protocol):
+    """A controller that splits its work: the online `control` call and a background call after u_k is applied.
+
+    `prepare(t_0, y_0)`: the first solve, before the plant starts. `background(k, t_k, final)`: the work for
+    t_{k+1} (returns diagnostics of step k, e.g. its V); `final` when no step follows. `drop_background()`:
+    the last background result came after its deadline and must not be used.
+    """
+
+    def prepare(self, t: float, y: Any) -> None: ...
+
+    def background(self, k: int, t: float, final: bool) -> dict: ...
+
+    def drop_background(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Timing:
+    """How computation time enters the loop (module docstring).
+
+    mode: "ideal", "delayed" or "advanced-step". latency: a fixed controller latency in the model's time unit
+    for the delayed modes (None: the measured wall time of each call). time_unit: wall seconds per unit of model
+    time (60 for a model in minutes), to put measured seconds on the plant's clock.
+    """
+
+    mode: TimingMode = "ideal"
+    latency: float | None = None
+    time_unit: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise OptionError(f"timing mode {self.mode!r}; valid: {', '.join(MODES)}")
+        if self.latency is not None and not (math.isfinite(self.latency) and self.latency >= 0):
+            raise OptionError(f"timing latency={self.latency!r} must be a finite number >= 0 (model time units)")
+        if not (math.isfinite(self.time_unit) and self.time_unit > 0):
+            raise OptionError(f"timing time_unit={self.time_unit!r} must be a finite number > 0 (s per unit)")
+
+    @classmethod
+    def of(cls, timing: "Timing | str | None") -> "Timing":
+        """A Timing from itself, a mode name, or None (ideal)."""
+        if timing is None:
+            return cls()
+        return timing if isinstance(timing, Timing) else cls(mode=timing)
+
+    def delay_ticks(self, wall_seconds: float, tick: float, substeps: int) -> int:
+        """Ticks of model time between t_k and the application of u_k, for a call that took `wall_seconds`.
+
+        At most one sample: a controller busier than that applies its input at t_{k+1}, where its next call is due.
+        """
+        if self.mode == "ideal":
+            return 0
+        tau = self.latency if self.latency is not None else wall_seconds / self.time_unit
+        return min(math.ceil(tau / tick - 1e-9), substeps)

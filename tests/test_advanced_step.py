@@ -1,0 +1,132 @@
+"""The advanced-step controller: its KKT sensitivity against re-solves, and its loop against the ideal one."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers import cstr as C
+from controllers import distillation as D
+from controllers import formulations as F
+from controllers.advanced_step import AdvancedStepMPC
+from controllers.mpc import MPC
+from controllers.ocp import CollocationOCP
+from controllers.sensitivity import BarrierKKT
+from cosim.master import run_closed_loop
+from cosim.timing import Timing
+from fmus import distillation as dist
+from scenarios import cstr_common as CC
+
+
+def closed_loop_point(ocp: CollocationOCP, x0: np.ndarray, steps: int):
+    """Solve `steps` + 1 times along the model's own prediction, as the loop would: the last (x, plan, sc)."""
+    outcome, plan = ocp.solve(x0, ocp.cold_guess(x0), None, cold=True)
+    x, sc = x0, None
+    for _ in range(steps):
+        assert outcome.success
+        Ltr = float(ocp.Ltr(x, plan.u[0])) if ocp.formulation.stabilizing else 0.0
+        x, sc = ocp.predict(x, plan.u[0]), ((plan.V, Ltr) if ocp.formulation.stabilizing else None)
+        outcome, plan = ocp.solve(x, ocp.shift(plan.iterate), sc, cold=False)
+    assert outcome.success
+    return x, plan, sc
+
+
+def first_order_errors(ocp: CollocationOCP, x: np.ndarray, plan, sc, directions, steps=(1e-3, 1e-4)):
+    """|u_0(x + e d) - u_0(x) - K e d| / e per step e and direction d, u_0(x + e d) re-solved warm."""
+    fac = BarrierKKT(ocp).factorize(plan.iterate, ocp.params(x, sc), ocp.upper_g(sc))
+    K = fac.gain(ocp.input_indices()[0])
+    errors = np.zeros((len(steps), len(directions)))
+    for i, e in enumerate(steps):
+        for j, d in enumerate(directions):
+            outcome, moved = ocp.solve(x + e * d, plan.iterate, sc, cold=False)
+            assert outcome.success
+            errors[i, j] = np.max(np.abs(moved.u[0] - plan.u[0] - K @ (e * d))) / e
+    return K, errors
+
+
+@pytest.mark.parametrize("formulation", [F.stabilizing(0.5), F.economic(), F.regularized(0.5)],
+                         ids=lambda f: f.name)
+def test_cstr_gain_agrees_with_re_solves_to_first_order(formulation):
+    ocp = CollocationOCP(C.problem(N=100), formulation)
+    x, plan, sc = closed_loop_point(ocp, C.X0, steps=2)
+    assert C.problem().u_lb[0] + 0.1 < plan.u[0, 0] < C.problem().u_ub[0] - 0.1  # an interior u_0: a smooth point
+    directions = [np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.6, -0.8])]
+    K, errors = first_order_errors(ocp, x, plan, sc, directions)
+    assert np.all(np.abs(K) > 1e-3)  # u_0 does move with the state here
+    # the first-order error divided by the step falls with the step (error ~ |dx|^2): 10x less for 10x smaller,
+    # down to the re-solves' own accuracy (IPOPT tol 1e-8: about 1e-8 in u_0, i.e. 1e-4 at e = 1e-4)
+    assert np.all(errors[1] <= 0.2 * errors[0] + 1e-4), errors
+    assert np.all(errors[1] <= 2e-3 * np.max(np.abs(K))), (errors, K)
+
+
+def test_train_gain_agrees_with_re_solves_to_first_order():
+    """eMPC-sc on the 246-state train at N = 3, from the steady state with the paper's x0 blended in."""
+    ocp = CollocationOCP(D.problem(N=3, solver=D.solver_options(F.stabilizing(0.9), 300.0)),
+                         F.stabilizing(0.9, D.descent_cost))
+    x0 = D.X_SS + 0.3 * (dist.initial_state() - D.X_SS)
+    x, plan, sc = closed_loop_point(ocp, x0, steps=1)
+    rng = np.random.default_rng(3)
+    directions = [np.maximum(np.abs(x), 1e-2) * rng.standard_normal(x.size) for _ in range(2)]
+    directions = [d / np.linalg.norm(d) for d in directions]
+    K, errors = first_order_errors(ocp, x, plan, sc, directions, steps=(1e-2, 1e-3))
+    assert np.all(errors[1] <= 0.3 * errors[0] + 1e-5), errors
+    assert np.all(errors[1] <= 1e-2 * np.max(np.abs(K))), (errors, np.max(np.abs(K)))
+
+
+def test_the_update_is_clipped_into_the_input_bounds():
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    K, u0 = ctrl.prepared.K, ctrl.prepared.plan.u[0]
+    dx = 50.0 * np.sign(K[0])            # far enough that the linear update leaves [10, 20]
+    u, diag = ctrl.control(0, 0.0, C.X0 + dx)
+    assert u0[0] + K[0] @ dx > 20.0 and u[0] == 20.0 and diag["clipped"]
+
+
+@pytest.fixture(scope="module")
+def cstr_loops(cstr_fmu_file):
+    """The CSTR eMPC-sc 0.99 loop with the Table 2 noise (seed 0) as ideal MPC and as advanced-step, 1 s ticks."""
+    from cosim.plants.fmu import FMUPlant
+    plant = FMUPlant(cstr_fmu_file)
+    options = dict(sample_time=C.H, n_steps=10, disturbances=CC.noise(0), substeps=60, start_values=CC.START)
+    ideal = run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)
+    ctrl = AdvancedStepMPC(C.problem(), F.stabilizing(0.99))
+    advanced = run_closed_loop(plant, ctrl, timing=Timing("advanced-step", time_unit=60.0), **options)
+    plant.close()
+    return ideal, advanced, ctrl
+
+
+def test_advanced_step_loop_costs_within_half_a_percent_of_the_ideal_one(cstr_loops):
+    ideal, advanced, _ = cstr_loops
+    d = advanced.diagnostics
+    assert not np.any(d["fallback"]) and np.all(d["deadline_met"])
+    # k = 0 is the same NLP at the same state; later inputs are corrected predictions
+    assert advanced.input("q")[0] == pytest.approx(ideal.input("q")[0], abs=1e-8)
+    q = advanced.input("q")
+    assert np.all((q >= 10.0) & (q <= 20.0))
+    cost_ideal, cost_advanced = CC.accumulated_cost(ideal), CC.accumulated_cost(advanced)
+    assert cost_advanced == pytest.approx(cost_ideal, rel=5e-3)
+    assert cost_advanced != cost_ideal  # the noise makes the correction matter
+    np.testing.assert_allclose(d["applied_delay"], [0.0] + [1 / 60] * 9)  # a sub-millisecond update: one tick
+
+
+def test_advanced_step_V_is_the_applied_plans_own(cstr_loops):
+    """V_k (10) recomputed outside the OCP from the recorded prediction and the applied input."""
+    _, advanced, ctrl = cstr_loops
+    X, U = advanced.predictions["pred_x"], advanced.predictions["pred_u"]
+    np.testing.assert_allclose(U[:, 0, 0], advanced.input("q"), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(X[:, 0, :], np.column_stack([advanced.output(n)[:-1] for n in CC.START]), atol=1e-12)
+    V = [sum(ctrl.Ltr(X[k, i], U[k, i]) for i in range(U.shape[1])) for k in range(advanced.n_steps)]
+    np.testing.assert_allclose(advanced.diagnostics["V"], V, rtol=1e-10)
+
+
+def test_a_dropped_background_applies_the_shifted_plan_with_its_own_gain():
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    K = ctrl.prepared.K                  # the gain of the plan behind u_0
+    ctrl.control(0, 0.0, C.X0)
+    applied = ctrl.background(0, 0.0, final=False)  # the applied plan's predictions
+    ctrl.drop_background()
+    x1 = applied["pred_x"][1] + np.array([0.002, -0.001])
+    u1, diag = ctrl.control(1, 1.0, x1)
+    assert diag["fallback"] and diag["status"] == "deadline_missed"
+    expected = np.clip(applied["pred_u"][1] + K @ (x1 - applied["pred_x"][1]), 10.0, 20.0)
+    np.testing.assert_allclose(u1, expected, rtol=0, atol=1e-12)
