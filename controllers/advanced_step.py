@@ -18,7 +18,7 @@ import numpy as np
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, IterationCallback, OCPProblem, Outcome, Plan
-from controllers.sensitivity import BarrierKKT, KKTFactorization
+from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError
 
 
@@ -59,7 +59,7 @@ class AdvancedStepMPC(MPC):
 
     @property
     def manifest(self) -> dict:
-        return {**super().manifest, "controller": "advanced-step", "sensitivity": "barrier KKT, scipy splu"}
+        return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}"}
 
     @property
     def prepared(self) -> Prepared | None:

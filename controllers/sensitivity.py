@@ -4,29 +4,58 @@ The advanced-step controller (controllers.advanced_step) solves the OCP at a pre
 the first input with this sensitivity when the measurement arrives (Zavala & Biegler 2009; docs/advanced_step.md).
 The system is the one IPOPT's last Newton step factorized, with the bound terms of the barrier kept:
 
-    [ H + Sigma_w    J^T ] [dw  ]     [ d(grad_w L)/dx_k ]
-    [ Sigma_g J      -I_s] [dlam] = - [ Sigma_g dg/dx_k  ] dx_k
+    [ H + Sigma_w   (R J)^T ] [dw]     [ d(grad_w L)/dx_k ]
+    [ R J           -I_s    ] [t ] = - [ R dg/dx_k        ] dx_k,     dlam = R t
 
-H: Hessian of L = f + lam_g'g; Sigma_w = z_L/(w - l) + z_U/(u - w) per bounded variable; inequality rows
-(with slack s) scaled by Sigma_g = z_L/(g - lbg) + z_U/(ubg - g) and -I_s on their multipliers, equality rows
-plain (Sigma_g = 1, no -I). A fixed-active-set system instead (multipliers thresholded) is degenerate on the
-flat economic optima and was measured to make the update worse than none (docs/notes/advanced_step.md).
+H: Hessian of L = f + lam_g'g; Sigma_w = z_L/(w - l) + z_U/(u - w) per bounded variable; an inequality row
+(with slack s) has R = sqrt(Sigma_g), Sigma_g = z_L/(g - lbg) + z_U/(ubg - g), and -1 on the diagonal; an
+equality row R = 1 and 0. The matrix is symmetric, so one factorization serves forward and adjoint solves.
+A fixed-active-set system instead (multipliers thresholded) is degenerate on the flat economic optima and was
+measured to make the update worse than none (docs/notes/advanced_step.md). The linear solver is MKL PARDISO
+when pypardiso is installed (`pip install empc-cosim[pardiso]`), else scipy's SuperLU: 2.4 s against 20.3 s on
+the train's 20,640-row system at N = 10 (`benchmarks/kkt_solvers.py`); casadi's MUMPS Linsol returns wrong
+solutions on it without an error (relative residual 3e11).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+import weakref
+from typing import Callable
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+try:
+    import pypardiso
+except ImportError:  # the optional extra [pardiso]; SuperLU works everywhere, ten times slower on the train
+    pypardiso = None
+
 from controllers.ocp import CollocationOCP, Iterate
 from cosim.errors import ControllerError
 
 BOUND_RELAX = 1e-8     # IPOPT's bound_relax_factor: its bounds sit this far (relative) outside the given ones
 RESIDUAL_TOL = 1e-8    # largest accepted ||M d - b|| / ||b|| of a solve, after one step of iterative refinement
+LINEAR_SOLVER = "pardiso" if pypardiso is not None else "superlu"
+Solve = Callable[[np.ndarray], np.ndarray]
+
+
+def factorize_sparse(M: sp.csc_matrix, owner: object) -> Solve:
+    """The solve b -> M^-1 b of one LU factorization of M by LINEAR_SOLVER; its memory is freed with `owner`.
+
+    Raises ControllerError when M is singular.
+    """
+    try:
+        if pypardiso is None:
+            lu = splu(M)
+            return lu.solve
+        solver, A = pypardiso.PyPardisoSolver(mtype=11), M.tocsr()  # real unsymmetric: pivoting of its own
+        solver.factorize(A)
+        weakref.finalize(owner, solver.free_memory, True)
+        return lambda b: solver.solve(A, b)
+    except (RuntimeError, ValueError) as e:  # SuperLU: exactly singular; PARDISO: empty rows or a failed phase
+        raise ControllerError(f"BarrierKKT: the KKT matrix ({M.shape[0]} rows) cannot be factorized: {e}") from None
 
 
 def _csc(dm: ca.DM) -> sp.csc_matrix:
@@ -72,16 +101,13 @@ class BarrierKKT:
         g, J = np.asarray(g).ravel(), _csc(J)
         Lx, gx = (_csc(m) for m in self._cross(it.w, p, it.lam_g))
         sigma_w = _barrier_weights(it.w, lbw, ubw, it.lam_x)
-        sigma_g = np.where(self._eq, 1.0, _barrier_weights(g, lbg, ubg, it.lam_g))
-        ineq = (~self._eq).astype(float)
-        Sg = sp.diags(sigma_g)
-        M = sp.bmat([[H + sp.diags(sigma_w), J.T], [Sg @ J, -sp.diags(ineq)]], format="csc")
-        N = sp.vstack([Lx, Sg @ gx], format="csc")
-        try:
-            lu = splu(M)
-        except RuntimeError as e:  # exactly singular
-            raise ControllerError(f"BarrierKKT: the KKT matrix ({M.shape[0]} rows) is singular at this solution: {e}")
-        return KKTFactorization(M, N, lu, ocp.n_w, time.perf_counter() - t0)
+        # an inequality row's multiplier step is dlam = sqrt(sigma_g) t: the system stays symmetric and its rows of
+        # zero weight (inactive, sigma_g = 0) read -t = 0 instead of carrying 1/sigma_g
+        root = sp.diags(np.where(self._eq, 1.0, np.sqrt(_barrier_weights(g, lbg, ubg, it.lam_g))))
+        SJ = root @ J
+        M = sp.bmat([[H + sp.diags(sigma_w), SJ.T], [SJ, -sp.diags((~self._eq).astype(float))]], format="csc")
+        N = sp.vstack([Lx, root @ gx], format="csc")
+        return KKTFactorization(M, N, ocp.n_w, t0)
 
 
 def _barrier_weights(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -98,37 +124,31 @@ def _barrier_weights(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, lam: np.ndar
     return out
 
 
-@dataclass
 class KKTFactorization:
-    """One factorized KKT system: forward sensitivities for a given dx_k and gains of chosen variables."""
+    """One factorized KKT system M (symmetric), with N = the right-hand side per unit dx_k: forward sensitivities
+    for a given dx_k, and gains of chosen variables by adjoint solves. factor_time: assembly and factorization [s]."""
 
-    M: sp.csc_matrix
-    N: sp.csc_matrix
-    lu: object
-    n_w: int
-    factor_time: float
+    def __init__(self, M: sp.csc_matrix, N: sp.csc_matrix, n_w: int, t_start: float) -> None:
+        self.M, self.N, self.n_w = M, N, n_w
+        self._lu = factorize_sparse(M, self)
+        self.factor_time = time.perf_counter() - t_start
 
-    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
-        """M d = b (trans "N") or M' d = b ("T"), one refinement step, residual checked (ControllerError)."""
-        A = self.M if trans == "N" else self.M.T
-        d = self.lu.solve(b, trans=trans)
-        r = b - A @ d
-        d += self.lu.solve(r, trans=trans)
-        scale = max(np.linalg.norm(b), 1e-300)
-        rel = np.linalg.norm(b - A @ d) / scale
+    def _solve(self, b: np.ndarray) -> np.ndarray:
+        """M d = b with one step of iterative refinement, its residual checked (ControllerError above RESIDUAL_TOL)."""
+        d = self._lu(b)
+        d = d + self._lu(b - self.M @ d)
+        rel = np.linalg.norm(b - self.M @ d) / max(np.linalg.norm(b), 1e-300)
         if not np.isfinite(rel) or rel > RESIDUAL_TOL:
             raise ControllerError(f"KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g} (ill-conditioned system)")
         return d
 
     def dw(self, dx: np.ndarray) -> np.ndarray:
         """First-order change of the primal solution w for a change dx of x_k (one forward solve)."""
-        rhs = -(self.N @ np.asarray(dx, dtype=float))
-        return self._solve(rhs, "N")[: self.n_w]
+        return self._solve(-(self.N @ np.asarray(dx, dtype=float)))[: self.n_w]
 
     def gain(self, rows: np.ndarray) -> np.ndarray:
-        """d w[rows] / d x_k as a (len(rows), nx) matrix by len(rows) adjoint solves: -Y' N with M'Y = E."""
+        """d w[rows] / d x_k as a (len(rows), nx) matrix by len(rows) adjoint solves: -Y' N with M Y = E (M = M')."""
         rows = np.asarray(rows).ravel()
         E = np.zeros((self.M.shape[0], rows.size))
         E[rows, np.arange(rows.size)] = 1.0
-        Y = self._solve(E, "T")
-        return -np.asarray((self.N.T @ Y).T)
+        return -np.asarray((self.N.T @ self._solve(E)).T)

@@ -135,14 +135,24 @@ def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: 
 
 
 def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -> None:
-    """Bars of the solver's wall time per step, failed solves (fallback inputs) marked in red."""
-    solve = diag.get("solve_time", diag.get("online_latency"))
-    if solve is not None:
-        solve = np.asarray(solve, dtype=float)
-        ax.bar(tk, solve, width=0.8 * (tk[1] - tk[0] if len(tk) > 1 else 1.0), label="solve time")
-        failed = np.asarray(diag.get("fallback", np.zeros(len(tk))), dtype=bool)
-        if failed.any():
-            ax.plot(tk[failed], solve[failed], "rv", label="fallback input")
+    """Bars of the time per step: the solver's (or the online call's), and the background call's beside it when
+    the controller has one; fallback inputs and missed deadlines marked in red (cosim.timing)."""
+    width = 0.8 * (tk[1] - tk[0] if len(tk) > 1 else 1.0)
+    bars = [(key, label) for key, label in (("solve_time", "solve time"), ("online_latency", "online latency"),
+                                            ("background_time", "background time")) if key in diag]
+    if "background_time" not in diag:
+        bars = bars[:1]  # a plain controller: its solve is its latency
+    for i, (key, label) in enumerate(bars):
+        ax.bar(tk + (i - (len(bars) - 1) / 2) * width / len(bars), np.asarray(diag[key], dtype=float),
+               width=width / len(bars), label=label)
+    top = np.nanmax([np.asarray(diag[k], dtype=float) for k, _ in bars], axis=0) if bars else np.zeros(len(tk))
+    for key, marker, label in (("fallback", "rv", "fallback input"), ("deadline_met", "kx", "deadline missed")):
+        flag = np.asarray(diag.get(key, np.zeros(len(tk), dtype=bool)), dtype=bool)
+        flag = ~flag if key == "deadline_met" else flag
+        if flag.any():
+            ax.plot(tk[flag], top[flag], marker, label=label)
+    if "background_time" in diag:  # milliseconds online beside seconds in the background
+        ax.set_yscale("log")
     ax.set_ylabel("time [s]")
 
 

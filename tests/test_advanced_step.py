@@ -67,9 +67,27 @@ def test_train_gain_agrees_with_re_solves_to_first_order():
     rng = np.random.default_rng(3)
     directions = [np.maximum(np.abs(x), 1e-2) * rng.standard_normal(x.size) for _ in range(2)]
     directions = [d / np.linalg.norm(d) for d in directions]
-    K, errors = first_order_errors(ocp, x, plan, sc, directions, steps=(1e-2, 1e-3))
+    # 749 bounds are active at this flat economic optimum: beyond |dx| ~ 1e-3 the active set moves (measured
+    # errors 0.08-0.17 at 1e-3 against 2e-3-5e-3 at 1e-4), so the steps are 1e-3 and 1e-4
+    K, errors = first_order_errors(ocp, x, plan, sc, directions, steps=(1e-3, 1e-4))
     assert np.all(errors[1] <= 0.3 * errors[0] + 1e-5), errors
-    assert np.all(errors[1] <= 1e-2 * np.max(np.abs(K))), (errors, np.max(np.abs(K)))
+    moved = [np.max(np.abs(K @ d)) for d in directions]  # |du_0/de| along each direction: 2.9 and 5.5 measured
+    assert np.all(errors[1] <= 5e-3 * np.array(moved)), (errors, moved)
+
+
+def test_both_linear_solvers_give_the_same_gain(monkeypatch):
+    """PARDISO (the [pardiso] extra) and scipy's SuperLU (the fallback) on the same KKT system."""
+    from controllers import sensitivity
+    if sensitivity.pypardiso is None:
+        pytest.skip("pypardiso is not installed (the optional extra [pardiso]); SuperLU is tested everywhere else")
+    ocp = CollocationOCP(C.problem(N=40), F.stabilizing(0.5))
+    x, plan, sc = closed_loop_point(ocp, C.X0, steps=2)
+    kkt, rows = BarrierKKT(ocp), ocp.input_indices()[0]
+    gains = []
+    for backend in (sensitivity.pypardiso, None):
+        monkeypatch.setattr(sensitivity, "pypardiso", backend)
+        gains.append(kkt.factorize(plan.iterate, ocp.params(x, sc), ocp.upper_g(sc)).gain(rows))
+    np.testing.assert_allclose(gains[0], gains[1], rtol=1e-8)
 
 
 def test_the_update_is_clipped_into_the_input_bounds():
