@@ -36,7 +36,7 @@ from cosim.plants.base import Plant
 from cosim.plants.fmu import FMUPlant
 from cosim.results import Result, write_json_atomic
 from cosim.timing import Timing
-from fmus import cstr, distillation
+from fmus import distillation
 from fmus.build import build_fmu
 
 TICK_S = 1.0          # the master's tick [s]: delays are counted in whole seconds

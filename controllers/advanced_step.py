@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Any
 
 import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
-from controllers.ocp import Iterate, IterationCallback, OCPProblem, Outcome, Plan
+from controllers.ocp import Iterate, OCPProblem, Outcome, Plan
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError
 
@@ -40,20 +40,15 @@ class Prepared:
 class AdvancedStepMPC(MPC):
     """Advanced-step NMPC of one formulation (module docstring); a BackgroundController for cosim.master.
 
-    Same arguments as MPC. A background solve that fails, or comes after the deadline (`drop_background`),
+    `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background solve that fails, or comes after the deadline (`drop_background`),
     leaves the last applied plan shifted by one element, corrected with its own gain K (flagged "fallback").
     Diagnostics per step: the online update (du_sensitivity = K dx, clipped), the NLP behind the input
     (status, iterations, solve_time, factor_time), and from the background call the applied plan's V,
     objective, S and descent_margin of (10)-(11g), predictions included.
     """
 
-    def __init__(self, problem: OCPProblem, formulation: Formulation, *,
-                 safe_input: np.ndarray | None = None, descent_tol: float | None = None,
-                 measurements: Sequence[str] | None = None, start: Iterate | None = None,
-                 iteration_callback: IterationCallback | None = None) -> None:
-        options = {} if descent_tol is None else {"descent_tol": descent_tol}
-        super().__init__(problem, formulation, safe_input=safe_input, measurements=measurements, start=start,
-                         iteration_callback=iteration_callback, **options)
+    def __init__(self, problem: OCPProblem, formulation: Formulation, **options: Any) -> None:
+        super().__init__(problem, formulation, **options)
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
 
@@ -115,10 +110,12 @@ class AdvancedStepMPC(MPC):
         if self._applied is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
         x, u, dx, plan = self._applied
-        applied = self._applied_last = self._applied_plan(x, u, dx, plan)
+        applied, moved = self._applied_plan(x, u, dx, plan)
+        self._applied_last = applied
         V_prev, sc_prev = self._V, self._sc_of_step()
         d = self._diagnostics(Outcome("", True, 0, 0.0), applied, V_prev, sc_prev)
         d = {key: d[key] for key in d if key not in ("status", "success", "fallback", "iterations", "solve_time")}
+        d["plan_moved"] = moved
         self._V, self._Ltr_prev = applied.V, float(self._Ltr(x, u))
         if not final:
             sc = (self._V, self._Ltr_prev) if self.formulation.stabilizing else None
@@ -133,16 +130,18 @@ class AdvancedStepMPC(MPC):
         """The (11g) data the current step was certified against: (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None at k = 0."""
         return (self._V, self._Ltr_prev) if self._V is not None else None
 
-    def _applied_plan(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, plan: Plan) -> Plan:
-        """The plan moved to the measured state by the sensitivity (first order), with the applied input as v_0."""
-        w = plan.iterate.w.copy()
+    def _applied_plan(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, plan: Plan) -> tuple[Plan, bool]:
+        """The plan moved to the measured state by the sensitivity (first order), with the applied input as v_0,
+        and whether it moved (not after a fallback, nor when the forward solve fails its residual check)."""
+        w, moved = plan.iterate.w.copy(), False
         if self._last is not None and self._last.factorization is not None and np.any(dx):
             try:
                 w += self._last.factorization.dw(dx)
+                moved = True
             except ControllerError:
-                pass  # an ill-conditioned solve leaves the unmoved plan; V is then that of the base plan
+                pass  # recorded as plan_moved = False; V is then that of the unmoved plan
         w[self._u_rows] = u
-        return self.ocp.decode(replace(plan.iterate, w=w), x)
+        return self.ocp.decode(replace(plan.iterate, w=w), x), moved
 
     def _solve_at(self, x_hat: np.ndarray, guess: Iterate, sc: tuple[float, float] | None,
                   cold: bool) -> Prepared:
@@ -157,16 +156,3 @@ class AdvancedStepMPC(MPC):
             except ControllerError as e:
                 fac, outcome = None, replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
         return Prepared(x_hat, plan, fac, K, outcome, sc)
-
-    def _measured(self, y: np.ndarray) -> np.ndarray:
-        x = np.asarray(y, dtype=float).reshape(-1)
-        if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
-            raise ControllerError(f"AdvancedStepMPC {self.name!r}: measurement {x} must be {self.ocp.nx} finite "
-                                  f"values ordered as {self.measurement_names}")
-        return x
-
-    def _check_sampling(self, t: float) -> None:
-        h = self.ocp.problem.h
-        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
-            raise ControllerError(f"AdvancedStepMPC {self.name!r}: called at t={t} after t={self._t_prev}; the "
-                                  f"sampling interval must equal the element length h={h}")

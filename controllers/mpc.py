@@ -79,14 +79,8 @@ class MPC:
 
         Sampling must be every h (the warm start shifts by one element).
         """
-        x = np.asarray(y, dtype=float).reshape(-1)
-        if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
-            raise ControllerError(f"MPC {self.name!r}: measurement {x} must be {self.ocp.nx} finite values "
-                                  f"ordered as {self.measurement_names}")
-        h = self.ocp.problem.h
-        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
-            raise OptionError(f"MPC {self.name!r}: called at t={t} after t={self._t_prev}; the sampling "
-                              f"interval must equal the element length h={h}")
+        x = self._measured(y)
+        self._check_sampling(t)
         cold = self._guess is None
         guess = self.ocp.cold_guess(x) if cold else self._guess
         sc = (self._V, self._Ltr_prev) if self._V is not None else None
@@ -108,6 +102,21 @@ class MPC:
         self._Ltr_prev = float(self._Ltr(x, u))
         self._t_prev = t
         return u.copy(), {**self._diagnostics(outcome, plan, V_prev, sc), "cold": cold}
+
+    def _measured(self, y: np.ndarray) -> np.ndarray:
+        """The measurement as the model's state vector (ControllerError unless nx finite values)."""
+        x = np.asarray(y, dtype=float).reshape(-1)
+        if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
+            raise ControllerError(f"MPC {self.name!r}: measurement {x} must be {self.ocp.nx} finite values "
+                                  f"ordered as {self.measurement_names}")
+        return x
+
+    def _check_sampling(self, t: float) -> None:
+        """Sampling must be every h: the warm start shifts by one element (OptionError otherwise)."""
+        h = self.ocp.problem.h
+        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
+            raise OptionError(f"MPC {self.name!r}: called at t={t} after t={self._t_prev}; the sampling "
+                              f"interval must equal the element length h={h}")
 
     def _diagnostics(self, outcome: Outcome, plan: Plan | None, V_prev: float | None,
                      sc: tuple[float, float] | None) -> dict:

@@ -12,7 +12,7 @@ H: Hessian of L = f + lam_g'g; Sigma_w = z_L/(w - l) + z_U/(u - w) per bounded v
 equality row R = 1 and 0. The matrix is symmetric, so one factorization serves forward and adjoint solves.
 A fixed-active-set system instead (multipliers thresholded) is degenerate on the flat economic optima and was
 measured to make the update worse than none (docs/notes/advanced_step.md). The linear solver is MKL PARDISO
-when pypardiso is installed (`pip install empc-cosim[pardiso]`), else scipy's SuperLU: 2.4 s against 20.3 s on
+when pypardiso is installed (`pip install empc-cosim[pardiso]`), else scipy's SuperLU: 0.078 of SuperLU's time on
 the train's 20,640-row system at N = 10 (`benchmarks/kkt_solvers.py`); casadi's MUMPS Linsol returns wrong
 solutions on it without an error (relative residual 3e11).
 """
