@@ -3,13 +3,14 @@
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
                                        [--start-dir DIR] --json F
 
-Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) with a tick of 1 s:
-`ideal` (u_k at t_k, MPC), `advanced-step` (AdvancedStepMPC: NLP in the background at the predicted state,
-sensitivity update online) and `delayed` (MPC, u_k at t_k + its measured solve time). Reported: online latency,
-background time and deadline misses of the advanced-step loop; the accumulated cost sum_k (Lec - Lss) of each
-loop with each stage weighted by the time each input was held; u_error_vs_ideal, the applied advanced-step input
-against an exact re-solve at the same measured state and (11g) data; and sensitivity_check, the gain K at the first
-solve against central finite differences of re-solves along random directions (docs/advanced_step.md).
+Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
+`ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
+sensitivity update online) and `delayed` (MPC, u_k at t_k + its measured solve time), on 1 s ticks. Reported: the
+advanced-step loop's online latency, background time and deadline misses; each loop's accumulated cost
+sum_k (Lec - Lss) (the tables' KPI, each stage split by the time each input was held); u_error_vs_ideal, each
+applied advanced-step input against an exact re-solve at the same measured state and (11g) data; sensitivity_check,
+the gain K at the first solve against central finite differences of re-solves (docs/advanced_step.md).
+`--start-dir`: the Table 4 sweep folder holding the train's first solve (computed and stored there if absent).
 """
 from __future__ import annotations
 
@@ -21,31 +22,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import casadi as ca
 import numpy as np
 
 from controllers import cstr as C
 from controllers import distillation as D
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.formulations import Formulation
-from controllers.mpc import MPC
 from controllers.ocp import Iterate, OCPProblem
 from cosim.disturbances import Realization
 from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
-from cosim.plants.fmu import FMUPlant
 from cosim.results import Result, write_json_atomic
-from cosim.timing import Timing
 from fmus import distillation
-from fmus.build import build_fmu
+from scenarios import study
 
-TICK_S = 1.0          # the master's tick [s]: delays are counted in whole seconds
 FD_DIRECTIONS = 3     # random directions of the finite-difference check
 
 
 @dataclass
 class System:
-    """One case study: its plant, problem, formulation, start, noise, stage cost and the Table's Lss."""
+    """One case study: its plant, problem, formulation, start values, noise and the tables' accumulated cost."""
 
     name: str
     plant: Callable[[], Plant]
@@ -53,42 +49,27 @@ class System:
     formulation: Formulation
     start_values: dict
     noise: Callable[[], Realization]
-    Lec: Callable[[np.ndarray, np.ndarray], float]
-    Lss: float
-    start: Iterate | None = None
-    safe_input: np.ndarray | None = None
+    cost: Callable[[Result], float]
+    controller_options: dict
 
 
 def cstr_system() -> System:
     from scenarios import cstr_common as CC
-    form = C.table2_formulations()[5]  # eMPC-sc 0.99
-    Lec = ca.Function("Lec", [x := ca.SX.sym("x", 2), u := ca.SX.sym("u", 1)], [C.Lec(x, u)])
+    form = next(f for f in C.table2_formulations() if f.name == "eMPC-sc 0.99")
     return System("cstr", lambda: CC.make_plant("fmu"), C.problem(), form, dict(CC.START),
-                  lambda: CC.noise(0), lambda x, u: float(Lec(x, u)), C.LSS)
+                  lambda: CC.noise(0), CC.accumulated_cost, {})
 
 
 def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
-    from scenarios import distillation_table4 as T4
+    from scenarios import distillation_study as S
     form = next(f for f in D.table4_formulations() if f.name == "eMPC-sc 0.9")
-    start, _ = T4.economic_start(start_dir, max_cpu_time, D.N, "literal")
+    start, _ = S.stored_first_solve(start_dir, D.N, "literal", max_cpu_time)
     if start is None:
-        raise SystemExit(f"the first solve (continuation) did not converge; see {start_dir}/economic_start.json")
-    return System("distillation", lambda: FMUPlant(build_fmu(distillation.definition())),
-                  D.problem(solver=D.solver_options(form, max_cpu_time)), form, T4.start_values(),
-                  lambda: T4.noise(7), lambda x, u: float(D.Lec(None, u)), D.LSS, start, D.U_SS)
-
-
-def held_cost(res: Result, system: System, names: list[str]) -> float:
-    """sum_k (Lec - Lss), each stage split between u_{k-1} (held for applied_delay) and u_k (the rest)."""
-    x = np.column_stack([res.output(n) for n in names])
-    u = np.column_stack([res.input(n) for n in system.problem.model.input_names])
-    f = np.nan_to_num(res.diagnostics["applied_delay"]) / system.problem.h
-    total = 0.0
-    for k in range(res.n_steps):
-        now = system.Lec(x[k], u[k]) - system.Lss
-        before = system.Lec(x[k], u[k - 1]) - system.Lss if k else now
-        total += f[k] * before + (1 - f[k]) * now
-    return total
+        raise SystemExit(f"the first solve (continuation) in {start_dir} did not converge")
+    return System("distillation", lambda: study.make_plant(distillation.definition(), D.H, "fmu"),
+                  D.problem(solver=D.solver_options(form, max_cpu_time)), form, S.start_values(),
+                  lambda: S.noise(7), lambda res: S.accumulated_cost(res)[0],
+                  {"start": start, "safe_input": D.U_SS})
 
 
 def exact_inputs(ctrl: AdvancedStepMPC, res: Result, start: Iterate | None) -> np.ndarray:
@@ -127,33 +108,31 @@ def sensitivity_check(ctrl: AdvancedStepMPC, x0: np.ndarray, seed: int = 0) -> f
 def run(system: System, steps: int, uncertain: bool) -> dict:
     plant = system.plant()
     w = system.noise() if uncertain else None
-    substeps = round(system.problem.h * 60.0 / TICK_S)  # both models run in minutes
     names = list(system.problem.model.state_names)
-    options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, substeps=substeps,
-                   start_values=system.start_values)
+    options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values)
     results, wall = {}, {}
-    for label, cls, mode in (("ideal", MPC, "ideal"), ("advanced_step", AdvancedStepMPC, "advanced-step"),
-                             ("delayed", MPC, "delayed")):
-        ctrl = cls(system.problem, system.formulation, start=system.start, safe_input=system.safe_input)
+    for label, mode in (("ideal", "ideal"), ("advanced_step", "advanced-step"), ("delayed", "delayed")):
+        ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
-        results[label] = (ctrl, run_closed_loop(plant, ctrl, timing=Timing(mode, time_unit=60.0), **options))
+        results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop))
         wall[label] = time.perf_counter() - t0
+    plant.close()
     ctrl, res = results["advanced_step"]
     d = res.diagnostics
     print(f"{system.name}: re-solves at the measured states and finite differences ...", file=sys.stderr, flush=True)
-    exact = exact_inputs(ctrl, res, system.start)
+    exact = exact_inputs(ctrl, res, system.controller_options.get("start"))
     ctrl.reset()
     rel = sensitivity_check(ctrl, np.array([system.start_values[n] for n in names]))
     applied = np.column_stack([res.input(n) for n in ctrl.input_names])
     return {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
-            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": TICK_S,
+            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
             "online_latency_s": {"median": float(np.median(d["online_latency"])), "max": float(d["online_latency"].max())},
             "background_s": {"median": float(np.median(d["background_time"][:-1])),
                              "max": float(d["background_time"][:-1].max())},
             "deadline_misses": int(np.sum(~d["deadline_met"])),
             "fallbacks": int(np.sum(d["fallback"])),
-            "cost": {k: held_cost(r, system, names) for k, (_, r) in results.items()},
+            "cost": {k: system.cost(r) for k, (_, r) in results.items()},
             "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
             "sensitivity_check": {"max_rel_error": rel},
             "delayed_latency_s": {"median": float(np.median(results["delayed"][1].diagnostics["online_latency"][1:])),

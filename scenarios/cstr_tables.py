@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from controllers import cstr as C
-from controllers.mpc import MPC
 from cosim.plants.base import Plant
 from cosim.progress import progress_bar
 from scenarios import study
@@ -25,12 +24,13 @@ from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise
 TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
 
 
-def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False) -> dict:
+def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False, timing: str = "ideal") -> dict:
     """Every Table 2 case nominal and uncertain, and Table 1 from the nominal eMPC-sc runs.
 
     Returns {"table1": {delta: v}, "table2": {"nominal": {case: v}, "uncertain": {case: v}},
     "timing": {...}, "results": {"nominal": {case: Result}, "uncertain": {...}}} with the paper's keys.
     One progress bar over the closed loops on stderr (cosim.progress; off with `quiet` or $COSIM_QUIET).
+    `timing`: study.TIMINGS, how the loops account for computation time ("ideal": the paper's tables).
     """
     cases = dict(zip(study.CONDITIONS, (None, noise(seed))))
     out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {},
@@ -38,10 +38,10 @@ def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False) -> di
     forms = C.table2_formulations()
     bar = progress_bar(len(forms) * len(cases), "loops", quiet)
     for form in forms:
-        ctrl = MPC(C.problem(N=N), form)
+        ctrl, loop = study.timed(C.problem(N=N), form, timing)
         for case, w in cases.items():
             bar.set_description(f"{form.name} ({case})")
-            res = run(plant, ctrl, K + 1, w)
+            res = run(plant, ctrl, K + 1, w, **loop)
             bar.update(1)
             out["results"][case][form.name] = res
             out["table2"][case][form.name] = accumulated_cost(res)
@@ -77,16 +77,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="fmu: our CSTR FMU (CVODE); collocation: the paper's Radau plant")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the tables as JSON to FILE")
+    parser.add_argument("--timing", choices=study.TIMINGS, default="ideal",
+                        help="computation time in the loop (docs/advanced_step.md): ideal (the paper's tables), "
+                        "delayed (each input after its measured solve time), advanced-step (AdvancedStepMPC)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     plant = make_plant(args.plant)
     t0 = time.perf_counter()
     try:
-        tables = run_tables(plant, args.seed, quiet=args.quiet)
+        tables = run_tables(plant, args.seed, quiet=args.quiet, timing=args.timing)
     finally:
         plant.close()
     print_tables(tables)
-    print(f"\nplant {args.plant}, seed {args.seed}, wall time {time.perf_counter() - t0:.1f} s")
+    print(f"\nplant {args.plant}, seed {args.seed}, timing {args.timing}, wall time {time.perf_counter() - t0:.1f} s")
     if args.json is not None:
         args.json.write_text(json.dumps({k: tables[k] for k in ("table1", "table2")}, indent=1))
         print(f"wrote {args.json}")

@@ -19,7 +19,6 @@ import numpy as np
 from controllers import blas
 from controllers import distillation as D
 from controllers.continuation import ContinuationStep
-from controllers.mpc import MPC
 from controllers.ocp import Iterate
 from controllers.radau import radau_step
 from controllers.steady_state import SteadyState, solve_steady_state
@@ -36,7 +35,7 @@ from scenarios import study
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
 LTR_WEIGHTS = ("unit", "gershgorin")
-TIMINGS = ("ideal",)  # how the loop accounts for computation time (cosim.master); "ideal": none
+TIMINGS = study.TIMINGS
 MODULE = "scenarios.distillation_study"
 
 
@@ -166,19 +165,21 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
             raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
     solver = D.solver_options(form, max_cpu_time)
     t0 = time.perf_counter()
-    ctrl = MPC(D.problem(N=N, solver=solver), form, safe_input=D.U_SS, start=start)
+    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
     p = make_plant(plant)
     try:
         with closed_loop_progress(f"{case} ({condition})") as progress:
             res = run_closed_loop(p, ctrl, sample_time=D.H, n_steps=K + 1, start_values=start_values(),
-                                  disturbances=noise(seed) if seed is not None else None, progress=progress)
+                                  disturbances=noise(seed) if seed is not None else None, progress=progress, **loop)
     finally:
         p.close()
     cost, terms = accumulated_cost(res)
     d = res.diagnostics
     per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
-                                                            "slack_state_max", "slack_end_max", "S", "descent_margin")
+                                                            "slack_state_max", "slack_end_max", "S", "descent_margin",
+                                                            "online_latency", "background_time", "applied_delay",
+                                                            "deadline_met")
                 if key in d}
     return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
             "stage_costs": terms, "status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])),

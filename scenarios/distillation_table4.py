@@ -104,10 +104,11 @@ def _run_table4(args: argparse.Namespace) -> int:
     with quiet_env(args.quiet):  # no per-step bars in this process or the workers it starts
         out = S.table4(args.cases.split(",") if args.cases else None, args.out, seed=args.seed, N=args.N,
                        mapping=args.mapping, max_cpu_time=args.max_cpu_time, conditions=conditions,
-                       plant=args.plant, ltr=args.ltr, workers=args.workers, dask=args.dask,
+                       plant=args.plant, ltr=args.ltr, timing=args.timing, workers=args.workers, dask=args.dask,
                        report_only=args.report, progress=print_finished)
     costs = {c: {n: r["cost"] for n, r in rows.items()} for c, rows in out["cases"].items()}
-    print(f"plant: {args.plant}; Ltr of Tracking and eMPC-sc: {args.ltr} weights; sweep folder {args.out}")
+    print(f"plant: {args.plant}; Ltr of Tracking and eMPC-sc: {args.ltr} weights; timing: {args.timing}; "
+          f"sweep folder {args.out}")
     print_table4(costs)
     bounds = worst_plant_bounds(out["cases"])
     print_plant_bounds(bounds)
@@ -126,7 +127,8 @@ def _run_table4(args: argparse.Namespace) -> int:
             "table4": costs, "paper": study.DISTILLATION_TABLE4, "plant_bounds": bounds,
             "wall_time": out["wall_time"], "failed": out["failed"],
             "missing": {c: [n for n in names if n not in costs[c] and n not in out["failed"][c]] for c in conditions},
-            "settings": {k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr")},
+            "settings": {k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr",
+                                                       "timing")},
             "first_solve": first_solve_summary(out["first_solve"])})
         print(f"wrote {args.json}")
     return 1 if any(out["failed"].values()) else 0
@@ -159,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ltr", choices=S.LTR_WEIGHTS, default="unit",
                         help="Ltr of Tracking and eMPC-sc: unit (the authors' code) or gershgorin (the paper's "
                         "x'Qx + u'Ru)")
+    parser.add_argument("--timing", choices=study.TIMINGS, default="ideal",
+                        help="computation time in the loop (docs/advanced_step.md): ideal (the paper's table), delayed "
+                        "(each input after its measured solve time), advanced-step (AdvancedStepMPC)")
     parser.add_argument("--workers", type=int, default=1, help="local worker processes, one case each (default 1; 0: in this process)")
     parser.add_argument("--dask", metavar="ADDRESS", help="run the cases on this Dask scheduler instead")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")

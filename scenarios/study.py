@@ -6,20 +6,27 @@ plant's data, and a table of the paper's value, ours and the difference.
 """
 from __future__ import annotations
 
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from controllers.advanced_step import AdvancedStepMPC
+from controllers.formulations import Formulation
+from controllers.mpc import MPC
+from controllers.ocp import OCPProblem
 from cosim.disturbances import DisturbanceModel, Realization
 from cosim.errors import OptionError
 from cosim.plants.base import Plant
 from cosim.plants.collocation import CollocationPlant
 from cosim.plants.fmu import FMUPlant
 from cosim.results import Result
+from cosim.timing import MODES, Timing
 from fmus.build import build_fmu
 from fmus.model import ModelDefinition
 
 PLANTS = ("fmu", "collocation")
+TIMINGS = MODES        # how the loop accounts for computation time (docs/advanced_step.md); the tables: "ideal"
+TICK_S = 1.0           # the master's tick [s] in the delayed modes, so that a delay is counted in whole seconds
 CONDITIONS = ("nominal", "uncertain")  # the two columns of Tables 2 and 4: w/o and w/ uncertainty
 
 # The paper's reference numbers. Table 1: predicted sum_i (Lec(z_i, v_i) - Lss) of the eMPC-sc NLP at k = 4 by delta.
@@ -78,13 +85,35 @@ def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, see
     return Realization(seed=seed, n_steps=n_steps, states=states)
 
 
+def timed(problem: OCPProblem, formulation: Formulation, timing: str, **options: Any) -> tuple[MPC, dict]:
+    """The controller of a timing mode and the master's options for it (docs/advanced_step.md).
+
+    ideal: MPC, u_k at t_k (the paper's tables); delayed: MPC, u_k after its measured solve time; advanced-step:
+    AdvancedStepMPC. The delayed modes run on ticks of TICK_S (the models' time is in minutes). `options` go to
+    the controller (start, safe_input, ...).
+    """
+    if timing not in TIMINGS:
+        raise OptionError(f"timing {timing!r}; valid: {', '.join(TIMINGS)}")
+    controller = (AdvancedStepMPC if timing == "advanced-step" else MPC)(problem, formulation, **options)
+    if timing == "ideal":
+        return controller, {}
+    return controller, {"timing": Timing(timing, time_unit=60.0), "substeps": round(problem.h * 60.0 / TICK_S)}
+
+
 def stage_costs(result: Result, Lec: StageCost, Lss: float, states: Sequence[str],
                 inputs: Sequence[str]) -> np.ndarray:
-    """Lec(x_k, u_k) - Lss for k = 0..n_steps-1 from the plant's states and the applied inputs (not predictions)."""
+    """Lec(x_k, u_k) - Lss for k = 0..n_steps-1 from the plant's states and the applied inputs (not predictions).
+
+    Where an input reached the plant late (`applied_delay`, cosim.timing), the stage is split by time between
+    the input still held, u_{k-1}, and u_k.
+    """
     n = result.n_steps
     x = np.column_stack([result.output(name)[:n] for name in states]) if states else np.zeros((n, 0))
     u = np.column_stack([result.input(name) for name in inputs])
-    return np.array([float(Lec(x[k], u[k])) for k in range(n)]) - Lss
+    held = np.nan_to_num(result.diagnostics.get("applied_delay", np.zeros(n))) / result.manifest.get("sample_time", 1.0)
+    now = np.array([float(Lec(x[k], u[k])) for k in range(n)])
+    before = np.array([float(Lec(x[k], u[k - 1])) if held[k] > 0 else now[k] for k in range(n)])
+    return (1 - held) * now + held * before - Lss
 
 
 def accumulated_cost(costs: np.ndarray, last: int) -> float:
