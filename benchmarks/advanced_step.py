@@ -30,6 +30,7 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.formulations import Formulation
 from controllers.ocp import Iterate, OCPProblem
 from cosim.disturbances import Realization
+from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
 from cosim.results import Result, write_json_atomic
@@ -105,17 +106,27 @@ def sensitivity_check(ctrl: AdvancedStepMPC, x0: np.ndarray, seed: int = 0) -> f
     return worst
 
 
+def latency_summary(res: Result) -> dict:
+    """Median and max of a loop's online latency over k >= 1 (k = 0 is solved before the plant starts)."""
+    lat = res.diagnostics["online_latency"][1:]
+    return {"median": float(np.median(lat)), "max": float(lat.max())}
+
+
 def run(system: System, steps: int, uncertain: bool) -> dict:
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
     options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values)
-    results, wall = {}, {}
+    results, wall, failures = {}, {}, {}
     for label, mode in (("ideal", "ideal"), ("advanced_step", "advanced-step"), ("delayed", "delayed")):
         ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
-        results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop))
+        try:
+            results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop))
+        except SimulationError as e:  # the plant failed under this loop's inputs: a result of its own
+            failures[label] = str(e)
+            print(f"{system.name}: {label} loop failed: {e}", file=sys.stderr, flush=True)
         wall[label] = time.perf_counter() - t0
     plant.close()
     ctrl, res = results["advanced_step"]
@@ -127,16 +138,17 @@ def run(system: System, steps: int, uncertain: bool) -> dict:
     applied = np.column_stack([res.input(n) for n in ctrl.input_names])
     return {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
             "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
-            "online_latency_s": {"median": float(np.median(d["online_latency"])), "max": float(d["online_latency"].max())},
+            "online_latency_s": {"median": float(np.median(d["online_latency"])),
+                                 "max": float(d["online_latency"].max())},
             "background_s": {"median": float(np.median(d["background_time"][:-1])),
                              "max": float(d["background_time"][:-1].max())},
             "deadline_misses": int(np.sum(~d["deadline_met"])),
             "fallbacks": int(np.sum(d["fallback"])),
-            "cost": {k: system.cost(r) for k, (_, r) in results.items()},
+            "cost": {k: system.cost(results[k][1]) if k in results else None for k in wall},
+            "failed": failures,
             "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
             "sensitivity_check": {"max_rel_error": rel},
-            "delayed_latency_s": {"median": float(np.median(results["delayed"][1].diagnostics["online_latency"][1:])),
-                                  "max": float(results["delayed"][1].diagnostics["online_latency"][1:].max())},
+            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
             "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
             "wall_s": wall}
 

@@ -101,8 +101,8 @@ def test_unknown_rows_plants_and_timings_are_refused_with_the_valid_ones(tmp_pat
         S.table4(["eMPC-sc 0.42"], tmp_path, **FAST)
     with pytest.raises(OptionError, match="plant kind 'euler'; valid: fmu, collocation"):
         S.table4(["Tracking"], tmp_path, plant="euler", **FAST)
-    with pytest.raises(OptionError, match="timing 'delayed'; valid: ideal"):
-        S.case("Tracking", timing="delayed", N=N_FAST)
+    with pytest.raises(OptionError, match="timing 'late'; valid: ideal, delayed, advanced-step"):
+        S.case("Tracking", timing="late", N=N_FAST)
     with pytest.raises(OptionError, match="Ltr weights 'diag'; valid: unit, gershgorin"):
         S.table4(["Tracking"], tmp_path, ltr="diag", **FAST)
     with pytest.raises(OptionError, match="seed None with condition 'uncertain'"):
