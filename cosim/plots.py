@@ -37,7 +37,7 @@ def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str]
     diag = result.diagnostics
     panels = ["outputs", "inputs"] + (["cost"] if stage_cost is not None else [])
     panels += (["lyapunov"] if "V" in diag else [])
-    panels += ["time"] if "solve_time" in diag or "controller_time" in diag else []  # a simulate CSV has none
+    panels += ["time"] if "solve_time" in diag or "online_latency" in diag else []  # a simulate CSV has none
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.3 * len(panels) + 0.6), sharex=True,
                              squeeze=False)
     axes = axes[:, 0]
