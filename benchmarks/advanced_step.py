@@ -112,7 +112,16 @@ def latency_summary(res: Result) -> dict:
     return {"median": float(np.median(lat)), "max": float(lat.max())}
 
 
-def run(system: System, steps: int, uncertain: bool) -> dict:
+def loop_summary(res: Result, cost: float) -> dict:
+    """What one finished loop shows on its own: cost, latency, background time, misses and fallbacks."""
+    d = res.diagnostics
+    out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"]))}
+    if "background_time" in d:
+        out.update(background_s=float(np.max(d["background_time"][:-1])), deadline_misses=int(np.sum(~d["deadline_met"])))
+    return out
+
+
+def run(system: System, steps: int, uncertain: bool, partial: Path) -> dict:
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
@@ -128,6 +137,9 @@ def run(system: System, steps: int, uncertain: bool) -> dict:
             failures[label] = str(e)
             print(f"{system.name}: {label} loop failed: {e}", file=sys.stderr, flush=True)
         wall[label] = time.perf_counter() - t0
+        done = {k: loop_summary(r, system.cost(r)) for k, (_, r) in results.items()}
+        write_json_atomic(partial, {"system": system.name, "steps": steps, "loops": done, "failed": failures,
+                                    "wall_s": wall})  # finished loops survive a stop before the last one
     plant.close()
     ctrl, res = results["advanced_step"]
     d = res.diagnostics
@@ -166,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1:
         parser.error(f"--steps {args.steps}: must be >= 1")
     system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
-    out = run(system, args.steps, args.conditions == "uncertain")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
