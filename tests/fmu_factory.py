@@ -178,13 +178,7 @@ def c3_fmu(name: str, out_dir: Path) -> Path:
     headers = Path(fmpy.__file__).parent / "c-code"
     subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", "-I", str(headers),
                     str(SOURCES / "fmi3_models.c"), str(SOURCES / "fmi3_stubs.c"), "-o", str(lib), "-lm"], check=True)
-    fmu = out_dir / f"{name}.fmu"
-    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
-        for f in sorted(work.rglob("*")):
-            if f.is_file():
-                zf.write(f, f.relative_to(work).as_posix())
-    shutil.rmtree(work)
-    return fmu
+    return _pack(work, out_dir / f"{name}.fmu")
 
 
 CRASH_XML = """<?xml version="1.0" encoding="UTF-8"?>
@@ -219,13 +213,7 @@ def crash_cs_fmu(out_dir: Path) -> Path:
     headers = Path(fmpy.__file__).parent / "c-code"
     subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", "-I", str(headers),
                     str(SOURCES / "fmi2_cs_crash.c"), "-o", str(lib)], check=True)
-    fmu = out_dir / "crash.fmu"
-    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
-        for f in sorted(work.rglob("*")):
-            if f.is_file():
-                zf.write(f, f.relative_to(work).as_posix())
-    shutil.rmtree(work)
-    return fmu
+    return _pack(work, out_dir / "crash.fmu")
 
 
 def in_fresh_process(func: Callable[..., Any], *args: Any, timeout: float = 120.0) -> Any:
@@ -361,3 +349,13 @@ def gemseo_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         return fetch(CACHE)
     except subprocess.CalledProcessError as e:
         pytest.skip(f"pip download {GEMSEO_FMU} failed: {(e.stderr or e.stdout or '').strip()[-300:]}")
+
+
+def _pack(work: Path, fmu: Path) -> Path:
+    """Zip the FMU folder `work` into `fmu` (entries relative to it, sorted) and remove the folder."""
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(work.rglob("*")):
+            if f.is_file():
+                zf.write(f, f.relative_to(work).as_posix())
+    shutil.rmtree(work)
+    return fmu
