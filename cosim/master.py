@@ -6,6 +6,7 @@ of MPC: any object with `input_names`, `measurement_names`, `reset()` and `contr
 from __future__ import annotations
 
 import bisect
+import math
 import time as wallclock
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -53,7 +54,7 @@ class ConstantInput:
         """Nothing to reset."""
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
-        return np.array([float(v) for v in self.values.values()])
+        return np.fromiter(self.values.values(), dtype=float, count=len(self.values))
 
 
 @dataclass
@@ -210,36 +211,40 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
     writer = ResultWriter(out_dir, meta) if out_dir is not None else None
 
-    times, outs = _Rows(n_steps + 1), _Rows(n_steps + 1, len(plant.output_names))
-    applied, dists = _Rows(n_steps, len(applied_names)), _Rows(n_steps, len(dist_names))
+    # the run's tables, allocated once and filled a row per step (O(1) each): `measured` rows of time and
+    # outputs, `done` rows of applied inputs, disturbances and diagnostics
+    times, outs = np.empty(n_steps + 1), np.empty((n_steps + 1, len(plant.output_names)))
+    applied, dists = np.empty((n_steps, len(applied_names))), np.empty((n_steps, len(dist_names)))
+    measured = done = 0
+    real_time = timing.mode != "ideal"
+    core = _CoreDiagnostics(n_steps, background, real_time)
     diags: dict[str, np.ndarray] = {}
     preds: dict[str, list] = {}
 
-    def result() -> Result:
-        done = len(applied)
-        return Result(time=times.array(), output_names=plant.output_names, outputs=outs.array(),
-                      input_names=applied_names, inputs=applied.array(),
-                      disturbance_names=dist_names, disturbances=dists.array(),
-                      diagnostics={key: _column(v[:done]) for key, v in diags.items()},
+    def result(measured: int, done: int) -> Result:
+        return Result(time=times[:measured].copy(), output_names=plant.output_names, outputs=outs[:measured].copy(),
+                      input_names=applied_names, inputs=applied[:done].copy(),
+                      disturbance_names=dist_names, disturbances=dists[:done].copy(),
+                      diagnostics={**{key: _column(v[:done]) for key, v in diags.items()}, **core.arrays(done)},
                       predictions={key: np.stack(v) for key, v in preds.items()}, manifest=meta)
 
     # everything that does not change from step to step, looked up once
     additive = [(i, w.inputs[name]) for i, name in enumerate(u_names) if name in w.additive_inputs]
     wall_sample = timebase.sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
-    real_time = timing.mode != "ideal"
     d_input_cols = [w.inputs[n] for n in d_inputs]
     d_cols = [w.states[n] for n in w.states] + [w.inputs[n] for n in w.additive_inputs] + list(w.parameters.values())
     parameter_cols = list(w.parameters.items())
     state_cols = [(plant.state_names.index(name), wk) for name, wk in w.states.items()]
     no_measurement = np.zeros(0)
+    start, tick = timebase.start_time, timebase.tick  # t_n = start + n * tick, as TimeBase.at
     perf_counter = wallclock.perf_counter
     control, set_inputs, advance, get_outputs = controller.control, plant.set_inputs, plant.advance, plant.get_outputs
     try:
         for k in range(n_steps + 1):
-            t_k = timebase.at(k * substeps)
+            t_k = start + k * substeps * tick
             y_all = get_outputs()
-            times.append(t_k)
-            outs.append(y_all)
+            times[k], outs[k] = t_k, y_all
+            measured += 1
             row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))} if writer else {}
             if k == n_steps:
                 if writer:
@@ -247,11 +252,9 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 break
             y = get_outputs(y_names) if y_names else no_measurement
             t0 = perf_counter()
-            u, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
+            u_applied, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
             latency = perf_counter() - t0
-            delay = 0 if k == 0 else timing.delay_ticks(latency, timebase.tick, substeps)
-            diag["online_latency"], diag["applied_delay"] = latency, delay * timebase.tick
-            u_applied = u.tolist()
+            delay = timing.delay_ticks(latency, tick, substeps) if k and real_time else 0
             for i, wi in additive:
                 u_applied[i] += float(wi[k])
             values = dict(zip(u_names, u_applied))
@@ -268,53 +271,60 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 if d_input_cols:
                     set_inputs({n: values[n] for n in d_inputs})
                 for n in range(first, first + delay):
-                    advance(timebase.at(n))
+                    advance(start + n * tick)
             set_inputs(values)
             for n in range(first + delay, (k + 1) * substeps + 1):
-                advance(timebase.at(n))
+                advance(start + n * tick)
             if state_cols:
                 x = plant.get_state()
                 for i, wk in state_cols:
                     x[i] += wk[k]
                 plant.set_state(x)
-            diag["plant_time"] = perf_counter() - t1
+            plant_time = perf_counter() - t1
+            background_diag, background_time, deadline_met = None, None, None
             if background:
                 t2, final = perf_counter(), k == n_steps - 1
-                diag.update(controller.background(k, t_k, final) or {})
-                diag["background_time"] = perf_counter() - t2
+                background_diag = controller.background(k, t_k, final)
+                background_time = perf_counter() - t2
                 if real_time:  # the background work starts once the online call is done; its result is due at t_k+1
-                    diag["deadline_met"] = final or diag["background_time"] <= wall_sample - latency
-                    if not diag["deadline_met"] and timing.mode == "advanced-step":
+                    deadline_met = final or background_time <= wall_sample - latency
+                    if not deadline_met and timing.mode == "advanced-step":
                         controller.drop_background()
             elif real_time:
-                diag["deadline_met"] = latency <= wall_sample
+                deadline_met = latency <= wall_sample
             d_row = [col[k] for col in d_cols]
-            applied.append(applied_row)
-            dists.append(d_row)
-            _append_diagnostics(diags, preds, diag, k)
+            applied[k], dists[k] = applied_row, d_row
+            done += 1
+            step = core.append(latency, delay * tick, plant_time, background_time, deadline_met)
+            if diag:
+                _append_diagnostics(diags, preds, diag, k)
+            if background_diag:
+                _append_diagnostics(diags, preds, background_diag, k)
             if writer:
                 row.update({f"u:{n}": values[n] for n in applied_names})
                 row.update(dict(zip(dist_names, d_row)))
                 row.update({key: v for key, v in diag.items() if not key.startswith("pred_")})
+                row.update({key: v for key, v in (background_diag or {}).items() if not key.startswith("pred_")})
+                row.update(step)
                 writer.write_row(row)
             if progress:
                 progress(k + 1, n_steps)
     except TerminationRequested as stop:  # the FMU ended the run: keep the completed steps, not a failure
         meta.update(status="terminated", terminated_at=stop.time, termination=str(stop))
-        res = _trim(result())
+        res = _trim(result(measured, done))
         if writer:
             if len(res.time) > len(res.inputs):  # the last instant's row (no input was applied from it)
                 writer.write_row({"time": float(res.time[-1]), **dict(zip(plant.output_names, res.outputs[-1]))})
             writer.finish(res, stop)
         return res
     except BaseException as error:
-        partial = _trim(result())
+        partial = _trim(result(measured, done))
         if writer:
             writer.finish(partial, error)
         if isinstance(error, Exception):
             error.partial_result = partial  # for callers that write what was done (cosim simulate)
         raise
-    res = result()
+    res = result(measured, done)
     if writer:
         writer.finish(res)
     return res
@@ -336,9 +346,9 @@ def _check_wiring(plant: Plant, controller: Controller, w: Realization, n_steps:
         raise OptionError(f"the disturbance realization covers {w.n_steps} steps, the run needs {n_steps}")
 
 
-def _normalize(out: Any, names: tuple[str, ...], k: int, t: float) -> tuple[np.ndarray, dict]:
-    """Split a controller's return into (u, diagnostics) and check u's shape and finiteness."""
-    u, diag = (out if isinstance(out, tuple) else (out, {}))
+def _normalize(out: Any, names: tuple[str, ...], k: int, t: float) -> tuple[list[float], Mapping[str, Any]]:
+    """Split a controller's return into (u as a list, diagnostics) and check u's shape and finiteness."""
+    u, diag = (out if isinstance(out, tuple) else (out, _NO_DIAGNOSTICS))
     try:
         u = np.asarray(u, dtype=float).reshape(-1)
     except (TypeError, ValueError) as e:
@@ -346,30 +356,46 @@ def _normalize(out: Any, names: tuple[str, ...], k: int, t: float) -> tuple[np.n
     if u.shape != (len(names),):
         raise ControllerError(f"controller returned {u.size} input values at k={k} (t={t:g}), expected "
                               f"{len(names)} for {list(names)}")
-    bad = [n for n, v in zip(names, u) if not np.isfinite(v)]
-    if bad:
+    values = u.tolist()
+    if not all(map(math.isfinite, values)):
+        bad = [n for n, v in zip(names, values) if not math.isfinite(v)]
         raise ControllerError(f"controller returned non-finite values at k={k} (t={t:g}) for "
-                              f"{', '.join(bad)}: {u.tolist()}; nothing was applied to the plant")
-    return u, dict(diag)
+                              f"{', '.join(bad)}: {values}; nothing was applied to the plant")
+    return values, diag
 
 
-class _Rows:
-    """A float table of at most `capacity` rows, allocated once and filled a row per step (O(1) each)."""
+_NO_DIAGNOSTICS: Mapping[str, Any] = {}
 
-    def __init__(self, capacity: int, width: int | None = None) -> None:
-        self._data = np.empty((capacity,) if width is None else (capacity, width))
+
+class _CoreDiagnostics:
+    """The master's own per-step columns (module docstring of run_closed_loop), in float and bool arrays
+    allocated once: online_latency, applied_delay, plant_time, and background_time / deadline_met when they apply."""
+
+    def __init__(self, n_steps: int, background: bool, real_time: bool) -> None:
+        self._float = {key: np.full(n_steps, np.nan) for key in
+                       ("online_latency", "applied_delay", "plant_time") + (("background_time",) if background else ())}
+        self._deadline = np.zeros(n_steps, dtype=bool) if real_time else None
         self._n = 0
 
-    def append(self, row: Sequence[float] | np.ndarray | float) -> None:
-        self._data[self._n] = row
+    def append(self, latency: float, delay: float, plant_time: float, background_time: float | None,
+               deadline_met: bool | None) -> dict[str, Any]:
+        """Store one step's values; returns them by name (for the streamed CSV row)."""
+        k, f = self._n, self._float
+        f["online_latency"][k], f["applied_delay"][k], f["plant_time"][k] = latency, delay, plant_time
+        step = {"online_latency": latency, "applied_delay": delay, "plant_time": plant_time}
+        if background_time is not None:
+            f["background_time"][k] = step["background_time"] = background_time
+        if self._deadline is not None:
+            self._deadline[k] = step["deadline_met"] = bool(deadline_met)
         self._n += 1
+        return step
 
-    def __len__(self) -> int:
-        return self._n
-
-    def array(self) -> np.ndarray:
-        """The rows filled so far (a copy, so the Result does not pin the whole buffer)."""
-        return self._data[: self._n].copy()
+    def arrays(self, done: int) -> dict[str, np.ndarray]:
+        """The first `done` steps of every column (copies)."""
+        out = {key: v[:done].copy() for key, v in self._float.items()}
+        if self._deadline is not None:
+            out["deadline_met"] = self._deadline[:done].copy()
+        return out
 
 
 def _append_diagnostics(diags: dict[str, np.ndarray], preds: dict[str, list], diag: dict, k: int) -> None:

@@ -229,6 +229,7 @@ class FMUPlant:
         self._y: np.ndarray | None = None      # all outputs as last read; None once anything may have changed
         self._needs_step = self._me and bool(md.modelExchange.needsCompletedIntegratorStep)
         self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
+        self._inputs_set: dict[str, float] | None = None  # the last values set_inputs accepted (all held)
         self.events: list[tuple[float, str]] = []  # ME events met while integrating: (time, "state"|"time"|"step")
         self.terminated: TerminationRequested | None = None  # set once the FMU asks to end the simulation
         self.time = 0.0
@@ -274,6 +275,7 @@ class FMUPlant:
         """
         values = {**self._default_start, **self._checked_start_values(start_values or {})}
         self._held.clear()
+        self._inputs_set = None
         self._y = None
         self.events.clear()
         self.terminated = None
@@ -320,14 +322,19 @@ class FMUPlant:
         """
         if self.terminated is not None:
             raise self.terminated
+        with contextlib.suppress(ValueError):  # arrays among the values do not compare as one bool
+            if values == self._inputs_set:  # the values of the last accepted call, still held
+                return
         values = self._whole_arrays(values)
         batch = self._batch(tuple(values), "input")
         if self._unchanged(values):
+            self._inputs_set = dict(values)
             return
         x = self._checked_values(batch, values)
         checked = dict(zip(batch.names, x.tolist()))
         changed = {n: v for n, v in checked.items() if self._held.get(n) != v}
         if not changed:
+            self._inputs_set = dict(values)
             return
         with self._failure("setting inputs " + ", ".join(changed)):
             if not batch.discrete:  # one raw fmi*Set per type; rewriting the unchanged ones is harmless
@@ -337,6 +344,7 @@ class FMUPlant:
             else:
                 self._write(changed)
         self._held.update(checked)
+        self._inputs_set = dict(values)
         self._y = None
         self._needs_reinit = True
 
@@ -438,6 +446,7 @@ class FMUPlant:
                 self._res.fmu.setFMUState(x)
             self.time = saved_time
             self._held.clear()  # the restored state carries its own inputs and parameters
+            self._inputs_set = None
             return
         x = np.array(x, dtype=float).reshape(-1)
         if x.shape != (self._nx,):
@@ -636,7 +645,12 @@ class FMUPlant:
 
     def _check_outputs(self) -> None:
         """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
-        y = self._y if self._y is not None else self._read(self.output_names)
+        y = self._y
+        if y is None:
+            try:
+                y = self._batch(self.output_names, None).read()
+            except FMICallException as e:
+                raise self._fmi_error(e, "reading outputs") from e
         if not np.isfinite(y).all():
             bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
             raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
