@@ -68,6 +68,7 @@ class AdvancedStepMPC(MPC):
         self._last: Prepared | None = None   # the background result the last corrected input came from
         self._applied: tuple[np.ndarray, np.ndarray, np.ndarray, Plan] | None = None  # x_k, u_k, dx, base plan
         self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
+        self._late: Prepared | None = None  # a background result dropped at its deadline: the next solve's guess
 
     def prepare(self, t: float, y: np.ndarray) -> None:
         """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
@@ -119,12 +120,18 @@ class AdvancedStepMPC(MPC):
         self._V, self._Ltr_prev = applied.V, float(self._Ltr(x, u))
         if not final:
             sc = (self._V, self._Ltr_prev) if self.formulation.stabilizing else None
-            self._prepared = self._solve_at(self.ocp.predict(x, u), self.ocp.shift(applied.iterate), sc, False)
+            late, self._late = self._late, None
+            start = late.plan.iterate if late is not None and late.outcome.success else applied.iterate
+            self._prepared = self._solve_at(self.ocp.predict(x, u), self.ocp.shift(start), sc, False)
         return d
 
     def drop_background(self) -> None:
-        """The background result came after its deadline: the next input comes from the shifted applied plan."""
-        self._prepared = None
+        """The background result came after its deadline: the next input comes from the shifted applied plan.
+
+        The late NLP solution (at x_hat_{k+1}) is not applied, but, shifted, it is the next background solve's
+        initial guess: closer to that NLP's optimum than the shifted fallback plan, so a miss does not feed the next.
+        """
+        self._late, self._prepared = self._prepared, None
 
     def _sc_of_step(self) -> tuple[float, float] | None:
         """The (11g) data the current step was certified against: (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None at k = 0."""

@@ -148,3 +148,22 @@ def test_a_dropped_background_applies_the_shifted_plan_with_its_own_gain():
     assert diag["fallback"] and diag["status"] == "deadline_missed"
     expected = np.clip(applied["pred_u"][1] + K @ (x1 - applied["pred_x"][1]), 10.0, 20.0)
     np.testing.assert_allclose(u1, expected, rtol=0, atol=1e-12)
+
+
+def test_a_late_background_result_warm_starts_the_next_background_solve(monkeypatch):
+    """Dropped at its deadline, the NLP solution at x_hat_1 is not applied but, shifted, is the guess at x_hat_2."""
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    ctrl.control(0, 0.0, C.X0)
+    applied = ctrl.background(0, 0.0, final=False)
+    late = ctrl.prepared
+    ctrl.drop_background()
+    assert ctrl.prepared is None
+    ctrl.control(1, 1.0, applied["pred_x"][1])
+    guesses, solve = [], ctrl.ocp.solve
+    monkeypatch.setattr(ctrl.ocp, "solve", lambda x, guess, *a, **k: guesses.append(guess.w) or solve(x, guess, *a, **k))
+    ctrl.background(1, 1.0, final=False)
+    np.testing.assert_array_equal(guesses[0], ctrl.ocp.shift(late.plan.iterate).w)
+    ctrl.control(2, 2.0, applied["pred_x"][2])
+    ctrl.background(2, 2.0, final=False)   # met its deadline: the guess is the applied plan's again
+    assert not np.array_equal(guesses[1], ctrl.ocp.shift(late.plan.iterate).w)
