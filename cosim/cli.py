@@ -184,7 +184,9 @@ def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]]) -> dic
 def _scenarios() -> list[str]:
     """Names of the runnable scenario modules (those with a main function)."""
     import scenarios
-    return sorted(m.name for m in pkgutil.iter_modules(scenarios.__path__) if not m.name.endswith("_common"))
+    folder = Path(scenarios.__path__[0])  # read, not imported: --help stays fast
+    return sorted(m.name for m in pkgutil.iter_modules(scenarios.__path__)
+                  if "\ndef main(" in (folder / f"{m.name}.py").read_text(encoding="utf-8"))
 
 
 def cmd_run(args: argparse.Namespace) -> int:

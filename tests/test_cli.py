@@ -89,6 +89,11 @@ def test_run_and_plot(tmp_path):
     assert out.returncode == 0 and out.stdout.startswith("usage: cosim run cstr_closed_loop [-h]")
     wrong = cosim("run", "cstr_tabels")
     assert wrong.returncode == 2 and "did you mean 'cstr_tables'" in wrong.stderr
+    listed = cosim("run", "--help").stdout.split("Scenarios:")[1].split("positional")[0]
+    assert [n.strip() for n in listed.split(",")] == ["cstr_closed_loop", "cstr_figures", "cstr_sweep", "cstr_tables",
+                                                      "distillation_table4", "third_party_fmu"]
+    library = cosim("run", "study")  # a module of the study layer, not a script
+    assert library.returncode == 2 and "unknown scenario 'study'" in library.stderr
     missing = cosim("plot", str(tmp_path / "none.npz"))
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
