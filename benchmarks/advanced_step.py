@@ -1,7 +1,7 @@
 """Advanced-step eMPC against the ideal and the delayed controller, on one FMU plant and one noise realization.
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
-                                       [--start-dir DIR] --json F
+                                       [--start-dir DIR] [--out DIR] --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -11,6 +11,7 @@ sum_k (Lec - Lss) (the tables' KPI, each stage split by the time each input was 
 applied advanced-step input against an exact re-solve at the same measured state and (11g) data; sensitivity_check,
 the gain K at the first solve against central finite differences of re-solves (docs/advanced_step.md).
 `--start-dir`: the Table 4 sweep folder holding the train's first solve (computed and stored there if absent).
+Each loop's run (per-step diagnostics: IPOPT iterations, solve and background times) is written under `--out`.
 """
 from __future__ import annotations
 
@@ -112,16 +113,24 @@ def latency_summary(res: Result) -> dict:
     return {"median": float(np.median(lat)), "max": float(lat.max())}
 
 
+def _spread(values: np.ndarray) -> dict | None:
+    """{"median", "max"} of some per-step values; None when there are none."""
+    return {"median": float(np.median(values)), "max": float(values.max())} if values.size else None
+
+
 def loop_summary(res: Result, cost: float) -> dict:
-    """What one finished loop shows on its own: cost, latency, background time, misses and fallbacks."""
+    """What one finished loop shows on its own: cost, latency, IPOPT's iterations and time per solve behind the
+    inputs, background time, misses and fallbacks."""
     d = res.diagnostics
-    out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"]))}
+    solved = ~d["fallback"]
+    out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"])),
+           "iterations": _spread(d["iterations"][solved]), "solve_time_s": _spread(d["solve_time"][solved])}
     if "background_time" in d:
         out.update(background_s=float(np.max(d["background_time"][:-1])), deadline_misses=int(np.sum(~d["deadline_met"])))
     return out
 
 
-def run(system: System, steps: int, uncertain: bool, partial: Path) -> dict:
+def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path) -> dict:
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
@@ -132,7 +141,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path) -> dict:
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:
-            results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop))
+            results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop, out_dir=out_dir / label))
         except SimulationError as e:  # the plant failed under this loop's inputs: a result of its own
             failures[label] = str(e)
             print(f"{system.name}: {label} loop failed: {e}", file=sys.stderr, flush=True)
@@ -174,12 +183,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the distillation first solve is stored (economic_start.npz; computed if absent)")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
+    parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
+                                                   "manifest.json per loop; default: beside F, F's stem + '-runs')")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps {args.steps}: must be >= 1")
     system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"))
+    runs = args.out if args.out is not None else args.json.with_name(args.json.stem + "-runs")
+    out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"),
+              runs)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
