@@ -131,25 +131,39 @@ def loop_summary(res: Result, cost: float) -> dict:
 
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path) -> dict:
+    """The three loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
+    its completed steps are summarized (cost None, the plant's error under "failed")."""
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
     options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values)
-    results, wall, failures = {}, {}, {}
+    results, costs, wall, failures = {}, {}, {}, {}
     for label, mode in (("ideal", "ideal"), ("advanced_step", "advanced-step"), ("delayed", "delayed")):
         ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:
-            results[label] = (ctrl, run_closed_loop(plant, ctrl, **options, **loop, out_dir=out_dir / label))
-        except SimulationError as e:  # the plant failed under this loop's inputs: a result of its own
-            failures[label] = str(e)
+            res = run_closed_loop(plant, ctrl, **options, **loop, out_dir=out_dir / label)
+            costs[label] = system.cost(res)
+        except SimulationError as e:  # the plant failed under this loop's inputs
+            failures[label], res, costs[label] = str(e), getattr(e, "partial_result", None), None
             print(f"{system.name}: {label} loop failed: {e}", file=sys.stderr, flush=True)
+        if res is not None and res.n_steps:
+            results[label] = (ctrl, res)
         wall[label] = time.perf_counter() - t0
-        done = {k: loop_summary(r, system.cost(r)) for k, (_, r) in results.items()}
+        done = {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()}
         write_json_atomic(partial, {"system": system.name, "steps": steps, "loops": done, "failed": failures,
                                     "wall_s": wall})  # finished loops survive a stop before the last one
     plant.close()
+    out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
+           "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
+           "cost": costs, "failed": failures,
+           "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
+           "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
+           "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
+           "wall_s": wall}
+    if "advanced_step" not in results:
+        return out
     ctrl, res = results["advanced_step"]
     d = res.diagnostics
     print(f"{system.name}: re-solves at the measured states and finite differences ...", file=sys.stderr, flush=True)
@@ -157,21 +171,16 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     ctrl.reset()
     rel = sensitivity_check(ctrl, np.array([system.start_values[n] for n in names]))
     applied = np.column_stack([res.input(n) for n in ctrl.input_names])
-    return {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
-            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
-            "online_latency_s": {"median": float(np.median(d["online_latency"])),
-                                 "max": float(d["online_latency"].max())},
-            "background_s": {"median": float(np.median(d["background_time"][:-1])),
-                             "max": float(d["background_time"][:-1].max())},
-            "deadline_misses": int(np.sum(~d["deadline_met"])),
-            "fallbacks": int(np.sum(d["fallback"])),
-            "cost": {k: system.cost(results[k][1]) if k in results else None for k in wall},
-            "failed": failures,
-            "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
-            "sensitivity_check": {"max_rel_error": rel},
-            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
-            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
-            "wall_s": wall}
+    background = d["background_time"][:-1] if res.n_steps == steps else d["background_time"]  # the last has none
+    out.update({"steps_completed": res.n_steps,
+                "online_latency_s": {"median": float(np.median(d["online_latency"])),
+                                     "max": float(d["online_latency"].max())},
+                "background_s": _spread(background),
+                "deadline_misses": int(np.sum(~d["deadline_met"])),
+                "fallbacks": int(np.sum(d["fallback"])),
+                "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
+                "sensitivity_check": {"max_rel_error": rel}})
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
