@@ -6,6 +6,8 @@ is O(1) per step) at every length. Like for like, as in benchmarks/plant_step.py
 instantiated FMU each, reused (fmpy through `fmu_instance=`); the same CVode settings (BDF, rtol,
 abstol = rtol, max_step = stop / 50, fmpy's cap); an output every `--step` min; constant input q; both
 record all outputs. The master also times the plant and the controller per step and keeps those columns.
+ConstantInput is an OpenLoop controller, so the master steps it a run of equal inputs per plant call
+(`FMUPlant.advance_sampled`); the per-step loop a feedback controller gets is timed beside it.
 Reported per length: seconds, microseconds per step, master / fmpy, and per-step growth against the first
 length, in the process's CPU time (`time.process_time`: CVode and the FMU run in this process, and other
 processes on a shared machine do not count) with the wall times beside. Lengths run in increasing order,
@@ -25,7 +27,7 @@ import fmpy
 import numpy as np
 from fmpy.fmi3 import FMU3Model
 
-from cosim.master import ConstantInput, run_closed_loop
+from cosim.master import ConstantInput, PerStep, run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from fmus import build, cstr
 
@@ -70,10 +72,14 @@ def main(argv: list[str] | None = None) -> dict:
                 c0, w0 = time.process_time(), time.perf_counter()
                 res = run_closed_loop(plant, ConstantInput(inputs), sample_time=args.step, n_steps=n)
                 t_master, wall_master = time.process_time() - c0, time.perf_counter() - w0
+                c0 = time.process_time()  # the same inputs through the per-step loop a feedback controller takes
+                run_closed_loop(plant, PerStep(ConstantInput(inputs)), sample_time=args.step, n_steps=n)
+                t_step = time.process_time() - c0
             difference = max(float(np.max(np.abs(res.output(name) - ref[name]))) for name in plant.output_names)
             rows.append({"steps": n, "fmpy_cpu_s": t_fmpy, "master_cpu_s": t_master, "fmpy_wall_s": wall_fmpy,
                          "master_wall_s": wall_master, "ratio_master_over_fmpy": t_master / t_fmpy,
                          "master_us_per_step": 1e6 * t_master / n, "fmpy_us_per_step": 1e6 * t_fmpy / n,
+                         "per_step_loop_us_per_step": 1e6 * t_step / n, "ratio_per_step_loop_over_fmpy": t_step / t_fmpy,
                          "rows": len(ref), "max_abs_difference": difference})
             del ref, res
             r = rows[-1]
@@ -83,7 +89,9 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{t_master:8.2f} s ({r['master_us_per_step']:6.1f} us/step), master/fmpy "
                   f"{r['ratio_master_over_fmpy']:.3f} (goal <= 1.05), per-step growth master "
                   f"{r['master_growth']:.3f} (goal <= 1.1) fmpy {r['fmpy_growth']:.3f}; wall: fmpy "
-                  f"{wall_fmpy:.2f} s, master {wall_master:.2f} s; outputs differ by {difference:.1e}", flush=True)
+                  f"{wall_fmpy:.2f} s, master {wall_master:.2f} s; outputs differ by {difference:.1e}; per-step loop "
+                  f"{r['per_step_loop_us_per_step']:.1f} us/step ({r['ratio_per_step_loop_over_fmpy']:.2f} x fmpy)",
+                  flush=True)
     finally:
         fmu.terminate()
         fmu.freeInstance()

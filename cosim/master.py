@@ -5,18 +5,17 @@ of MPC: any object with `input_names`, `measurement_names`, `reset()` and `contr
 """
 from __future__ import annotations
 
-import bisect
 import math
 import time as wallclock
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
 from cosim.disturbances import Realization
 from cosim.errors import ControllerError, OptionError, TerminationRequested, VariableError
-from cosim.plants.base import Plant
+from cosim.plants.base import Plant, SampledPlant
 from cosim.results import Result, ResultWriter
 from cosim.timing import BackgroundController, Timing
 from cosim.variables import check_names
@@ -39,6 +38,17 @@ class Controller(Protocol):
     def control(self, k: int, t: float, y: np.ndarray) -> Any: ...
 
 
+@runtime_checkable
+class OpenLoop(Protocol):
+    """A controller whose inputs depend on time alone: the master asks for all of them at once and, on a
+    plant with `advance_sampled`, steps each run of equal inputs in one call (no per-step Python above it)."""
+
+    input_names: Sequence[str]
+
+    def schedule(self, times: np.ndarray) -> np.ndarray:
+        """The inputs applied from each of `times` (one row per time, in `input_names` order)."""
+
+
 @dataclass
 class ConstantInput:
     """Holds fixed input values: the open-loop 'controller' (and the overhead benchmark's)."""
@@ -55,6 +65,9 @@ class ConstantInput:
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
         return np.fromiter(self.values.values(), dtype=float, count=len(self.values))
+
+    def schedule(self, times: np.ndarray) -> np.ndarray:
+        return np.tile(self.control(0, 0.0, np.zeros(0)), (len(times), 1))
 
 
 @dataclass
@@ -78,7 +91,7 @@ class InputSequence:
             raise OptionError(f"InputSequence: the first row must set every input ({sorted(names)}), "
                               f"it sets {sorted(first)}")
         self._names = tuple(self.table[0][1])
-        self._times = [float(t) for t, _ in self.table]
+        self._times = np.array([float(t) for t, _ in self.table])
         current: dict[str, float] = {}
         values = []
         for _, row in self.table:
@@ -94,8 +107,26 @@ class InputSequence:
         """Nothing to reset."""
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
-        i = bisect.bisect_right(self._times, t + 1e-9 * max(1.0, abs(t))) - 1
-        return self._values[max(i, 0)].copy()
+        return self.schedule(np.array([t]))[0]
+
+    def schedule(self, times: np.ndarray) -> np.ndarray:
+        t = np.asarray(times, dtype=float)
+        i = np.searchsorted(self._times, t + 1e-9 * np.maximum(1.0, np.abs(t)), side="right") - 1
+        return self._values[np.maximum(i, 0)]
+
+
+class PerStep:
+    """`inner` without its `schedule`: the master steps it one sample at a time, the loop a feedback controller
+    takes (to time that loop, or to check the open-loop path against it)."""
+
+    def __init__(self, inner: Controller) -> None:
+        self.inner, self.input_names, self.measurement_names = inner, inner.input_names, inner.measurement_names
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def control(self, k: int, t: float, y: np.ndarray) -> Any:
+        return self.inner.control(k, t, y)
 
 
 @dataclass
@@ -239,76 +270,124 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     start, tick = timebase.start_time, timebase.tick  # t_n = start + n * tick, as TimeBase.at
     perf_counter = wallclock.perf_counter
     control, set_inputs, advance, get_outputs = controller.control, plant.set_inputs, plant.advance, plant.get_outputs
-    try:
-        for k in range(n_steps + 1):
-            t_k = start + k * substeps * tick
-            y_all = get_outputs()
-            times[k], outs[k] = t_k, y_all
-            measured += 1
-            row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))} if writer else {}
-            if k == n_steps:
+
+    def run_blocks() -> None:
+        """The open-loop path: the same tables and rows as the per-step loop below, filled a run of equal
+        inputs at a time by the plant's `advance_sampled`; per step, online_latency and plant_time are the
+        schedule's and the block's time divided by its steps."""
+        nonlocal measured, done
+        grid = start + np.arange(n_steps + 1) * tick
+        times[:] = grid
+        outs[0] = get_outputs()
+        measured = 1
+        t0 = perf_counter()
+        u = _checked_schedule(controller.schedule(grid[:-1]), u_names, grid)
+        latency = (perf_counter() - t0) / max(n_steps, 1)
+        for i, wi in additive:
+            u[:, i] += wi[:n_steps]
+        applied[:, :len(u_names)] = u
+        for j, col in enumerate(d_input_cols):
+            applied[:, len(u_names) + j] = col[:n_steps]
+        if d_cols:
+            dists[:] = np.column_stack([col[:n_steps] for col in d_cols])
+        for k0, k1 in _equal_runs(applied, OPEN_LOOP_BLOCK):
+            set_inputs(dict(zip(applied_names, applied[k0].tolist())))
+            t1, reached = perf_counter(), k0
+            try:
+                plant.advance_sampled(grid[k0 + 1:k1 + 1], outs[k0 + 1:k1 + 1])
+                reached = k1
+            except BaseException as e:
+                reached = k0 + getattr(e, "samples_done", 0)
+                raise
+            finally:  # on an error or a termination request too: the steps the plant completed
+                step = {"online_latency": latency, "applied_delay": 0.0,
+                        "plant_time": (perf_counter() - t1) / (k1 - k0)}
+                core.extend(reached - k0, step)
+                measured, done = reached + 1, reached
                 if writer:
-                    writer.write_row(row)
-                break
-            y = get_outputs(y_names) if y_names else no_measurement
-            t0 = perf_counter()
-            u_applied, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
-            latency = perf_counter() - t0
-            delay = timing.delay_ticks(latency, tick, substeps) if k and real_time else 0
-            for i, wi in additive:
-                u_applied[i] += float(wi[k])
-            values = dict(zip(u_names, u_applied))
-            if d_input_cols:
-                values.update({n: float(col[k]) for n, col in zip(d_inputs, d_input_cols)})
-                applied_row = [values[n] for n in applied_names]
-            else:
-                applied_row = u_applied
-            t1 = perf_counter()
-            if parameter_cols:
-                plant.set_parameters({n: float(v[k]) for n, v in parameter_cols})
-            first = k * substeps + 1
-            if delay:  # u_{k-1} is held until the controller's input arrives; disturbances act from t_k
-                if d_input_cols:
-                    set_inputs({n: values[n] for n in d_inputs})
-                for n in range(first, first + delay):
-                    advance(start + n * tick)
-            set_inputs(values)
-            for n in range(first + delay, (k + 1) * substeps + 1):
-                advance(start + n * tick)
-            if state_cols:
-                x = plant.get_state()
-                for i, wk in state_cols:
-                    x[i] += wk[k]
-                plant.set_state(x)
-            plant_time = perf_counter() - t1
-            background_diag, background_time, deadline_met = None, None, None
-            if background:
-                t2, final = perf_counter(), k == n_steps - 1
-                background_diag = controller.background(k, t_k, final)
-                background_time = perf_counter() - t2
-                if real_time:  # the background work starts once the online call is done; its result is due at t_k+1
-                    deadline_met = final or background_time <= wall_sample - latency
-                    if not deadline_met and timing.mode == "advanced-step":
-                        controller.drop_background()
-            elif real_time:
-                deadline_met = latency <= wall_sample
-            d_row = [col[k] for col in d_cols]
-            applied[k], dists[k] = applied_row, d_row
-            done += 1
-            step = core.append(latency, delay * tick, plant_time, background_time, deadline_met)
-            if diag:
-                _append_diagnostics(diags, preds, diag, k)
-            if background_diag:
-                _append_diagnostics(diags, preds, background_diag, k)
-            if writer:
-                row.update({f"u:{n}": values[n] for n in applied_names})
-                row.update(dict(zip(dist_names, d_row)))
-                row.update({key: v for key, v in diag.items() if not key.startswith("pred_")})
-                row.update({key: v for key, v in (background_diag or {}).items() if not key.startswith("pred_")})
-                row.update(step)
-                writer.write_row(row)
+                    for k in range(k0, reached):
+                        writer.write_row({"time": grid[k], **dict(zip(plant.output_names, outs[k].tolist())),
+                                          **{f"u:{n}": v for n, v in zip(applied_names, applied[k].tolist())},
+                                          **dict(zip(dist_names, dists[k].tolist())), **step})
             if progress:
-                progress(k + 1, n_steps)
+                progress(done, n_steps)
+        if writer:
+            writer.write_row({"time": grid[-1], **dict(zip(plant.output_names, outs[n_steps].tolist()))})
+
+    try:
+        if (isinstance(controller, OpenLoop) and isinstance(plant, SampledPlant) and timing.mode == "ideal"
+                and not background and substeps == 1 and not state_cols and not parameter_cols):
+            run_blocks()  # same tables, a block of steps per plant call
+        else:
+            for k in range(n_steps + 1):
+                t_k = start + k * substeps * tick
+                y_all = get_outputs()
+                times[k], outs[k] = t_k, y_all
+                measured += 1
+                row: dict[str, Any] = {"time": t_k, **dict(zip(plant.output_names, y_all))} if writer else {}
+                if k == n_steps:
+                    if writer:
+                        writer.write_row(row)
+                    break
+                y = get_outputs(y_names) if y_names else no_measurement
+                t0 = perf_counter()
+                u_applied, diag = _normalize(control(k, t_k, y), u_names, k, t_k)
+                latency = perf_counter() - t0
+                delay = timing.delay_ticks(latency, tick, substeps) if k and real_time else 0
+                for i, wi in additive:
+                    u_applied[i] += float(wi[k])
+                values = dict(zip(u_names, u_applied))
+                if d_input_cols:
+                    values.update({n: float(col[k]) for n, col in zip(d_inputs, d_input_cols)})
+                    applied_row = [values[n] for n in applied_names]
+                else:
+                    applied_row = u_applied
+                t1 = perf_counter()
+                if parameter_cols:
+                    plant.set_parameters({n: float(v[k]) for n, v in parameter_cols})
+                first = k * substeps + 1
+                if delay:  # u_{k-1} is held until the controller's input arrives; disturbances act from t_k
+                    if d_input_cols:
+                        set_inputs({n: values[n] for n in d_inputs})
+                    for n in range(first, first + delay):
+                        advance(start + n * tick)
+                set_inputs(values)
+                for n in range(first + delay, (k + 1) * substeps + 1):
+                    advance(start + n * tick)
+                if state_cols:
+                    x = plant.get_state()
+                    for i, wk in state_cols:
+                        x[i] += wk[k]
+                    plant.set_state(x)
+                plant_time = perf_counter() - t1
+                background_diag, background_time, deadline_met = None, None, None
+                if background:
+                    t2, final = perf_counter(), k == n_steps - 1
+                    background_diag = controller.background(k, t_k, final)
+                    background_time = perf_counter() - t2
+                    if real_time:  # the background work starts once the online call is done; its result is due at t_k+1
+                        deadline_met = final or background_time <= wall_sample - latency
+                        if not deadline_met and timing.mode == "advanced-step":
+                            controller.drop_background()
+                elif real_time:
+                    deadline_met = latency <= wall_sample
+                d_row = [col[k] for col in d_cols]
+                applied[k], dists[k] = applied_row, d_row
+                done += 1
+                step = core.append(latency, delay * tick, plant_time, background_time, deadline_met)
+                if diag:
+                    _append_diagnostics(diags, preds, diag, k)
+                if background_diag:
+                    _append_diagnostics(diags, preds, background_diag, k)
+                if writer:
+                    row.update({f"u:{n}": values[n] for n in applied_names})
+                    row.update(dict(zip(dist_names, d_row)))
+                    row.update({key: v for key, v in diag.items() if not key.startswith("pred_")})
+                    row.update({key: v for key, v in (background_diag or {}).items() if not key.startswith("pred_")})
+                    row.update(step)
+                    writer.write_row(row)
+                if progress:
+                    progress(k + 1, n_steps)
     except TerminationRequested as stop:  # the FMU ended the run: keep the completed steps, not a failure
         meta.update(status="terminated", terminated_at=stop.time, termination=str(stop))
         res = _trim(result(measured, done))
@@ -328,6 +407,36 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     if writer:
         writer.finish(res)
     return res
+
+
+OPEN_LOOP_BLOCK = 1024  # steps per advance_sampled call at most: rows and progress stream at this granularity
+
+
+def _equal_runs(applied: np.ndarray, longest: int) -> Iterator[tuple[int, int]]:
+    """(k0, k1) of the runs of equal rows of `applied`, cut to at most `longest` steps each."""
+    n = len(applied)
+    changes = np.flatnonzero(np.any(applied[1:] != applied[:-1], axis=1)) + 1 if n else np.zeros(0, int)
+    bounds = [0, *changes.tolist(), n]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        for k0 in range(a, b, longest):
+            yield k0, min(k0 + longest, b)
+
+
+def _checked_schedule(u: Any, names: tuple[str, ...], grid: np.ndarray) -> np.ndarray:
+    """An OpenLoop schedule as a (steps, inputs) float array of its own, checked for shape and finiteness."""
+    try:
+        u = np.array(u, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ControllerError(f"controller's schedule returned non-numeric inputs: {e}") from None
+    if u.shape != (len(grid) - 1, len(names)):
+        raise ControllerError(f"controller's schedule returned an array of shape {u.shape}, expected "
+                              f"({len(grid) - 1}, {len(names)}) for {list(names)}")
+    bad = np.argwhere(~np.isfinite(u))
+    if len(bad):
+        k, i = bad[0]
+        raise ControllerError(f"controller returned non-finite values at k={k} (t={grid[k]:g}) for {names[i]}: "
+                              f"{u[k].tolist()}; nothing was applied to the plant")
+    return u
 
 
 def _check_wiring(plant: Plant, controller: Controller, w: Realization, n_steps: int) -> None:
@@ -389,6 +498,13 @@ class _CoreDiagnostics:
             self._deadline[k] = step["deadline_met"] = bool(deadline_met)
         self._n += 1
         return step
+
+    def extend(self, n: int, step: Mapping[str, float]) -> None:
+        """Store n steps with the same values (an open-loop block: no background, ideal timing)."""
+        k, f = self._n, self._float
+        for key, value in step.items():
+            f[key][k:k + n] = value
+        self._n += n
 
     def arrays(self, done: int) -> dict[str, np.ndarray]:
         """The first `done` steps of every column (copies)."""

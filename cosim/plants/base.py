@@ -43,3 +43,13 @@ class Plant(Protocol):
 
     def close(self) -> None:
         """Free the instance and any extracted files."""
+
+
+@runtime_checkable
+class SampledPlant(Protocol):
+    """A plant that advances through many sampling instants in one call (the master's open-loop path)."""
+
+    def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
+        """`advance` to each of `times` in turn, writing all outputs after each into the rows of `outputs`.
+
+        Raises as `advance` does, with the number of rows filled as the error's `samples_done`."""

@@ -394,6 +394,21 @@ class FMUPlant:
         self.time = t_next
         self._check_outputs()
 
+    def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
+        """`advance` to each of `times` in turn, writing all outputs after each into the rows of `outputs`.
+
+        The master's open-loop path (cosim.master.OpenLoop): a run of equal inputs in one call. On an error or a
+        termination request it raises as `advance`, with the number of rows filled as the error's `samples_done`.
+        """
+        advance = self.advance
+        for i, t in enumerate(np.asarray(times, dtype=float).tolist()):
+            try:
+                advance(t)
+            except BaseException as e:
+                e.samples_done = i
+                raise
+            outputs[i] = self._y
+
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """Outputs by name (all `output_names` when None), as a float array in that order.
 
@@ -651,7 +666,7 @@ class FMUPlant:
                 y = self._batch(self.output_names, None).read()
             except FMICallException as e:
                 raise self._fmi_error(e, "reading outputs") from e
-        if not np.isfinite(y).all():
+        if not math.isfinite(sum(y.tolist())) and not np.isfinite(y).all():  # a finite sum is the fast case
             bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
             raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
                                   f"{self._log.report()}")
