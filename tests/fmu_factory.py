@@ -49,6 +49,10 @@ C_MODELS: dict[str, dict] = {
         ("x", "Real", "local", "continuous", "exact", 0.0, None, {}),
         ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
         ("y", "Real", "output", "continuous", "calculated", None, None, {})]},
+    "stopper": {"macro": "MODEL_STOPPER", "nz": 0, "vars": [
+        ("x", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
+        ("stop_at", "Real", "parameter", "fixed", "exact", 9.0, None, {})]},
 }
 
 

@@ -3,6 +3,7 @@
  *   TIMER   x' = a*gain + u with a = +1/-1 toggled by time events every `period`  (state x, Integer input gain)
  *   BLOWUP  x' = x^2 from x(0) = 1: blow-up at t = 1; from x > 1e5 on, logs and returns fmi2Error (state x)
  *   NANOUT  x' = 1, output y = x, but NaN once t > 1                                  (state x)
+ *   STOPPER x' = 1, output x; a time event at t = stop_at sets terminateSimulation   (state x)
  * Value references: Reals are indices into r[] (states first, then their derivatives, then the rest);
  * Integers follow the Reals (vr = NR + index into i[]). The framework part below the models is common.
  */
@@ -16,6 +17,7 @@
 typedef struct {
     double time, next_event;   /* next_event < 0: no time event pending */
     int resting, failed, logging;
+    int terminate;             /* set by a model's event(): fmi2NewDiscreteStates reports terminateSimulation */
     double r[8];
     int i[2];
     fmi2CallbackFunctions cb;
@@ -74,8 +76,19 @@ static void indicators(Model *m, double *z) { (void)m; (void)z; }
 static void event(Model *m) { (void)m; }
 static void outputs(Model *m) { m->r[Y] = m->time > 1 ? NAN : m->r[X]; }
 
+#elif defined(MODEL_STOPPER)
+enum { NX = 1, NZ = 0, NR = 3, NI = 0, X = 0, DER_X, STOP_AT };
+static void start(Model *m) { m->r[X] = 0; m->r[STOP_AT] = 9; }
+static void derivatives(Model *m) { m->r[DER_X] = 1; }
+static void indicators(Model *m, double *z) { (void)m; (void)z; }
+static void event(Model *m) {   /* after initialization: the time event at stop_at; at it: ask to terminate */
+    if (m->time >= m->r[STOP_AT]) { m->terminate = 1; m->next_event = -1; }
+    else m->next_event = m->r[STOP_AT];
+}
+static void outputs(Model *m) { (void)m; }
+
 #else
-#error "define one of MODEL_BALL, MODEL_TIMER, MODEL_BLOWUP, MODEL_NANOUT"
+#error "define one of MODEL_BALL, MODEL_TIMER, MODEL_BLOWUP, MODEL_NANOUT, MODEL_STOPPER"
 #endif
 
 /* ---- FMI 2.0 framework --------------------------------------------------------------------------- */
@@ -178,7 +191,7 @@ fmi2Status fmi2EnterEventMode(fmi2Component c) { (void)c; return fmi2OK; }
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info) {
     event(M);
     info->newDiscreteStatesNeeded = fmi2False;
-    info->terminateSimulation = fmi2False;
+    info->terminateSimulation = M->terminate ? fmi2True : fmi2False;
     info->nominalsOfContinuousStatesChanged = fmi2False;
     info->valuesOfContinuousStatesChanged = fmi2True;
     info->nextEventTimeDefined = M->next_event >= 0;
