@@ -1,7 +1,7 @@
 """Advanced-step eMPC against the ideal and the delayed controller, on one FMU plant and one noise realization.
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
-                                       [--start-dir DIR] [--out DIR] --json F
+                                       [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...] --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -12,6 +12,8 @@ applied advanced-step input against an exact re-solve at the same measured state
 the gain K at the first solve against central finite differences of re-solves (docs/advanced_step.md).
 `--start-dir`: the Table 4 sweep folder holding the train's first solve (computed and stored there if absent).
 Each loop's run (per-step diagnostics: IPOPT iterations, solve and background times) is written under `--out`.
+`--lookahead M`: the advanced-step controller's background solves may take M samples (AdvancedStepMPC); `--loops`
+runs only some of the three (e.g. `advanced_step` again with another M beside an earlier run's ideal loop).
 """
 from __future__ import annotations
 
@@ -75,7 +77,8 @@ def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
 
 
 def exact_inputs(ctrl: AdvancedStepMPC, res: Result, start: Iterate | None) -> np.ndarray:
-    """The NLP's u_0 at each measured state of the advanced-step run, with the (11g) data that run used."""
+    """The NLP's u_0 at each measured state of the advanced-step run, with the (11g) data of the step before in
+    that run (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), as the ideal controller would have them."""
     ocp, names = ctrl.ocp, ctrl.measurement_names
     X = np.column_stack([res.output(n) for n in names])
     U = np.column_stack([res.input(n) for n in ctrl.input_names])
@@ -130,16 +133,22 @@ def loop_summary(res: Result, cost: float) -> dict:
     return out
 
 
-def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path) -> dict:
-    """The three loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
+LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed"}  # label -> timing mode
+
+
+def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
+        loops: tuple[str, ...] = tuple(LOOPS)) -> dict:
+    """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed")."""
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
     options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values)
     results, costs, wall, failures = {}, {}, {}, {}
-    for label, mode in (("ideal", "ideal"), ("advanced_step", "advanced-step"), ("delayed", "delayed")):
-        ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options)
+    for label in loops:
+        mode = LOOPS[label]
+        extra = {"lookahead": lookahead} if mode == "advanced-step" else {}
+        ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options, **extra)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:
@@ -157,7 +166,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     plant.close()
     out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
-           "cost": costs, "failed": failures,
+           "lookahead": lookahead, "cost": costs, "failed": failures,
            "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
@@ -191,17 +200,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-dir", type=Path, default=Path("results/table4"),
                         help="where the distillation first solve is stored (economic_start.npz; computed if absent)")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
+    parser.add_argument("--lookahead", type=int, default=1, metavar="M",
+                        help="samples an advanced-step background solve may take (default 1)")
+    parser.add_argument("--loops", default=",".join(LOOPS), help=f"comma-separated, of {', '.join(LOOPS)} (default all)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps {args.steps}: must be >= 1")
+    if args.lookahead < 1:
+        parser.error(f"--lookahead {args.lookahead}: must be >= 1")
+    loops = tuple(v.strip() for v in args.loops.split(",") if v.strip())
+    if not loops or set(loops) - set(LOOPS):
+        parser.error(f"--loops {args.loops!r}: give some of {', '.join(LOOPS)}")
     system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     runs = args.out if args.out is not None else args.json.with_name(args.json.stem + "-runs")
     out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"),
-              runs)
+              runs, args.lookahead, loops)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))

@@ -6,6 +6,11 @@ barrier KKT system (controllers.sensitivity). When x_{k+1} is measured, the onli
 u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0. The V recursion (10) runs on the applied
 plan: the solution moved to the measured state by the same sensitivity, with the applied input in v_0.
 The master (cosim.master, timing "advanced-step") times the background call against the next sample.
+
+With `lookahead` M > 1 (the parallel multi-step variant of Yang & Biegler, amsNMPC), a background solve may take
+up to M samples: after u_k it solves at x_hat_{k+M}, predicted through u_k and the applied plan's next inputs,
+and its result gives u_{k+M}; in real time up to M such solves run at once, one processor each. The inputs of
+k = 1..M-1, before the first of them is due, are the shifted plan with its gain, as after a miss.
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ from controllers.formulations import Formulation
 from controllers.mpc import MPC
 from controllers.ocp import Iterate, OCPProblem, Outcome, Plan
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
-from cosim.errors import ControllerError
+from cosim.errors import ControllerError, OptionError
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,7 @@ class Prepared:
 class AdvancedStepMPC(MPC):
     """Advanced-step NMPC of one formulation (module docstring); a BackgroundController for cosim.master.
 
+    `lookahead`: M, the samples a background solve may take (module docstring; the master's deadline).
     `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background solve that fails, or comes after the deadline (`drop_background`),
     leaves the last applied plan shifted by one element, corrected with its own gain K (flagged "fallback").
     Diagnostics per step: the online update (du_sensitivity = K dx, clipped), the NLP behind the input
@@ -47,24 +53,30 @@ class AdvancedStepMPC(MPC):
     objective, S and descent_margin of (10)-(11g), predictions included.
     """
 
-    def __init__(self, problem: OCPProblem, formulation: Formulation, **options: Any) -> None:
+    def __init__(self, problem: OCPProblem, formulation: Formulation, lookahead: int = 1, **options: Any) -> None:
+        if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
+            raise OptionError(f"AdvancedStepMPC lookahead={lookahead!r}: the samples a background solve may take, "
+                              f"an integer >= 1")
+        self.lookahead = lookahead
         super().__init__(problem, formulation, **options)
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
 
     @property
     def manifest(self) -> dict:
-        return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}"}
+        return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
+                "lookahead": self.lookahead}
 
     @property
     def prepared(self) -> Prepared | None:
-        """The background result the next online call will correct (None before `prepare`, after a drop)."""
-        return self._prepared
+        """The newest background result, not yet applied (None before `prepare`, after a drop)."""
+        return self._due.get(self._newest) if self._newest is not None else None
 
     def reset(self) -> None:
         """Forget the background result and the applied plan as well (the next run starts with `prepare`)."""
         super().reset()
-        self._prepared: Prepared | None = None
+        self._due: dict[int, Prepared] = {}  # background results by the step whose input they give
+        self._newest: int | None = None      # that step of the newest one
         self._last: Prepared | None = None   # the background result the last corrected input came from
         self._applied: tuple[np.ndarray, np.ndarray, np.ndarray, Plan] | None = None  # x_k, u_k, dx, base plan
         self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
@@ -74,16 +86,18 @@ class AdvancedStepMPC(MPC):
         """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
         x = self._measured(y)
         guess, cold = (self._guess, False) if self._guess is not None else (self.ocp.cold_guess(x), True)
-        self._prepared = self._solve_at(x, guess, None, cold)
-        if self._prepared.factorization is None:
+        first = self._solve_at(x, guess, None, cold)
+        if first.factorization is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: the first solve at x_0 failed "
-                                  f"({self._prepared.outcome.status}); there is no plan to start from")
+                                  f"({first.outcome.status}); there is no plan to start from")
+        self._due, self._newest = {0: first}, 0
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """Online: u = clip(u_0* + K (x - x_hat)) from the background result, or the shifted plan when it is missing."""
         x = self._measured(y)
         self._check_sampling(t)
-        pb, prep = self.ocp.problem, self._prepared
+        pb, prep = self.ocp.problem, self._due.pop(k, None)
+        self._due = {due: r for due, r in self._due.items() if due > k}  # none is older than its step
         if prep is not None and prep.factorization is not None:
             base = self._last = prep
             u_ref, x_ref, plan, fallback = prep.plan.u[0], prep.x_hat, prep.plan, False
@@ -93,12 +107,12 @@ class AdvancedStepMPC(MPC):
             base = self._last
             plan = self.ocp.decode(self.ocp.shift(self._applied_last.iterate), self._applied_last.x[1])
             u_ref, x_ref, fallback = plan.u[0], plan.x[0], True
-        outcome = prep.outcome if prep is not None else Outcome("deadline_missed", False, 0, math.nan)
+        missing = "deadline_missed" if k >= self.lookahead else "none_due_yet"  # k < M: no solve was for this step
+        outcome = prep.outcome if prep is not None else Outcome(missing, False, 0, math.nan)
         dx = x - x_ref
         du = base.K @ dx
         u = np.clip(u_ref + du, pb.u_lb, pb.u_ub)
         self._applied = (x, u, np.zeros_like(dx) if fallback else dx, plan)
-        self._prepared = None
         self._t_prev = t
         return u.copy(), {"status": outcome.status, "success": outcome.success, "fallback": fallback,
                           "iterations": outcome.iterations, "solve_time": outcome.solve_time, "cold": False,
@@ -107,7 +121,7 @@ class AdvancedStepMPC(MPC):
                           "clipped": bool(np.any(u != u_ref + du))}
 
     def background(self, k: int, t: float, final: bool) -> dict:
-        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + 1."""
+        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M."""
         if self._applied is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
         x, u, dx, plan = self._applied
@@ -121,17 +135,28 @@ class AdvancedStepMPC(MPC):
         if not final:
             sc = (self._V, self._Ltr_prev) if self.formulation.stabilizing else None
             late, self._late = self._late, None
-            start = late.plan.iterate if late is not None and late.outcome.success else applied.iterate
-            self._prepared = self._solve_at(self.ocp.predict(x, u), self.ocp.shift(start), sc, False)
+            M = self.lookahead
+            if late is not None and late.outcome.success:  # solved one step before this solve's own target
+                start = self.ocp.shift(late.plan.iterate)
+            else:
+                start = applied.iterate
+                for _ in range(M):
+                    start = self.ocp.shift(start)
+            x_hat = self.ocp.predict(x, u)
+            for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
+                x_hat = self.ocp.predict(x_hat, applied.u[j])
+            self._due[k + M] = self._solve_at(x_hat, start, sc, False)
+            self._newest = k + M
         return d
 
     def drop_background(self) -> None:
-        """The background result came after its deadline: the next input comes from the shifted applied plan.
+        """The newest background result came after its deadline: its input comes from the shifted applied plan.
 
-        The late NLP solution (at x_hat_{k+1}) is not applied, but, shifted, it is the next background solve's
+        The late NLP solution (at x_hat_{k+M}) is not applied, but, shifted, it is the next background solve's
         initial guess: closer to that NLP's optimum than the shifted fallback plan, so a miss does not feed the next.
         """
-        self._late, self._prepared = self._prepared, None
+        self._late = self._due.pop(self._newest, None) if self._newest is not None else None
+        self._newest = None
 
     def _sc_of_step(self) -> tuple[float, float] | None:
         """The (11g) data the current step was certified against: (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None at k = 0."""

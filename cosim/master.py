@@ -262,6 +262,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     # everything that does not change from step to step, looked up once
     additive = [(i, w.inputs[name]) for i, name in enumerate(u_names) if name in w.additive_inputs]
     wall_sample = timebase.sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
+    lookahead = getattr(controller, "lookahead", 1)  # samples a background call's result may take
     d_input_cols = [w.inputs[n] for n in d_inputs]
     d_cols = [w.states[n] for n in w.states] + [w.inputs[n] for n in w.additive_inputs] + list(w.parameters.values())
     parameter_cols = list(w.parameters.items())
@@ -365,8 +366,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     t2, final = perf_counter(), k == n_steps - 1
                     background_diag = controller.background(k, t_k, final)
                     background_time = perf_counter() - t2
-                    if real_time:  # the background work starts once the online call is done; its result is due at t_k+1
-                        deadline_met = final or background_time <= wall_sample - latency
+                    if real_time:  # it starts once the online call is done; its result is due at t_k+M (lookahead)
+                        deadline_met = final or background_time <= lookahead * wall_sample - latency
                         if not deadline_met and timing.mode == "advanced-step":
                             controller.drop_background()
                 elif real_time:

@@ -24,7 +24,8 @@ class BackgroundController(Protocol):
 
     `prepare(t_0, y_0)`: the first solve, before the plant starts. `background(k, t_k, final)`: the work for
     t_{k+1} (returns diagnostics of step k, e.g. its V); `final` when no step follows. `drop_background()`:
-    the last background result came after its deadline and must not be used.
+    the last background result came after its deadline and must not be used. An optional `lookahead` M (default
+    1) moves that deadline to t_{k+M}: the result of the call after u_k gives u_{k+M}.
     """
 
     def prepare(self, t: float, y: Any) -> None: ...

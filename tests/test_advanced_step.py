@@ -167,3 +167,32 @@ def test_a_late_background_result_warm_starts_the_next_background_solve(monkeypa
     ctrl.control(2, 2.0, applied["pred_x"][2])
     ctrl.background(2, 2.0, final=False)   # met its deadline: the guess is the applied plan's again
     assert not np.array_equal(guesses[1], ctrl.ocp.shift(late.plan.iterate).w)
+
+
+def test_with_a_lookahead_of_two_each_solve_is_at_the_state_two_samples_ahead():
+    """Exact model, no noise: the prediction through u_k and the plan's next input is the state measured two
+    samples later, so each input from k = 2 on is the NLP re-solved at the measured state (eMPC-reg has no (11g)
+    data that could differ), and k = 1, before the first solve is due, is the shifted plan."""
+    from cosim.plants.collocation import CollocationPlant
+    from fmus import cstr
+    problem, formulation = C.problem(N=40), F.regularized(0.5)
+    ctrl = AdvancedStepMPC(problem, formulation, lookahead=2)
+    assert ctrl.manifest["lookahead"] == 2
+    # the collocation plant steps whole elements: the online update is taken to apply at t_k (latency 0)
+    res = run_closed_loop(CollocationPlant(cstr.definition(), C.H), ctrl, sample_time=C.H, n_steps=6,
+                          start_values=CC.START, timing=Timing("advanced-step", latency=0.0, time_unit=60.0))
+    d = res.diagnostics
+    np.testing.assert_array_equal(d["fallback"], [False, True, False, False, False, False])
+    assert d["status"][1] == "none_due_yet" and np.all(d["deadline_met"])
+    ocp = MPC(problem, formulation).ocp
+    for k in range(2, res.n_steps):
+        x = np.array([res.output(n)[k] for n in CC.START])
+        outcome, plan = ocp.solve(x, ocp.cold_guess(x), None, cold=True)
+        assert outcome.success
+        assert res.input("q")[k] == pytest.approx(plan.u[0][0], abs=2e-4), k  # IPOPT's tolerance, not the model's
+        assert abs(d["du_sensitivity"][k]) < 1e-3  # the predicted state was (nearly) the measured one
+
+
+def test_lookahead_must_be_a_positive_integer():
+    with pytest.raises(Exception, match="lookahead=0"):
+        AdvancedStepMPC(C.problem(N=10), F.regularized(0.5), lookahead=0)

@@ -136,6 +136,17 @@ def test_background_calls_follow_each_input_and_late_results_are_dropped_in_adva
         assert "deadline_met" not in res.diagnostics
 
 
+def test_a_lookahead_of_m_samples_moves_the_background_deadline_to_t_k_plus_m(clock):
+    plant = FirstOrderPlant(x0=0.7)
+    ctrl = FakeAdvancedStep(clock, [70.0, 110.0, 130.0, 90.0])
+    ctrl.lookahead = 2  # each background result gives the input two samples later: 120 s, less the online 1 ms
+    res = run_closed_loop(plant, ctrl, sample_time=1.0, n_steps=4, substeps=60,
+                          timing=Timing("advanced-step", time_unit=60.0))
+    np.testing.assert_array_equal(res.diagnostics["deadline_met"], [True, True, False, True])
+    assert ctrl.calls.count(("drop",)) == 1
+    assert ctrl.calls[ctrl.calls.index(("drop",)) - 1] == ("background", 2, False)  # the 130 s one
+
+
 def test_advanced_step_timing_needs_a_background_controller():
     with pytest.raises(OptionError, match="advanced-step.*InputSequence has none"):
         run_closed_loop(FirstOrderPlant(), InputSequence(SEQ), sample_time=1.0, n_steps=2, timing="advanced-step")
