@@ -147,8 +147,8 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     results, costs, wall, failures = {}, {}, {}, {}
     for label in loops:
         mode = LOOPS[label]
-        extra = {"lookahead": lookahead} if mode == "advanced-step" else {}
-        ctrl, loop = study.timed(system.problem, system.formulation, mode, **system.controller_options, **extra)
+        ctrl, loop = study.timed(system.problem, system.formulation, mode,
+                                 lookahead if mode == "advanced-step" else 1, **system.controller_options)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:

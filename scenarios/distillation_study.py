@@ -142,11 +142,12 @@ def stored_first_solve(out: str | Path, N: int = D.N, mapping: str = "literal", 
 
 def case(case: str, condition: str = "nominal", seed: int | None = None, N: int = D.N, mapping: str = "literal",
          max_cpu_time: float = 1800.0, plant: str = "fmu", ltr: str = "unit", timing: str = "ideal",
-         first_solve_id: str | None = None, first_solve_file: str | None = None) -> dict[str, Any]:
+         first_solve_id: str | None = None, first_solve_file: str | None = None, lookahead: int = 1) -> dict[str, Any]:
     """Sweep case: one Table 4 row under one condition from x0 (K + 1 solves), with per-step solver data.
 
     seed: the feed noise realization (the "uncertain" condition only); max_cpu_time: IPOPT budget per solve [s];
-    plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: TIMINGS. Economic and
+    plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: TIMINGS, with
+    `lookahead` for advanced-step (AdvancedStepMPC: the samples a background solve may take). Economic and
     eMPC-sc rows read the stored record of `first_solve` (its case id, part of the row's identity, and its file).
     A failed first solve of the loop applies u_ss (flagged in `status`); later failures apply the shifted plan.
     """
@@ -165,7 +166,7 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
             raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
     solver = D.solver_options(form, max_cpu_time)
     t0 = time.perf_counter()
-    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, safe_input=D.U_SS, start=start)
+    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
     p = make_plant(plant)
     try:
@@ -224,8 +225,8 @@ def prediction_error(res: Result) -> dict[str, list]:
 
 def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: int = D.N, mapping: str = "literal",
            max_cpu_time: float = 1800.0, conditions: Sequence[str] = study.CONDITIONS, plant: str = "fmu",
-           ltr: str = "unit", timing: str = "ideal", workers: int = 1, dask: Any = None, report_only: bool = False,
-           progress: Any = None) -> dict[str, Any]:
+           ltr: str = "unit", timing: str = "ideal", lookahead: int = 1, workers: int = 1, dask: Any = None,
+           report_only: bool = False, progress: Any = None) -> dict[str, Any]:
     """The chosen Table 4 rows (default all, in the order given) under `conditions`, as one sweep folder `out`.
 
     First the rows that need no economic start and the first solve (if a chosen row needs it), then, once it is
@@ -235,8 +236,13 @@ def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: in
     """
     names = list(names or study.DISTILLATION_TABLE4)
     check_options(names, conditions, plant, ltr, timing)
+    if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1 or (
+            lookahead != 1 and timing != "advanced-step"):
+        raise OptionError(f"lookahead {lookahead!r}: an integer >= 1, and other than 1 only with the advanced-step "
+                          f"timing (this run's is {timing!r})")
     economic = {f.name for f in D.table4_formulations(mapping, ltr) if f.omega_tr == 0}
-    common = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "plant": plant, "ltr": ltr, "timing": timing}
+    common = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "plant": plant, "ltr": ltr, "timing": timing,
+              **({"lookahead": lookahead} if timing == "advanced-step" else {})}  # the ideal cases' ids stay
     start_case = first_solve_case(N, mapping, max_cpu_time)
     start_file = str(Path(out).resolve() / "cases" / f"{start_case.case_id}.json")
 

@@ -104,7 +104,8 @@ def _run_table4(args: argparse.Namespace) -> int:
     with quiet_env(args.quiet):  # no per-step bars in this process or the workers it starts
         out = S.table4(args.cases.split(",") if args.cases else None, args.out, seed=args.seed, N=args.N,
                        mapping=args.mapping, max_cpu_time=args.max_cpu_time, conditions=conditions,
-                       plant=args.plant, ltr=args.ltr, timing=args.timing, workers=args.workers, dask=args.dask,
+                       plant=args.plant, ltr=args.ltr, timing=args.timing, lookahead=args.lookahead,
+                       workers=args.workers, dask=args.dask,
                        report_only=args.report, progress=print_finished)
     costs = {c: {n: r["cost"] for n, r in rows.items()} for c, rows in out["cases"].items()}
     print(f"plant: {args.plant}; Ltr of Tracking and eMPC-sc: {args.ltr} weights; timing: {args.timing}; "
@@ -128,7 +129,7 @@ def _run_table4(args: argparse.Namespace) -> int:
             "wall_time": out["wall_time"], "failed": out["failed"],
             "missing": {c: [n for n in names if n not in costs[c] and n not in out["failed"][c]] for c in conditions},
             "settings": {k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr",
-                                                       "timing")},
+                                                       "timing", "lookahead")},
             "first_solve": first_solve_summary(out["first_solve"])})
         print(f"wrote {args.json}")
     return 1 if any(out["failed"].values()) else 0
@@ -164,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timing", choices=study.TIMINGS, default="ideal",
                         help="computation time in the loop (docs/advanced_step.md): ideal (the paper's table), delayed "
                         "(each input after its measured solve time), advanced-step (AdvancedStepMPC)")
+    parser.add_argument("--lookahead", type=int, default=1, metavar="M",
+                        help="with --timing advanced-step: the samples a background solve may take (default 1)")
     parser.add_argument("--workers", type=int, default=1, help="local worker processes, one case each (default 1; 0: in this process)")
     parser.add_argument("--dask", metavar="ADDRESS", help="run the cases on this Dask scheduler instead")
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")

@@ -85,16 +85,22 @@ def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, see
     return Realization(seed=seed, n_steps=n_steps, states=states)
 
 
-def timed(problem: OCPProblem, formulation: Formulation, timing: str, **options: Any) -> tuple[MPC, dict]:
+def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead: int = 1,
+          **options: Any) -> tuple[MPC, dict]:
     """The controller of a timing mode and the master's options for it (docs/advanced_step.md).
 
     ideal: MPC, u_k at t_k (the paper's tables); delayed: MPC, u_k after its measured solve time; advanced-step:
-    AdvancedStepMPC. The delayed modes run on ticks of TICK_S (the models' time is in minutes). `options` go to
-    the controller (start, safe_input, ...).
+    AdvancedStepMPC with `lookahead` (the samples its background solves may take). The delayed modes run on ticks
+    of TICK_S (the models' time is in minutes). `options` go to the controller (start, safe_input, ...).
     """
     if timing not in TIMINGS:
         raise OptionError(f"timing {timing!r}; valid: {', '.join(TIMINGS)}")
-    controller = (AdvancedStepMPC if timing == "advanced-step" else MPC)(problem, formulation, **options)
+    if timing == "advanced-step":
+        controller: MPC = AdvancedStepMPC(problem, formulation, lookahead=lookahead, **options)
+    elif lookahead != 1:
+        raise OptionError(f"lookahead {lookahead!r} is for the advanced-step timing; this run's is {timing!r}")
+    else:
+        controller = MPC(problem, formulation, **options)
     if timing == "ideal":
         return controller, {}
     return controller, {"timing": Timing(timing, time_unit=60.0), "substeps": round(problem.h * 60.0 / TICK_S)}

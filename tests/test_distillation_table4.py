@@ -132,7 +132,7 @@ def test_the_json_has_the_paper_layout_and_names_what_is_missing(tracking_run, t
         assert data["missing"][c] == ["Economic"] and data["wall_time"][c]["Tracking"] > 0
     assert data["paper"]["Tracking"] == list(study.DISTILLATION_TABLE4["Tracking"])
     assert data["settings"] == {"seed": 7, "N": N_FAST, "mapping": "literal", "max_cpu_time": 120.0, "plant": "fmu",
-                                "ltr": "unit", "timing": "ideal"}
+                                "ltr": "unit", "timing": "ideal", "lookahead": 1}
     assert data["plant_bounds"]["nominal"]["Tracking"]["violation_max"] == pytest.approx(
         max(table["cases"]["nominal"]["Tracking"]["plant_bounds"]["violation_max"]), abs=1e-12)
     assert "Tracking" in capsys.readouterr().out
