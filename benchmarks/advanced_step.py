@@ -93,9 +93,9 @@ def exact_inputs(ctrl: AdvancedStepMPC, res: Result, start: Iterate | None) -> n
     return np.array(out)
 
 
-def sensitivity_check(ctrl: AdvancedStepMPC, x0: np.ndarray, seed: int = 0) -> float:
+def sensitivity_check(ctrl: AdvancedStepMPC, x0: np.ndarray, seed: int = 0, move: float = 1e-2) -> float:
     """max over random directions d of |K d - FD d| / |FD d|, FD: central differences of re-solves at the first
-    solve (at x0, (11g) left out), each direction scaled by the state magnitudes and to move u_0 by about 1e-2."""
+    solve (at x0, (11g) left out), each direction scaled by the state magnitudes and to move u_0 by about `move`."""
     ocp = ctrl.ocp
     ctrl.prepare(0.0, x0)
     guess, K = ctrl.prepared.plan.iterate, ctrl.prepared.K
@@ -103,7 +103,7 @@ def sensitivity_check(ctrl: AdvancedStepMPC, x0: np.ndarray, seed: int = 0) -> f
     rng, worst = np.random.default_rng(seed), 0.0
     for _ in range(FD_DIRECTIONS):
         d = scale * rng.standard_normal(x0.size)
-        d *= 1e-2 / max(np.linalg.norm(K @ d), 1e-12)   # a step that moves u_0 by about 1e-2
+        d *= move / max(np.linalg.norm(K @ d), 1e-12)   # a step that moves u_0 by about `move`
         up, um = (ocp.solve(x0 + s * d, guess, None, cold=False)[1].u[0] for s in (1.0, -1.0))
         fd = (up - um) / 2
         worst = max(worst, float(np.linalg.norm(K @ d - fd) / max(np.linalg.norm(fd), 1e-300)))
@@ -137,7 +137,7 @@ LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed
 
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
-        loops: tuple[str, ...] = tuple(LOOPS)) -> dict:
+        loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed")."""
     plant = system.plant()
@@ -178,7 +178,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     print(f"{system.name}: re-solves at the measured states and finite differences ...", file=sys.stderr, flush=True)
     exact = exact_inputs(ctrl, res, system.controller_options.get("start"))
     ctrl.reset()
-    rel = sensitivity_check(ctrl, np.array([system.start_values[n] for n in names]))
+    rel = sensitivity_check(ctrl, np.array([system.start_values[n] for n in names]), move=fd_move)
     applied = np.column_stack([res.input(n) for n in ctrl.input_names])
     background = d["background_time"][:-1] if res.n_steps == steps else d["background_time"]  # the last has none
     out.update({"steps_completed": res.n_steps,
@@ -188,7 +188,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
                 "deadline_misses": int(np.sum(~d["deadline_met"])),
                 "fallbacks": int(np.sum(d["fallback"])),
                 "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
-                "sensitivity_check": {"max_rel_error": rel}})
+                "sensitivity_check": {"max_rel_error": rel, "fd_move": fd_move}})
     return out
 
 
@@ -203,12 +203,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lookahead", type=int, default=1, metavar="M",
                         help="samples an advanced-step background solve may take (default 1)")
     parser.add_argument("--loops", default=",".join(LOOPS), help=f"comma-separated, of {', '.join(LOOPS)} (default all)")
+    parser.add_argument("--fd-move", type=float, default=1e-2, metavar="DU",
+                        help="the finite-difference steps move u_0 by about DU (default 1e-2)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps {args.steps}: must be >= 1")
+    if not args.fd_move > 0:
+        parser.error(f"--fd-move {args.fd_move}: must be > 0")
     if args.lookahead < 1:
         parser.error(f"--lookahead {args.lookahead}: must be >= 1")
     loops = tuple(v.strip() for v in args.loops.split(",") if v.strip())
@@ -218,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     runs = args.out if args.out is not None else args.json.with_name(args.json.stem + "-runs")
     out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"),
-              runs, args.lookahead, loops)
+              runs, args.lookahead, loops, args.fd_move)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
