@@ -90,8 +90,12 @@ def test_run_and_plot(tmp_path):
     wrong = cosim("run", "cstr_tabels")
     assert wrong.returncode == 2 and "did you mean 'cstr_tables'" in wrong.stderr
     listed = cosim("run", "--help").stdout.split("Scenarios:")[1].split("positional")[0]
-    assert [n.strip() for n in listed.split(",")] == ["cstr_closed_loop", "cstr_figures", "cstr_sweep", "cstr_tables",
-                                                      "distillation_table4", "third_party_fmu"]
+    scenarios = [n.strip() for n in listed.split(",")]
+    assert scenarios == ["cstr_closed_loop", "cstr_figures", "cstr_sweep", "cstr_tables", "distillation_figures",
+                         "distillation_table4", "third_party_fmu"]
+    for name in scenarios:  # every listed one answers --help (argparse formats its help texts only then)
+        helped = cosim("run", name, "--help")
+        assert helped.returncode == 0 and helped.stdout.startswith(f"usage: cosim run {name} [-h]"), helped.stderr
     library = cosim("run", "study")  # a module of the study layer, not a script
     assert library.returncode == 2 and "unknown scenario 'study'" in library.stderr
     missing = cosim("plot", str(tmp_path / "none.npz"))

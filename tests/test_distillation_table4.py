@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -235,3 +236,22 @@ def test_the_collocation_plant_and_gershgorin_rows_are_cases_of_their_own(tracki
         assert r["cost"] != pytest.approx(table["cases"]["nominal"]["Tracking"]["cost"], abs=1e-6)
     assert all((out / "cases" / name).read_text() == text for name, text in fmu_files.items())  # untouched
     assert "plant: collocation" in capsys.readouterr().out
+
+
+def test_the_figure_is_drawn_from_the_committed_records_and_ends_at_their_costs(tmp_path, capsys):
+    from scenarios import distillation_figures
+    committed = Path(__file__).parent.parent / "docs" / "results"
+    sweep = tmp_path / "table4"
+    shutil.copytree(committed / "table4", sweep)
+    assert distillation_figures.main(["--sweep", str(sweep), "--out", str(tmp_path / "figs"),
+                                      "--cases", "Tracking,eMPC-sc 0.9"]) == 0
+    assert (tmp_path / "figs" / "distillation_table4.png").stat().st_size > 10_000
+    printed = [line.split() for line in capsys.readouterr().out.splitlines() if "paper" in line]
+    table = json.loads((committed / "table4.json").read_text())["table4"]
+    assert len(printed) == 4
+    for words in printed:
+        condition, name, final = words[0], " ".join(words[1:-3]), float(words[-3])
+        assert final == pytest.approx(table[condition][name], abs=1e-4)  # the running sum ends at the row's cost
+    assert distillation_figures.main(["--sweep", str(sweep), "--cases", "eMPC-sc 0.42"]) == 2
+    assert "'eMPC-sc 0.42' not in Table 4" in capsys.readouterr().err
+    assert distillation_figures.main(["--sweep", str(tmp_path / "nothing")]) == 2
