@@ -1,7 +1,8 @@
 """Advanced-step eMPC against the ideal and the delayed controller, on one FMU plant and one noise realization.
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
-                                       [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...] --json F
+                                       [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...]
+                                       [--prediction integrator|element] --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -14,6 +15,7 @@ the gain K at the first solve against central finite differences of re-solves (d
 Each loop's run (per-step diagnostics: IPOPT iterations, solve and background times) is written under `--out`.
 `--lookahead M`: the advanced-step controller's background solves may take M samples (AdvancedStepMPC); `--loops`
 runs only some of the three (e.g. `advanced_step` again with another M beside an earlier run's ideal loop).
+`--prediction element` predicts x_hat with one Radau element instead of CVODES (the measured comparison).
 """
 from __future__ import annotations
 
@@ -137,7 +139,7 @@ LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed
 
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
-        loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2) -> dict:
+        loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator") -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed")."""
     plant = system.plant()
@@ -147,8 +149,9 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     results, costs, wall, failures = {}, {}, {}, {}
     for label in loops:
         mode = LOOPS[label]
+        extra = {"prediction": prediction} if mode == "advanced-step" else {}
         ctrl, loop = study.timed(system.problem, system.formulation, mode,
-                                 lookahead if mode == "advanced-step" else 1, **system.controller_options)
+                                 lookahead if mode == "advanced-step" else 1, **system.controller_options, **extra)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:
@@ -166,7 +169,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     plant.close()
     out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
-           "lookahead": lookahead, "cost": costs, "failed": failures,
+           "lookahead": lookahead, "prediction": prediction, "cost": costs, "failed": failures,
            "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
@@ -202,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--lookahead", type=int, default=1, metavar="M",
                         help="samples an advanced-step background solve may take (default 1)")
+    parser.add_argument("--prediction", choices=("integrator", "element"), default="integrator",
+                        help="how the advanced-step controller predicts x_hat (AdvancedStepMPC; default integrator)")
     parser.add_argument("--loops", default=",".join(LOOPS), help=f"comma-separated, of {', '.join(LOOPS)} (default all)")
     parser.add_argument("--fd-move", type=float, default=1e-2, metavar="DU",
                         help="the finite-difference steps move u_0 by about DU (default 1e-2)")
@@ -222,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     runs = args.out if args.out is not None else args.json.with_name(args.json.stem + "-runs")
     out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"),
-              runs, args.lookahead, loops, args.fd_move)
+              runs, args.lookahead, loops, args.fd_move, args.prediction)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))

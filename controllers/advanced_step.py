@@ -1,9 +1,10 @@
 """`AdvancedStepMPC`: any formulation, eMPC-sc (11) included, solved in the background at the predicted state.
 
-Zavala & Biegler (2009): after u_k is applied, predict x_hat_{k+1} with the controller's model (one Radau
-element), solve the NLP there warm (the (11g) data V_k, Ltr(x_k, u_k) are known by then) and factorize its
+Zavala & Biegler (2009): after u_k is applied, predict x_hat_{k+1} with the controller's model (integrated by
+CVODES, or one Radau element: `prediction`), solve the NLP there warm (the (11g) data V_k, Ltr(x_k, u_k) are known by then) and factorize its
 barrier KKT system (controllers.sensitivity). When x_{k+1} is measured, the online call only corrects:
-u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0. The V recursion (10) runs on the applied
+u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0, with the correction cut back (`safeguard`)
+while the model, from x_{k+1}, predicts it to break the soft bounds (11d) further than no correction. The V recursion (10) runs on the applied
 plan: the solution moved to the measured state by the same sensitivity, with the applied input in v_0.
 The master (cosim.master, timing "advanced-step") times the background call against the next sample.
 
@@ -22,9 +23,12 @@ import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
-from controllers.ocp import Iterate, OCPProblem, Outcome, Plan
+from controllers.ocp import Iterate, OCPProblem, Outcome, Plan, Prediction
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError, OptionError
+
+STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.125)  # of the correction K dx, tried in turn by the safeguard; then none
+SAFEGUARD_TOL = 1e-6  # default violation of the soft bounds a correction may add to the uncorrected input's
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,13 @@ class AdvancedStepMPC(MPC):
     """Advanced-step NMPC of one formulation (module docstring); a BackgroundController for cosim.master.
 
     `lookahead`: M, the samples a background solve may take (module docstring; the master's deadline).
+    `prediction`: how x_hat is advanced (CollocationOCP.predict): "integrator" (default) for a continuous plant such
+    as an FMU, where one Radau element of the train is 0.05 off in a holdup (docs/notes/advanced_step.md);
+    "element" when the plant is the collocation model itself.
+    `safeguard`: the online update applies the largest fraction tau of STEP_FRACTIONS (else 0) of K dx whose
+    trajectory over the sample (the model from the measured state, `prediction`) violates the soft bounds (11d)
+    by at most `safeguard` more than the uncorrected input's (None: the whole correction, always): a first-order step across a change of active set can
+    empty a drum the NLP kept at its bound (docs/notes/advanced_step.md). Costs two predictions when it passes.
     `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background solve that fails, or comes after the deadline (`drop_background`),
     leaves the last applied plan shifted by one element, corrected with its own gain K (flagged "fallback").
     Diagnostics per step: the online update (du_sensitivity = K dx, clipped), the NLP behind the input
@@ -53,19 +64,30 @@ class AdvancedStepMPC(MPC):
     objective, S and descent_margin of (10)-(11g), predictions included.
     """
 
-    def __init__(self, problem: OCPProblem, formulation: Formulation, lookahead: int = 1, **options: Any) -> None:
+    def __init__(self, problem: OCPProblem, formulation: Formulation, lookahead: int = 1,
+                 prediction: Prediction = "integrator", safeguard: float | None = SAFEGUARD_TOL,
+                 **options: Any) -> None:
         if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
             raise OptionError(f"AdvancedStepMPC lookahead={lookahead!r}: the samples a background solve may take, "
                               f"an integer >= 1")
-        self.lookahead = lookahead
-        super().__init__(problem, formulation, **options)
+        if safeguard is not None and (isinstance(safeguard, bool) or not isinstance(safeguard, (int, float))
+                                      or not safeguard >= 0):
+            raise OptionError(f"AdvancedStepMPC safeguard={safeguard!r}: the soft-bound violation a correction may "
+                              f"add, a number >= 0, or None for no safeguard")
+        if prediction not in ("element", "integrator"):
+            raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: element, integrator")
+        self.lookahead, self.prediction, self.safeguard = lookahead, prediction, safeguard
+        # IPOPT's own final iterate, not projected onto the given bounds: its distances to the relaxed bounds are
+        # the barrier weights of the KKT system the gain comes from (controllers.sensitivity); inputs are clipped
+        solver = replace(problem.solver, extra={**problem.solver.extra, "honor_original_bounds": "no"})
+        super().__init__(replace(problem, solver=solver), formulation, **options)
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
 
     @property
     def manifest(self) -> dict:
         return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
-                "lookahead": self.lookahead}
+                "lookahead": self.lookahead, "prediction": self.prediction, "safeguard": self.safeguard}
 
     @property
     def prepared(self) -> Prepared | None:
@@ -111,14 +133,38 @@ class AdvancedStepMPC(MPC):
         outcome = prep.outcome if prep is not None else Outcome(missing, False, 0, math.nan)
         dx = x - x_ref
         du = base.K @ dx
-        u = np.clip(u_ref + du, pb.u_lb, pb.u_ub)
+        tau, u = (self._safeguarded(x, u_ref, du) if self.safeguard is not None
+                  else (1.0, np.clip(u_ref + du, pb.u_lb, pb.u_ub)))
+        du = tau * du
         self._applied = (x, u, np.zeros_like(dx) if fallback else dx, plan)
         self._t_prev = t
         return u.copy(), {"status": outcome.status, "success": outcome.success, "fallback": fallback,
                           "iterations": outcome.iterations, "solve_time": outcome.solve_time, "cold": False,
                           "factor_time": math.nan if fallback else base.factorization.factor_time,
                           "du_sensitivity": float(np.max(np.abs(du))) if du.size else 0.0,
-                          "clipped": bool(np.any(u != u_ref + du))}
+                          "clipped": bool(np.any(u != u_ref + du)), "step_fraction": tau}
+
+    def _safeguarded(self, x: np.ndarray, u_ref: np.ndarray, du: np.ndarray) -> tuple[float, np.ndarray]:
+        """(tau, clip(u_ref + tau du)) of the class docstring's safeguard: the largest tau of STEP_FRACTIONS whose
+        predicted sample breaks the soft bounds no more than tau = 0's, else (0, u_ref) clipped."""
+        pb = self.ocp.problem
+
+        def tried(tau: float) -> tuple[np.ndarray, float]:
+            u = np.clip(u_ref + tau * du, pb.u_lb, pb.u_ub)
+            try:
+                return u, self.ocp.soft_violation(self.ocp.trajectory(x, u, self.prediction))
+            except RuntimeError:  # the model's integration failed under this input: worse than any violation
+                return u, math.inf
+
+        u_full = np.clip(u_ref + du, pb.u_lb, pb.u_ub)
+        if not np.any(du) or not self.ocp.has_soft_bounds:
+            return 1.0, u_full
+        u0, v0 = tried(0.0)
+        for tau in STEP_FRACTIONS:
+            u, v = tried(tau)
+            if v <= v0 + self.safeguard:
+                return tau, u
+        return 0.0, u0
 
     def background(self, k: int, t: float, final: bool) -> dict:
         """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M."""
@@ -142,9 +188,9 @@ class AdvancedStepMPC(MPC):
                 start = applied.iterate
                 for _ in range(M):
                     start = self.ocp.shift(start)
-            x_hat = self.ocp.predict(x, u)
+            x_hat = self.ocp.predict(x, u, self.prediction)
             for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
-                x_hat = self.ocp.predict(x_hat, applied.u[j])
+                x_hat = self.ocp.predict(x_hat, applied.u[j], self.prediction)
             self._due[k + M] = self._solve_at(x_hat, start, sc, False)
             self._newest = k + M
         return d

@@ -24,6 +24,9 @@ from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
 StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
+Prediction = Literal["element", "integrator"]  # how `CollocationOCP.predict` advances the model one sample
+PREDICTION_TOL = 1e-10  # CVODES' absolute and relative tolerance of the "integrator" prediction
+PREDICTION_POINTS = 4   # where the "integrator" trajectory is sampled: h/4, h/2, 3h/4, h
 IterationCallback = Callable[[np.ndarray, float, np.ndarray], None]  # (w, f, g) of every IPOPT iterate
 SUCCESS = "Solve_Succeeded"
 ACCEPTABLE = "Solved_To_Acceptable_Level"
@@ -299,6 +302,7 @@ class CollocationOCP:
         self.problem, self.formulation, self.degree = problem, formulation, degree
         self.nx, self.nu, self.N = len(problem.model.states), len(problem.model.inputs), problem.N
         self._step = radau_step(problem.model.ode_function(), problem.h, degree)
+        self._integrator: ca.Function | None = None  # CVODES over one sample, built at the first "integrator" predict
         self.Ltr: StageCost = formulation.Ltr or problem.Ltr
         self._soft = np.flatnonzero(np.isfinite(problem.x_lb) | np.isfinite(problem.x_ub))
         x = ca.SX.sym("x", self.nx)
@@ -402,9 +406,44 @@ class CollocationOCP:
         """(lbw, ubw, lbg, ubg) as IPOPT gets them at k >= 1 (at k = 0 `solve` lifts (11g), the last row)."""
         return self._lbw.copy(), self._ubw.copy(), self._lbg.copy(), self._ubg.copy()
 
-    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """x_{k+1} of the controller's model: one Radau element of length h from x under the held input u."""
-        return np.asarray(self._step(x, u, self.problem.p)[0]).ravel()
+    def predict(self, x: np.ndarray, u: np.ndarray, method: Prediction = "element") -> np.ndarray:
+        """x_{k+1} of the controller's model from x under the held input u, over one sample h (`trajectory`)."""
+        return self.trajectory(x, u, method)[:, -1]
+
+    def trajectory(self, x: np.ndarray, u: np.ndarray, method: Prediction = "element") -> np.ndarray:
+        """States (nx, points) of the controller's model from x under the held u over one sample, the last at h.
+
+        "element": one Radau element at its points, the OCP's own discretization (exact for the collocation
+        plant); "integrator": the ODE by CVODES (PREDICTION_TOL) at PREDICTION_POINTS, close to a continuous
+        plant (an FMU). Raises RuntimeError when the integration fails (e.g. a drum run dry).
+        """
+        if method == "element":
+            return np.asarray(self._step(x, u, self.problem.p)[1]).reshape(self.degree, self.nx).T
+        if method != "integrator":
+            raise OptionError(f"prediction {method!r}; valid: element, integrator")
+        if self._integrator is None:
+            ode = self.problem.model.ode_function()
+            kind = symbol_type(ode)
+            xs, us, ps = kind.sym("x", self.nx), kind.sym("u", self.nu), kind.sym("p", ode.size1_in(2))
+            grid = [self.problem.h * (j + 1) / PREDICTION_POINTS for j in range(PREDICTION_POINTS)]
+            self._integrator = ca.integrator("prediction", "cvodes",
+                                             {"x": xs, "p": ca.vertcat(us, ps), "ode": ode(xs, us, ps)},
+                                             0.0, grid, {"abstol": PREDICTION_TOL, "reltol": PREDICTION_TOL})
+        p = np.concatenate([np.asarray(u, dtype=float), np.asarray(self.problem.p, dtype=float).ravel()])
+        return np.asarray(self._integrator(x0=x, p=p)["xf"]).reshape(self.nx, PREDICTION_POINTS)
+
+    @property
+    def has_soft_bounds(self) -> bool:
+        """Whether (11d) bounds any state or c(x) (else `soft_violation` is 0 everywhere)."""
+        return bool(self._soft_lb.size)
+
+    def soft_violation(self, Z: np.ndarray) -> float:
+        """The largest violation of the soft bounds (11d), on the states and c(x), over the columns of Z (0 inside)."""
+        if not self.has_soft_bounds:
+            return 0.0
+        Zs = np.vstack([Z[self._soft], np.asarray(self._c.map(Z.shape[1])(Z))])
+        lo, hi = self._soft_lb[:, None], self._soft_ub[:, None]
+        return float(np.max(np.maximum(np.maximum(lo - Zs, Zs - hi), 0.0)))
 
     def input_indices(self) -> np.ndarray:
         """Where v_0 ... v_{N-1} sit in w: an (N, nu) index array."""

@@ -111,16 +111,18 @@ class BarrierKKT:
 
 
 def _barrier_weights(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """z_L/(v - lo) + z_U/(hi - v) from casadi's net multiplier (negative: lower bound, positive: upper).
+    """z_L/s_L + z_U/s_U from casadi's net multiplier (negative: lower bound, positive: upper), s the distance to
+    IPOPT's relaxed bound (BOUND_RELAX outside the given one), as in the system its last step factorized.
 
-    Distances are floored at IPOPT's relaxation of the bound, where its iterate actually sits.
+    Exact at IPOPT's own final iterate (honor_original_bounds "no", as AdvancedStepMPC solves); at an iterate
+    projected onto the given bounds, the distance of a projected entry is taken as the relaxation itself.
     """
     z_lo, z_hi = np.maximum(-lam, 0.0), np.maximum(lam, 0.0)
     out = np.zeros_like(v)
     for z, dist, bound in ((z_lo, v - lo, lo), (z_hi, hi - v, hi)):
         finite = np.isfinite(bound) & (z > 0)
-        floor = BOUND_RELAX * np.maximum(1.0, np.abs(bound[finite]))
-        out[finite] += z[finite] / np.maximum(dist[finite], floor)
+        relax = BOUND_RELAX * np.maximum(1.0, np.abs(bound[finite]))
+        out[finite] += z[finite] / (np.maximum(dist[finite], 0.0) + relax)
     return out
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from controllers import cstr as C
 from cosim.plants.base import Plant
+from cosim.plants.collocation import CollocationPlant
 from cosim.progress import progress_bar
 from scenarios import study
 from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, run
@@ -36,9 +37,10 @@ def run_tables(plant: Plant, seed: int, N: int = C.N, quiet: bool = False, timin
     out: dict = {"table1": {}, "table2": {c: {} for c in cases}, "timing": {},
                  "results": {c: {} for c in cases}}
     forms = C.table2_formulations()
+    kind = "collocation" if isinstance(plant, CollocationPlant) else "fmu"  # what the advanced-step prediction follows
     bar = progress_bar(len(forms) * len(cases), "loops", quiet)
     for form in forms:
-        ctrl, loop = study.timed(C.problem(N=N), form, timing)
+        ctrl, loop = study.timed(C.problem(N=N), form, timing, plant=kind)
         for case, w in cases.items():
             bar.set_description(f"{form.name} ({case})")
             res = run(plant, ctrl, K + 1, w, **loop)

@@ -68,6 +68,14 @@ def make_plant(model: ModelDefinition, h: float, kind: str) -> Plant:
     raise OptionError(f"plant kind {kind!r}; valid: {', '.join(PLANTS)}")
 
 
+def prediction_of(plant: str) -> str:
+    """The advanced-step prediction matching a plant kind: the collocation plant steps one Radau element, which
+    the controller then predicts exactly; any other plant is continuous, predicted by CVODES (CollocationOCP.predict)."""
+    if plant not in PLANTS:
+        raise OptionError(f"plant kind {plant!r}; valid: {', '.join(PLANTS)}")
+    return "element" if plant == "collocation" else "integrator"
+
+
 def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, seed: int) -> Realization:
     """One seeded realization of `disturbances` for k < n_steps, sampled every h [min].
 
@@ -85,17 +93,19 @@ def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, see
     return Realization(seed=seed, n_steps=n_steps, states=states)
 
 
-def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead: int = 1,
+def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead: int = 1, plant: str = "fmu",
           **options: Any) -> tuple[MPC, dict]:
     """The controller of a timing mode and the master's options for it (docs/advanced_step.md).
 
     ideal: MPC, u_k at t_k (the paper's tables); delayed: MPC, u_k after its measured solve time; advanced-step:
-    AdvancedStepMPC with `lookahead` (the samples its background solves may take). The delayed modes run on ticks
-    of TICK_S (the models' time is in minutes). `options` go to the controller (start, safe_input, ...).
+    AdvancedStepMPC with `lookahead` (the samples its background solves may take) and the prediction of the
+    `plant` kind the loop runs on (prediction_of). The delayed modes run on ticks of TICK_S (the models' time is
+    in minutes). `options` go to the controller (start, safe_input, ...; `prediction` overrides the plant's).
     """
     if timing not in TIMINGS:
         raise OptionError(f"timing {timing!r}; valid: {', '.join(TIMINGS)}")
     if timing == "advanced-step":
+        options.setdefault("prediction", prediction_of(plant))
         controller: MPC = AdvancedStepMPC(problem, formulation, lookahead=lookahead, **options)
     elif lookahead != 1:
         raise OptionError(f"lookahead {lookahead!r} is for the advanced-step timing; this run's is {timing!r}")

@@ -99,6 +99,29 @@ def test_the_update_is_clipped_into_the_input_bounds():
     assert u0[0] + K[0] @ dx > 20.0 and u[0] == 20.0 and diag["clipped"]
 
 
+@pytest.mark.parametrize("safeguard", [1e-6, None])
+def test_the_safeguard_cuts_a_correction_that_would_break_the_soft_bounds(safeguard):
+    """CSTR, 0.45 <= cB soft: a measured state whose first-order correction raises q towards 20, which the model
+    predicts to take cB below 0.45 within the sample, where the uncorrected input keeps it inside."""
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5), safeguard=safeguard)
+    ocp = ctrl.ocp
+    ctrl.prepare(0.0, C.X0)
+    K, u0 = ctrl.prepared.K[0], ctrl.prepared.plan.u[0]
+    dx = (20.0 - u0[0]) * K / (K @ K)    # K dx takes q to its upper bound 20
+    x = C.X0 + dx
+    violation = lambda u: ocp.soft_violation(ocp.trajectory(x, u, "integrator"))
+    assert violation(np.array([20.0])) > violation(u0) + 1e-3  # the full correction breaks cB >= 0.45 more
+    u, diag = ctrl.control(0, 0.0, x)
+    if safeguard is None:
+        assert u[0] == pytest.approx(20.0) and diag["step_fraction"] == 1.0
+        return
+    tau = diag["step_fraction"]
+    assert tau < 1.0 and u[0] == pytest.approx(u0[0] + tau * (20.0 - u0[0]))
+    assert violation(u) <= violation(u0) + 1e-6
+    larger = [f for f in (1.0, 0.5, 0.25, 0.125) if f > tau]  # each larger fraction breaks the bounds further
+    assert all(violation(u0 + f * (20.0 - u0)) > violation(u0) + 1e-6 for f in larger)
+
+
 @pytest.fixture(scope="module")
 def cstr_loops(cstr_fmu_file):
     """The CSTR eMPC-sc 0.99 loop with the Table 2 noise (seed 0) as ideal MPC and as advanced-step, 1 s ticks."""
@@ -124,6 +147,38 @@ def test_advanced_step_loop_costs_within_half_a_percent_of_the_ideal_one(cstr_lo
     assert cost_advanced == pytest.approx(cost_ideal, rel=5e-3)
     assert cost_advanced != cost_ideal  # the noise makes the correction matter
     np.testing.assert_allclose(d["applied_delay"], [0.0] + [1 / 60] * 9)  # a sub-millisecond update: one tick
+
+
+@pytest.mark.parametrize("prediction", ["integrator", "element"])
+def test_without_noise_the_integrated_prediction_makes_the_inputs_the_ideal_ones(cstr_fmu_file, prediction):
+    """On the (continuous) FMU plant, nominal, inputs applied at t_k: with the CVODES prediction each background
+    NLP is solved at the state the plant reaches, so every advanced-step input is the ideal controller's (to IPOPT's
+    bound relaxation, 2e-7 at q = 20); one Radau element is a discretization off, corrected to first order only:
+    its inputs are 1.2e-4 away (measured)."""
+    from cosim.plants.fmu import FMUPlant
+    plant = FMUPlant(cstr_fmu_file)
+    options = dict(sample_time=C.H, n_steps=5, start_values=CC.START)
+    ideal = run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)
+    ctrl = AdvancedStepMPC(C.problem(), F.stabilizing(0.99), prediction=prediction)
+    advanced = run_closed_loop(plant, ctrl, timing=Timing("advanced-step", latency=0.0, time_unit=60.0), **options)
+    plant.close()
+    assert ctrl.manifest["prediction"] == prediction
+    gap = np.max(np.abs(advanced.input("q") - ideal.input("q")))
+    if prediction == "integrator":
+        assert gap < 1e-6 and np.max(advanced.diagnostics["du_sensitivity"]) < 1e-5
+    else:
+        assert gap > 1e-5
+
+
+@pytest.mark.parametrize("bad", [-1.0, True, "yes", float("nan")])
+def test_a_bad_safeguard_is_named(bad):
+    with pytest.raises(Exception, match="safeguard="):
+        AdvancedStepMPC(C.problem(N=10), F.regularized(0.5), safeguard=bad)
+
+
+def test_an_unknown_prediction_is_named():
+    with pytest.raises(Exception, match="prediction='exact'.*element, integrator"):
+        AdvancedStepMPC(C.problem(N=10), F.regularized(0.5), prediction="exact")
 
 
 def test_advanced_step_V_is_the_applied_plans_own(cstr_loops):
@@ -176,7 +231,7 @@ def test_with_a_lookahead_of_two_each_solve_is_at_the_state_two_samples_ahead():
     from cosim.plants.collocation import CollocationPlant
     from fmus import cstr
     problem, formulation = C.problem(N=40), F.regularized(0.5)
-    ctrl = AdvancedStepMPC(problem, formulation, lookahead=2)
+    ctrl = AdvancedStepMPC(problem, formulation, lookahead=2, prediction="element")  # the plant's own model
     assert ctrl.manifest["lookahead"] == 2
     # the collocation plant steps whole elements: the online update is taken to apply at t_k (latency 0)
     res = run_closed_loop(CollocationPlant(cstr.definition(), C.H), ctrl, sample_time=C.H, n_steps=6,

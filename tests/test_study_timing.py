@@ -23,6 +23,16 @@ def test_each_timing_gives_its_controller_and_one_second_ticks(timing, cls, subs
         assert loop["timing"].mode == timing and loop["timing"].time_unit == 60.0
 
 
+@pytest.mark.parametrize("plant, prediction", [("fmu", "integrator"), ("collocation", "element")])
+def test_the_advanced_step_prediction_follows_the_plant_kind(plant, prediction):
+    ctrl, _ = study.timed(C.problem(N=5), F.tracking(), "advanced-step", plant=plant)
+    assert ctrl.prediction == prediction
+    ctrl, _ = study.timed(C.problem(N=5), F.tracking(), "advanced-step", plant=plant, prediction="element")
+    assert ctrl.prediction == "element"  # an explicit choice wins
+    with pytest.raises(OptionError, match="plant kind 'euler'"):
+        study.prediction_of("euler")
+
+
 def test_an_unknown_timing_is_named_with_the_valid_ones():
     with pytest.raises(OptionError, match="timing 'late'; valid: ideal, delayed, advanced-step"):
         study.timed(C.problem(N=5), F.tracking(), "late")
