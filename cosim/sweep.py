@@ -3,7 +3,8 @@
 A case is an importable function ("module:function") and a JSON config; it returns a JSON-able dict.
 Local runs use worker processes of our own (a crashed worker fails only its case); `dask` is optional.
 
-A case record's status is "completed", "failed" (the case function raised: rerun only with retry_failed) or
+A case record's status is "completed", "failed" (the case function raised: rerun only with retry_failed; an
+exception with a JSON-able dict `partial`, what the case had done, keeps it in the record's "partial") or
 "crashed" (its worker process died, e.g. of a segfault or the OOM killer's SIGKILL: rerun on every resume).
 A sweep holds a lock on its folder (OUT/.sweep.lock, with its pid) for its lifetime: a second sweep on the same
 folder refuses. A sweep has at most MAX_CASES cases (100 000) unless max_cases says otherwise.
@@ -90,6 +91,9 @@ def run_case(case: Case) -> dict[str, Any]:
     except (Exception, SystemExit) as e:  # the case's failure is data for the sweep, not the sweep's failure
         record = {"status": "failed", "error": f"{type(e).__name__}: {e}",
                   "traceback": traceback.format_exc(limit=8)}
+        partial = getattr(e, "partial", None)
+        if isinstance(partial, dict):
+            record["partial"] = partial
     record.update(case_id=case.case_id, function=case.function, config=dict(case.config),
                   wall_time=time.perf_counter() - t0)
     return record

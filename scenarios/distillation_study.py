@@ -23,7 +23,7 @@ from controllers.ocp import Iterate
 from controllers.radau import radau_step
 from controllers.steady_state import SteadyState, solve_steady_state
 from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
-from cosim.errors import OptionError
+from cosim.errors import OptionError, SimulationError
 from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
 from cosim.progress import closed_loop_progress
@@ -132,9 +132,12 @@ def load_first_solve(path: str | Path) -> tuple[Iterate | None, dict[str, Any]]:
 def stored_first_solve(out: str | Path, N: int = D.N, mapping: str = "literal", max_cpu_time: float = 1800.0
                        ) -> tuple[Iterate | None, dict[str, Any]]:
     """The first solve as a Table 4 sweep folder `out` holds it: read back, or computed here and stored there
-    (for benchmarks that start from it); OptionError if its case raised."""
+    (for benchmarks that start from it); OptionError if its case raised. A stored record is read without the
+    sweep's lock on `out`, so several benchmarks can start from one folder at once."""
     start = first_solve_case(N, mapping, max_cpu_time)
-    record = run_sweep([start], out, workers=0)[start.case_id]
+    record = SweepStore(out).load(start)
+    if record is None or record["status"] != "completed":  # not there yet, or crashed: the sweep (re)runs it
+        record = run_sweep([start], out, workers=0)[start.case_id]
     if record["status"] != "completed":
         raise OptionError(f"the first solve in {out} {record['status']}: {record.get('error')}")
     return iterate_of(record["result"])
@@ -166,27 +169,38 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
             raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
     solver = D.solver_options(form, max_cpu_time)
     t0 = time.perf_counter()
-    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, safe_input=D.U_SS, start=start)
+    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, plant,
+                             safe_input=D.U_SS, start=start)
     build = time.perf_counter() - t0
     p = make_plant(plant)
     try:
         with closed_loop_progress(f"{case} ({condition})") as progress:
             res = run_closed_loop(p, ctrl, sample_time=D.H, n_steps=K + 1, start_values=start_values(),
                                   disturbances=noise(seed) if seed is not None else None, progress=progress, **loop)
+    except SimulationError as e:  # the plant failed: the record keeps the steps it completed (cosim.sweep)
+        done = getattr(e, "partial_result", None)
+        if done is not None and done.n_steps:
+            e.partial = {"steps_completed": done.n_steps, **steps_record(done)}
+        raise
     finally:
         p.close()
     cost, terms = accumulated_cost(res)
+    return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
+            "stage_costs": terms, "build_time": build, **steps_record(res), "plant_bounds": plant_bounds(res),
+            "prediction_error": prediction_error(res), "controller": ctrl.manifest,
+            "first_solve_continuation": start_record}
+
+
+def steps_record(res: Result) -> dict[str, Any]:
+    """Per step of a run, finished or not: IPOPT's status and solver data, V, S, the margins, the timing, u."""
     d = res.diagnostics
     per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
                                                             "slack_state_max", "slack_end_max", "S", "descent_margin",
                                                             "online_latency", "background_time", "applied_delay",
-                                                            "deadline_met")
+                                                            "deadline_met", "fallback")
                 if key in d}
-    return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
-            "stage_costs": terms, "status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])),
-            "build_time": build, **per_step, "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED},
-            "plant_bounds": plant_bounds(res), "prediction_error": prediction_error(res),
-            "controller": ctrl.manifest, "first_solve_continuation": start_record}
+    return {"status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])), **per_step,
+            "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}}
 
 
 def plant_bounds(res: Result) -> dict[str, list[float]]:
@@ -242,7 +256,8 @@ def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: in
                           f"timing (this run's is {timing!r})")
     economic = {f.name for f in D.table4_formulations(mapping, ltr) if f.omega_tr == 0}
     common = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "plant": plant, "ltr": ltr, "timing": timing,
-              **({"lookahead": lookahead} if timing == "advanced-step" else {})}  # the ideal cases' ids stay
+              **({"lookahead": lookahead, "prediction": study.prediction_of(plant)}  # the ideal cases' ids stay
+                 if timing == "advanced-step" else {})}
     start_case = first_solve_case(N, mapping, max_cpu_time)
     start_file = str(Path(out).resolve() / "cases" / f"{start_case.case_id}.json")
 
@@ -273,10 +288,21 @@ def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: in
         if record is not None and record["status"] == "completed":
             out_cases[c][name], wall[c][name] = record["result"], record["wall_time"]
         elif record is not None:
-            failed[c][name] = record.get("error", record["status"])
+            failed[c][name] = failure(record)
         elif name in economic and start is not None and not start_ok:
             failed[c][name] = first_solve_failure(start)
     return {"cases": out_cases, "failed": failed, "wall_time": wall, "first_solve": start}
+
+
+def failure(record: dict[str, Any]) -> str:
+    """Why a case record did not complete, with what its run had done when it stopped (a plant failure's steps)."""
+    why = record.get("error", record["status"])
+    done = record.get("partial")
+    if not done:
+        return why
+    met = done.get("deadline_met", [])
+    return (f"{why} (after {done['steps_completed']} of {K + 1} steps: {int(sum(done.get('fallback', [])))} "
+            f"fallback inputs, {len(met) - int(sum(met))} deadline misses)")
 
 
 def first_solve_failure(record: dict[str, Any]) -> str:

@@ -60,3 +60,10 @@ def exits(code: int) -> dict:
     """Calls sys.exit, as a careless script might."""
     import sys
     sys.exit(code)
+
+
+def fail_midway(steps: int) -> dict:
+    """Fails after `steps` steps of work, carrying what it had done (kept in the failed record's "partial")."""
+    error = RuntimeError(f"the plant failed after {steps} steps")
+    error.partial = {"steps_completed": steps, "values": list(range(steps))}
+    raise error

@@ -122,6 +122,53 @@ def test_the_timing_mode_and_the_first_solve_are_part_of_a_rows_identity_but_its
     assert base.case_id == Case(base.function, config).case_id
 
 
+def test_the_stored_first_solve_is_read_while_another_sweep_holds_the_folder(tmp_path):
+    from cosim.sweep import folder_lock
+    committed = Path(__file__).parents[1] / "docs" / "results" / "table4" / "cases"
+    case_id = S.first_solve_case().case_id
+    (tmp_path / "cases").mkdir()
+    shutil.copy(committed / f"{case_id}.json", tmp_path / "cases")
+    with folder_lock(tmp_path):            # e.g. a benchmark computing from the same folder
+        start, record = S.stored_first_solve(tmp_path)
+    assert start is not None and start.w.size > 0 and record["success"]
+
+
+
+    record = {"status": "failed", "error": "SimulationError: CVODE failed",
+              "partial": {"steps_completed": 5, "fallback": [0.0, 0.0, 1.0, 1.0, 0.0],
+                          "deadline_met": [1.0, 0.0, 0.0, 1.0, 1.0]}}
+    assert S.failure(record) == ("SimulationError: CVODE failed (after 5 of 10 steps: 2 fallback inputs, "
+                                 "2 deadline misses)")
+    assert S.failure({"status": "crashed", "error": "KilledWorker"}) == "KilledWorker"
+
+
+class FailingAfter:
+    """A plant that fails like CVODE on an emptied drum once asked to pass `t_fail` (the rest: the wrapped plant)."""
+
+    def __init__(self, plant, t_fail: float) -> None:
+        self._plant, self._t_fail = plant, t_fail
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
+
+    def advance(self, t_next: float) -> None:
+        from cosim.errors import SimulationError
+        if t_next > self._t_fail:
+            raise SimulationError(f"distillation.fmu: CVODE failed advancing to t={t_next}")
+        self._plant.advance(t_next)
+
+
+def test_a_row_whose_plant_fails_is_stored_with_the_steps_it_completed(tmp_path, distillation_fmu, monkeypatch):
+    make = S.make_plant
+    monkeypatch.setattr(S, "make_plant", lambda kind: FailingAfter(make(kind), 2.5))
+    out = S.table4(["Tracking"], tmp_path, conditions=["nominal"], workers=0, **FAST)
+    record = stored(tmp_path)[("Tracking", "nominal")]
+    assert record["status"] == "failed" and "t=3.0" in record["error"]
+    done = record["partial"]
+    assert done["steps_completed"] == 2 and len(done["u"]["LT1"]) == 2 and len(done["iterations"]) == 2
+    assert out["failed"]["nominal"]["Tracking"].endswith("(after 2 of 10 steps: 0 fallback inputs, 0 deadline misses)")
+
+
 def test_the_json_has_the_paper_layout_and_names_what_is_missing(tracking_run, tmp_path, capsys):
     out, table = tracking_run
     path = tmp_path / "t4.json"

@@ -44,6 +44,18 @@ def test_a_crashing_case_fails_alone(tmp_path):
     assert stored["status"] == "crashed"
 
 
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_failed_case_keeps_what_it_had_done(tmp_path, workers):
+    cases = [Case("tests.sweep_cases:fail_midway", {"steps": 3}), Case("tests.sweep_cases:fail", {"n": 1, "seed": 0})]
+    records = run_sweep(cases, tmp_path, workers=workers)
+    midway, plain = (records[c.case_id] for c in cases)
+    assert midway["status"] == "failed" and "after 3 steps" in midway["error"]
+    assert midway["partial"] == {"steps_completed": 3, "values": [0, 1, 2]}
+    assert "partial" not in plain
+    stored = json.loads((tmp_path / "cases" / f"{cases[0].case_id}.json").read_text())
+    assert stored["partial"]["steps_completed"] == 3
+
+
 def test_bad_case_function_is_reported(tmp_path):
     with pytest.raises(OptionError, match="module:function"):
         from cosim.sweep import resolve
