@@ -1,11 +1,12 @@
 """`AdvancedStepMPC`: any formulation, eMPC-sc (11) included, solved in the background at the predicted state.
 
 Zavala & Biegler (2009): after u_k is applied, predict x_hat_{k+1} with the controller's model (integrated by
-CVODES, or one Radau element: `prediction`), solve the NLP there warm (the (11g) data V_k, Ltr(x_k, u_k) are known by then) and factorize its
-barrier KKT system (controllers.sensitivity). When x_{k+1} is measured, the online call only corrects:
-u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0, with the correction cut back (`safeguard`)
-while the model, from x_{k+1}, predicts it to break the soft bounds (11d) further than no correction. The V recursion (10) runs on the applied
-plan: the solution moved to the measured state by the same sensitivity, with the applied input in v_0.
+CVODES, or one Radau element: `prediction`), solve the NLP there warm (the (11g) data V_k, Ltr(x_k, u_k) are known
+by then) and factorize its barrier KKT system (controllers.sensitivity). When x_{k+1} is measured, the online call
+only corrects: u_{k+1} = clip(u_0* + K (x_{k+1} - x_hat_{k+1})), K = du_0/dx_0, the correction cut back
+(`safeguard`) while the model, from x_{k+1}, predicts it to break the soft bounds (11d) further than none.
+The V recursion (10) runs on the applied plan: the solution moved to the measured state by the same sensitivity,
+with the applied input in v_0.
 The master (cosim.master, timing "advanced-step") times the background call against the next sample.
 
 With `lookahead` M > 1 (the parallel multi-step variant of Yang & Biegler, amsNMPC), a background solve may take
@@ -55,13 +56,15 @@ class AdvancedStepMPC(MPC):
     "element" when the plant is the collocation model itself.
     `safeguard`: the online update applies the largest fraction tau of STEP_FRACTIONS (else 0) of K dx whose
     trajectory over the sample (the model from the measured state, `prediction`) violates the soft bounds (11d)
-    by at most `safeguard` more than the uncorrected input's (None: the whole correction, always): a first-order step across a change of active set can
-    empty a drum the NLP kept at its bound (docs/notes/advanced_step.md). Costs two predictions when it passes.
-    `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background solve that fails, or comes after the deadline (`drop_background`),
-    leaves the last applied plan shifted by one element, corrected with its own gain K (flagged "fallback").
-    Diagnostics per step: the online update (du_sensitivity = K dx, clipped), the NLP behind the input
-    (status, iterations, solve_time, factor_time), and from the background call the applied plan's V,
-    objective, S and descent_margin of (10)-(11g), predictions included.
+    by at most `safeguard` more than the uncorrected input's (None: the whole correction, always): a first-order
+    step across a change of active set can empty a drum the NLP kept at its bound (docs/notes/advanced_step.md).
+    It costs two predictions when the whole correction passes.
+    `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background
+    solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan shifted by
+    one element, corrected with its own gain K (flagged "fallback").
+    Diagnostics per step: the online update (du_sensitivity = tau K dx, clipped, step_fraction tau), the NLP
+    behind the input (status, iterations, solve_time, factor_time), and from the background call the applied
+    plan's V, objective, S and descent_margin of (10)-(11g), predictions included.
     """
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, lookahead: int = 1,

@@ -145,16 +145,20 @@ def stored_first_solve(out: str | Path, N: int = D.N, mapping: str = "literal", 
 
 def case(case: str, condition: str = "nominal", seed: int | None = None, N: int = D.N, mapping: str = "literal",
          max_cpu_time: float = 1800.0, plant: str = "fmu", ltr: str = "unit", timing: str = "ideal",
-         first_solve_id: str | None = None, first_solve_file: str | None = None, lookahead: int = 1) -> dict[str, Any]:
+         first_solve_id: str | None = None, first_solve_file: str | None = None, lookahead: int = 1,
+         prediction: str | None = None) -> dict[str, Any]:
     """Sweep case: one Table 4 row under one condition from x0 (K + 1 solves), with per-step solver data.
 
     seed: the feed noise realization (the "uncertain" condition only); max_cpu_time: IPOPT budget per solve [s];
     plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: TIMINGS, with
-    `lookahead` for advanced-step (AdvancedStepMPC: the samples a background solve may take). Economic and
+    `lookahead` and `prediction` for advanced-step (AdvancedStepMPC: the samples a background solve may take, how
+    it predicts x_hat; None: study.prediction_of(plant)). Economic and
     eMPC-sc rows read the stored record of `first_solve` (its case id, part of the row's identity, and its file).
     A failed first solve of the loop applies u_ss (flagged in `status`); later failures apply the shifted plan.
     """
     check_options([case], [condition], plant, ltr, timing)
+    if prediction is not None and timing != "advanced-step":
+        raise OptionError(f"prediction {prediction!r} is for the advanced-step timing; this case's is {timing!r}")
     if (seed is None) != (condition == "nominal"):
         raise OptionError(f"seed {seed!r} with condition {condition!r}: the uncertain condition needs a seed, "
                           "the nominal one none")
@@ -169,8 +173,8 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
             raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
     solver = D.solver_options(form, max_cpu_time)
     t0 = time.perf_counter()
-    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, plant,
-                             safe_input=D.U_SS, start=start)
+    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, plant, safe_input=D.U_SS,
+                             start=start, **({"prediction": prediction} if prediction is not None else {}))
     build = time.perf_counter() - t0
     p = make_plant(plant)
     try:

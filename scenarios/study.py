@@ -100,10 +100,15 @@ def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead:
     ideal: MPC, u_k at t_k (the paper's tables); delayed: MPC, u_k after its measured solve time; advanced-step:
     AdvancedStepMPC with `lookahead` (the samples its background solves may take) and the prediction of the
     `plant` kind the loop runs on (prediction_of). The delayed modes run on ticks of TICK_S (the models' time is
-    in minutes). `options` go to the controller (start, safe_input, ...; `prediction` overrides the plant's).
+    in minutes), except on the collocation plant, which steps whole samples: there the advanced-step update is
+    taken to apply at t_k (latency 0), and `delayed` is refused. `options` go to the controller (start,
+    safe_input, ...; `prediction` overrides the plant's).
     """
     if timing not in TIMINGS:
         raise OptionError(f"timing {timing!r}; valid: {', '.join(TIMINGS)}")
+    if timing == "delayed" and plant == "collocation":
+        raise OptionError("timing 'delayed' needs a plant that can be stepped by 1 s ticks; the collocation plant "
+                          "steps whole samples (one Radau element): use the fmu plant")
     if timing == "advanced-step":
         options.setdefault("prediction", prediction_of(plant))
         controller: MPC = AdvancedStepMPC(problem, formulation, lookahead=lookahead, **options)
@@ -113,6 +118,8 @@ def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead:
         controller = MPC(problem, formulation, **options)
     if timing == "ideal":
         return controller, {}
+    if plant == "collocation":
+        return controller, {"timing": Timing(timing, latency=0.0, time_unit=60.0)}
     return controller, {"timing": Timing(timing, time_unit=60.0), "substeps": round(problem.h * 60.0 / TICK_S)}
 
 

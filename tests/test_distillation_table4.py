@@ -266,6 +266,18 @@ def test_a_replay_of_the_stored_inputs_gives_the_stored_cost_and_plant_bounds(tr
         assert S.prediction_error(res)["max"] == pytest.approx(record["prediction_error"]["max"], rel=1e-6)
 
 
+@pytest.mark.parametrize("plant, prediction", [("fmu", "integrator"), ("collocation", "element")])
+def test_advanced_step_rows_predict_as_their_plant_steps(tmp_path, distillation_fmu, plant, prediction):
+    out = S.table4(["Tracking"], tmp_path, conditions=["nominal"], timing="advanced-step", plant=plant, workers=0,
+                   **FAST)
+    assert not out["failed"]["nominal"]
+    row = out["cases"]["nominal"]["Tracking"]
+    assert row["controller"]["prediction"] == prediction and row["all_success"]
+    assert stored(tmp_path)[("Tracking", "nominal")]["config"]["prediction"] == prediction  # part of its identity
+    with pytest.raises(OptionError, match="prediction 'element' is for the advanced-step timing"):
+        S.case("Tracking", prediction="element", **FAST)
+
+
 def test_the_collocation_plant_and_gershgorin_rows_are_cases_of_their_own(tracking_run, capsys):
     out, table = tracking_run
     fmu_files = {p.name: p.read_text() for p in (out / "cases").glob("*.json")}

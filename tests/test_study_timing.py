@@ -33,6 +33,13 @@ def test_the_advanced_step_prediction_follows_the_plant_kind(plant, prediction):
         study.prediction_of("euler")
 
 
+def test_the_collocation_plant_takes_the_advanced_step_update_at_t_k_and_refuses_delays():
+    _, loop = study.timed(C.problem(N=5), F.tracking(), "advanced-step", plant="collocation")
+    assert "substeps" not in loop and loop["timing"].latency == 0.0
+    with pytest.raises(OptionError, match="timing 'delayed' needs a plant that can be stepped by 1 s ticks"):
+        study.timed(C.problem(N=5), F.tracking(), "delayed", plant="collocation")
+
+
 def test_an_unknown_timing_is_named_with_the_valid_ones():
     with pytest.raises(OptionError, match="timing 'late'; valid: ideal, delayed, advanced-step"):
         study.timed(C.problem(N=5), F.tracking(), "late")
