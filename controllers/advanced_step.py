@@ -24,7 +24,7 @@ import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
-from controllers.ocp import Iterate, OCPProblem, Outcome, Plan, Prediction
+from controllers.ocp import Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError, OptionError
 
@@ -45,6 +45,13 @@ class Prepared:
     K: np.ndarray
     outcome: Outcome
     sc: tuple[float, float] | None
+
+
+def solver_options(options: SolverOptions) -> SolverOptions:
+    """The IPOPT settings AdvancedStepMPC solves with: `options`, ending at IPOPT's own final iterate, not projected
+    onto the given bounds, whose distances to the relaxed bounds are the barrier weights of the KKT system the gain
+    comes from (controllers.sensitivity); the applied inputs are clipped into the bounds instead."""
+    return replace(options, extra={**options.extra, "honor_original_bounds": "no"})
 
 
 class AdvancedStepMPC(MPC):
@@ -80,10 +87,7 @@ class AdvancedStepMPC(MPC):
         if prediction not in ("element", "integrator"):
             raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: element, integrator")
         self.lookahead, self.prediction, self.safeguard = lookahead, prediction, safeguard
-        # IPOPT's own final iterate, not projected onto the given bounds: its distances to the relaxed bounds are
-        # the barrier weights of the KKT system the gain comes from (controllers.sensitivity); inputs are clipped
-        solver = replace(problem.solver, extra={**problem.solver.extra, "honor_original_bounds": "no"})
-        super().__init__(replace(problem, solver=solver), formulation, **options)
+        super().__init__(replace(problem, solver=solver_options(problem.solver)), formulation, **options)
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
 

@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from controllers import blas
+from controllers import advanced_step, blas
 from controllers import distillation as D
 from controllers.continuation import ContinuationStep
 from controllers.ocp import Iterate
@@ -327,7 +327,8 @@ def setting_notes(cases: dict[str, dict[str, dict]], mapping: str = "literal") -
     for c, rows in cases.items():
         for name, r in rows.items():
             ran = r["controller"]
-            now = asdict(D.solver_options(forms[name], ran["solver"]["max_cpu_time"]))
+            options = D.solver_options(forms[name], ran["solver"]["max_cpu_time"])
+            now = asdict(advanced_step.solver_options(options) if ran.get("controller") == "advanced-step" else options)
             changed = [f"{k} {ran['solver'].get(k)!r} (now {v!r})" for k, v in now.items() if ran["solver"].get(k) != v]
             if ran.get("casadi_openblas_threads") != threads:
                 changed.append(f"casadi's OpenBLAS at {ran.get('casadi_openblas_threads')} threads (now {threads})")
