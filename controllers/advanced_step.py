@@ -153,7 +153,7 @@ class AdvancedStepMPC(MPC):
 
     def _safeguarded(self, x: np.ndarray, u_ref: np.ndarray, du: np.ndarray) -> tuple[float, np.ndarray]:
         """(tau, clip(u_ref + tau du)) of the class docstring's safeguard: the largest tau of STEP_FRACTIONS whose
-        predicted sample breaks the soft bounds no more than tau = 0's, else (0, u_ref) clipped."""
+        predicted sample breaks the soft bounds by at most `safeguard` more than tau = 0's, else (0, u_ref) clipped."""
         pb = self.ocp.problem
 
         def tried(tau: float) -> tuple[np.ndarray, float]:
@@ -163,9 +163,8 @@ class AdvancedStepMPC(MPC):
             except RuntimeError:  # the model's integration failed under this input: worse than any violation
                 return u, math.inf
 
-        u_full = np.clip(u_ref + du, pb.u_lb, pb.u_ub)
         if not np.any(du) or not self.ocp.has_soft_bounds:
-            return 1.0, u_full
+            return 1.0, np.clip(u_ref + du, pb.u_lb, pb.u_ub)
         u0, v0 = tried(0.0)
         for tau in STEP_FRACTIONS:
             u, v = tried(tau)
