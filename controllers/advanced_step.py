@@ -194,10 +194,16 @@ class AdvancedStepMPC(MPC):
                 start = applied.iterate
                 for _ in range(M):
                     start = self.ocp.shift(start)
-            x_hat = self.ocp.predict(x, u, self.prediction)
-            for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
-                x_hat = self.ocp.predict(x_hat, applied.u[j], self.prediction)
-            self._due[k + M] = self._solve_at(x_hat, start, sc, False)
+            try:
+                x_hat = self.ocp.predict(x, u, self.prediction)
+                for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
+                    x_hat = self.ocp.predict(x_hat, applied.u[j], self.prediction)
+            except RuntimeError as e:  # the model cannot be integrated there: no NLP, u_{k+M} is a fallback
+                why = str(e).strip().splitlines()[-1]
+                self._due[k + M] = Prepared(x, applied, None, np.zeros((self.ocp.nu, self.ocp.nx)),
+                                            Outcome(f"prediction_failed: {why}", False, 0, math.nan), sc)
+            else:
+                self._due[k + M] = self._solve_at(x_hat, start, sc, False)
             self._newest = k + M
         return d
 

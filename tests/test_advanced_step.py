@@ -205,6 +205,21 @@ def test_a_dropped_background_applies_the_shifted_plan_with_its_own_gain():
     np.testing.assert_allclose(u1, expected, rtol=0, atol=1e-12)
 
 
+def test_a_prediction_that_cannot_be_integrated_makes_the_next_input_a_fallback(monkeypatch):
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    ctrl.control(0, 0.0, C.X0)
+
+    def dry(*args, **kwargs):
+        raise RuntimeError('CVode returned "CV_TOO_MUCH_WORK"')
+    monkeypatch.setattr(ctrl.ocp, "trajectory", dry)
+    applied = ctrl.background(0, 0.0, final=False)  # no exception: the loop goes on
+    monkeypatch.undo()
+    u1, diag = ctrl.control(1, 1.0, applied["pred_x"][1])
+    assert diag["fallback"] and diag["status"].startswith("prediction_failed: CVode returned")
+    np.testing.assert_allclose(u1, applied["pred_u"][1], atol=1e-9)  # the shifted plan at its own state
+
+
 def test_a_late_background_result_warm_starts_the_next_background_solve(monkeypatch):
     """Dropped at its deadline, the NLP solution at x_hat_1 is not applied but, shifted, is the guess at x_hat_2."""
     ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
