@@ -21,14 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers import distillation as D
+from advanced_step import distillation_system  # the sibling benchmark (benchmarks/): the train's System
 from controllers.advanced_step import SAFEGUARD_TOL, AdvancedStepMPC
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.results import write_json_atomic
-from fmus import distillation
-from scenarios import distillation_study as S
-from scenarios import study
+from scenarios.distillation_study import K
 
 CONFIGS = ("integrator+safeguard", "integrator", "element+safeguard", "element")
 
@@ -36,23 +34,22 @@ CONFIGS = ("integrator+safeguard", "integrator", "element+safeguard", "element")
 def run_config(config: str, uncertain: bool, start_dir: Path, tol: float = SAFEGUARD_TOL) -> dict:
     """One configuration's loop under the ideal timing, summarized (a plant failure is a result)."""
     prediction, _, guard = config.partition("+")
-    form = next(f for f in D.table4_formulations() if f.name == "eMPC-sc 0.9")
-    start, _ = S.stored_first_solve(start_dir, D.N, "literal", 1800.0)
-    ctrl = AdvancedStepMPC(D.problem(solver=D.solver_options(form)), form, prediction=prediction,
-                           safeguard=tol if guard == "safeguard" else None, start=start, safe_input=D.U_SS)
-    plant = study.make_plant(distillation.definition(), D.H, "fmu")
+    system = distillation_system(start_dir, 1800.0)
+    ctrl = AdvancedStepMPC(system.problem, system.formulation, prediction=prediction,
+                           safeguard=tol if guard == "safeguard" else None, **system.controller_options)
+    plant = system.plant()
     t0, failed = time.perf_counter(), None
     try:
-        res = run_closed_loop(plant, ctrl, sample_time=D.H, n_steps=S.K + 1, start_values=S.start_values(),
-                              disturbances=S.noise(7) if uncertain else None)
+        res = run_closed_loop(plant, ctrl, sample_time=system.problem.h, n_steps=K + 1,
+                              start_values=system.start_values, disturbances=system.noise() if uncertain else None)
     except SimulationError as e:
         failed, res = str(e), e.partial_result
     finally:
         plant.close()
     d = res.diagnostics
-    holdups = [n for n in distillation.definition().state_names if ".M[" in n]
+    holdups = [n for n in system.problem.model.state_names if ".M[" in n]
     M = np.column_stack([res.output(n) for n in holdups])
-    return {"cost": None if failed else S.accumulated_cost(res)[0], "failed": failed, "steps_completed": res.n_steps,
+    return {"cost": None if failed else system.cost(res), "failed": failed, "steps_completed": res.n_steps,
             "M_min": float(M.min()), "du_max": float(np.max(d["du_sensitivity"])),
             "step_fraction": [float(v) for v in d["step_fraction"]], "wall_s": time.perf_counter() - t0}
 
