@@ -65,7 +65,7 @@ class AdvancedStepMPC(MPC):
     trajectory over the sample (the model from the measured state, `prediction`) violates the soft bounds (11d)
     by at most `safeguard` more than the uncorrected input's (None: the whole correction, always): a first-order
     step across a change of active set can empty a drum the NLP kept at its bound (docs/notes/advanced_step.md).
-    It costs two predictions when the whole correction passes.
+    It costs one prediction when the whole correction keeps inside the bounds, two when it passes otherwise.
     `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background
     solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan shifted by
     one element, corrected with its own gain K (flagged "fallback").
@@ -165,9 +165,12 @@ class AdvancedStepMPC(MPC):
 
         if not np.any(du) or not self.ocp.has_soft_bounds:
             return 1.0, np.clip(u_ref + du, pb.u_lb, pb.u_ub)
+        u_full, v_full = tried(STEP_FRACTIONS[0])
+        if v_full == 0.0:  # inside the bounds: no smaller step can do better, so no need to predict tau = 0
+            return STEP_FRACTIONS[0], u_full
         u0, v0 = tried(0.0)
         for tau in STEP_FRACTIONS:
-            u, v = tried(tau)
+            u, v = (u_full, v_full) if tau == STEP_FRACTIONS[0] else tried(tau)
             if v <= v0 + self.safeguard:
                 return tau, u
         return 0.0, u0
