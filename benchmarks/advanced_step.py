@@ -31,7 +31,7 @@ import numpy as np
 
 from controllers import cstr as C
 from controllers import distillation as D
-from controllers.advanced_step import AdvancedStepMPC
+from controllers.advanced_step import STOPPED_FEASIBLE, AdvancedStepMPC
 from controllers.formulations import Formulation
 from controllers.ocp import Iterate, OCPProblem
 from cosim.disturbances import Realization
@@ -131,7 +131,8 @@ def loop_summary(res: Result, cost: float) -> dict:
     out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"])),
            "iterations": _spread(d["iterations"][solved]), "solve_time_s": _spread(d["solve_time"][solved])}
     if "background_time" in d:
-        out.update(background_s=float(np.max(d["background_time"][:-1])), deadline_misses=int(np.sum(~d["deadline_met"])))
+        out.update(background_s=float(np.max(d["background_time"][:-1])), deadline_misses=int(np.sum(~d["deadline_met"])),
+                   stopped_feasible=int(np.sum(d["status"] == STOPPED_FEASIBLE)))
     return out
 
 
@@ -189,6 +190,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
                                      "max": float(d["online_latency"].max())},
                 "background_s": _spread(background),
                 "deadline_misses": int(np.sum(~d["deadline_met"])),
+                "stopped_feasible": int(np.sum(d["status"] == STOPPED_FEASIBLE)),
                 "fallbacks": int(np.sum(d["fallback"])),
                 "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
                 "sensitivity_check": {"max_rel_error": rel, "fd_move": fd_move}})

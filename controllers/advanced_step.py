@@ -17,6 +17,7 @@ k = 1..M-1, before the first of them is due, are the shifted plan with its gain,
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -24,10 +25,12 @@ import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
-from controllers.ocp import Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
+from controllers.ocp import STOPPED, Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError, OptionError
 
+CONSTR_VIOL_TOL = 1e-4  # IPOPT's default constr_viol_tol: the feasibility it asks of a converged point
+STOPPED_FEASIBLE = "stopped_feasible"  # the status of a stopped solve whose iterate meets that tolerance
 STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.125)  # of the correction K dx, tried in turn by the safeguard; then none
 SAFEGUARD_TOL = 1e-6  # default violation of the soft bounds a correction may add to the uncorrected input's
 
@@ -66,9 +69,13 @@ class AdvancedStepMPC(MPC):
     by at most `safeguard` more than the uncorrected input's (None: the whole correction, always): a first-order
     step across a change of active set can empty a drum the NLP kept at its bound (docs/notes/advanced_step.md).
     It costs one prediction when the whole correction keeps inside the bounds, two when it passes otherwise.
-    `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). A background
-    solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan shifted by
-    one element, corrected with its own gain K (flagged "fallback").
+    `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). Given a budget
+    (the master's advanced-step timing), a background solve stops at the iteration that would end too late for
+    the KKT factorization and gain to fit (the last one's time kept in reserve); its iterate is used when it is
+    feasible to IPOPT's constr_viol_tol (status "stopped_feasible": a feasible, not optimal, plan; so is one the
+    user's iteration_callback stops), else it fails.
+    A background solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan
+    shifted by one element, corrected with its own gain K (flagged "fallback").
     Diagnostics per step: the online update (du_sensitivity = tau K dx, clipped, step_fraction tau), the NLP
     behind the input (status, iterations, solve_time, factor_time), and from the background call the applied
     plan's V, objective, S and descent_margin of (10)-(11g), predictions included.
@@ -87,7 +94,12 @@ class AdvancedStepMPC(MPC):
         if prediction not in ("element", "integrator"):
             raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: element, integrator")
         self.lookahead, self.prediction, self.safeguard = lookahead, prediction, safeguard
-        super().__init__(replace(problem, solver=solver_options(problem.solver)), formulation, **options)
+        self._user_callback = options.pop("iteration_callback", None)
+        self._stop_at: float | None = None  # perf_counter time after which the running solve must not iterate
+        self._last_iterate: float | None = None  # when the running solve's last iterate was seen
+        self._gain_time = 0.0  # the last KKT factorization and gain [s]: the reserve a budgeted solve leaves
+        super().__init__(replace(problem, solver=solver_options(problem.solver)), formulation,
+                         iteration_callback=self._watch, **options)
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
 
@@ -147,6 +159,7 @@ class AdvancedStepMPC(MPC):
         self._t_prev = t
         return u.copy(), {"status": outcome.status, "success": outcome.success, "fallback": fallback,
                           "iterations": outcome.iterations, "solve_time": outcome.solve_time, "cold": False,
+                          "primal_infeasibility": outcome.primal_infeasibility,
                           "factor_time": math.nan if fallback else base.factorization.factor_time,
                           "du_sensitivity": float(np.max(np.abs(du))) if du.size else 0.0,
                           "clipped": bool(np.any(u != u_ref + du)), "step_fraction": tau}
@@ -175,8 +188,21 @@ class AdvancedStepMPC(MPC):
                 return tau, u
         return 0.0, u0
 
-    def background(self, k: int, t: float, final: bool) -> dict:
-        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M."""
+    def _watch(self, w: np.ndarray, f: float, g: np.ndarray) -> bool:
+        """IPOPT's iteration callback: stop when another iteration as long as the last would pass `_stop_at`
+        (the user's callback, if any, sees every iterate and may stop the solve too)."""
+        stop = bool(self._user_callback(w, f, g)) if self._user_callback is not None else False
+        if self._stop_at is None:
+            return stop
+        now = time.perf_counter()
+        step = now - self._last_iterate if self._last_iterate is not None else 0.0
+        self._last_iterate = now
+        return stop or now + step > self._stop_at
+
+    def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
+        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M,
+        stopped in time for its gain when `budget` [wall s, from this call] is given (class docstring)."""
+        started = time.perf_counter()
         if self._applied is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
         x, u, dx, plan = self._applied
@@ -206,7 +232,12 @@ class AdvancedStepMPC(MPC):
                 self._due[k + M] = Prepared(x, applied, None, np.zeros((self.ocp.nu, self.ocp.nx)),
                                             Outcome(f"prediction_failed: {why}", False, 0, math.nan), sc)
             else:
-                self._due[k + M] = self._solve_at(x_hat, start, sc, False)
+                if budget is not None:
+                    self._stop_at = started + budget - self._gain_time
+                try:
+                    self._due[k + M] = self._solve_at(x_hat, start, sc, False)
+                finally:
+                    self._stop_at = self._last_iterate = None
             self._newest = k + M
         return d
 
@@ -241,11 +272,16 @@ class AdvancedStepMPC(MPC):
         """Solve at x_hat and factorize there. Without a factorization (IPOPT failed, or the KKT system is singular
         or ill-conditioned) the result is not usable: the next input falls back on the applied plan."""
         outcome, plan = self.ocp.solve(x_hat, guess, sc, cold=cold)
+        tol = float(self.ocp.problem.solver.extra.get("constr_viol_tol", CONSTR_VIOL_TOL))
+        if outcome.status == STOPPED and outcome.primal_infeasibility <= tol:
+            outcome = replace(outcome, status=STOPPED_FEASIBLE, success=True)
         fac, K = None, np.zeros((self.ocp.nu, self.ocp.nx))
         if outcome.success:
+            t0 = time.perf_counter()
             try:
                 fac = self.kkt.factorize(plan.iterate, self.ocp.params(x_hat, sc), self.ocp.upper_g(sc))
                 K = fac.gain(self._u_rows)
             except ControllerError as e:
                 fac, outcome = None, replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
+            self._gain_time = time.perf_counter() - t0
         return Prepared(x_hat, plan, fac, K, outcome, sc)

@@ -27,8 +27,10 @@ StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
 Prediction = Literal["element", "integrator"]  # how `CollocationOCP.predict` advances the model one sample
 PREDICTION_TOL = 1e-10  # CVODES' absolute and relative tolerance of the "integrator" prediction
 PREDICTION_POINTS = 4   # where the "integrator" trajectory is sampled: h/4, h/2, 3h/4, h
-IterationCallback = Callable[[np.ndarray, float, np.ndarray], None]  # (w, f, g) of every IPOPT iterate
+# sees (w, f, g) of every IPOPT iterate; a true return asks IPOPT to stop there (status User_Requested_Stop)
+IterationCallback = Callable[[np.ndarray, float, np.ndarray], "bool | None"]
 SUCCESS = "Solve_Succeeded"
+STOPPED = "User_Requested_Stop"  # an iteration callback ended the solve
 ACCEPTABLE = "Solved_To_Acceptable_Level"
 
 
@@ -209,12 +211,14 @@ class Transcription(NamedTuple):
 
 @dataclass(frozen=True)
 class Outcome:
-    """What IPOPT reported for one solve: status string, success by the policy, iterations, wall time [s]."""
+    """What IPOPT reported for one solve: status string, success by the policy, iterations, wall time [s], and
+    the final iterate's primal infeasibility (largest violation of its constraint and variable bounds)."""
 
     status: str
     success: bool
     iterations: int
     solve_time: float
+    primal_infeasibility: float = math.nan
 
 
 class _Builder:
@@ -253,7 +257,8 @@ class _Builder:
 
 
 class _IterationObserver(ca.Callback):
-    """IPOPT's iteration callback as a casadi Callback: hands (w, f, g) of every iterate to a Python callable."""
+    """IPOPT's iteration callback as a casadi Callback: hands (w, f, g) of every iterate to a Python callable,
+    whose true return stops the solve."""
 
     def __init__(self, callback: IterationCallback, n_w: int, n_g: int) -> None:
         ca.Callback.__init__(self)
@@ -278,9 +283,9 @@ class _IterationObserver(ca.Callback):
 
     def eval(self, arg: list) -> list:
         out = ca.nlpsol_out()
-        self._callback(np.asarray(arg[out.index("x")]).ravel().copy(), float(arg[out.index("f")]),
-                       np.asarray(arg[out.index("g")]).ravel().copy())
-        return [0]
+        stop = self._callback(np.asarray(arg[out.index("x")]).ravel().copy(), float(arg[out.index("f")]),
+                              np.asarray(arg[out.index("g")]).ravel().copy())
+        return [1 if stop else 0]
 
 
 class CollocationOCP:
@@ -537,7 +542,10 @@ class CollocationOCP:
         status = str(stats["return_status"])
         ok = status == SUCCESS or (self.problem.solver.accept_acceptable and status == ACCEPTABLE)
         it = Iterate(*(np.asarray(out[k]).ravel() for k in ("x", "lam_x", "lam_g")))
-        return Outcome(status, ok, int(stats["iter_count"]), wall), self.decode(it, x)
+        g = np.asarray(out["g"]).ravel()
+        infeasibility = max(float(np.max(np.maximum(self._lbg - g, g - ubg), initial=0.0)),
+                            float(np.max(np.maximum(self._lbw - it.w, it.w - self._ubw), initial=0.0)))
+        return Outcome(status, ok, int(stats["iter_count"]), wall, infeasibility), self.decode(it, x)
 
     def decode(self, it: Iterate, x: np.ndarray) -> Plan:
         """Predictions and cost terms of an iterate whose first element starts at x."""

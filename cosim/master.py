@@ -203,8 +203,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) from t_k + its delay (`timing`,
     cosim.timing) until t_{k+1}, then add the state disturbance w_k. A controller with a background call
     (BackgroundController) is prepared before t_0 and gets its background call after each u_k is applied.
-    Per step: online_latency and background_time [wall s], applied_delay [model time] and, unless ideal,
-    deadline_met. With `out_dir`, rows are written as the run goes (see ResultWriter).
+    Per step: online_latency, background_time and, in advanced-step timing, the background_budget the call was
+    given [wall s], applied_delay [model time] and, unless ideal, deadline_met. With `out_dir`, rows are written as the run goes (see ResultWriter).
     When the plant raises TerminationRequested the run ends there: the Result holds the completed steps and
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
@@ -263,6 +263,12 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     additive = [(i, w.inputs[name]) for i, name in enumerate(u_names) if name in w.additive_inputs]
     wall_sample = timebase.sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
     lookahead = getattr(controller, "lookahead", 1)  # samples a background call's result may take
+    overrun = [0.0] * lookahead  # [s] past its deadline t_k+M that the last background of each processor ran
+
+    def background_budget(k: int, latency: float) -> float:
+        """Wall seconds from the start of step k's background call to its deadline t_{k+M}: it starts when the
+        online call is done and the processor's previous background (step k - M, due at t_k) has finished."""
+        return lookahead * wall_sample - max(latency, overrun[k % lookahead])
     d_input_cols = [w.inputs[n] for n in d_inputs]
     d_cols = [w.states[n] for n in w.states] + [w.inputs[n] for n in w.additive_inputs] + list(w.parameters.values())
     parameter_cols = list(w.parameters.items())
@@ -361,21 +367,26 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                         x[i] += wk[k]
                     plant.set_state(x)
                 plant_time = perf_counter() - t1
-                background_diag, background_time, deadline_met = None, None, None
+                background_diag, background_time, deadline_met, budget = None, None, None, None
                 if background:
                     t2, final = perf_counter(), k == n_steps - 1
-                    background_diag = controller.background(k, t_k, final)
+                    if timing.mode == "advanced-step" and not final:  # the final call has no deadline
+                        budget = background_budget(k, latency)
+                    background_diag = controller.background(k, t_k, final, budget)
                     background_time = perf_counter() - t2
-                    if real_time:  # it starts once the online call is done; its result is due at t_k+M (lookahead)
-                        deadline_met = final or background_time <= lookahead * wall_sample - latency
-                        if not deadline_met and timing.mode == "advanced-step":
+                    if budget is not None:
+                        deadline_met = background_time <= budget
+                        overrun[k % lookahead] = max(0.0, background_time - budget)
+                        if not deadline_met:
                             controller.drop_background()
+                    elif real_time:
+                        deadline_met = final or background_time <= lookahead * wall_sample - latency
                 elif real_time:
                     deadline_met = latency <= wall_sample
                 d_row = [col[k] for col in d_cols]
                 applied[k], dists[k] = applied_row, d_row
                 done += 1
-                step = core.append(latency, delay * tick, plant_time, background_time, deadline_met)
+                step = core.append(latency, delay * tick, plant_time, background_time, deadline_met, budget)
                 if diag:
                     _append_diagnostics(diags, preds, diag, k)
                 if background_diag:
@@ -479,22 +490,25 @@ _NO_DIAGNOSTICS: Mapping[str, Any] = {}
 
 class _CoreDiagnostics:
     """The master's own per-step columns (module docstring of run_closed_loop), in float and bool arrays
-    allocated once: online_latency, applied_delay, plant_time, and background_time / deadline_met when they apply."""
+    allocated once: online_latency, applied_delay, plant_time, and background_time / background_budget /
+    deadline_met when they apply."""
 
     def __init__(self, n_steps: int, background: bool, real_time: bool) -> None:
         self._float = {key: np.full(n_steps, np.nan) for key in
-                       ("online_latency", "applied_delay", "plant_time") + (("background_time",) if background else ())}
+                       ("online_latency", "applied_delay", "plant_time")
+                       + (("background_time", "background_budget") if background else ())}
         self._deadline = np.zeros(n_steps, dtype=bool) if real_time else None
         self._n = 0
 
     def append(self, latency: float, delay: float, plant_time: float, background_time: float | None,
-               deadline_met: bool | None) -> dict[str, Any]:
+               deadline_met: bool | None, budget: float | None = None) -> dict[str, Any]:
         """Store one step's values; returns them by name (for the streamed CSV row)."""
         k, f = self._n, self._float
         f["online_latency"][k], f["applied_delay"][k], f["plant_time"][k] = latency, delay, plant_time
         step = {"online_latency": latency, "applied_delay": delay, "plant_time": plant_time}
         if background_time is not None:
             f["background_time"][k] = step["background_time"] = background_time
+            f["background_budget"][k] = step["background_budget"] = math.nan if budget is None else budget
         if self._deadline is not None:
             self._deadline[k] = step["deadline_met"] = bool(deadline_met)
         self._n += 1

@@ -136,7 +136,7 @@ def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: 
 
 def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -> None:
     """Bars of the time per step: the solver's (or the online call's), and the background call's beside it when
-    the controller has one; fallback inputs and missed deadlines marked in red (cosim.timing)."""
+    the controller has one, with its budget; fallback inputs and missed deadlines marked (cosim.timing)."""
     width = 0.8 * (tk[1] - tk[0] if len(tk) > 1 else 1.0)
     bars = [(key, label) for key, label in (("solve_time", "solve time"), ("online_latency", "online latency"),
                                             ("background_time", "background time")) if key in diag]
@@ -151,6 +151,9 @@ def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -
         flag = ~flag if key == "deadline_met" else flag
         if flag.any():
             ax.plot(tk[flag], top[flag], marker, label=label)
+    budget = np.asarray(diag.get("background_budget", []), dtype=float)
+    if np.isfinite(budget).any():  # the wall seconds each background call had (advanced-step timing)
+        ax.plot(tk, budget, "k_", markersize=12, label="background budget")
     if "background_time" in diag:  # milliseconds online beside seconds in the background
         ax.set_yscale("log")
     ax.set_ylabel("time [s]")

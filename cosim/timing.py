@@ -3,7 +3,8 @@
 `ideal`: u_k is applied at t_k (the paper's tables). `delayed`: at t_k + tau_k, tau_k the measured wall time of
 the controller's call (or a fixed latency), rounded up to the master's tick, u_{k-1} held until then.
 `advanced-step`: as `delayed` for the online call, plus a background call after u_k is applied whose result
-is dropped when it is not ready by t_{k+1} (the deadline). The first input, u_0, is applied at t_0 in every mode:
+is dropped when it is not ready by t_{k+1} (the deadline); a call that ran past its deadline delays the next
+one, which gets the rest of its own sample as its budget. The first input, u_0, is applied at t_0 in every mode:
 the first solve is made before the plant starts (docs/advanced_step.md).
 """
 from __future__ import annotations
@@ -22,15 +23,17 @@ MODES: tuple[str, ...] = ("ideal", "delayed", "advanced-step")
 class BackgroundController(Protocol):
     """A controller that splits its work: the online `control` call and a background call after u_k is applied.
 
-    `prepare(t_0, y_0)`: the first solve, before the plant starts. `background(k, t_k, final)`: the work for
-    t_{k+1} (returns diagnostics of step k, e.g. its V); `final` when no step follows. `drop_background()`:
-    the last background result came after its deadline and must not be used. An optional `lookahead` M (default
-    1) moves that deadline to t_{k+M}: the result of the call after u_k gives u_{k+M}.
+    `prepare(t_0, y_0)`: the first solve, before the plant starts. `background(k, t_k, final, budget)`: the work
+    for t_{k+1} (returns diagnostics of step k, e.g. its V); `final` when no step follows; `budget` the wall
+    seconds left to the deadline (None without a clock: ideal timing, or final), which a controller may use to
+    stop its work in time. `drop_background()`: the last background result came after its deadline and must not
+    be used. An optional `lookahead` M (default 1) moves that deadline to t_{k+M}: the result of the call after
+    u_k gives u_{k+M}. A late call also takes time from the next one on its processor (cosim.master).
     """
 
     def prepare(self, t: float, y: Any) -> None: ...
 
-    def background(self, k: int, t: float, final: bool) -> dict: ...
+    def background(self, k: int, t: float, final: bool, budget: float | None) -> dict: ...
 
     def drop_background(self) -> None: ...
 

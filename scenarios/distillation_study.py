@@ -200,8 +200,9 @@ def steps_record(res: Result) -> dict[str, Any]:
     d = res.diagnostics
     per_step = {key: [float(v) for v in d[key]] for key in ("iterations", "solve_time", "objective", "V",
                                                             "slack_state_max", "slack_end_max", "S", "descent_margin",
-                                                            "online_latency", "background_time", "applied_delay",
-                                                            "deadline_met", "fallback")
+                                                            "online_latency", "background_time", "background_budget",
+                                                            "applied_delay", "deadline_met", "fallback",
+                                                            "primal_infeasibility")
                 if key in d}
     return {"status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])), **per_step,
             "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}}

@@ -266,3 +266,48 @@ def test_with_a_lookahead_of_two_each_solve_is_at_the_state_two_samples_ahead():
 def test_lookahead_must_be_a_positive_integer():
     with pytest.raises(Exception, match="lookahead=0"):
         AdvancedStepMPC(C.problem(N=10), F.regularized(0.5), lookahead=0)
+
+
+def test_a_background_solve_without_budget_left_stops_at_its_first_iterate_and_the_input_falls_back():
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    ctrl.control(0, 0.0, C.X0)
+    applied = ctrl.background(0, 0.0, final=False, budget=0.0)
+    outcome = ctrl.prepared.outcome
+    # the shifted plan, not moved to x_hat_1: its first element's collocation is off by about 1e-2
+    assert outcome.status == "User_Requested_Stop" and outcome.iterations == 0 and not outcome.success
+    assert outcome.primal_infeasibility > 1e-3
+    u1, diag = ctrl.control(1, 1.0, applied["pred_x"][1])
+    assert diag["fallback"]
+    np.testing.assert_allclose(u1, applied["pred_u"][1], atol=1e-9)
+
+
+def test_a_solve_stopped_at_a_feasible_iterate_gives_the_input_with_that_iterates_gain():
+    """A callback that stops IPOPT at the first feasible iterate after the start (as a deadline may): the plan is
+    used, with the gain of the KKT system there, and its input differs from the converged solve's."""
+    pb = C.problem(N=40)
+    full = AdvancedStepMPC(pb, F.stabilizing(0.5))
+    lbw, ubw, lbg, ubg = full.ocp.bounds()
+    seen = []
+
+    def feasible(w, f, g):
+        seen.append(max(np.max(np.maximum(lbg - g, g - ubg)), np.max(np.maximum(lbw - w, w - ubw))))
+        return armed[0] and len(seen) > 1 and seen[-1] <= 1e-6
+
+    stopped, armed = AdvancedStepMPC(pb, F.stabilizing(0.5), iteration_callback=feasible), [False]
+    results = []
+    for ctrl in (full, stopped):
+        ctrl.prepare(0.0, C.X0)
+        ctrl.control(0, 0.0, C.X0)
+        armed[0], seen[:] = True, []
+        applied = ctrl.background(0, 0.0, final=False)
+        armed[0] = False
+        x1 = applied["pred_x"][1] + [0.002, -0.001]
+        results.append((ctrl.prepared, ctrl.control(1, 1.0, x1)))
+    (done, (u_full, _)), (early, (u_early, diag)) = results
+    assert done.outcome.status == "Solve_Succeeded"
+    assert early.outcome.status == "stopped_feasible" and early.outcome.success and not diag["fallback"]
+    assert 0 < early.outcome.iterations < done.outcome.iterations and early.outcome.primal_infeasibility <= 1e-6
+    du = diag["step_fraction"] * early.K @ (x1 - early.x_hat)
+    np.testing.assert_allclose(u_early, np.clip(early.plan.u[0] + du, 10.0, 20.0), atol=1e-12)
+    assert np.max(np.abs(u_early - u_full)) > 1e-6  # not the optimum: a different input

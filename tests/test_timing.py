@@ -93,7 +93,7 @@ class FakeAdvancedStep:
     input_names, measurement_names = ("u",), ("x",)
 
     def __init__(self, clock: FakeClock, background_s: list[float]) -> None:
-        self.clock, self.background_s, self.calls = clock, background_s, []
+        self.clock, self.background_s, self.calls, self.budgets = clock, background_s, [], []
 
     def reset(self) -> None:
         self.calls.clear()
@@ -106,9 +106,10 @@ class FakeAdvancedStep:
         self.calls.append(("control", k))
         return np.array([float(k)])
 
-    def background(self, k, t, final):
+    def background(self, k, t, final, budget):
         self.clock.now += self.background_s[k]
         self.calls.append(("background", k, final))
+        self.budgets.append(budget)
         return {"V": 10.0 - k}
 
     def drop_background(self):
@@ -145,6 +146,21 @@ def test_a_lookahead_of_m_samples_moves_the_background_deadline_to_t_k_plus_m(cl
     np.testing.assert_array_equal(res.diagnostics["deadline_met"], [True, True, False, True])
     assert ctrl.calls.count(("drop",)) == 1
     assert ctrl.calls[ctrl.calls.index(("drop",)) - 1] == ("background", 2, False)  # the 130 s one
+
+
+def test_a_late_background_takes_its_overrun_from_the_next_ones_budget(clock):
+    plant = FirstOrderPlant(x0=0.7)
+    ctrl = FakeAdvancedStep(clock, [20.0, 100.0, 30.0, 10.0, 5.0])
+    res = run_closed_loop(plant, ctrl, sample_time=1.0, n_steps=5, substeps=60,
+                          timing=Timing("advanced-step", time_unit=60.0))
+    # 60 s a sample less the 1 ms online call; the 100 s call ran 40 s into the next sample, so the 30 s one
+    # after it had 20 s and missed too (10 s over), leaving 50 s to the next; the last call has no deadline
+    assert ctrl.budgets[-1] is None
+    np.testing.assert_allclose(ctrl.budgets[:4], [59.999, 59.999, 60.0 - 40.001, 60.0 - 10.001], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.diagnostics["background_budget"][:4], ctrl.budgets[:4], rtol=0, atol=1e-9)
+    assert np.isnan(res.diagnostics["background_budget"][4])
+    np.testing.assert_array_equal(res.diagnostics["deadline_met"], [True, False, False, True, True])
+    assert ctrl.calls.count(("drop",)) == 2
 
 
 def test_advanced_step_timing_needs_a_background_controller():
