@@ -106,7 +106,8 @@ class AdvancedStepMPC(MPC):
     @property
     def manifest(self) -> dict:
         return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
-                "lookahead": self.lookahead, "prediction": self.prediction, "safeguard": self.safeguard}
+                "lookahead": self.lookahead, "prediction": self.prediction, "safeguard": self.safeguard,
+                "budget": "stops the background NLP in time; a feasible stopped iterate is used"}
 
     @property
     def prepared(self) -> Prepared | None:
