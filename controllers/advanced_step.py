@@ -71,7 +71,7 @@ class AdvancedStepMPC(MPC):
     It costs one prediction when the whole correction keeps inside the bounds, two when it passes otherwise.
     `options`: those of MPC (safe_input, descent_tol, measurements, start, iteration_callback). Given a budget
     (the master's advanced-step timing), a background solve stops at the iteration that would end too late for
-    the KKT factorization and gain to fit (the last one's time kept in reserve); its iterate is used when it is
+    the KKT factorization and gain to fit (the longest so far kept in reserve); its iterate is used when it is
     feasible to IPOPT's constr_viol_tol (status "stopped_feasible": a feasible, not optimal, plan; so is one the
     user's iteration_callback stops), else it fails.
     A background solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan
@@ -97,7 +97,8 @@ class AdvancedStepMPC(MPC):
         self._user_callback = options.pop("iteration_callback", None)
         self._stop_at: float | None = None  # perf_counter time after which the running solve must not iterate
         self._last_iterate: float | None = None  # when the running solve's last iterate was seen
-        self._gain_time = 0.0  # the last KKT factorization and gain [s]: the reserve a budgeted solve leaves
+        self._longest_iteration = 0.0  # [s] of the running solve so far
+        self._gain_time = 0.0  # the longest KKT factorization and gain [s]: the reserve a budgeted solve leaves
         super().__init__(replace(problem, solver=solver_options(problem.solver)), formulation,
                          iteration_callback=self._watch, **options)
         self.kkt = BarrierKKT(self.ocp)
@@ -190,15 +191,16 @@ class AdvancedStepMPC(MPC):
         return 0.0, u0
 
     def _watch(self, w: np.ndarray, f: float, g: np.ndarray) -> bool:
-        """IPOPT's iteration callback: stop when another iteration as long as the last would pass `_stop_at`
-        (the user's callback, if any, sees every iterate and may stop the solve too)."""
+        """IPOPT's iteration callback: stop when another iteration as long as the longest so far would pass
+        `_stop_at` (the user's callback, if any, sees every iterate and may stop the solve too)."""
         stop = bool(self._user_callback(w, f, g)) if self._user_callback is not None else False
         if self._stop_at is None:
             return stop
         now = time.perf_counter()
-        step = now - self._last_iterate if self._last_iterate is not None else 0.0
+        if self._last_iterate is not None:
+            self._longest_iteration = max(self._longest_iteration, now - self._last_iterate)
         self._last_iterate = now
-        return stop or now + step > self._stop_at
+        return stop or now + self._longest_iteration > self._stop_at
 
     def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
         """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M,
@@ -239,6 +241,7 @@ class AdvancedStepMPC(MPC):
                     self._due[k + M] = self._solve_at(x_hat, start, sc, False)
                 finally:
                     self._stop_at = self._last_iterate = None
+                    self._longest_iteration = 0.0
             self._newest = k + M
         return d
 
@@ -284,5 +287,5 @@ class AdvancedStepMPC(MPC):
                 K = fac.gain(self._u_rows)
             except ControllerError as e:
                 fac, outcome = None, replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
-            self._gain_time = time.perf_counter() - t0
+            self._gain_time = max(self._gain_time, time.perf_counter() - t0)
         return Prepared(x_hat, plan, fac, K, outcome, sc)
