@@ -204,7 +204,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     cosim.timing) until t_{k+1}, then add the state disturbance w_k. A controller with a background call
     (BackgroundController) is prepared before t_0 and gets its background call after each u_k is applied.
     Per step: online_latency, background_time and, in advanced-step timing, the background_budget the call was
-    given [wall s], applied_delay [model time] and, unless ideal, deadline_met. With `out_dir`, rows are written as the run goes (see ResultWriter).
+    given [wall s], applied_delay [model time] and, unless ideal, deadline_met. With `out_dir`, rows are written
+    as the run goes (see ResultWriter).
     When the plant raises TerminationRequested the run ends there: the Result holds the completed steps and
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
