@@ -131,7 +131,8 @@ def loop_summary(res: Result, cost: float) -> dict:
     out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"])),
            "iterations": _spread(d["iterations"][solved]), "solve_time_s": _spread(d["solve_time"][solved])}
     if "background_time" in d:
-        out.update(background_s=float(np.max(d["background_time"][:-1])), deadline_misses=int(np.sum(~d["deadline_met"])),
+        out.update(background_s=float(np.max(d["background_time"][:-1])),
+                   deadline_misses=int(np.sum(~d["deadline_met"])),
                    stopped_feasible=int(np.sum(d["status"] == STOPPED_FEASIBLE)))
     return out
 
