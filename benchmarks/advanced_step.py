@@ -33,7 +33,7 @@ from controllers import cstr as C
 from controllers import distillation as D
 from controllers.advanced_step import STOPPED_FEASIBLE, AdvancedStepMPC
 from controllers.formulations import Formulation
-from controllers.ocp import Iterate, OCPProblem
+from controllers.ocp import PREDICTIONS, Iterate, OCPProblem
 from cosim.disturbances import Realization
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--lookahead", type=int, default=1, metavar="M",
                         help="samples an advanced-step background solve may take (default 1)")
-    parser.add_argument("--prediction", choices=("integrator", "element"), default="integrator",
+    parser.add_argument("--prediction", choices=PREDICTIONS, default="integrator",
                         help="how the advanced-step controller predicts x_hat (AdvancedStepMPC; default integrator)")
     parser.add_argument("--loops", default=",".join(LOOPS), help=f"comma-separated, of {', '.join(LOOPS)} (default all)")
     parser.add_argument("--fd-move", type=float, default=1e-2, metavar="DU",

@@ -25,7 +25,7 @@ import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.mpc import MPC
-from controllers.ocp import STOPPED, Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
+from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError, OptionError
 
@@ -91,8 +91,8 @@ class AdvancedStepMPC(MPC):
                                       or not safeguard >= 0):
             raise OptionError(f"AdvancedStepMPC safeguard={safeguard!r}: the soft-bound violation a correction may "
                               f"add, a number >= 0, or None for no safeguard")
-        if prediction not in ("element", "integrator"):
-            raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: element, integrator")
+        if prediction not in PREDICTIONS:
+            raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: {', '.join(PREDICTIONS)}")
         self.lookahead, self.prediction, self.safeguard = lookahead, prediction, safeguard
         self._user_callback = options.pop("iteration_callback", None)
         self._stop_at: float | None = None  # perf_counter time after which the running solve must not iterate

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Mapping, NamedTuple, Sequence
+from typing import Callable, Literal, Mapping, NamedTuple, Sequence, get_args
 
 import casadi as ca
 import numpy as np
@@ -25,6 +25,7 @@ from fmus.model import ModelDefinition
 
 StateFunction = Callable[[ca.SX], ca.SX]     # c(x) -> column SX
 Prediction = Literal["element", "integrator"]  # how `CollocationOCP.predict` advances the model one sample
+PREDICTIONS: tuple[str, ...] = get_args(Prediction)
 PREDICTION_TOL = 1e-10  # CVODES' absolute and relative tolerance of the "integrator" prediction
 PREDICTION_POINTS = 4   # where the "integrator" trajectory is sampled: h/4, h/2, 3h/4, h
 # sees (w, f, g) of every IPOPT iterate; a true return asks IPOPT to stop there (status User_Requested_Stop)
