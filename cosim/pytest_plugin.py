@@ -17,6 +17,7 @@ __all__ = ["assert_constraints", "assert_descent", "assert_matches_golden"]
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
+    """pytest hook: adds `--update-golden`, which makes `assert_matches_golden` write its file instead."""
     group = parser.getgroup("empc-cosim")
     group.addoption("--update-golden", action="store_true", default=False,
                     help="write golden trajectory files instead of comparing against them")
@@ -26,6 +27,7 @@ _UPDATE_GOLDEN = False
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    """pytest hook: reads `--update-golden` once per session."""
     global _UPDATE_GOLDEN
     _UPDATE_GOLDEN = bool(config.getoption("--update-golden", default=False))
 

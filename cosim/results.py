@@ -44,6 +44,7 @@ class Result:
 
     @property
     def n_steps(self) -> int:
+        """K, the number of sampling intervals run (rows of `inputs`; `outputs` has K+1)."""
         return len(self.inputs)
 
     def output(self, name: str) -> np.ndarray:

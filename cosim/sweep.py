@@ -110,6 +110,7 @@ class SweepStore:
             raise OptionError(f"sweep folder {str(out_dir)!r}: cannot create {str(self.dir)!r}: {e.strerror}") from e
 
     def path(self, case: Case) -> Path:
+        """The file that holds (or will hold) the record of `case`: `cases/<case_id>.json`."""
         return self.dir / f"{case.case_id}.json"
 
     def load(self, case: Case) -> dict[str, Any] | None:
@@ -133,6 +134,7 @@ class SweepStore:
         return record
 
     def save(self, record: Mapping[str, Any]) -> None:
+        """Store a finished case's record as `cases/<case_id>.json`, atomically (write_json_atomic)."""
         write_json_atomic(self.dir / f"{record['case_id']}.json", record)
 
 

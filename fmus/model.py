@@ -56,26 +56,32 @@ class ModelDefinition:
 
     @property
     def state_names(self) -> list[str]:
+        """Names of the states x, in the order of rhs and the FMU's continuous states."""
         return [v.name for v in self.states]
 
     @property
     def input_names(self) -> list[str]:
+        """Names of the inputs u (FMI causality input), in the order rhs sees them."""
         return [v.name for v in self.inputs]
 
     @property
     def parameter_names(self) -> list[str]:
+        """Names of the tunable parameters p, in the order rhs sees them."""
         return [v.name for v in self.parameters]
 
     @property
     def x0(self) -> np.ndarray:
+        """Start values of the states, ordered as state_names."""
         return np.array([v.start for v in self.states], dtype=float)
 
     @property
     def u0(self) -> np.ndarray:
+        """Start values of the inputs, ordered as input_names."""
         return np.array([v.start for v in self.inputs], dtype=float)
 
     @property
     def p0(self) -> np.ndarray:
+        """Start (nominal) values of the parameters, ordered as parameter_names."""
         return np.array([v.start for v in self.parameters], dtype=float)
 
     def symbols(self) -> tuple[ca.SX, ca.SX, ca.SX]:
@@ -106,6 +112,7 @@ class ModelDefinition:
 
     @property
     def extra_output_names(self) -> list[str]:
+        """Names of the outputs beyond the states (`extra_outputs`), in the order of output_function."""
         self.output_function()
         return list(self._cache["g_names"])
 
