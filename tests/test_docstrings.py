@@ -9,10 +9,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib
+import importlib.util
 import inspect
 import pkgutil
 import sys
 import textwrap
+from pathlib import Path
 from types import ModuleType
 
 import pytest
@@ -77,7 +79,7 @@ def _members(cls: type) -> list[tuple[str, object]]:
 
 
 def missing_docstrings(module: ModuleType) -> list[str]:
-    """Qualified names of the public functions, classes, methods and properties of module without a docstring."""
+    """Qualified names of module's public functions, classes, methods and properties without a docstring."""
     missing = []
     for name, obj in vars(module).items():
         # callable, not only functions and classes: pytest fixtures are FixtureFunctionDefinition objects
@@ -109,10 +111,16 @@ def test_allow_list_names_only_undocumented_names():
     assert not stale, f"documented now, remove from ALLOWED_MISSING: {stale}"
 
 
-def test_walk_covers_the_three_packages():
-    names = {m.__name__ for package in PACKAGES for m in package_modules(package)}
-    assert {"cosim.master", "cosim.plants.fmu", "controllers.mpc", "fmus.model"} <= names
+def test_walk_covers_the_three_packages_as_the_reference_does():
+    names = [m.__name__ for package in PACKAGES for m in package_modules(package)]
+    assert {"cosim.master", "cosim.plants.fmu", "controllers.mpc", "fmus.model"} <= set(names)
     assert "cosim.__main__" not in names and not any(n.startswith("scenarios") for n in names)
+    # docs/build_api.py finds its pages on disk without importing; it must render the modules checked here
+    script = Path(__file__).parents[1] / "docs" / "build_api.py"
+    spec = importlib.util.spec_from_file_location("build_api", script)
+    build_api = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build_api)
+    assert sorted(build_api.module_names()) == sorted(names)
 
 
 @pytest.fixture
