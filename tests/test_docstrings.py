@@ -12,6 +12,7 @@ import importlib
 import importlib.util
 import inspect
 import pkgutil
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -121,6 +122,20 @@ def test_walk_covers_the_three_packages_as_the_reference_does():
     build_api = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(build_api)
     assert sorted(build_api.module_names()) == sorted(names)
+
+
+def test_guide_links_name_objects_of_the_reference():
+    # docs/api.md links into the generated pages as api/<module>.html#<module>.<name>: each must exist
+    guide = (Path(__file__).parents[1] / "docs" / "api.md").read_text()
+    links = re.findall(r"\]\(api/([\w.]+)\.html(?:#([\w.]+))?\)", guide)
+    assert len(links) > 20
+    for module_name, anchor in links:
+        module = importlib.import_module(module_name)
+        if anchor:
+            assert anchor.startswith(module_name + "."), anchor
+            obj = module
+            for part in anchor[len(module_name) + 1:].split("."):
+                obj = getattr(obj, part)      # AttributeError names the stale link
 
 
 @pytest.fixture
