@@ -363,3 +363,68 @@ def _pack(work: Path, fmu: Path) -> Path:
                 zf.write(f, f.relative_to(work).as_posix())
     shutil.rmtree(work)
     return fmu
+
+
+# FMI 2.0 Co-Simulation models of fmu_sources/fmi2_cs_system.c for systems of FMUs (cosim.plants.system). Per
+# variable: (name, type, value reference, causality, variability, initial, start, unit); per output the inputs it
+# depends on directly (ModelStructure <Outputs> dependencies).
+CS_SYSTEM_MODELS: dict[str, dict] = {
+    "vdp": {"macro": "MODEL_VDP", "vars": [
+        ("x", "Real", 0, "output", "continuous", "exact", 0.0, "m"),
+        ("v", "Real", 1, "output", "continuous", "exact", 2.0, "m/s"),
+        ("u", "Real", 2, "input", "continuous", None, 0.0, "m"),
+        ("mu", "Real", 3, "parameter", "tunable", "exact", 1.0, ""),
+        ("x0", "Real", 4, "parameter", "fixed", "exact", 0.0, "m"),
+        ("v0", "Real", 5, "parameter", "fixed", "exact", 2.0, "m/s")],
+        "feedthrough": {"x": (), "v": ()}},
+    "gain": {"macro": "MODEL_GAIN", "vars": [
+        ("y", "Real", 0, "output", "continuous", "calculated", None, "m"),
+        ("u", "Real", 1, "input", "continuous", None, 0.0, "m"),
+        ("k", "Real", 2, "parameter", "tunable", "exact", 1.0, ""),
+        ("b", "Real", 3, "parameter", "tunable", "exact", 0.0, "m"),
+        ("hold", "Boolean", 0, "input", "discrete", None, "false", "")],
+        "feedthrough": {"y": ("u", "hold")}},
+}
+# SI base-unit exponents, factor and offset of the units the system tests use (FMI <UnitDefinitions>).
+SYSTEM_UNITS = {"m": 'm="1"', "cm": 'm="1" factor="0.01"', "m/s": 'm="1" s="-1"', "K": 'K="1"',
+                "degC": 'K="1" offset="273.15"', "kg": 'kg="1"'}
+
+
+def _cs_system_description(name: str, spec: dict, units: dict[str, str]) -> str:
+    """modelDescription.xml (FMI 2.0 CS) of a system test model, its units replaced by `units` (name -> unit)."""
+    rows, index = [], {}
+    for name_, type_, vr, causality, variability, initial, start, unit in spec["vars"]:
+        unit = units.get(name_, unit)
+        index[name_] = len(rows) + 1
+        attrs = f'name="{name_}" valueReference="{vr}" causality="{causality}" variability="{variability}"' + \
+                (f' initial="{initial}"' if initial else "")
+        inner = (f' start="{start}"' if start is not None else "") + (f' unit="{unit}"' if unit else "")
+        rows.append(f"    <ScalarVariable {attrs}><{type_}{inner}/></ScalarVariable>")
+    used = sorted({units.get(v[0], v[7]) for v in spec["vars"]} - {""})
+    outputs = "".join(f'<Unknown index="{index[o]}" dependencies="{" ".join(str(index[i]) for i in deps)}"/>'
+                      for o, deps in spec["feedthrough"].items())
+    return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
+            f'<fmiModelDescription fmiVersion="2.0" modelName="{name}" guid="{{empc-cosim-system-{name}}}" '
+            f'variableNamingConvention="flat" generationTool="tests">\n'
+            f'  <CoSimulation modelIdentifier="{name}" canHandleVariableCommunicationStepSize="true"/>\n'
+            + ("  <UnitDefinitions>" + "".join(f'<Unit name="{u}"><BaseUnit {SYSTEM_UNITS[u]}/></Unit>'
+                                              for u in used) + "</UnitDefinitions>\n" if used else "")
+            + "  <ModelVariables>\n" + "\n".join(rows) + "\n  </ModelVariables>\n"
+            f"  <ModelStructure><Outputs>{outputs}</Outputs></ModelStructure>\n</fmiModelDescription>\n")
+
+
+def cs_system_fmu(name: str, out_dir: Path, units: dict[str, str] | None = None, file_name: str | None = None) -> Path:
+    """Pack the FMI 2.0 CS system test model `name` ("vdp", "gain") as `<out_dir>/<file_name or name>.fmu` with a
+    gcc-built binary; `units` overrides the declared unit of some variables (to test unit conversion)."""
+    spec = CS_SYSTEM_MODELS[name]
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("gcc is needed to compile the C test FMUs")
+    work = out_dir / f"{file_name or name}-tree"
+    lib = work / "binaries" / fmpy.platform / f"{name}{fmpy.sharedLibraryExtension}"
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    (work / "modelDescription.xml").write_text(_cs_system_description(name, spec, units or {}))
+    headers = Path(fmpy.__file__).parent / "c-code"
+    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", "-I", str(headers),
+                    str(SOURCES / "fmi2_cs_system.c"), "-o", str(lib)], check=True)
+    return _pack(work, out_dir / f"{file_name or name}.fmu")
