@@ -39,7 +39,7 @@ Algorithm = Literal["jacobi", "gauss-seidel"]
 LoopPolicy = Literal["refuse", "iterate"]
 ALGORITHMS = ("jacobi", "gauss-seidel")
 LOOP_POLICIES = ("refuse", "iterate")
-_TYPE_GROUP = {"Real": "Real", "Float64": "Real", "Float32": "Real", "Boolean": "Boolean", "Integer": "Integer",
+TYPE_GROUPS = {"Real": "Real", "Float64": "Real", "Float32": "Real", "Boolean": "Boolean", "Integer": "Integer",
                "Enumeration": "Integer", **{t: "Integer" for t in ("Int8", "UInt8", "Int16", "UInt16", "Int32",
                                                                    "UInt32", "Int64", "UInt64")}}
 _EXPONENTS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
@@ -187,13 +187,27 @@ class System:
 
     @classmethod
     def from_fmus(cls, fmus: Mapping[str, str | os.PathLike], connections: Sequence[Connection | tuple[str, str]]
-                  = (), *, plant_options: Mapping[str, Any] | None = None, **options: Any) -> System:
-        """A system of FMUPlants (instance names = component names), interfaces read from each FMU with fmpy."""
+                  = (), *, start_values: Mapping[str, float] | None = None,
+                  plant_options: Mapping[str, Any] | None = None, **options: Any) -> System:
+        """A system of FMUPlants (instance names = component names), interfaces read from each FMU with fmpy.
+
+        start_values: COMPONENT.VARIABLE -> value, each FMUPlant's own start values (applied at every reset).
+        plant_options: further FMUPlant keyword arguments, the same for every component.
+        """
         from cosim.plants.fmu import FMUPlant
+        per_component: dict[str, dict[str, float]] = {}
+        for name, value in (start_values or {}).items():
+            component, dot, variable = name.partition(".")
+            if component not in fmus or not dot:
+                raise VariableError(f"start value {name!r}: no component {component!r}{suggest(component, fmus)};"
+                                    f" names are COMPONENT.VARIABLE with COMPONENT one of {', '.join(fmus)}")
+            per_component.setdefault(component, {})[variable] = value
         plants: dict[str, Plant] = {}
         try:
             for name, path in fmus.items():
-                plants[name] = FMUPlant(path, instance_name=name, **(plant_options or {}))
+                with _named(name, "instantiating its FMU", 0.0):
+                    plants[name] = FMUPlant(path, instance_name=name, start_values=per_component.get(name),
+                                            **(plant_options or {}))
             return cls(plants, connections, interfaces={n: Interface.of_fmu(p) for n, p in fmus.items()}, **options)
         except BaseException:
             for plant in plants.values():
@@ -237,7 +251,7 @@ class System:
                                     f"{connection.start!r}; an input takes one connection")
         a, b = self.interfaces[source], self.interfaces[target]
         types = a.types.get(output, "Real"), b.types.get(end, "Real")
-        groups = _TYPE_GROUP.get(types[0], types[0]), _TYPE_GROUP.get(types[1], types[1])
+        groups = TYPE_GROUPS.get(types[0], types[0]), TYPE_GROUPS.get(types[1], types[1])
         if groups[0] != groups[1] and groups != ("Integer", "Real"):
             raise VariableError(f"connection {where}: type {types[0]} does not connect to {types[1]}; connect "
                                 f"variables of the same type (an Integer output may drive a Real input)")
