@@ -1,0 +1,184 @@
+"""Benchmark: a system of two FMI 2.0 Co-Simulation FMUs run by our System, libcosim and fmpy.ssp, from one SSP.
+
+The system (tests/fmu_factory.py, cs_system_fmu): a Van der Pol oscillator `osc` (x' = v, v' = mu (1 - x^2) v
+- x + u, one RK4 step per doStep) and a gain `fb` (y = k u, direct feedthrough) in a feedback: osc.x -> fb.u,
+fb.y -> osc.u, k = -0.5 (an SSV binding), 1 ms communication steps. Written once as an .ssp by cosim.ssp.
+Same exchange convention for all (Jacobi: every component steps from the outputs of the last communication
+point; outputs read right after doStep): ours with algorithm="jacobi", libcosim's fixed-step algorithm
+(`CosimExecution.from_ssp_file`, step in integer ns), `fmpy.ssp.simulation.simulate_ssp`. The connected outputs
+are 0 at t0, so fmpy's connectors (which start at 0, ignoring initial outputs) agree with the initial exchange
+of the other two. Work that fmpy's reader does not do is worked around, not counted: it ignores the SSD's
+ParameterBindings (k is passed as its `parameter_set`) and wires an unconnected input connector to the previous
+connection's source (the SSP lists only connected inputs).
+
+us_per_step: wall time of one whole run from the .ssp file (load, initialize, all steps recording every
+output, free) / steps, median of `--repeat` interleaved runs. stepping_us_per_step: the steps alone where a
+peer allows it (ours, libcosim, and a bare Python loop of fmpy's setReal / doStep / getReal for reference).
+max_abs_diff: largest difference from our Jacobi run over every output at every step.
+
+    python benchmarks/system_step.py [--steps 2000] [--repeat 7] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from fmpy.ssp.simulation import simulate_ssp
+from fmpy.ssp.ssd import Parameter, ParameterSet
+
+from cosim.plants.system import Connection, System
+from cosim.ssp import load_ssp, structure_of, write_ssp
+from tests.fmu_factory import cs_system_fmu
+
+H = 1e-3
+K = -0.5
+OUTPUTS = ("osc.x", "osc.v", "fb.y")
+CONNECTIONS = (Connection("osc.x", "fb.u"), Connection("fb.y", "osc.u"))
+
+
+def build_ssp(folder: Path) -> tuple[Path, dict[str, Path]]:
+    """The two FMUs and the .ssp connecting them (inputs listed as connectors only where connected)."""
+    fmus = {"osc": cs_system_fmu("vdp", folder), "fb": cs_system_fmu("gain", folder)}
+    with System.from_fmus(fmus, CONNECTIONS) as system:
+        structure = structure_of(system, {n: f"resources/{n}.fmu" for n in fmus}, name="vdp_feedback",
+                                 parameters={"fb.k": K}, start_time=0.0)
+    driven = {c.end for c in CONNECTIONS}
+    structure.connectors = {n: {v: c for v, c in cs.items() if c.kind == "output" or f"{n}.{v}" in driven}
+                            for n, cs in structure.connectors.items()}
+    return write_ssp(folder / "vdp_feedback.ssp", structure, fmus), fmus
+
+
+def run_ours(ssp: Path, steps: int, algorithm: str) -> tuple[np.ndarray, float]:
+    """(outputs after each step, seconds of the steps alone) of a whole run from the file."""
+    system = load_ssp(ssp, algorithm=algorithm, step_size=H)
+    columns = [system.output_names.index(n) for n in OUTPUTS]
+    rows = np.empty((steps, len(system.output_names)))
+    advance, get_outputs = system.advance, system.get_outputs
+    t0 = time.perf_counter()
+    for k in range(steps):
+        advance((k + 1) * H)
+        rows[k] = get_outputs()
+    stepping = time.perf_counter() - t0
+    system.close()
+    return rows[:, columns], stepping
+
+
+def run_libcosim(ssp: Path, steps: int) -> tuple[np.ndarray, float]:
+    from libcosimpy.CosimEnums import CosimVariableType
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimObserver import CosimObserver
+    execution = CosimExecution.from_ssp_file(str(ssp), step_size=round(H * 1e9))
+    index = {info.name.decode(): info.index for info in execution.slave_infos()}
+    refs = {n: {v.name.decode(): v.reference for v in execution.slave_variables(i)} for n, i in index.items()}
+    observer = CosimObserver.create_time_series()
+    execution.add_observer(observer)
+    wanted = [(index[n.split(".")[0]], refs[n.split(".")[0]][n.split(".")[1]]) for n in OUTPUTS]
+    for slave, ref in wanted:
+        observer.start_time_series(slave, value_reference=ref, variable_type=CosimVariableType.REAL)
+    t0 = time.perf_counter()
+    execution.step(steps)
+    stepping = time.perf_counter() - t0
+    rows = np.empty((steps, len(OUTPUTS)))
+    for j, (slave, ref) in enumerate(wanted):
+        _, step_numbers, values = observer.time_series_real_samples(slave, ref, from_step=1, sample_count=steps)
+        rows[np.asarray(step_numbers, dtype=int) - 1, j] = values
+    return rows, stepping
+
+
+def run_fmpy(ssp: Path, steps: int) -> tuple[np.ndarray, float]:
+    pset = ParameterSet(name="k", parameters=[Parameter(name="fb.k", type="Real", value=K)])
+    r = simulate_ssp(str(ssp), stop_time=steps * H - H / 2, step_size=H, parameter_set=pset)
+    return np.column_stack([r[n] for n in OUTPUTS])[:steps], float("nan")
+
+
+def run_bare(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
+    """The Jacobi loop written directly on fmpy's FMU2Slave: the floor of a Python master."""
+    slaves = {}
+    for name, path in fmus.items():
+        md = read_model_description(path)
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier,
+                          instanceName=name)
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        slaves[name] = slave
+    osc, fb = slaves["osc"], slaves["fb"]
+    fb.setReal([2], [K])
+    x, y, rows = [0.0], [0.0], np.empty((steps, 3))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        osc.setReal([2], y)
+        fb.setReal([1], x)
+        osc.doStep(k * H, H)
+        fb.doStep(k * H, H)
+        xv, y = osc.getReal([0, 1]), fb.getReal([0])
+        x = xv[:1]
+        rows[k] = (*xv, *y)
+    stepping = time.perf_counter() - t0
+    for slave in slaves.values():
+        slave.terminate()
+        slave.freeInstance()
+    return rows, stepping
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="communication steps of 1 ms")
+    ap.add_argument("--repeat", type=int, default=7, help="interleaved timed runs of each (median reported)")
+    ap.add_argument("--json", type=Path, help="write the numbers to this JSON file")
+    args = ap.parse_args(argv)
+    try:
+        from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+        log_output_level(CosimLogLevel.ERROR)
+        have_libcosim = True
+    except ImportError:  # libcosimpy is a benchmark extra (pip install libcosimpy)
+        have_libcosim = False
+    with tempfile.TemporaryDirectory(prefix="system-step-") as folder:
+        ssp, fmus = build_ssp(Path(folder))
+        runners: dict[str, Callable[[], tuple[np.ndarray, float]]] = {
+            "ours": lambda: run_ours(ssp, args.steps, "jacobi"),
+            "ours_gauss_seidel": lambda: run_ours(ssp, args.steps, "gauss-seidel"),
+            "fmpy_ssp": lambda: run_fmpy(ssp, args.steps),
+            "bare_fmpy": lambda: run_bare(fmus, args.steps)}
+        if have_libcosim:
+            runners["libcosim"] = lambda: run_libcosim(ssp, args.steps)
+        whole: dict[str, list[float]] = {n: [] for n in runners}
+        stepping: dict[str, list[float]] = {n: [] for n in runners}
+        results: dict[str, np.ndarray] = {}
+        for _ in range(args.repeat):
+            for name, run in runners.items():
+                t0 = time.perf_counter()
+                results[name], steps_only = run()
+                whole[name].append(time.perf_counter() - t0)
+                stepping[name].append(steps_only)
+    per_step = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in whole.items()}
+    per_step_stepping = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in stepping.items()
+                         if not np.isnan(v[0])}
+    ours = results["ours"]
+    diff = {n: float(np.max(np.abs(results[n] - ours))) for n in ("libcosim", "fmpy_ssp", "bare_fmpy",
+                                                                     "ours_gauss_seidel") if n in results}
+    out = {"steps": args.steps, "components": 2, "step_size": H, "max_abs_diff": {"libcosim": diff.get("libcosim"),
+                                                                                  "fmpy_ssp": diff["fmpy_ssp"]},
+           "us_per_step": {"ours": per_step["ours"], "libcosim": per_step.get("libcosim"),
+                           "fmpy_ssp": per_step["fmpy_ssp"]},
+           "reference": {"us_per_step": per_step, "stepping_us_per_step": per_step_stepping,
+                         "max_abs_diff": diff, "final_osc_x": float(ours[-1, 0])},
+           "repeat": args.repeat, "load_average": os.getloadavg()}
+    print(json.dumps(out, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+if __name__ == "__main__":
+    main()
