@@ -128,9 +128,10 @@ def unit_conversion(start_unit: str, end_unit: str, definitions: Mapping[str, Ba
 
 @dataclass(frozen=True)
 class _Wire:
-    """A checked connection: target input `end` of its component, source (component index, output index),
-    and end = gain * source + bias (unit conversion and linear transformation together)."""
+    """A checked connection: target input `end` of its component, source `start` (COMPONENT.OUTPUT) at
+    (component index, output index), and end = gain * source + bias (unit conversion and transformation)."""
 
+    start: str
     end: str
     source: int
     output: int
@@ -181,6 +182,7 @@ class System:
         self._outputs: list[list[float]] = [[0.0] * len(p.output_names) for p in self.components.values()]
         self._stale = True   # component outputs may have changed since they were read
         self._held_connected: dict[int, dict[str, float]] = {}  # per component: the connected inputs last set
+        self._y: np.ndarray | None = None   # all outputs as one array, built on demand from _outputs
         self._t0 = 0.0
         self.time = 0.0
         self.reset()
@@ -246,8 +248,7 @@ class System:
         wires = self._wires[self._index[target]]
         for earlier in wires:
             if earlier.end == end:
-                driver = f"{self.names[earlier.source]}.{self.components[self.names[earlier.source]].output_names[earlier.output]}"
-                raise VariableError(f"input {connection.end!r} is connected twice: from {driver!r} and from "
+                raise VariableError(f"input {connection.end!r} is connected twice: from {earlier.start!r} and from "
                                     f"{connection.start!r}; an input takes one connection")
         a, b = self.interfaces[source], self.interfaces[target]
         types = a.types.get(output, "Real"), b.types.get(end, "Real")
@@ -262,8 +263,9 @@ class System:
         if not all(math.isfinite(v) for v in (connection.factor, connection.offset)):
             raise ValueRangeError(f"connection {where}: factor={connection.factor!r} offset={connection.offset!r};"
                                   f" both must be finite")
-        wires.append(_Wire(end, self._index[source], self.components[source].output_names.index(output),
-                           connection.factor * scale, connection.factor * shift + connection.offset))
+        position = self.components[source].output_names.index(output)
+        wires.append(_Wire(connection.start, end, self._index[source], position, connection.factor * scale,
+                           connection.factor * shift + connection.offset))
 
     def _declare_names(self) -> None:
         """The system's own variable names (COMPONENT.VARIABLE) and the lookups behind them."""
@@ -282,8 +284,7 @@ class System:
         graph: dict[str, set[str]] = {}
         for i, wires in enumerate(self._wires):
             for w in wires:
-                start = f"{self.names[w.source]}.{self.components[self.names[w.source]].output_names[w.output]}"
-                graph.setdefault(start, set()).add(f"{self.names[i]}.{w.end}")
+                graph.setdefault(w.start, set()).add(f"{self.names[i]}.{w.end}")
         for n, plant in self.components.items():
             for y in plant.output_names:
                 for u in self.interfaces[n].depends(y, plant.input_names):
@@ -294,13 +295,17 @@ class System:
 
     @property
     def types(self) -> dict[str, str]:
-        """FMI type of each system input and output (as the components declare them)."""
-        return {f"{n}.{v}": t for n, itf in self.interfaces.items() for v, t in itf.types.items()}
+        """FMI type of each system input and output that its component declares."""
+        names = {*self.input_names, *self.output_names}
+        return {f"{n}.{v}": t for n, itf in self.interfaces.items() for v, t in itf.types.items()
+                if f"{n}.{v}" in names}
 
     @property
     def units(self) -> dict[str, str]:
-        """Unit of each system variable whose component declares one."""
-        return {f"{n}.{v}": u for n, itf in self.interfaces.items() for v, u in itf.units.items() if u}
+        """Unit of each system input, output, parameter and state whose component declares one."""
+        names = {*self.input_names, *self.output_names, *self.parameter_names, *self.state_names}
+        return {f"{n}.{v}": u for n, itf in self.interfaces.items() for v, u in itf.units.items()
+                if u and f"{n}.{v}" in names}
 
     @property
     def unit_definitions(self) -> dict[str, BaseUnit]:
@@ -369,6 +374,7 @@ class System:
             raise ValueRangeError(f"advance(t_next={t_next!r}) of a system: t_next must not be before the system "
                                   f"time {self.time!r}")
         h = self.step_size
+        self._y = None
         while self.time < t_next:
             t = t_next
             if h is not None:
@@ -385,9 +391,11 @@ class System:
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """System outputs by name (all `output_names` when None), as read right after the last step."""
         self._read_outputs()
-        y = np.array([v for values in self._outputs for v in values], dtype=float)
+        y = self._y
+        if y is None:
+            y = self._y = np.array([v for values in self._outputs for v in values], dtype=float)
         if names is None:
-            return y
+            return y.copy()
         try:
             return y[[self._output_position[n] for n in names]]
         except KeyError:
@@ -487,6 +495,7 @@ class System:
                 plant.set_inputs(values)
             outputs[i] = plant.get_outputs().tolist()
         self._held_connected[i] = values
+        self._y = None
         return max((abs(v - held.get(k, math.inf)) / max(1.0, abs(v)) for k, v in values.items()), default=0.0)
 
     def _read_outputs(self) -> None:
@@ -496,6 +505,7 @@ class System:
                 with _named(name, "get_outputs", self.time):
                     self._outputs[i] = plant.get_outputs().tolist()
             self._stale = False
+            self._y = None
 
     def _by_component(self, values: Mapping[str, float], valid: Mapping[str, Any] | Sequence[str] | None,
                       kind: str) -> dict[str, dict[str, float]]:
