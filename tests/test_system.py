@@ -293,6 +293,8 @@ def test_fmu_system_jacobi_equals_a_bare_fmpy_loop(system_fmus: dict[str, Path])
                          ("fb.y", "osc.u")], step_size=1e-3)
     assert s.input_names == ("fb.hold",) and s.parameter_names == ("osc.mu", "fb.k", "fb.b")
     assert s.feedthrough["fb.y"] == {"fb.hold"} and s.loops == []   # read from <ModelStructure>
+    assert s.units == {"osc.x": "m", "osc.v": "m/s", "fb.y": "m", "fb.b": "m"}
+    assert s.types == {"osc.x": "Real", "osc.v": "Real", "fb.y": "Real", "fb.hold": "Boolean"}
     s.set_parameters({"fb.k": -0.5})
     rows = []
     for n in range(1, 501):
