@@ -322,3 +322,38 @@ def test_fmu_loop_from_model_structure_and_unit_conversion(system_fmus: dict[str
 def test_fmu_boolean_input_refuses_a_real(system_fmus: dict[str, Path]) -> None:
     with pytest.raises(VariableError, match="connection osc.x -> fb.hold: type Real does not connect to Boolean"):
         System.from_fmus({"osc": system_fmus["vdp"], "fb": system_fmus["gain"]}, [("osc.x", "fb.hold")])
+
+
+def test_a_crashing_fmu_in_an_isolated_system_is_named(system_fmus: dict[str, Path], crash_fmu: Path) -> None:
+    s = System.from_fmus({"osc": system_fmus["vdp"], "bad": crash_fmu}, [("osc.x", "bad.u")], step_size=0.5,
+                         isolated=True, plant_options={"timeout": 60.0})
+    s.advance(4.0)
+    assert s.get_outputs(["bad.x"])[0] != 0.0
+    with pytest.raises(SimulationError, match=r"component 'bad' \(advance at t=5\): .*"):
+        s.advance(6.0)
+    s.close()
+
+
+def test_reset_repeats_the_run_and_applies_start_values(system_fmus: dict[str, Path]) -> None:
+    s = System.from_fmus({"osc": system_fmus["vdp"], "fb": system_fmus["gain"]}, [("osc.x", "fb.u"),
+                         ("fb.y", "osc.u")], step_size=1e-3, algorithm="gauss-seidel", start_values={"fb.k": -0.5})
+    s.advance(0.2)
+    first = s.get_outputs()
+    s.reset()
+    assert s.time == 0.0 and s.get_outputs()[0] == 0.0
+    s.advance(0.2)
+    np.testing.assert_array_equal(s.get_outputs(), first)
+    s.reset({"osc.mu": 3.0}, start_time=1.0)
+    s.advance(1.2)
+    assert abs(s.get_outputs()[0] - first[0]) > 1e-6  # another mu, another run (from t = 1, same length)
+    s.close()
+
+
+def test_gauss_seidel_with_an_algebraic_loop() -> None:
+    # i integrates the loop's output; the loop g1 <-> g2 is solved at each point before i steps from it.
+    s = System({"g1": Gain(0.5, 1.0), "g2": Gain(-0.4, 2.0), "i": Integrator()},
+               [("g1.y", "g2.u"), ("g2.y", "g1.u"), ("g1.y", "i.u")], algorithm="gauss-seidel",
+               algebraic_loops="iterate", loop_tolerance=1e-14, step_size=H)
+    y1 = (1 + 0.5 * 2) / (1 + 0.5 * 0.4)
+    s.advance(1.0)
+    assert s.get_outputs(["i.x"])[0] == pytest.approx(y1, rel=1e-12)

@@ -189,14 +189,17 @@ class System:
 
     @classmethod
     def from_fmus(cls, fmus: Mapping[str, str | os.PathLike], connections: Sequence[Connection | tuple[str, str]]
-                  = (), *, start_values: Mapping[str, float] | None = None,
+                  = (), *, start_values: Mapping[str, float] | None = None, isolated: bool = False,
                   plant_options: Mapping[str, Any] | None = None, **options: Any) -> System:
         """A system of FMUPlants (instance names = component names), interfaces read from each FMU with fmpy.
 
         start_values: COMPONENT.VARIABLE -> value, each FMUPlant's own start values (applied at every reset).
-        plant_options: further FMUPlant keyword arguments, the same for every component.
+        isolated: each FMU in a worker process of its own (IsolatedPlant), so a native crash ends only the run.
+        plant_options: further FMUPlant (or IsolatedPlant) keyword arguments, the same for every component.
         """
         from cosim.plants.fmu import FMUPlant
+        from cosim.plants.isolated import IsolatedPlant
+        kind = IsolatedPlant if isolated else FMUPlant
         per_component: dict[str, dict[str, float]] = {}
         for name, value in (start_values or {}).items():
             component, dot, variable = name.partition(".")
@@ -208,8 +211,8 @@ class System:
         try:
             for name, path in fmus.items():
                 with _named(name, "instantiating its FMU", 0.0):
-                    plants[name] = FMUPlant(path, instance_name=name, start_values=per_component.get(name),
-                                            **(plant_options or {}))
+                    plants[name] = kind(path, instance_name=name, start_values=per_component.get(name),
+                                        **(plant_options or {}))
             return cls(plants, connections, interfaces={n: Interface.of_fmu(p) for n, p in fmus.items()}, **options)
         except BaseException:
             for plant in plants.values():
