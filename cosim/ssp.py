@@ -131,6 +131,26 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
         work.remove()  # each FMUPlant has extracted what it needs into a folder of its own
 
 
+def describe(path: str | os.PathLike, archive_limits: ArchiveLimits | None = None) -> str:
+    """Components (source, connectors with kind, type and unit), connections, parameter bindings and default
+    experiment of an .ssp or .ssd, as text for `cosim info`; reads the SSD only (nothing is extracted)."""
+    structure = read_structure(path, archive_limits)
+    lines = [f"{Path(path).name}: system {structure.name!r} (SSP 1.0), {len(structure.sources)} components, "
+             f"{len(structure.connections)} connections"]
+    if structure.start_time is not None or structure.stop_time is not None:
+        lines.append(f"  default experiment: start={structure.start_time} stop={structure.stop_time}")
+    for name, source in structure.sources.items():
+        lines.append(f"  component {name}: {source}")
+        for cname, c in structure.connectors.get(name, {}).items():
+            lines.append(f"    {c.kind:<9} {name}.{cname}  {c.type}{f' [{c.unit}]' if c.unit else ''}")
+    for c in structure.connections:
+        transform = f"  (factor {c.factor:g}, offset {c.offset:g})" if (c.factor, c.offset) != (1.0, 0.0) else ""
+        lines.append(f"  connection {c.start} -> {c.end}{transform}"
+                     f"{'  (no unit conversion)' if c.suppress_unit_conversion else ''}")
+    lines.extend(f"  parameter {name} = {value:g}" for name, value in structure.parameters.items())
+    return "\n".join(lines)
+
+
 def structure_of(system: System, sources: Mapping[str, str], *, name: str = "system",
                  parameters: Mapping[str, float] | None = None, start_time: float | None = None,
                  stop_time: float | None = None) -> SystemStructure:

@@ -14,7 +14,7 @@ from fmpy.ssp.ssd import read_ssd
 from cosim.errors import FMUFileError, VariableError
 from cosim.plants.archive import ArchiveLimits
 from cosim.plants.system import Connection, System
-from cosim.ssp import SSD_ENTRY, load_ssp, read_structure, ssd_xml, structure_of, write_ssp
+from cosim.ssp import SSD_ENTRY, describe, load_ssp, read_structure, ssd_xml, structure_of, write_ssp
 from tests.fmu_factory import cs_system_fmu
 
 
@@ -151,3 +151,12 @@ def test_archive_checks_of_an_fmu_apply(ssp: Path, tmp_path: Path) -> None:
 def test_write_needs_every_component_file(ssp: Path, fmus: dict[str, Path], tmp_path: Path) -> None:
     with pytest.raises(VariableError, match="no FMU file given for component 'fb'"):
         write_ssp(tmp_path / "x.ssp", read_structure(ssp), {"osc": fmus["osc"]})
+
+
+def test_describe_lists_components_connectors_and_connections(ssp: Path) -> None:
+    text = describe(ssp)
+    assert text.splitlines()[0] == "vdp.ssp: system 'vdp_feedback' (SSP 1.0), 2 components, 2 connections"
+    for line in ("  default experiment: start=0.0 stop=2.0", "  component osc: resources/osc.fmu",
+                 "    output    osc.v  Real [m/s]", "    input     fb.hold  Boolean",
+                 "  connection osc.x -> fb.u  (factor 2, offset 0.25)", "  parameter fb.k = -0.5"):
+        assert line in text.splitlines()
