@@ -357,3 +357,27 @@ def test_gauss_seidel_with_an_algebraic_loop() -> None:
     y1 = (1 + 0.5 * 2) / (1 + 0.5 * 0.4)
     s.advance(1.0)
     assert s.get_outputs(["i.x"])[0] == pytest.approx(y1, rel=1e-12)
+
+
+@pytest.mark.parametrize("algorithm, lag", [("jacobi", -1), ("gauss-seidel", 1)])
+def test_a_component_on_a_longer_step(algorithm: str, lag: int) -> None:
+    # b steps every 2 h: Jacobi from a.x at its step's start, x_b(t_2j) = 4 h^2 j (j - 1) / 2; Gauss-Seidel from
+    # a.x at its step's end, 4 h^2 j (j + 1) / 2; in between b's output holds.
+    s = System({"a": Integrator(), "b": Integrator()}, [("a.x", "b.u")], algorithm=algorithm, step_size=H,
+               step_sizes={"b": 2 * H})
+    s.set_inputs({"a.u": 1.0})
+    for k in range(1, 11):
+        s.advance(k * H)
+        j = k // 2
+        assert s.get_outputs(["b.x"])[0] == pytest.approx(4 * H * H * j * (j + lag) / 2, abs=1e-13), k
+        assert s.components["b"].time == pytest.approx(2 * j * H, abs=1e-15)
+    with pytest.raises(ValueRangeError, match="advances to points of its grid"):
+        s.advance(1.05 + H / 3)
+
+
+def test_component_steps_must_be_multiples_of_the_system_step() -> None:
+    with pytest.raises(OptionError, match=r"step_sizes\['b'\]=0.15: .*integer multiple of the system's "
+                                          r"step_size=0.1"):
+        System({"a": Integrator(), "b": Integrator()}, step_size=H, step_sizes={"b": 0.15})
+    with pytest.raises(VariableError, match=r"step_sizes: no component 'bb' \(did you mean 'b'\?\)"):
+        System({"a": Integrator(), "b": Integrator()}, step_size=H, step_sizes={"bb": 0.2})

@@ -147,13 +147,17 @@ class System:
         itself (`System.from_fmus` reads them from each FMU). algorithm: "jacobi" or "gauss-seidel".
     step_size: communication step in the model's time unit (None: one step per `advance`); the points are
         start_time + k * step_size, k an integer, with a shorter step to an `advance` target off that grid.
+    step_sizes: component -> its own step, an integer multiple m of step_size: it steps at every m-th point
+        (Jacobi: from the outputs at its step's start; Gauss-Seidel: from the newest at its step's end), its
+        outputs held in between, as libcosim's decimation factors; `advance` targets must then be grid points.
     algebraic_loops: "refuse" (VariableError at construction, naming the loop) or "iterate" (fixed point).
     loop_tolerance, loop_max_iterations: the fixed-point iteration's stopping rule (module docstring).
     """
 
     def __init__(self, components: Mapping[str, Plant], connections: Sequence[Connection | tuple[str, str]] = (),
                  *, interfaces: Mapping[str, Interface] | None = None, algorithm: Algorithm = "jacobi",
-                 step_size: float | None = None, algebraic_loops: LoopPolicy = "refuse",
+                 step_size: float | None = None, step_sizes: Mapping[str, float] | None = None,
+                 algebraic_loops: LoopPolicy = "refuse",
                  loop_tolerance: float = 1e-10, loop_max_iterations: int = 100) -> None:
         _check_options(algorithm, step_size, algebraic_loops, loop_tolerance, loop_max_iterations)
         self.names: tuple[str, ...] = tuple(components)
@@ -178,6 +182,12 @@ class System:
                                 f"algebraic_loops='iterate' to solve it by fixed-point iteration")
         self._loop_components = sorted({self._index[v.split(".", 1)[0]] for loop in self.loops for v in loop})
         self._order = _gauss_seidel_order(self.names, self._wires)
+        self._all = list(range(len(self.names)))
+        self._every = self._decimation(step_sizes or {})   # component steps, in units of step_size
+        self._multirate = any(m > 1 for m in self._every)
+        if self._multirate and any(self._every[i] > 1 for i in self._loop_components):
+            raise OptionError("algebraic_loops='iterate' with a component on a longer step (step_sizes) is not "
+                              "supported; give the loop's components the system's step_size")
         self._links = [(n, self.components[n], tuple(self._wires[i])) for i, n in enumerate(self.names)]
         self._outputs: list[list[float]] = [[0.0] * len(p.output_names) for p in self.components.values()]
         self._stale = True   # component outputs may have changed since they were read
@@ -243,6 +253,20 @@ class System:
                                 f"{', '.join(plant.input_names) or 'none'})")
         raise VariableError(f"{where}: component {component!r} has no {causality} {variable!r}"
                             f"{suggest(variable, valid)}; its {causality}s: {', '.join(valid) or 'none'}")
+
+    def _decimation(self, step_sizes: Mapping[str, float]) -> list[int]:
+        """Each component's step as an integer multiple of the system's step_size (1 when not given)."""
+        every = [1] * len(self.names)
+        for name, size in step_sizes.items():
+            if name not in self._index:
+                raise VariableError(f"step_sizes: no component {name!r}{suggest(name, self.names)}; components: "
+                                    f"{', '.join(self.names)}")
+            ratio = size / self.step_size if self.step_size and size > 0 else math.nan
+            if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) <= 1e-9 * ratio):
+                raise OptionError(f"step_sizes[{name!r}]={size!r}: a component's step must be a positive integer "
+                                  f"multiple of the system's step_size={self.step_size!r}")
+            every[self._index[name]] = round(ratio)
+        return every
 
     def _add_wire(self, connection: Connection) -> None:
         where = f"{connection.start} -> {connection.end}"
@@ -379,17 +403,28 @@ class System:
         h = self.step_size
         self._y = None
         while self.time < t_next:
-            t = t_next
+            t, starting, ending = t_next, self._all, self._all
             if h is not None:
-                grid = self._t0 + (math.floor((self.time - self._t0) / h + 1e-9) + 1) * h
+                k = math.floor((self.time - self._t0) / h + 1e-9)   # the last grid point at or before time
+                grid = self._t0 + (k + 1) * h
                 t = t_next if grid >= t_next - 1e-9 * h else grid
+                if self._multirate:
+                    starting, ending = self._due(k, t, t_next)
             self._read_outputs()
             self._solve_loops()
             if self.algorithm == "jacobi":
-                self._jacobi_step(t)
+                self._jacobi_step(t, starting, ending)
             else:
-                self._gauss_seidel_step(t)
+                self._gauss_seidel_step(t, ending)
             self.time = t
+
+    def _due(self, k: int, t: float, t_next: float) -> tuple[list[int], list[int]]:
+        """The components whose own step starts at grid point k, and those whose step ends at t (point k+1)."""
+        if abs(t - (self._t0 + (k + 1) * self.step_size)) > 1e-9 * self.step_size:
+            raise ValueRangeError(f"advance(t_next={t_next!r}): with component step_sizes the system advances to "
+                                  f"points of its grid start_time + k * {self.step_size!r} only")
+        return ([i for i, m in enumerate(self._every) if k % m == 0],
+                [i for i, m in enumerate(self._every) if (k + 1) % m == 0])
 
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """System outputs by name (all `output_names` when None), as read right after the last step."""
@@ -443,27 +478,33 @@ class System:
 
     # -- master algorithms -------------------------------------------------------------------------------
 
-    def _jacobi_step(self, t: float) -> None:
-        """Every component from the outputs of the last communication point, then all outputs read."""
+    def _jacobi_step(self, t: float, starting: Sequence[int], ending: Sequence[int]) -> None:
+        """Components from the outputs of the last communication point (inputs set as their own step starts),
+        then the outputs of those whose step ends at t read."""
         links, outputs, name, what = self._links, self._outputs, "", "set_inputs"
         try:
-            for name, plant, wires in links:
+            for i in starting:
+                name, plant, wires = links[i]
                 if wires:
                     plant.set_inputs({w.end: w.gain * outputs[w.source][w.output] + w.bias for w in wires})
             what = "advance"
-            for name, plant, _ in links:
+            for i in ending:
+                name, plant, _ = links[i]
                 plant.advance(t)
             what = "get_outputs"
-            for i, (name, plant, _) in enumerate(links):
+            for i in ending:
+                name, plant, _ = links[i]
                 outputs[i] = plant.get_outputs().tolist()
         except Exception as e:
             raise _failure(name, what, self.time, e) from e
 
-    def _gauss_seidel_step(self, t: float) -> None:
+    def _gauss_seidel_step(self, t: float, ending: Sequence[int]) -> None:
         """Components in connection order, each from the newest outputs of those stepped before it."""
         links, outputs, name = self._links, self._outputs, ""
         try:
             for i in self._order:
+                if ending is not self._all and i not in ending:
+                    continue
                 name, plant, wires = links[i]
                 if wires:
                     plant.set_inputs({w.end: w.gain * outputs[w.source][w.output] + w.bias for w in wires})
