@@ -381,3 +381,5 @@ def test_component_steps_must_be_multiples_of_the_system_step() -> None:
         System({"a": Integrator(), "b": Integrator()}, step_size=H, step_sizes={"b": 0.15})
     with pytest.raises(VariableError, match=r"step_sizes: no component 'bb' \(did you mean 'b'\?\)"):
         System({"a": Integrator(), "b": Integrator()}, step_size=H, step_sizes={"bb": 0.2})
+    with pytest.raises(OptionError, match=r"algebraic loop g1.u -> .* has a component on a longer step"):
+        loop(0.5, 0.5, algebraic_loops="iterate", step_size=H, step_sizes={"g2": 2 * H})

@@ -33,6 +33,8 @@ from fmpy.model_description import BaseUnit
 from cosim.errors import (CosimError, FMUFileError, OptionError, SimulationError, TerminationRequested,
                           ValueRangeError, VariableError)
 from cosim.plants.base import Plant
+from cosim.plants.fmu import FMUPlant
+from cosim.plants.isolated import IsolatedPlant
 from cosim.variables import suggest
 
 Algorithm = Literal["jacobi", "gauss-seidel"]
@@ -175,19 +177,12 @@ class System:
             self._add_wire(connection)
         self._declare_names()
         self.loops: list[list[str]] = _cycles(self._feedthrough_graph())
-        if self.loops and algebraic_loops == "refuse":
-            loop = self.loops[0]
-            raise VariableError(f"algebraic loop (a cycle of direct feedthrough): {' -> '.join(loop + loop[:1])}; "
-                                f"break it with a component that has no direct feedthrough, or pass "
-                                f"algebraic_loops='iterate' to solve it by fixed-point iteration")
         self._loop_components = sorted({self._index[v.split(".", 1)[0]] for loop in self.loops for v in loop})
         self._order = _gauss_seidel_order(self.names, self._wires)
         self._all = list(range(len(self.names)))
         self._every = self._decimation(step_sizes or {})   # component steps, in units of step_size
         self._multirate = any(m > 1 for m in self._every)
-        if self._multirate and any(self._every[i] > 1 for i in self._loop_components):
-            raise OptionError("algebraic_loops='iterate' with a component on a longer step (step_sizes) is not "
-                              "supported; give the loop's components the system's step_size")
+        self._check_loops()
         self._links = [(n, self.components[n], tuple(self._wires[i])) for i, n in enumerate(self.names)]
         self._outputs: list[list[float]] = [[0.0] * len(p.output_names) for p in self.components.values()]
         self._stale = True   # component outputs may have changed since they were read
@@ -207,8 +202,6 @@ class System:
         isolated: each FMU in a worker process of its own (IsolatedPlant), so a native crash ends only the run.
         plant_options: further FMUPlant (or IsolatedPlant) keyword arguments, the same for every component.
         """
-        from cosim.plants.fmu import FMUPlant
-        from cosim.plants.isolated import IsolatedPlant
         kind = IsolatedPlant if isolated else FMUPlant
         per_component: dict[str, dict[str, float]] = {}
         for name, value in (start_values or {}).items():
@@ -253,6 +246,20 @@ class System:
                                 f"{', '.join(plant.input_names) or 'none'})")
         raise VariableError(f"{where}: component {component!r} has no {causality} {variable!r}"
                             f"{suggest(variable, valid)}; its {causality}s: {', '.join(valid) or 'none'}")
+
+    def _check_loops(self) -> None:
+        """Refuse an algebraic loop (policy "refuse"), or one with a component on a longer step, naming it."""
+        if not self.loops:
+            return
+        loop = self.loops[0]
+        if self.algebraic_loops == "refuse":
+            raise VariableError(f"algebraic loop (a cycle of direct feedthrough): {' -> '.join(loop + loop[:1])}; "
+                                f"break it with a component that has no direct feedthrough, or pass "
+                                f"algebraic_loops='iterate' to solve it by fixed-point iteration")
+        if any(self._every[i] > 1 for i in self._loop_components):
+            raise OptionError(f"algebraic loop {' -> '.join(loop + loop[:1])} has a component on a longer step "
+                              f"(step_sizes): not supported with algebraic_loops='iterate'; give the loop's "
+                              f"components the system's step_size")
 
     def _decimation(self, step_sizes: Mapping[str, float]) -> list[int]:
         """Each component's step as an integer multiple of the system's step_size (1 when not given)."""
