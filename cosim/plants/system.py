@@ -182,6 +182,7 @@ class System:
         self._all = list(range(len(self.names)))
         self._every = self._decimation(step_sizes or {})   # component steps, in units of step_size
         self._multirate = any(m > 1 for m in self._every)
+        self._jacobi = algorithm == "jacobi"
         self._check_loops()
         self._links = [(n, self.components[n], tuple(self._wires[i])) for i, n in enumerate(self.names)]
         self._outputs: list[list[float]] = [[0.0] * len(p.output_names) for p in self.components.values()]
@@ -417,9 +418,11 @@ class System:
                 t = t_next if grid >= t_next - 1e-9 * h else grid
                 if self._multirate:
                     starting, ending = self._due(k, t, t_next)
-            self._read_outputs()
-            self._solve_loops()
-            if self.algorithm == "jacobi":
+            if self._stale:
+                self._read_outputs()
+            if self._loop_components:
+                self._solve_loops()
+            if self._jacobi:
                 self._jacobi_step(t, starting, ending)
             else:
                 self._gauss_seidel_step(t, ending)
