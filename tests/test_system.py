@@ -383,3 +383,15 @@ def test_component_steps_must_be_multiples_of_the_system_step() -> None:
         System({"a": Integrator(), "b": Integrator()}, step_size=H, step_sizes={"bb": 0.2})
     with pytest.raises(OptionError, match=r"algebraic loop g1.u -> .* has a component on a longer step"):
         loop(0.5, 0.5, algebraic_loops="iterate", step_size=H, step_sizes={"g2": 2 * H})
+
+
+def test_states_of_the_components_in_order() -> None:
+    s = System({"g": Gain(), "a": Integrator(1.0), "b": Integrator(2.0)}, [("a.x", "b.u")], step_size=H)
+    assert s.state_names == ("a.x", "b.x")
+    np.testing.assert_array_equal(s.get_state(), [1.0, 2.0])
+    s.set_state(np.array([3.0, 4.0]))
+    np.testing.assert_array_equal(s.get_outputs(["a.x", "b.x"]), [3.0, 4.0])   # read again after the change
+    s.advance(H)
+    assert s.get_outputs(["b.x"])[0] == pytest.approx(4.0 + H * 3.0, rel=1e-15)  # b from a's new state
+    with pytest.raises(ValueRangeError, match=r"expected 2 values \('a.x', 'b.x'\)"):
+        s.set_state(np.zeros(3))
