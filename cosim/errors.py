@@ -1,9 +1,15 @@
-"""The exceptions of empc-cosim: each names the file, variable or option at fault and what would be valid."""
+"""The exceptions of empc-cosim: each names the file, variable or option at fault and what would be valid.
+
+This is the module to import them from. The base class and the errors the model layer raises itself
+(`CosimError`, `FMUBuildError`, `VariableError`, `OptionError`) are defined in `fmus.errors`, below every
+layer that raises them, and re-exported here.
+"""
 from __future__ import annotations
 
+from fmus.errors import CosimError, FMUBuildError, OptionError, VariableError
 
-class CosimError(Exception):
-    """Base class of every error empc-cosim raises on purpose (the CLI prints these as one line)."""
+__all__ = ["CosimError", "FMUBuildError", "VariableError", "ValueRangeError", "FMUFileError", "FMUPlatformError", "SimulationError",
+           "TerminationRequested", "ControllerError", "OptionError", "ResultFileError", "ModelDescriptionWarning"]
 
 
 class FMUFileError(CosimError):
@@ -12,17 +18,6 @@ class FMUFileError(CosimError):
 
 class FMUPlatformError(CosimError):
     """The FMU has no binary for this platform and could not be built from its sources."""
-
-
-class FMUBuildError(CosimError):
-    """Exporting or compiling an FMU from a model definition failed."""
-
-
-class VariableError(CosimError, KeyError):
-    """A variable name is unknown, or used against its causality or variability."""
-
-    def __str__(self) -> str:  # KeyError would quote the message
-        return str(self.args[0]) if self.args else ""
 
 
 class ValueRangeError(CosimError, ValueError):
@@ -49,10 +44,6 @@ class TerminationRequested(CosimError):
 
 class ControllerError(CosimError):
     """A controller returned an input of the wrong shape, or a non-finite value."""
-
-
-class OptionError(CosimError, ValueError):
-    """A scenario, sweep or CLI option has the wrong type or value."""
 
 
 class ResultFileError(CosimError):

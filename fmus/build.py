@@ -17,9 +17,9 @@ from pathlib import Path
 import casadi as ca
 import fmpy
 
-from cosim.errors import FMUBuildError
-from cosim.paths import check_output_dir
+from fmus.errors import FMUBuildError
 from fmus.model import ModelDefinition
+from fmus.paths import check_output_dir
 
 DEFAULT_BUILD_DIR = Path(os.environ.get("EMPC_COSIM_FMU_DIR", Path(__file__).resolve().parent / "build"))
 COMPILER_FLAGS = ("-O2",)

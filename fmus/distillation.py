@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cosim.errors import VariableError
+from fmus.errors import VariableError
 from fmus.model import ModelDefinition, Variable
 
 NT = 41                      # stages per column: 1 = reboiler, NT = total condenser

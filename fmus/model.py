@@ -14,7 +14,7 @@ from typing import Callable, Mapping
 import casadi as ca
 import numpy as np
 
-from cosim.errors import VariableError
+from fmus.errors import VariableError
 
 Rhs = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]  # or MX -> MX for models with external (FMU) calls
 OutputMap = Callable[[ca.SX, ca.SX, ca.SX], Mapping[str, ca.SX]]

@@ -10,8 +10,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from controllers.radau import radau_step
 from cosim.errors import OptionError, SimulationError, VariableError
+from cosim.radau import radau_step
 from fmus.model import ModelDefinition
 
 
