@@ -1,0 +1,27 @@
+"""`cosim build-fmus`: export, compile and pack our plant models as FMUs (cached by their digest)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cosim.cli.options import EXIT_OK
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """The `build-fmus` subcommand and its options."""
+    p = sub.add_parser("build-fmus", help="build the CSTR and distillation FMUs (cached)",
+                       description="Export the plant models with CasADi as FMI 3.0 ME FMUs, compile, "
+                                   "pack; print each FMU's path, one per line.")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: fmus/build)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export, compile and pack the CSTR and distillation FMUs; print each path."""
+    from cosim.paths import check_output_dir
+    from fmus import build, cstr, distillation
+    if args.out is not None:
+        check_output_dir(args.out)
+    for model in (cstr.definition(), distillation.definition()):
+        print(build.build_fmu(model, args.out))
+    return EXIT_OK
