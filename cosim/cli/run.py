@@ -2,13 +2,14 @@
 
 The studies announce themselves: each is an entry point of the group `empc_cosim.scenarios` (NAME =
 "package.module:main", declared in pyproject.toml), so the core names no study and a package of one's own
-can add its studies to `cosim run`. Names are read from the installed metadata, not imported: --help stays fast.
+can add its studies to `cosim run`. Names are read from the declarations, not imported: --help stays fast.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
 
 from cosim.cli.options import EXIT_OK
 from cosim.errors import OptionError
@@ -17,8 +18,27 @@ GROUP = "empc_cosim.scenarios"
 
 
 def scenarios() -> dict[str, EntryPoint]:
-    """The runnable studies by name, sorted: the entry points of GROUP in the installed packages' metadata."""
-    return {ep.name: ep for ep in sorted(entry_points(group=GROUP), key=lambda ep: ep.name)}
+    """The runnable studies by name, sorted: GROUP's entry points in the installed packages' metadata, and in
+    the pyproject.toml of the source checkout cosim runs from (newer than an editable install's metadata)."""
+    found = {ep.name: ep for ep in entry_points(group=GROUP)}
+    found.update(_declared_in_checkout())
+    return dict(sorted(found.items()))
+
+
+def _declared_in_checkout() -> dict[str, EntryPoint]:
+    """GROUP as declared by empc-cosim's pyproject.toml beside the cosim package ({} in an installed wheel)."""
+    pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+    if not pyproject.is_file():
+        return {}
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10: the installed metadata alone
+        return {}
+    project = tomllib.loads(pyproject.read_text(encoding="utf-8")).get("project", {})
+    if project.get("name") != "empc-cosim":
+        return {}
+    declared = project.get("entry-points", {}).get(GROUP, {})
+    return {name: EntryPoint(name, value, GROUP) for name, value in declared.items()}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
