@@ -3,4 +3,5 @@ import sys
 
 from cosim.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not on import (tests/test_docstrings.py imports every module)
+    sys.exit(main())
