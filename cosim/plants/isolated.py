@@ -312,7 +312,7 @@ def _serve(conn: Connection, path: str, options: dict[str, Any], logging_on: boo
         except Exception as e:
             conn.send(("error", _portable(e), None))
             return
-        plant._log.tap = lambda text: conn.send(("log", text, None))
+        plant.add_log_observer(lambda text: conn.send(("log", text, None)))
         for text in plant.log:  # what the FMU said while it was instantiated, before the tap was on
             conn.send(("log", text, None))
         conn.send(("ok", _static(plant), plant.time))

@@ -1,0 +1,407 @@
+"""The instance layer: one FMU instance through FMPy's own class for its FMI version and interface (FMU2Model,
+FMU2Slave, FMU3Model, FMU3Slave), the FMU log, and batches of values read or written with one call per type.
+
+What differs between FMI 2.0 and 3.0 (instantiation, experiment setup, the event iteration, doStep's results,
+the getter names) lives in `FMI2Instance` and `FMI3Instance`; the rest is FMPy's method of the same name.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+from collections import deque
+from pathlib import Path
+from typing import Callable, ClassVar, Mapping, NamedTuple, Sequence
+
+import numpy as np
+import fmpy.fmi2
+import fmpy.fmi3
+from fmpy import calloc, free, platform
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2LastSuccessfulTime, fmi2Terminated)
+from fmpy.fmi3 import FMU3Model, FMU3Slave
+from fmpy.logging import addLoggerProxy
+from fmpy.model_description import ModelVariable
+from fmpy.sundials import CVodeSolver
+
+from cosim.errors import CosimError, FMUPlatformError, SimulationError
+from cosim.plants.catalogue import FLOAT_TYPES, Catalogue, VariableInfo
+from cosim.plants.cvode import free_solver
+from cosim.tempdirs import WorkDir
+
+Logger = Callable[[str], None]
+FMUStateHandle = ctypes.c_void_p  # fmi2FMUstate / fmi3FMUState as fmpy returns them
+FMU = FMU2Model | FMU2Slave | FMU3Model | FMU3Slave
+
+LOG_LENGTH = 20               # FMU log messages kept for error reports
+MAX_CACHED_BATCHES = 256      # name tuples whose value references and buffers are kept (see ValueBatch)
+_STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+
+
+class FMULog:
+    """Collects FMU log messages (FMI 2 and FMI 3 callback signatures), keeps the last LOG_LENGTH, and passes each
+    on to the user's logger and to any observer (`add_observer`; e.g. IsolatedPlant's worker forwarding them)."""
+
+    def __init__(self, user: Logger | None) -> None:
+        self.user = user
+        self.messages: deque[str] = deque(maxlen=LOG_LENGTH)
+        self._observers: list[Logger] = []
+
+    @property
+    def logging_on(self) -> bool:
+        """loggingOn for fmi*Instantiate: only when a user logger asked for every message."""
+        return self.user is not None
+
+    def add_observer(self, observer: Logger) -> None:
+        """`observer` sees every later message, as one line, without turning the FMU's loggingOn on."""
+        self._observers.append(observer)
+
+    def add(self, status: int, category: bytes | None, message: bytes | None) -> None:
+        label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+        text = f"[{label}] {_decode(category)}: {_decode(message)}"
+        self.messages.append(text)
+        if self.user is not None:
+            self.user(text)
+        for observer in self._observers:
+            observer(text)
+
+    def fmi2(self, component: object, instance_name: bytes, status: int, category: bytes, message: bytes) -> None:
+        self.add(status, category, message)
+
+    def fmi3(self, environment: object, status: int, category: bytes, message: bytes) -> None:
+        self.add(status, category, message)
+
+    def report(self) -> str:
+        """The kept messages as a suffix for error messages ('' when the FMU logged nothing)."""
+        return "; FMU log:\n  " + "\n  ".join(self.messages) if self.messages else ""
+
+
+class StepOutcome(NamedTuple):
+    """What a completed (not refused) doStep reported: termination, early return, the last successful time."""
+
+    terminate: bool
+    early_return: bool
+    last_time: float | None
+    note: str = ""  # how the FMU said it, for the termination message
+
+
+class Instance:
+    """One instantiated FMU: `fmu` is FMPy's object; subclasses hold what FMI 2.0 and 3.0 do differently."""
+
+    accessors: ClassVar[Mapping[str, tuple[str, str]]]   # variable type -> (getter, setter) of fmpy's classes
+    module: ClassVar[object]                              # fmpy.fmi2 or fmpy.fmi3 (ctypes types)
+    prefix: ClassVar[str]                                 # "fmi2" or "fmi3"
+    classes: ClassVar[dict[str, type]]                    # interface -> fmpy's class
+
+    def __init__(self, fmu: FMU) -> None:
+        self.fmu = fmu
+
+    @classmethod
+    def open(cls, path: Path, guid: str, interface: str, identifier: str, unzipdir: Path, library: Path,
+             instance_name: str, log: FMULog) -> Instance:
+        """Load the binary and instantiate it with `log` as callback (loggingOn when the log has a user)."""
+        try:  # fmpy raises plain Exception when the shared library cannot be loaded
+            fmu = cls.classes[interface](guid=guid, unzipDirectory=str(unzipdir), modelIdentifier=identifier,
+                                         instanceName=instance_name, libraryPath=str(library))
+        except Exception as e:
+            raise FMUPlatformError(f"{path}: the binary {library.name} does not load on {platform}: {e}") from e
+        try:  # ... and plain Exception when fmi*Instantiate returns NULL
+            cls._instantiate(fmu, log)
+        except Exception as e:
+            fmu.freeLibrary()
+            raise SimulationError(f"{path}: instantiating {identifier} ({interface}) failed: {e}"
+                                  f"{log.report()}") from e
+        return cls(fmu)
+
+    @staticmethod
+    def _instantiate(fmu: FMU, log: FMULog) -> None:
+        raise NotImplementedError
+
+    def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
+        """fmi2SetupExperiment; FMI 3.0 passes these to enter_initialization_mode instead."""
+
+    def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        raise NotImplementedError
+
+    def update_discrete_states(self) -> tuple:
+        """One step of the event iteration: (needed, terminate, _, _, nextEventTimeDefined, nextEventTime)."""
+        raise NotImplementedError
+
+    def derivatives(self) -> Callable[..., None]:
+        """fmpy's raw (status-checked) getter of the state derivatives, called as f(component, dx, nx)."""
+        raise NotImplementedError
+
+    def do_step(self, t: float, h: float) -> StepOutcome:
+        """doStep from t over h; FMICallException when the FMU refuses the step."""
+        raise NotImplementedError
+
+    def step_error(self, e: FMICallException, where: str, t: float) -> str:
+        """The text of a refused doStep, as this FMI version's plant has always said it."""
+        raise NotImplementedError
+
+    def batch(self, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
+              elements: Sequence[int | None]) -> ValueBatch:
+        """A `ValueBatch` of these variables on this instance."""
+        return ValueBatch(self, variables, infos, elements)
+
+
+class FMI2Instance(Instance):
+    accessors = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
+                 "Enumeration": ("getInteger", "setInteger"), "Boolean": ("getBoolean", "setBoolean")}
+    module, prefix = fmpy.fmi2, "fmi2"
+    classes = {"ModelExchange": FMU2Model, "CoSimulation": FMU2Slave}
+
+    @staticmethod
+    def _instantiate(fmu: FMU, log: FMULog) -> None:
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(log.fmi2)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic message in C, as fmpy does
+        fmu.instantiate(callbacks=callbacks, loggingOn=log.logging_on)
+
+    def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
+        self.fmu.setupExperiment(tolerance=tolerance, startTime=start_time)
+
+    def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        self.fmu.enterInitializationMode()
+
+    def update_discrete_states(self) -> tuple:
+        return self.fmu.newDiscreteStates()
+
+    def derivatives(self) -> Callable[..., None]:
+        return self.fmu.fmi2GetDerivatives
+
+    def do_step(self, t: float, h: float) -> StepOutcome:
+        """An fmi2Discard with fmi2Terminated set is a termination at fmi2LastSuccessfulTime."""
+        fmu = self.fmu
+        try:
+            fmu.doStep(t, h)
+        except FMICallException as e:
+            last_time = None
+            with contextlib.suppress(FMICallException):  # the status query itself may be refused
+                if e.status == fmpy.fmi2.fmi2Discard and fmu.getBooleanStatus(fmi2Terminated):
+                    last_time = fmu.getRealStatus(fmi2LastSuccessfulTime)
+            if last_time is None:
+                raise
+            return StepOutcome(True, False, last_time, " returned fmi2Discard with fmi2Terminated")
+        return StepOutcome(False, False, None)
+
+    def step_error(self, e: FMICallException, where: str, t: float) -> str:
+        return f"{where} failed: {e}"
+
+
+class FMI3Instance(Instance):
+    accessors = {**{t: (f"get{t}", f"set{t}") for t in ("Float64", "Float32", "Int8", "UInt8", "Int16", "UInt16",
+                                                         "Int32", "UInt32", "Int64", "UInt64", "Boolean")},
+                 "Enumeration": ("getInt64", "setInt64")}
+    module, prefix = fmpy.fmi3, "fmi3"
+    classes = {"ModelExchange": FMU3Model, "CoSimulation": FMU3Slave}
+
+    @staticmethod
+    def _instantiate(fmu: FMU, log: FMULog) -> None:
+        # FMU3Slave.instantiate takes the Co-Simulation options (no event mode, no early return) besides
+        options = {"eventModeUsed": False, "earlyReturnAllowed": False} if isinstance(fmu, FMU3Slave) else {}
+        fmu.instantiate(loggingOn=log.logging_on, logMessage=log.fmi3, **options)
+
+    def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        self.fmu.enterInitializationMode(tolerance=tolerance, startTime=start_time)
+
+    def update_discrete_states(self) -> tuple:
+        return self.fmu.updateDiscreteStates()
+
+    def derivatives(self) -> Callable[..., None]:
+        return self.fmu.fmi3GetContinuousStateDerivatives
+
+    def do_step(self, t: float, h: float) -> StepOutcome:
+        _, terminate, early_return, last_time = self.fmu.doStep(t, h)
+        return StepOutcome(bool(terminate), bool(early_return), last_time if early_return else None)
+
+    def step_error(self, e: FMICallException, where: str, t: float) -> str:
+        return f"{e} during {where} at t={t!r}"
+
+
+def instance_class(fmi_version: str) -> type[Instance]:
+    """The instance layer of this FMI version (the model description was refused unless 2.0 or 3.x)."""
+    return FMI2Instance if fmi_version.startswith("2.") else FMI3Instance
+
+
+class ValueBatch:
+    """A fixed tuple of variables grouped by FMI type, with the value-reference arrays and value buffers built
+    once, so that reading or writing all of them is one raw `fmi2Get*`/`fmi3Get*` (or Set) call per type,
+    without fmpy's per-call list <-> ctypes conversions. Array elements (FMI 3.0) share their array's value
+    reference; the buffer holds whole arrays (a write must cover every element: `Catalogue.whole_arrays`).
+    Holds fmpy's bound functions of one instance: it is kept in `Resources.batches`, which is emptied when the
+    instance is freed.
+    """
+
+    __slots__ = ("names", "n", "discrete", "_calls", "_lo", "_hi", "_integral", "_has_integral")
+
+    def __init__(self, instance: Instance, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
+                 elements: Sequence[int | None]) -> None:
+        fmu, module, prefix = instance.fmu, instance.module, instance.prefix
+        sized = prefix == "fmi3"  # fmi3Get*/Set* take the number of values after the buffer
+        self.names = tuple(i.name for i in infos)
+        self.n = len(variables)
+        self.discrete = any(v.variability not in (None, "continuous") for v in variables)
+        value_ref = getattr(module, f"{prefix}ValueReference")
+        groups: dict[str, list[int]] = {}
+        for i, v in enumerate(variables):
+            groups.setdefault(instance.accessors[v.type][0], []).append(i)
+        self._calls = []
+        for getter, positions in groups.items():
+            suffix = getter[3:]  # "getFloat64" -> "Float64", "getReal" -> "Real"
+            ctype = getattr(module, prefix + suffix)
+            offsets: dict[int, int] = {}  # value reference -> its first value in the buffer
+            n_values = 0
+            index = []                    # position in the buffer of each name of this group
+            for i in positions:
+                v = variables[i]
+                if v.valueReference not in offsets:
+                    offsets[v.valueReference] = n_values
+                    n_values += _size(v)
+                index.append(offsets[v.valueReference] + (elements[i] or 0))
+            vrs, m = list(offsets), len(offsets)
+            buffer = (ctype * n_values)()
+            args = (fmu.component, (value_ref * m)(*vrs), m, buffer) + ((n_values,) if sized else ())
+            where = slice(None) if positions == list(range(self.n)) else np.array(positions, dtype=np.intp)
+            at = slice(None) if index == list(range(n_values)) else np.array(index, dtype=np.intp)
+            self._calls.append((getattr(fmu, f"{prefix}Get{suffix}"), getattr(fmu, f"{prefix}Set{suffix}"), args,
+                                np.ctypeslib.as_array(buffer) if n_values else np.empty(0), where, at))
+        self._lo = np.array([i.min for i in infos], dtype=float)
+        self._hi = np.array([i.max for i in infos], dtype=float)
+        self._integral = np.array([i.type not in FLOAT_TYPES for i in infos], dtype=bool)
+        self._has_integral = bool(self._integral.any())
+
+    def read(self) -> np.ndarray:
+        """The current values as floats, in `names` order (FMICallException when the FMU refuses)."""
+        out = np.empty(self.n)
+        for get, _, args, view, where, at in self._calls:
+            get(*args)
+            out[where] = view[at]
+        return out
+
+    def write(self, x: np.ndarray) -> None:
+        """Set checked values given in `names` order (converted to each type's C representation)."""
+        for _, set_, args, view, where, at in self._calls:
+            view[at] = x[where]
+            set_(*args)
+
+    def check(self, values: Mapping[str, float]) -> np.ndarray | None:
+        """The values (in `names` order) as floats when all are finite, in range and integral where they must
+        be; None otherwise, for the caller's per-name check to say why."""
+        try:
+            x = np.fromiter(values.values(), dtype=float, count=self.n)
+        except (TypeError, ValueError):
+            return None
+        ok = np.isfinite(x) & (x >= self._lo) & (x <= self._hi)
+        if self._has_integral:
+            ok &= ~self._integral | (x == np.round(x))
+        return x if ok.all() else None
+
+
+class Resources:
+    """What an FMUPlant owns outside Python (instance, CVODE memory, FMU states, extracted files), for release.
+
+    Kept apart from the plant so that its finalizer holds these and not the plant itself."""
+
+    def __init__(self, workdir: WorkDir) -> None:
+        self.workdir = workdir
+        self.unzipdir = workdir.path
+        self.instance: Instance | None = None
+        self.solver: CVodeSolver | None = None
+        self.fmu_states: dict[int, tuple[FMUStateHandle, float]] = {}  # id(handle) -> (handle, its time)
+        self.callback_error: FMICallException | None = None  # an FMI error inside a CVODE callback
+        self.batches: dict[tuple[str | None, tuple[str, ...]], ValueBatch] = {}  # (role, names) -> batch
+
+    @property
+    def fmu(self) -> FMU | None:
+        """FMPy's object of the instance (None before instantiation and after release)."""
+        return self.instance.fmu if self.instance is not None else None
+
+    def instance_for_run(self, open_instance: Callable[[], Instance]) -> Instance:
+        """The instance to initialize for a run: opened on first use, else reset (fmi*Reset)."""
+        if self.instance is None:
+            self.instance = open_instance()
+        else:
+            self.instance.fmu.reset()
+        return self.instance
+
+    def release(self) -> None:
+        """Free in dependency order; an FMU that refuses terminate (e.g. after an error) is still freed."""
+        if self.solver is not None:
+            solver, self.solver = self.solver, None
+            free_solver(solver)
+        self.batches.clear()
+        if self.instance is not None:
+            fmu, self.instance = self.instance.fmu, None
+            for state, _ in self.fmu_states.values():
+                with contextlib.suppress(FMICallException):
+                    fmu.freeFMUState(state)
+            self.fmu_states.clear()
+            with contextlib.suppress(FMICallException):
+                fmu.terminate()
+            fmu.freeInstance()
+        self.workdir.remove()
+
+
+class Values:
+    """The variables of a plant's instance by name: a `ValueBatch` built once per tuple of names (and role),
+    checked values, writes that complete FMI 3.0 arrays from the `held` values (the plant's, shared)."""
+
+    def __init__(self, res: Resources, catalogue: Catalogue, held: Mapping[str, float]) -> None:
+        self._res, self._catalogue, self._held = res, catalogue, held
+
+    def batch(self, names: tuple[str, ...], role: str | None) -> ValueBatch:
+        """The cached batch of `names`, built (and the names checked against `role`) on first use."""
+        batches = self._res.batches
+        batch = batches.get((role, names))
+        if batch is None:
+            catalogue = self._catalogue
+            if role is not None:
+                for name in names:
+                    catalogue.role(name, role)
+            instance = self._res.instance
+            if instance is None:
+                raise CosimError(f"{catalogue.name}: the plant is closed (FMUPlant.close() was called)")
+            if len(batches) >= MAX_CACHED_BATCHES:
+                batches.clear()
+            batch = batches[(role, names)] = instance.batch(
+                [catalogue.model_variables[n] for n in names], [catalogue.variables[n] for n in names],
+                [catalogue.element.get(n, (n, None))[1] for n in names])
+        return batch
+
+    def unchanged(self, values: Mapping[str, float]) -> bool:
+        """True when every value equals the one held (held values were checked when they were set)."""
+        held = self._held
+        try:
+            return all(held[n] == v for n, v in values.items())
+        except (KeyError, TypeError, ValueError):  # not held yet, or not comparable (e.g. an array)
+            return False
+
+    def checked(self, batch: ValueBatch, values: Mapping[str, float]) -> np.ndarray:
+        """The values as a float array in `batch` order, checked; the per-name check explains any refusal."""
+        x = batch.check(values)
+        if x is None:
+            x = np.array([self._catalogue.check_value(n, v) for n, v in values.items()], dtype=float)
+        return x
+
+    def whole_arrays(self, values: Mapping[str, float]) -> Mapping[str, float]:
+        """`values` with every FMI 3.0 array they touch complete, from held or start values."""
+        return self._catalogue.whole_arrays(values, self._held)
+
+    def write(self, values: Mapping[str, float]) -> None:
+        """Set checked values (any mix of names, array elements completed to whole arrays) with one raw fmi*Set
+        call per type."""
+        values = self.whole_arrays(values)
+        if values:
+            self.batch(tuple(values), None).write(np.fromiter(values.values(), dtype=float, count=len(values)))
+
+
+def _size(v: ModelVariable) -> int:
+    """Number of values of a variable (1 for a scalar; the product of its dimensions for an FMI 3.0 array)."""
+    return int(np.prod(v.shape)) if v.shape else 1
+
+
+def _decode(b: bytes | None) -> str:
+    return b.decode("utf-8", errors="replace") if b else ""

@@ -1,0 +1,294 @@
+"""The stepper layer: how an FMU instance is advanced between communication points, chosen once per plant.
+
+Model Exchange: FMPy's CVODE with time events (stops at nextEventTime), state events (event indicators) and
+step events (completedIntegratorStep), re-initialized after every input, parameter or state change and never
+otherwise. Co-Simulation: one doStep per communication step. A stepper keeps the plant time, the events met and
+the FMU's request to terminate.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+from typing import Callable, ClassVar, Iterator
+
+import numpy as np
+from fmpy.fmi1 import FMICallException
+from fmpy.model_description import ModelDescription
+
+from cosim.errors import CosimError, SimulationError, TerminationRequested, ValueRangeError
+from cosim.plants.catalogue import Catalogue, interface_of, state_names
+from cosim.plants.cvode import new_solver
+from cosim.plants.instance import FMULog, FMUStateHandle, Resources
+
+Outputs = Callable[[], np.ndarray]
+
+
+class Stepper:
+    """What both interfaces share: the plant time, termination, and FMI failures as SimulationErrors."""
+
+    tolerance: float | None          # the tolerance passed to the FMU at initialization
+    state_names: tuple[str, ...] = ()
+    restores_inputs: ClassVar[bool] = False  # set_state brings back the inputs held when the state was saved
+
+    def __init__(self, res: Resources, log: FMULog, catalogue: Catalogue, md: ModelDescription, interface: str,
+                 rtol: float, atol: float, max_step: float | None) -> None:
+        self.name = catalogue.name
+        self.time = 0.0
+        self.terminated: TerminationRequested | None = None  # set once the FMU asks to end the simulation
+        self.events: list[tuple[float, str]] = []  # ME events met while integrating: (time, "state"|"time"|"step")
+        self._res, self._log, self._catalogue = res, log, catalogue
+        self._interface = interface_of(md, interface)
+
+    def restart(self, start_time: float) -> None:
+        """Forget the previous run: time back to `start_time`, no events, no termination request."""
+        self.time = start_time
+        self.events.clear()
+        self.terminated = None
+
+    def initialize(self) -> None:
+        """After fmi*ExitInitializationMode: make the instance ready to step."""
+
+    def apply(self, action: Callable[[], None], event: bool) -> None:
+        """Run `action` (setting inputs or parameters); `event`: it changes discrete variables."""
+        action()
+
+    def advance(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+        """Step to t_next (time then t_next); raise the FMU's termination request if it came before t_next.
+
+        Returns the outputs to keep at t_next when they must be read before a final event (else None)."""
+        kept = self._step(t_next, outputs)
+        if self.terminated is not None and self.terminated.time < t_next:
+            self.time = self.terminated.time
+            raise self.terminated
+        self.time = t_next
+        return kept
+
+    def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+        raise NotImplementedError
+
+    def terminate(self, t: float, where: str) -> None:
+        """Record the FMU's request to end the simulation at t (raised by `advance`)."""
+        self.terminated = TerminationRequested(f"{self.name} requested termination at t={t!r} ({where})"
+                                               f"{self._log.report()}", t)
+
+    @contextlib.contextmanager
+    def failure(self, what: str) -> Iterator[None]:
+        """Turn an FMI call failure into a SimulationError naming the FMU, the action, the time and the log."""
+        try:
+            yield
+        except FMICallException as e:
+            raise self.fmi_error(e, what) from e
+
+    def fmi_error(self, e: FMICallException, what: str) -> SimulationError:
+        return SimulationError(f"{self.name}: {e} during {what} at t={self.time!r}{self._log.report()}")
+
+
+class ModelExchangeStepper(Stepper):
+    """CVODE (BDF, dense LU) at rtol/atol over the instance's continuous states, with its event handling."""
+
+    tolerance = None
+
+    def __init__(self, res: Resources, log: FMULog, catalogue: Catalogue, md: ModelDescription, interface: str,
+                 rtol: float, atol: float, max_step: float | None) -> None:
+        super().__init__(res, log, catalogue, md, interface, rtol, atol, max_step)
+        self.state_names = state_names(md)
+        self._nx, self._nz = md.numberOfContinuousStates, md.numberOfEventIndicators
+        self._cvode = (rtol, atol, max_step)
+        self._needs_step = bool(self._interface.needsCompletedIntegratorStep)
+        self._x = np.zeros(self._nx)
+        self._next_event_time: float | None = None
+        self._needs_reinit = False
+
+    def restart(self, start_time: float) -> None:
+        super().restart(start_time)
+        self._next_event_time = None
+
+    def initialize(self) -> None:
+        """The initial event iteration, Continuous-Time Mode, and CVODE created (or re-initialized) at time."""
+        try:
+            self._update_discrete_states()
+        except TerminationRequested as e:  # as fmpy: there is no step to keep, so it is a failure
+            raise SimulationError(f"{e} (during initialization)") from None
+        res = self._res
+        res.fmu.enterContinuousTimeMode()
+        if res.solver is None:
+            with self.failure(f"creating the CVODE solver for the {self._nx} continuous states the model "
+                              f"description declares"):
+                res.solver = new_solver(res.fmu, res.instance.derivatives(), _on_error(res), self._nx, self._nz,
+                                        self.time, *self._cvode)
+        else:
+            res.solver.reset(self.time)
+        self._needs_reinit = False
+
+    def apply(self, action: Callable[[], None], event: bool) -> None:
+        """Discrete variables change in Event Mode (FMI); CVODE is re-initialized at the next step."""
+        if event:
+            self._event_update(action)
+        else:
+            action()
+        self._needs_reinit = True
+
+    def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+        """CVODE to t_next, stopping at time events and handling state and step events on the way."""
+        res = self._res
+        fmu, solver = res.fmu, res.solver
+        t = self.time
+        needs_step = self._needs_step
+        if self._needs_reinit:
+            solver.reset(t)
+            self._needs_reinit = False
+        while t < t_next:
+            t_event = self._next_event_time
+            time_event = t_event is not None and t < t_event <= t_next
+            t_stop = t_event if time_event else t_next
+            res.callback_error = None
+            try:
+                state_event, _, t = solver.step(t, t_stop)
+            except RuntimeError as e:
+                self._needs_reinit = True
+                raise self._cvode_error(e, solver, t_next) from e
+            time_event = time_event and t == t_stop
+            try:  # not self.failure(...): this runs at every communication step
+                fmu.setTime(t)
+                step_event = terminate = False
+                if needs_step:
+                    step_event, terminate = fmu.completedIntegratorStep()
+                if terminate:
+                    self.terminate(t, "completedIntegratorStep")
+                    return None
+                if state_event or time_event or step_event:
+                    self.time = t
+                    self.events.append((t, "state" if state_event else "time" if time_event else "step"))
+                    before = outputs() if t == t_next else None
+                    try:
+                        self._event_update(None)
+                    except TerminationRequested:  # the outputs at t_next stay those before the event
+                        return before
+                    solver.reset(t)
+            except FMICallException as e:
+                raise self.fmi_error(e, f"the step to t={t!r}") from e
+        return None
+
+    def _cvode_error(self, e: RuntimeError, solver: object, t_next: float) -> SimulationError:
+        detail = str(e)
+        if solver.error_info is not None:  # (code, function, file, message) from fmpy's handler
+            code, function, _, message = solver.error_info
+            detail = f"{function} (code {code}): {message}"
+        cause = f" ({self._res.callback_error})" if self._res.callback_error else ""
+        return SimulationError(f"{self.name}: CVODE failed advancing from t={self.time!r} to t={t_next!r}: "
+                               f"{detail}{cause}{self._log.report()}")
+
+    def _event_update(self, action: Callable[[], None] | None) -> None:
+        """Enter Event Mode, apply `action` (inputs/parameters), iterate discrete states, back to continuous."""
+        fmu = self._res.fmu
+        fmu.enterEventMode()
+        if action is not None:
+            action()
+        self._update_discrete_states()
+        fmu.enterContinuousTimeMode()
+
+    def _update_discrete_states(self) -> None:
+        """The event iteration (newDiscreteStates / updateDiscreteStates until converged); records nextEventTime."""
+        update = self._res.instance.update_discrete_states
+        while True:
+            needed, terminate, _, _, next_defined, next_time = update()
+            if terminate:
+                self.terminate(self.time, "event update")
+                raise self.terminated
+            if not needed:
+                break
+        self._next_event_time = float(next_time) if next_defined else None
+
+    def get_state(self) -> np.ndarray:
+        """The continuous states ordered as `state_names`."""
+        with self.failure("getContinuousStates"):
+            self._res.fmu.getContinuousStates(_ptr(self._x), self._nx)
+        return self._x.copy()
+
+    def set_state(self, x: np.ndarray) -> None:
+        """Overwrite the continuous states (checked against their declared ranges); CVODE is re-initialized."""
+        x = np.array(x, dtype=float).reshape(-1)
+        if x.shape != (self._nx,):
+            raise ValueRangeError(f"set_state of {self.name}: expected {self._nx} values "
+                                  f"{self.state_names}, got shape {x.shape}")
+        for name, value in zip(self.state_names, x):
+            self._catalogue.check_value(name, value)
+        self._x[:] = x
+        with self.failure("setContinuousStates"):
+            self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
+        self._needs_reinit = True
+
+    def add_to_state(self, w: np.ndarray) -> None:
+        """x += w, ordered as `state_names`."""
+        self.set_state(self.get_state() + np.asarray(w, dtype=float).reshape(-1))
+
+
+class CoSimulationStepper(Stepper):
+    """One doStep per communication step; states are the FMU's own, saved and restored as FMU state handles."""
+
+    restores_inputs = True
+
+    def __init__(self, res: Resources, log: FMULog, catalogue: Catalogue, md: ModelDescription, interface: str,
+                 rtol: float, atol: float, max_step: float | None) -> None:
+        super().__init__(res, log, catalogue, md, interface, rtol, atol, max_step)
+        self.tolerance = rtol
+
+    def _step(self, t_next: float, outputs: Outputs) -> None:
+        """One doStep over [time, t_next]; a refusal or an early return is a SimulationError, a termination
+        request is kept for `advance`."""
+        instance, t = self._res.instance, self.time
+        h = t_next - t
+        where = f"doStep(t={t!r}, h={h!r})"
+        try:
+            outcome = instance.do_step(t, h)
+        except FMICallException as e:
+            raise SimulationError(f"{self.name}: {instance.step_error(e, where, t)}{self._log.report()}") from e
+        if outcome.early_return:
+            raise SimulationError(f"{self.name}: {where} returned early (not allowed: earlyReturnAllowed=false) "
+                                  f"at t={outcome.last_time!r}{self._log.report()}")
+        if outcome.terminate:  # a complete step ends at t_next (FMI 2: its last successful time, if earlier)
+            last = outcome.last_time
+            self.terminate(t_next if last is None or math.isclose(last, t_next) else last, where + outcome.note)
+
+    def get_state(self) -> FMUStateHandle:
+        """An FMU state handle (canGetAndSetFMUstate), freed by the plant's close()."""
+        self._require_fmu_state()
+        with self.failure("getFMUState"):
+            handle = self._res.fmu.getFMUState()
+        self._res.fmu_states[id(handle)] = (handle, self.time)
+        return handle
+
+    def set_state(self, x: FMUStateHandle) -> None:
+        """Roll back to a `get_state` handle, and to the time at which it was taken."""
+        self._require_fmu_state()
+        handle, saved_time = self._res.fmu_states.get(id(x), (None, None))
+        if handle is not x:
+            raise CosimError(f"set_state of Co-Simulation FMU {self.name} takes a handle that this "
+                             f"plant's get_state returned (got {type(x).__name__})")
+        with self.failure("setFMUState"):
+            self._res.fmu.setFMUState(x)
+        self.time = saved_time
+
+    def add_to_state(self, w: np.ndarray) -> None:
+        raise CosimError(f"add_to_state needs a Model Exchange FMU; {self.name} runs as Co-Simulation, "
+                         f"whose states are internal (disturb its inputs or parameters instead)")
+
+    def _require_fmu_state(self) -> None:
+        if not self._interface.canGetAndSetFMUstate:
+            raise CosimError(f"{self.name} (CoSimulation) has canGetAndSetFMUstate=false, so its state "
+                             f"can be neither saved nor restored; reset() and replay the inputs instead")
+
+
+STEPPERS: dict[str, type[Stepper]] = {"ModelExchange": ModelExchangeStepper, "CoSimulation": CoSimulationStepper}
+
+
+def _on_error(res: Resources) -> Callable[[FMICallException], None]:
+    """Where CVODE's derivative callback leaves an FMI error (a closure over `res`, not the stepper)."""
+    def keep(e: FMICallException) -> None:
+        res.callback_error = e
+    return keep
+
+
+def _ptr(x: np.ndarray) -> ctypes.POINTER(ctypes.c_double):
+    return x.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
