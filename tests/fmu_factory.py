@@ -205,19 +205,39 @@ CRASH_XML = """<?xml version="1.0" encoding="UTF-8"?>
 """
 
 
-def crash_cs_fmu(out_dir: Path) -> Path:
-    """Pack `fmu_sources/fmi2_cs_crash.c` as `<out_dir>/crash.fmu` (FMI 2.0 CS, gcc-built binary only)."""
+# The same binary with the importer faults declared (fmi2_cs_crash.c): y = 1/(t - pole), a fixed-step check, a
+# faulty or failing fmi2Reset; ModelStructure lists a derivative (u, of no state: informative for CS).
+FAULTS_VARIABLES = """    <ScalarVariable name="y" valueReference="4" causality="output" variability="continuous">
+      <Real/></ScalarVariable>
+    <ScalarVariable name="fixed_step" valueReference="5" causality="parameter" variability="fixed"
+      initial="exact"><Real start="0"/></ScalarVariable>
+    <ScalarVariable name="reset_fault" valueReference="6" causality="parameter" variability="fixed"
+      initial="exact"><Real start="0"/></ScalarVariable>
+    <ScalarVariable name="pole" valueReference="7" causality="parameter" variability="fixed"
+      initial="exact"><Real start="1e300"/></ScalarVariable>
+  </ModelVariables>
+  <ModelStructure><Outputs><Unknown index="1"/><Unknown index="5"/></Outputs>
+    <Derivatives><Unknown index="2"/></Derivatives></ModelStructure>"""
+FAULTS_XML = CRASH_XML.replace('modelName="crash"', 'modelName="faults"').replace(
+    "{empc-cosim-test-crash}", "{empc-cosim-test-faults}").replace(
+    'modelIdentifier="crash"', 'modelIdentifier="faults"').replace(
+    '  </ModelVariables>\n  <ModelStructure><Outputs><Unknown index="1"/></Outputs></ModelStructure>', FAULTS_VARIABLES)
+
+
+def crash_cs_fmu(out_dir: Path, name: str = "crash") -> Path:
+    """Pack `fmu_sources/fmi2_cs_crash.c` as `<out_dir>/<name>.fmu` (FMI 2.0 CS, gcc-built binary only):
+    "crash" declares the crash parameters, "faults" the importer faults too (FAULTS_XML)."""
     gcc = shutil.which("gcc")
     if gcc is None:
         pytest.skip("gcc is needed to compile the C test FMUs")
-    work = out_dir / "crash-tree"
-    lib = work / "binaries" / fmpy.platform / f"crash{fmpy.sharedLibraryExtension}"
+    work = out_dir / f"{name}-tree"
+    lib = work / "binaries" / fmpy.platform / f"{name}{fmpy.sharedLibraryExtension}"
     lib.parent.mkdir(parents=True, exist_ok=True)
-    (work / "modelDescription.xml").write_text(CRASH_XML)
+    (work / "modelDescription.xml").write_text({"crash": CRASH_XML, "faults": FAULTS_XML}[name])
     headers = Path(fmpy.__file__).parent / "c-code"
     subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", "-I", str(headers),
                     str(SOURCES / "fmi2_cs_crash.c"), "-o", str(lib)], check=True)
-    return _pack(work, out_dir / "crash.fmu")
+    return _pack(work, out_dir / f"{name}.fmu")
 
 
 def in_fresh_process(func: Callable[..., Any], *args: Any, timeout: float = 120.0) -> Any:

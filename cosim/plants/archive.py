@@ -26,7 +26,7 @@ from fmpy.build import build_platform_binary
 from fmpy.model_description import ModelDescription, ValidationError, read_model_description
 
 from cosim.errors import FMUFileError, FMUPlatformError, OptionError
-from cosim.plants.description import check_references, check_semantics
+from cosim.plants.description import check_references, check_semantics, lenient
 
 SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
 READABLE_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA)
@@ -165,14 +165,20 @@ def bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
     return None
 
 
-def read_description(path: Path) -> ModelDescription:
-    """fmpy's read_model_description (schema-validated) with one-line errors naming the file, plus our checks
-    (cosim.plants.description) and plain-file-name modelIdentifiers; FMI 2.0 and 3.x only."""
+def read_description(path: Path, validate: bool = True) -> ModelDescription:
+    """fmpy's read_model_description with one-line errors naming the file, plus our checks
+    (cosim.plants.description) and plain-file-name modelIdentifiers; FMI 2.0 and 3.x only.
+
+    validate: fmpy's schema and model description validation (its validate=); a problem the numbers do not
+    depend on is a warning (`description.lenient`). Our own checks, which guard the numbers, always run."""
     check_references(path)
     try:
-        md = read_model_description(path, validate=True)
+        md = read_model_description(path, validate=validate)
     except ValidationError as e:
-        raise FMUFileError(f"{path}: invalid modelDescription.xml: {'; '.join(e.problems)}") from e
+        refused = lenient(path, e.problems)
+        if refused:
+            raise FMUFileError(f"{path}: invalid modelDescription.xml: {'; '.join(refused)}") from e
+        md = read_model_description(path, validate=False)
     except Exception as e:  # lxml syntax errors and plain Exception land here
         detail = " ".join(str(e).split()) or type(e).__name__
         raise FMUFileError(f"{path}: invalid modelDescription.xml: {detail}") from e
@@ -217,7 +223,7 @@ def ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: P
         extract_entries(path, unzipdir, lambda n: n.startswith("sources/"))
     if not md.buildConfigurations or not (unzipdir / "sources").is_dir():
         raise FMUPlatformError(f"{path}: no binary for this platform (binaries/{folder}/{library.name}); the FMU "
-                               f"has: {have}")
+                               f"has: {have}{_misnamed(names, folder, library.name)}")
     if shutil.which("cmake") is None:
         raise FMUPlatformError(f"{path}: no binary for binaries/{folder}; it has sources, but building them needs "
                                f"cmake on PATH (pip install cmake) and a C compiler. The FMU has: {have}")
@@ -228,6 +234,16 @@ def ensure_binary(path: Path, md: ModelDescription, identifier: str, unzipdir: P
     if not library.is_file():
         raise FMUPlatformError(f"{path}: building from sources did not produce binaries/{folder}/{library.name}")
     return inside(path, library, unzipdir)
+
+
+def _misnamed(names: Sequence[str], folder: str, expected: str) -> str:
+    """What binaries/<folder>/ holds instead of the expected library, as a message suffix ('' when empty)."""
+    held = sorted(n.split("/", 2)[2] for n in names
+                  if n.startswith(f"binaries/{folder}/") and not n.endswith("/") and n.count("/") == 2)
+    if not held:
+        return ""
+    return (f"; binaries/{folder}/ holds {', '.join(held)}, but the binary must be named after the "
+            f"modelIdentifier: {expected}")
 
 
 def inside(path: Path, library: Path, unzipdir: Path) -> Path:

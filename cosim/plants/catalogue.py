@@ -17,6 +17,7 @@ from fmpy.simulation import settable_in_initialization_mode, settable_in_instant
 
 from cosim.errors import FMUFileError, OptionError, ValueRangeError, VariableError
 from cosim.plants.archive import check_archive, platforms, read_description
+from cosim.plants.description import check_states
 from cosim.variables import suggest
 
 Interface = Literal["auto", "ModelExchange", "CoSimulation"]
@@ -55,12 +56,13 @@ CAUSALITIES = ("input", "output", "parameter", "calculatedParameter", "structura
                "independent")
 
 
-def describe(path: str | os.PathLike, *, everything: bool = False, causalities: Sequence[str] = ()) -> str:
+def describe(path: str | os.PathLike, *, everything: bool = False, causalities: Sequence[str] = (),
+             validate: bool = True) -> str:
     """FMI version, interfaces, platforms and the variables table of an FMU, as text for `cosim info`.
 
     The table lists the interface by default (inputs, outputs, parameters and the continuous states, marked in
     their description), every variable with `everything`, or those of the given `causalities`. Reads only the
-    model description (after the same archive checks as `FMUPlant`); nothing is extracted.
+    model description (after the same archive checks as `FMUPlant`; `validate` as there); nothing is extracted.
     """
     path = Path(path)
     unknown = [c for c in causalities if c not in CAUSALITIES]
@@ -68,7 +70,7 @@ def describe(path: str | os.PathLike, *, everything: bool = False, causalities: 
         raise OptionError(f"unknown causality {unknown[0]!r}{suggest(unknown[0], CAUSALITIES)}; valid: "
                           f"{', '.join(CAUSALITIES)}")
     names = check_archive(path)
-    md = read_description(path)
+    md = read_description(path, validate)
     lines = [f"{path.name}: {md.modelName} (FMI {md.fmiVersion}, {md.generationTool or 'unknown tool'})"]
     if md.description:
         lines.append(f"  {md.description}")
@@ -84,7 +86,8 @@ def describe(path: str | os.PathLike, *, everything: bool = False, causalities: 
         de = md.defaultExperiment
         lines.append(f"  default experiment: start={de.startTime} stop={de.stopTime} tolerance={de.tolerance} "
                      f"stepSize={de.stepSize}")
-    states = {unknown.variable.derivative.name for unknown in md.derivatives}
+    states = {unknown.variable.derivative.name for unknown in md.derivatives  # (a derivative attribute is
+              if unknown.variable.derivative is not None}                   # optional for Co-Simulation)
     infos = list(_variable_infos(md).values())
     if causalities:
         shown = [v for v in infos if v.causality in causalities]
@@ -125,6 +128,7 @@ class Catalogue:
                     infos[element], self.element[element] = element_info, (name, i)
                     self.model_variables[element] = self.model_variables[name]
         self.variables: Mapping[str, VariableInfo] = infos
+        self._units = variable_units(md)
         numeric = [v for v in infos.values() if v.numeric]
         self.input_names = tuple(v.name for v in numeric if v.causality == "input")
         self.output_names = tuple(v.name for v in numeric if v.causality == "output")
@@ -132,6 +136,10 @@ class Catalogue:
                                      if v.causality == "parameter" and v.variability == "tunable")
         self.fixed_parameter_names = tuple(v.name for v in numeric
                                            if v.causality == "parameter" and v.variability == "fixed")
+
+    def units(self, names: Sequence[str]) -> dict[str, str]:
+        """The unit of each of `names` that declares one ('time': the independent variable's)."""
+        return {n: self._units[n] for n in names if n in self._units}
 
     def checked(self, values: Mapping[str, float], role: str) -> dict[str, float]:
         """Validate names against `role` and values against finiteness and declared min/max."""
@@ -250,11 +258,12 @@ def choose_interface(path: Path, md: ModelDescription, requested: Interface) -> 
     offered = [k for k in ("ModelExchange", "CoSimulation") if interface_of(md, k) is not None]
     if not offered:
         raise FMUFileError(f"{path}: the FMU offers neither ModelExchange nor CoSimulation")
-    if requested == "auto":
-        return offered[0]
-    if requested not in offered:
+    if requested != "auto" and requested not in offered:
         raise OptionError(f"interface={requested!r}, but {path.name} offers only {', '.join(offered)}")
-    return requested
+    chosen = offered[0] if requested == "auto" else requested
+    if chosen == "ModelExchange":  # the derivatives are the integrator's states (informative for Co-Simulation)
+        check_states(path, md)
+    return chosen
 
 
 def state_names(md: ModelDescription) -> tuple[str, ...]:

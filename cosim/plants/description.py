@@ -7,6 +7,7 @@ reads it, because fmpy resolves them by plain indexing and fails with a bare Key
 from __future__ import annotations
 
 import math
+import re
 import warnings
 import zipfile
 from pathlib import Path
@@ -18,6 +19,7 @@ from lxml import etree
 from cosim.errors import FMUFileError, ModelDescriptionWarning
 
 _FMI2_TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration")
+_WARNED: set[tuple[str, str]] = set()  # (FMU file, variable or check) warned about in this process
 
 
 def check_references(path: Path) -> None:
@@ -29,6 +31,7 @@ def check_references(path: Path) -> None:
     except (etree.XMLSyntaxError, KeyError, zipfile.BadZipFile, OSError, ValueError):
         return  # fmpy's reader reports unreadable or malformed XML with its own message
     version = root.get("fmiVersion", "")
+    check_version(path, version)
     variables = root.find("ModelVariables")
     if variables is None:
         return
@@ -36,6 +39,27 @@ def check_references(path: Path) -> None:
         _check_fmi2(path, root, list(variables))
     elif version.startswith("3."):
         _check_fmi3(path, root, list(variables))
+
+
+def check_version(path: Path, version: str) -> None:
+    """FMI 2.0 and 3.x run; a 3.x pre-release (e.g. '3.0-beta.2') runs as 3.x, as FMPy runs it, with a warning;
+    anything else is refused naming the declared and the supported versions."""
+    if version == "2.0" or re.fullmatch(r"3\.\d+", version):
+        return
+    release = re.match(r"\d+\.\d+", version)
+    if version.startswith("3."):
+        warn_once(path, "fmiVersion", f"{path.name}: fmiVersion={version!r} is a pre-release of FMI "
+                                      f"{release.group() if release else '3'}; it is run as FMI 3 (as FMPy runs it)")
+        return
+    note = f" ({version!r} is a pre-release of FMI {release.group()})" if release and version != release.group() else ""
+    raise FMUFileError(f"{path}: fmiVersion={version!r} is not supported; supported FMI versions: 2.0, 3.x{note}")
+
+
+def warn_once(path: Path, key: str, message: str) -> None:
+    """A ModelDescriptionWarning, once per process for this FMU file and `key` (a variable or a check)."""
+    if (str(path), key) not in _WARNED:
+        _WARNED.add((str(path), key))
+        warnings.warn(message, ModelDescriptionWarning, stacklevel=5)
 
 
 def _check_fmi2(path: Path, root: etree._Element, variables: list) -> None:
@@ -114,8 +138,8 @@ def _fmi3_references(root: etree._Element, variables: list) -> Iterator[tuple[st
 
 
 def check_semantics(path: Path, md: ModelDescription) -> None:
-    """Refuse min > max and (for Model Exchange) derivatives that do not match the states; warn with a
-    ModelDescriptionWarning for each start value outside [min, max]."""
+    """Refuse min > max (and, for a Model Exchange-only FMU, derivatives that do not match the states); warn
+    with a ModelDescriptionWarning for each start value outside [min, max]."""
     for v in md.modelVariables:
         if v.alias is not None:  # an FMI 3 <Alias>: fmpy's copy of its variable, checked with it
             continue
@@ -128,8 +152,13 @@ def check_semantics(path: Path, md: ModelDescription) -> None:
                 warnings.warn(f"{path.name}: variable {v.name!r} (valueReference {v.valueReference}): start "
                               f"{start:g} is outside [min, max] = [{lo:g}, {hi:g}]", ModelDescriptionWarning,
                               stacklevel=4)
-    if md.modelExchange is None:
-        return
+    if md.coSimulation is None:  # Model Exchange only: the states must be right whichever way it is opened
+        check_states(path, md)
+
+
+def check_states(path: Path, md: ModelDescription) -> None:
+    """For Model Exchange, where they are the integrator's states: refuse derivatives that do not match the
+    states (for Co-Simulation the standard makes the list informative, and it is not checked)."""
     listed = set()
     for unknown in md.derivatives:
         der = unknown.variable
@@ -166,3 +195,23 @@ def _starts(v: ModelVariable) -> list[float]:
         return [float(s) for s in str(v.start).split()]
     except ValueError:
         return []
+
+
+def lenient(path: Path, problems: list[str]) -> list[str]:
+    """fmpy's validation problems less those the standard's numbers do not depend on, each reported once as a
+    ModelDescriptionWarning naming the FMU and the variable: an Enumeration declared continuous (exchanged as
+    an integer all the same)."""
+    refused = []
+    for problem in problems:
+        match = _ENUM_CONTINUOUS.fullmatch(problem)
+        if match is None:
+            refused.append(problem)
+        else:
+            warn_once(path, match[1], f"{path.name}: variable {match[1]!r} is an Enumeration declared "
+                                      f"variability='continuous' (FMI: only Real/Float variables are "
+                                      f"continuous); accepted, its values are exchanged as integers")
+    return refused
+
+
+_ENUM_CONTINUOUS = re.compile(r'The variable "(.*)" \(line \d+\) is of type Enumeration and must have variability '
+                              r'!= "continuous"\.')

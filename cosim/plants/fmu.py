@@ -18,7 +18,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
-from fmpy.model_description import ModelDescription
 from fmpy.util import sha256_checksum
 
 from cosim.errors import OptionError, SimulationError, TerminationRequested, ValueRangeError
@@ -50,7 +49,8 @@ class FMUPlant:
     def __init__(self, path: str | os.PathLike, *, interface: Interface = "auto", rtol: float = 1e-8,
                  atol: float = 1e-10, start_values: Mapping[str, float] | None = None,
                  instance_name: str = "plant", max_step: float | None = None,
-                 logger: Logger | None = None, archive_limits: ArchiveLimits | None = None) -> None:
+                 logger: Logger | None = None, archive_limits: ArchiveLimits | None = None, validate: bool = True,
+                 allow_nonfinite: bool = False) -> None:
         """Open, check, extract and initialize the FMU at `path` (time 0, `start_values` applied).
 
         interface: "auto" takes ModelExchange when the FMU offers it (integrated here with CVODE at
@@ -60,27 +60,30 @@ class FMUPlant:
             given the FMU is instantiated with loggingOn. The last 20 messages are kept in `log` regardless.
         archive_limits: what the archive may unpack to (default: ArchiveLimits.from_env(), see
             cosim.plants.archive); a trusted large FMU may need higher ones.
+        validate: False skips fmpy's schema and model description validation (as FMPy's validate=False); the
+            checks the numbers depend on still run. allow_nonfinite: non-finite outputs are recorded as NaN
+            (counted in `nonfinite_steps`) instead of ending the run with a SimulationError.
         """
         _check_options(interface, rtol, atol, max_step)
         self.path = Path(path)
         names = check_archive(self.path, archive_limits)
-        self.model_description: ModelDescription = read_description(self.path)
-        md = self.model_description
+        md = self.model_description = read_description(self.path, validate)
         self.fmi_version: str = md.fmiVersion
         self.interface: str = choose_interface(self.path, md, interface)
         self.rtol, self.atol, self.max_step = float(rtol), float(atol), max_step
-        self.instance_name = instance_name
+        self.instance_name, self.validate, self.allow_nonfinite = instance_name, validate, allow_nonfinite
+        self.nonfinite_steps = 0  # steps after which an output was non-finite (recorded as NaN; allow_nonfinite)
         catalogue = self._catalogue = Catalogue(self.path.name, md)
         self.variables: Mapping[str, VariableInfo] = catalogue.variables
-        self.input_names, self.output_names = catalogue.input_names, catalogue.output_names
-        self.parameter_names = catalogue.parameter_names
-        self.fixed_parameter_names = catalogue.fixed_parameter_names
+        self.input_names, self.output_names, self.parameter_names, self.fixed_parameter_names = (
+            catalogue.input_names, catalogue.output_names, catalogue.parameter_names, catalogue.fixed_parameter_names)
         self._log = FMULog(logger)
         self._default_start = catalogue.checked(start_values or {}, "start")
         self._output_index: dict[tuple[str, ...], np.ndarray] = {}  # names -> positions in output_names
         self._y: np.ndarray | None = None      # all outputs as last read; None once anything may have changed
         self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
         self._inputs_set: dict[str, float] | None = None  # the last values set_inputs accepted (all held)
+        self._pristine: tuple | None = None  # (start values, start time) while the instance is as initialized
         workdir = WorkDir(prefix=f"fmu-{self.path.stem}-")  # removed on close, or after a crash by the next
         self._res = Resources(workdir)
         self._finalizer = weakref.finalize(self, self._res.release)
@@ -129,9 +132,8 @@ class FMUPlant:
     @cached_property
     def units(self) -> dict[str, str]:
         """Unit of each input, output, parameter and state that declares one (and of `time`), for figures."""
-        declared = variable_units(self.model_description)
-        names = (*self.input_names, *self.output_names, *self.parameter_names, *self.state_names, "time")
-        return {n: declared[n] for n in names if n in declared}
+        return self._catalogue.units((*self.input_names, *self.output_names, *self.parameter_names,
+                                      *self.state_names, "time"))
 
     @cached_property
     def sha256(self) -> str:
@@ -141,16 +143,20 @@ class FMUPlant:
     def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
         """Return to the initial state at `start_time` with the constructor's start values updated by these.
 
-        Reuses one instance (fmi*Reset) rather than re-instantiating (FMPy #343/#608); held inputs are dropped.
+        Reuses one instance (fmi*Reset) rather than re-instantiating (FMPy #343/#608), once it has run; a fresh
+        instance is never reset. Held inputs are dropped.
         """
         catalogue, stepper = self._catalogue, self._stepper
         values = {**self._default_start, **catalogue.checked(start_values or {}, "start")}
+        start = (values, float(start_time))
+        if start == self._pristine:  # nothing has run since the same initialization
+            return
         self._held.clear()
         self._inputs_set = None
         self._y = None
         stepper.restart(float(start_time))
         with stepper.failure("initialization"):
-            instance = self._res.instance_for_run(self._open_instance)
+            instance = self._res.instance_for_run(self._open_instance, used=self._pristine is None)
             instance.setup_experiment(stepper.tolerance, stepper.time)
             late = {n: v for n, v in values.items() if not catalogue.settable_before_initialization(n)}
             self._values.write({n: v for n, v in values.items() if n not in late})
@@ -160,6 +166,7 @@ class FMUPlant:
             stepper.initialize()
         variables = catalogue.model_variables
         self._held.update((n, v) for n, v in values.items() if variables[n].causality in ("input", "parameter"))
+        self._pristine = start
 
     def set_inputs(self, values: Mapping[str, float]) -> None:
         """Set inputs by name; they are held (ZOH) until changed. Unchanged values cost nothing.
@@ -188,7 +195,7 @@ class FMUPlant:
                         stepper.apply(lambda: self._values.write(changed),
                                       event=any(variables[n].variability != "continuous" for n in changed))
                 self._held.update(checked)
-                self._y = None
+                self._y = self._pristine = None
         self._inputs_set = dict(values)
 
     def set_parameters(self, values: Mapping[str, float]) -> None:
@@ -207,7 +214,7 @@ class FMUPlant:
         with stepper.failure("setting parameters " + ", ".join(changed)):
             stepper.apply(lambda: self._values.write(changed), event=True)
         self._held.update(changed)
-        self._y = None
+        self._y = self._pristine = None
 
     def advance(self, t_next: float) -> None:
         """Integrate (ME) or doStep (CS) from `self.time` to exactly `t_next`; then check the outputs.
@@ -224,7 +231,7 @@ class FMUPlant:
             raise stepper.terminated
         if t_next == stepper.time:
             return
-        self._y = None
+        self._y = self._pristine = None
         self._y = stepper.advance(t_next, self._all_outputs)
         self._check_outputs()
 
@@ -276,7 +283,7 @@ class FMUPlant:
 
         A CS rollback also restores the time at which the handle was taken.
         """
-        self._y = None
+        self._y = self._pristine = None
         self._stepper.set_state(x)
         if self._stepper.restores_inputs:  # the restored state carries its own inputs and parameters
             self._held.clear()
@@ -284,7 +291,7 @@ class FMUPlant:
 
     def add_to_state(self, w: np.ndarray) -> None:
         """Additive state disturbance x += w (ME only), ordered as `state_names`; CVODE is re-initialized."""
-        self._y = None
+        self._y = self._pristine = None
         self._stepper.add_to_state(w)
 
     def close(self) -> None:
@@ -306,14 +313,11 @@ class FMUPlant:
 
     def _check_outputs(self) -> None:
         """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
-        y = self._y
-        if y is None:
-            try:
-                y = self._values.batch(self.output_names, None).read()
-            except FMICallException as e:
-                raise self._stepper.fmi_error(e, "reading outputs") from e
+        y = self._y if self._y is not None else self._all_outputs()
         bad = _nonfinite(self.output_names, y)
-        if bad:
+        if bad and self.allow_nonfinite:  # recorded as missing values
+            y, self.nonfinite_steps = np.where(np.isfinite(y), y, np.nan), self.nonfinite_steps + 1
+        elif bad:
             raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
                                   f"{self._log.report()}")
         self._y = y

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import Callable, ClassVar, Mapping, NamedTuple, Sequence
@@ -16,7 +17,7 @@ import numpy as np
 import fmpy.fmi2
 import fmpy.fmi3
 from fmpy import calloc, free, platform
-from fmpy.fmi1 import FMICallException
+from fmpy.fmi1 import FMICallException, printLogMessage
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2LastSuccessfulTime, fmi2Terminated)
 from fmpy.fmi3 import FMU3Model, FMU3Slave
@@ -39,8 +40,8 @@ _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 
 
 class FMULog:
-    """Collects FMU log messages (FMI 2 and FMI 3 callback signatures), keeps the last LOG_LENGTH, and passes each
-    on to the user's logger and to any observer (`add_observer`; e.g. IsolatedPlant's worker forwarding them)."""
+    """Collects FMU log messages (the FMI 3 callback; FMI 2 through `_FMI2Logs`), keeps the last LOG_LENGTH, and
+    passes each on to the user's logger and to any observer (`add_observer`; e.g. IsolatedPlant's worker)."""
 
     def __init__(self, user: Logger | None) -> None:
         self.user = user
@@ -65,15 +66,40 @@ class FMULog:
         for observer in self._observers:
             observer(text)
 
-    def fmi2(self, component: object, instance_name: bytes, status: int, category: bytes, message: bytes) -> None:
-        self.add(status, category, message)
-
     def fmi3(self, environment: object, status: int, category: bytes, message: bytes) -> None:
         self.add(status, category, message)
 
     def report(self) -> str:
         """The kept messages as a suffix for error messages ('' when the FMU logged nothing)."""
         return "; FMU log:\n  " + "\n  ".join(self.messages) if self.messages else ""
+
+
+class _FMI2Logs:
+    """The FMULog of each FMI 2 instance by the componentEnvironment given at instantiation. fmpy's logger proxy
+    (which formats the variadic message in C) keeps ONE process-wide pointer to the last logger given to it, also
+    used by fmpy's own default callbacks: so every FMI 2 instance gets the same logger, alive as long as the
+    process, which passes each message to its instance's log (fmpy's printLogMessage for fmpy's instances)."""
+
+    def __init__(self) -> None:
+        self._logs: weakref.WeakValueDictionary[int, FMULog] = weakref.WeakValueDictionary()
+        self._next = 0
+
+    def key(self, log: FMULog) -> int:
+        self._next += 1
+        self._logs[self._next] = log
+        return self._next
+
+    def __call__(self, environment: int | None, instance_name: bytes, status: int, category: bytes,
+                 message: bytes) -> None:
+        log = self._logs.get(environment or 0)
+        if log is None:
+            printLogMessage(environment, instance_name, status, category, message)
+        else:
+            log.add(status, category, message)
+
+
+_FMI2_LOGS = _FMI2Logs()
+_FMI2_LOGGER = fmi2CallbackLoggerTYPE(_FMI2_LOGS)
 
 
 class StepOutcome(NamedTuple):
@@ -154,7 +180,8 @@ class FMI2Instance(Instance):
     @staticmethod
     def _instantiate(fmu: FMU, log: FMULog) -> None:
         callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(log.fmi2)
+        callbacks.logger = _FMI2_LOGGER
+        callbacks.componentEnvironment = _FMI2_LOGS.key(log)
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic message in C, as fmpy does
@@ -319,16 +346,22 @@ class Resources:
         """FMPy's object of the instance (None before instantiation and after release)."""
         return self.instance.fmu if self.instance is not None else None
 
-    def instance_for_run(self, open_instance: Callable[[], Instance]) -> Instance:
-        """The instance to initialize for a run: opened on first use, else reset (fmi*Reset)."""
-        if self.instance is None:
-            self.instance = open_instance()
-        else:
-            self.instance.fmu.reset()
+    def instance_for_run(self, open_instance: Callable[[], Instance], used: bool) -> Instance:
+        """The instance to initialize for a run. A used instance is reset (fmi*Reset), or opened anew where the
+        FMU refuses its reset; an unused one is never reset (some exporters' reset is faulty): opened anew."""
+        if self.instance is not None and used:
+            try:
+                self.instance.fmu.reset()
+                return self.instance
+            except FMICallException:
+                pass
+        self.free_instance()
+        self.instance = open_instance()
         return self.instance
 
-    def release(self) -> None:
-        """Free in dependency order; an FMU that refuses terminate (e.g. after an error) is still freed."""
+    def free_instance(self) -> None:
+        """Free in dependency order (CVODE, batches, FMU states, the instance); an FMU that refuses terminate
+        (e.g. after an error) is still freed."""
         if self.solver is not None:
             solver, self.solver = self.solver, None
             free_solver(solver)
@@ -342,6 +375,10 @@ class Resources:
             with contextlib.suppress(FMICallException):
                 fmu.terminate()
             fmu.freeInstance()
+
+    def release(self) -> None:
+        """Free the instance and remove the extracted files."""
+        self.free_instance()
         self.workdir.remove()
 
 

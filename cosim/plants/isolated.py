@@ -65,7 +65,8 @@ class IsolatedPlant:
         timeout: seconds any one call (opening included) may take before the worker is killed and the call
             raises SimulationError (None: wait forever). logger: receives every FMU log message, as with
             FMUPlant (it stays in this process; the worker forwards the messages).
-        Options are FMUPlant's (interface, rtol, atol, start_values, instance_name, max_step).
+        Options are FMUPlant's (interface, rtol, atol, start_values, instance_name, max_step, validate,
+        allow_nonfinite).
         """
         if timeout is not None and not timeout > 0:
             raise OptionError(f"timeout={timeout!r}; it must be a positive number of seconds or None")
@@ -129,6 +130,11 @@ class IsolatedPlant:
     def events(self) -> list[tuple[float, str]]:
         """The Model Exchange events the worker's plant met (see FMUPlant.events)."""
         return self._call("reading events", "getattr", "events")
+
+    @property
+    def nonfinite_steps(self) -> int:
+        """Steps after which an output was non-finite, recorded as NaN (FMUPlant's allow_nonfinite)."""
+        return self._call("reading nonfinite_steps", "getattr", "nonfinite_steps")
 
     @property
     def model_description(self) -> Any:
@@ -348,7 +354,8 @@ def _quit(code: int) -> None:
 def _static(plant: FMUPlant) -> dict[str, Any]:
     """The attributes the parent mirrors once: names, interface, options."""
     keys = ("input_names", "output_names", "parameter_names", "fixed_parameter_names", "state_names",
-            "interface", "fmi_version", "rtol", "atol", "max_step", "instance_name", "variables", "units")
+            "interface", "fmi_version", "rtol", "atol", "max_step", "instance_name", "variables", "units",
+            "validate", "allow_nonfinite")
     out = {k: getattr(plant, k) for k in keys}
     out["variables"] = dict(out["variables"])
     return out

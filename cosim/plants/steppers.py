@@ -233,12 +233,34 @@ class CoSimulationStepper(Stepper):
                  rtol: float, atol: float, max_step: float | None) -> None:
         super().__init__(res, log, catalogue, md, interface, rtol, atol, max_step)
         self.tolerance = rtol
+        self._grid: tuple[float, float, int] | None = None  # (origin, h, n): time is origin + n * h
+
+    def restart(self, start_time: float) -> None:
+        super().restart(start_time)
+        self._grid = None
+
+    def step_size(self, t_next: float) -> float:
+        """The communication step h to t_next: the same h at every step while the points lie on a grid
+        origin + n * h, as the master's sampling instants start + n * tick do (float-exactly: the same
+        operations), so an FMU that checks its fixed step sees it exactly; else t_next - time, written as
+        its shortest decimal when that lands on t_next exactly (0.1, not 0.09999999999999998)."""
+        t, grid = self.time, self._grid
+        if grid is not None:
+            origin, h, n = grid
+            if origin + (n + 1) * h == t_next:
+                self._grid = (origin, h, n + 1)
+                return h
+        h = float(f"{t_next - t:.12g}")
+        if t + h != t_next:
+            h = t_next - t
+        self._grid = (t, h, 1)
+        return h
 
     def _step(self, t_next: float, outputs: Outputs) -> None:
         """One doStep over [time, t_next]; a refusal or an early return is a SimulationError, a termination
         request is kept for `advance`."""
         instance, t = self._res.instance, self.time
-        h = t_next - t
+        h = self.step_size(t_next)
         where = f"doStep(t={t!r}, h={h!r})"
         try:
             outcome = instance.do_step(t, h)
@@ -268,7 +290,7 @@ class CoSimulationStepper(Stepper):
                              f"plant's get_state returned (got {type(x).__name__})")
         with self.failure("setFMUState"):
             self._res.fmu.setFMUState(x)
-        self.time = saved_time
+        self.time, self._grid = saved_time, None
 
     def add_to_state(self, w: np.ndarray) -> None:
         raise CosimError(f"add_to_state needs a Model Exchange FMU; {self.name} runs as Co-Simulation, "

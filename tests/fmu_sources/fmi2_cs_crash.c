@@ -1,10 +1,15 @@
-/* A tiny FMI 2.0 Co-Simulation FMU that dies of a real segmentation fault, for the IsolatedPlant tests.
+/* A tiny FMI 2.0 Co-Simulation FMU that dies of a real segmentation fault, for the IsolatedPlant tests, and
+ * has the importer faults of real FMUs on request, for the importer tests (fmu_factory.faults_cs_fmu).
  *   x' = u (explicit Euler inside doStep, exact for constant u), output x;
  *   doStep from a time t >= crash_time (fixed parameter, default 5) first logs "crashing at t = ..." and then
  *   writes through a NULL pointer the compiler cannot see (so it is a SIGSEGV, not a compile-time trap);
  *   doStep from a time t >= stop_time (fixed parameter, default 1e300) asks to terminate: fmi2Discard, with
  *   fmi2Terminated true and fmi2LastSuccessfulTime t.
- * Value references: 0 x (output), 1 u (input), 2 crash_time, 3 stop_time (parameters).
+ *   y = 1 / (time - pole) (output; pole a fixed parameter, default 1e300): infinite at t = pole;
+ *   fixed_step > 0 (fixed parameter, default 0): doStep refuses (fmi2Error) any h other than fixed_step exactly;
+ *   reset_fault (fixed parameter): 1: fmi2Reset corrupts x (leaves it at 42), 2: fmi2Reset fails (fmi2Error).
+ * Value references: 0 x (output), 1 u (input), 2 crash_time, 3 stop_time (parameters), 4 y (output),
+ * 5 fixed_step, 6 reset_fault, 7 pole (parameters).
  * canGetAndSetFMUstate="false".
  */
 #include <stdlib.h>
@@ -13,7 +18,7 @@
 #include "fmi2Functions.h"
 
 typedef struct {
-    double time, x, u, crash_time, stop_time;
+    double time, x, u, crash_time, stop_time, fixed_step, reset_fault, pole;
     int terminated;
     volatile int *nowhere;   /* NULL, set at run time */
     fmi2CallbackFunctions cb;
@@ -21,10 +26,10 @@ typedef struct {
 } Model;
 
 #define M ((Model *)c)
-enum { VR_X = 0, VR_U, VR_CRASH_TIME, VR_STOP_TIME, NR };
+enum { VR_X = 0, VR_U, VR_CRASH_TIME, VR_STOP_TIME, VR_Y, VR_FIXED_STEP, VR_RESET_FAULT, VR_POLE, NR };
 
 static void start(Model *m) { m->time = 0; m->x = 0; m->u = 1; m->crash_time = 5; m->stop_time = 1e300; m->terminated = 0;
-                              m->nowhere = NULL; }
+                              m->nowhere = NULL; m->fixed_step = 0; m->reset_fault = 0; m->pole = 1e300; }
 
 static fmi2Status bad_vr(fmi2Component c, fmi2ValueReference vr) {
     M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Error, "logStatusError",
@@ -57,7 +62,16 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDef, fmi2Real tol
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) { (void)c; return fmi2OK; }
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) { (void)c; return fmi2OK; }
 fmi2Status fmi2Terminate(fmi2Component c) { (void)c; return fmi2OK; }
-fmi2Status fmi2Reset(fmi2Component c) { start(M); return fmi2OK; }
+fmi2Status fmi2Reset(fmi2Component c) {
+    if (M->reset_fault == 2) {
+        M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Error, "logStatusError", "fmi2Reset is not supported");
+        return fmi2Error;
+    }
+    int corrupt = M->reset_fault == 1;
+    start(M);
+    if (corrupt) M->x = 42;
+    return fmi2OK;
+}
 
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real v[]) {
     for (size_t k = 0; k < n; k++) {
@@ -66,6 +80,10 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
             case VR_U: v[k] = M->u; break;
             case VR_CRASH_TIME: v[k] = M->crash_time; break;
             case VR_STOP_TIME: v[k] = M->stop_time; break;
+            case VR_Y: v[k] = 1.0 / (M->time - M->pole); break;
+            case VR_FIXED_STEP: v[k] = M->fixed_step; break;
+            case VR_RESET_FAULT: v[k] = M->reset_fault; break;
+            case VR_POLE: v[k] = M->pole; break;
             default: return bad_vr(c, vr[k]);
         }
     }
@@ -78,6 +96,9 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
             case VR_U: M->u = v[k]; break;
             case VR_CRASH_TIME: M->crash_time = v[k]; break;
             case VR_STOP_TIME: M->stop_time = v[k]; break;
+            case VR_FIXED_STEP: M->fixed_step = v[k]; break;
+            case VR_RESET_FAULT: M->reset_fault = v[k]; break;
+            case VR_POLE: M->pole = v[k]; break;
             default: return bad_vr(c, vr[k]);
         }
     }
@@ -133,6 +154,11 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
     if (t >= M->crash_time) {
         M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Warning, "logAll", "crashing at t = %g", t);
         *M->nowhere = 1;   /* SIGSEGV */
+    }
+    if (M->fixed_step > 0 && h != M->fixed_step) {
+        M->cb.logger(M->cb.componentEnvironment, M->name, fmi2Error, "logStatusError",
+                     "communication step h = %.17g, but this FMU runs only at its fixed step %.17g", h, M->fixed_step);
+        return fmi2Error;
     }
     if (t >= M->stop_time) {
         M->terminated = 1;
