@@ -82,6 +82,7 @@ class IsolatedPlant:
         # the worker extracts the FMU under a folder of ours, removed here even when the worker could not
         self._workdir = WorkDir(prefix=f"isolated-{self.path.stem}-")
         self._tempdir = str(self._workdir.path)
+        self._rows = _SampledRows(self._workdir.path / "sampled-rows.f64")  # advance_sampled's rows, shared
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(child, str(self.path), options, logger is not None,
@@ -170,6 +171,30 @@ class IsolatedPlant:
         self._y = None
         self._y = self._call(f"advance(t_next={t_next!r})", "advance", t_next)
 
+    def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
+        """`advance` to each of `times`, all outputs after each into the rows of `outputs`, in one round trip (the
+        master's open-loop path). The worker writes each row and the count done into a file both map
+        (`_SampledRows`), so the rows before an error, or before the worker died, are kept (`samples_done`)."""
+        self._y = None
+        times = np.asarray(times, dtype=float)
+        rows = self._rows.shape(times, len(self.output_names))
+        what = f"advance_sampled(to t={float(times[-1])!r})" if times.size else "advance_sampled"
+        try:
+            error = self._call(what, "advance_sampled", times, str(rows.path), rows.n_values)
+        except BaseException as e:
+            e.samples_done = rows.done()
+            outputs[:e.samples_done] = rows.values[:e.samples_done]
+            raise
+        finally:
+            rows.times = None
+        done = rows.done()
+        outputs[:done] = rows.values[:done]
+        if error is not None:
+            error.samples_done = done
+            raise error
+        if done:
+            self._y = outputs[done - 1].copy()
+
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """Outputs by name (all when None); after `advance` answered here, without asking the worker."""
         y = self._y
@@ -252,6 +277,7 @@ class IsolatedPlant:
     def _lost(self, what: str, why: str | None) -> SimulationError:
         """The error for a worker that died (or hung), after making sure it is gone; closes the plant."""
         pid = self._proc.pid
+        self.time = self._rows.time_reached(self.time)
         if why is None:
             self._proc.join(CLOSE_TIMEOUT)
             why = _cause_of_death(self._proc.exitcode)
@@ -267,6 +293,43 @@ class IsolatedPlant:
             self._proc.kill()
         self._proc.join(CLOSE_TIMEOUT)
         self._finalizer()
+
+
+class _SampledRows:
+    """The rows of one advance_sampled call in a file that the parent and the worker both map: value 0 counts
+    the rows done, then the rows; the times of the call, to tell the time reached. In the worker's folder,
+    which is removed with it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.n_values = 0
+        self.times: np.ndarray | None = None  # of the call in progress
+        self.values = np.empty((0, 0))
+        self._map: np.ndarray | None = None
+
+    def shape(self, times: np.ndarray, ny: int) -> _SampledRows:
+        """Ready for a row of ny values at each of `times` (the file grown when it must be), the count at 0."""
+        self.times, n = times, len(times)
+        self.n_values = 1 + n * ny
+        if self._map is None or self._map.size < self.n_values:
+            self._map = np.memmap(self.path, dtype=float, mode="w+", shape=(self.n_values,))
+        self._map[0] = 0.0
+        self.values = self._map[1:self.n_values].reshape(n, ny)
+        return self
+
+    def done(self) -> int:
+        return int(self._map[0]) if self._map is not None else 0
+
+    def time_reached(self, time: float) -> float:
+        """The time of the last row done while a call is in progress (else `time`)."""
+        done = self.done() if self.times is not None else 0
+        return float(self.times[done - 1]) if done else time
+
+
+def _worker_rows(path: Path, n_values: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """The worker's view of `_SampledRows`: (count, rows)."""
+    values = np.memmap(path, dtype=float, mode="r+", shape=(n_values,))
+    return values[:1], values[1:].reshape(-1, ny)
 
 
 def _cause_of_death(exitcode: int | None) -> str:
@@ -365,6 +428,17 @@ def _dispatch(plant: FMUPlant, states: dict[int, Any], method: str, args: tuple)
     if method == "advance":
         plant.advance(*args)
         return plant.get_outputs()
+    if method == "advance_sampled":  # FMUPlant.advance_sampled, each row and the count in the shared file
+        times, path, n_values = args
+        count, rows = _worker_rows(Path(path), n_values, len(plant.output_names))
+        try:
+            for i, t in enumerate(times.tolist()):
+                plant.advance(t)
+                rows[i] = plant.get_outputs()
+                count[0] = i + 1
+        except Exception as e:  # the rows before it are kept; the parent sets samples_done
+            return _portable(e)
+        return None
     if method == "get_state":
         x = plant.get_state()
         if isinstance(x, np.ndarray):
