@@ -75,3 +75,70 @@ class Timing:
             return 0
         tau = self.latency if self.latency is not None else wall_seconds / self.time_unit
         return min(math.ceil(tau / tick - 1e-9), substeps)
+
+    def part(self, tick: float, substeps: int, sample_time: float, lookahead: int = 1) -> "IdealTiming":
+        """The run's timing part for this mode: `tick` and `sample_time` in model time, `lookahead` the
+        background controller's M (1 without one)."""
+        parts = {"ideal": IdealTiming, "delayed": DelayedTiming, "advanced-step": AdvancedStepTiming}
+        return parts[self.mode](self, tick, substeps, sample_time, lookahead)
+
+
+class IdealTiming:
+    """u_k applied at t_k, no clock: no deadline, and a background call gets no budget."""
+
+    real_time = False
+
+    def __init__(self, timing: Timing, tick: float, substeps: int, sample_time: float, lookahead: int) -> None:
+        self.timing, self.tick, self.substeps, self.lookahead = timing, tick, substeps, lookahead
+        self.wall_sample = sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
+
+    def delay(self, k: int, latency: float) -> int:
+        """Ticks from t_k until u_k is applied, for an online call of `latency` wall seconds."""
+        return 0
+
+    def budget(self, k: int, latency: float, final: bool) -> float | None:
+        """Wall seconds step k's background call may take (None: no deadline to meet)."""
+        return None
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        """Whether step k met its deadline (None: no clock, not recorded)."""
+        return None
+
+
+class DelayedTiming(IdealTiming):
+    """u_k applied at t_k + tau_k (u_0 at t_0); the online call, and the background call of a controller with
+    one, are due at t_{k+1} (t_{k+M})."""
+
+    real_time = True
+
+    def delay(self, k: int, latency: float) -> int:
+        return self.timing.delay_ticks(latency, self.tick, self.substeps) if k else 0
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        if background_time is None:
+            return latency <= self.wall_sample
+        return final or background_time <= self.lookahead * self.wall_sample - latency
+
+
+class AdvancedStepTiming(DelayedTiming):
+    """As delayed, and each background call (but the final) gets a budget to its deadline t_{k+M}: it starts
+    when the online call is done and the processor's previous background call (step k - M, due at t_k) has
+    finished; a call past its budget is dropped and its overrun taken from the next on its processor."""
+
+    def __init__(self, timing: Timing, tick: float, substeps: int, sample_time: float, lookahead: int) -> None:
+        super().__init__(timing, tick, substeps, sample_time, lookahead)
+        self.overrun = [0.0] * lookahead  # [s] past its deadline that the last background of each processor ran
+
+    def budget(self, k: int, latency: float, final: bool) -> float | None:
+        if final:  # the final call has no deadline
+            return None
+        return self.lookahead * self.wall_sample - max(latency, self.overrun[k % self.lookahead])
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        if budget is None or background_time is None:
+            return super().deadline(k, latency, background_time, budget, final)
+        self.overrun[k % self.lookahead] = max(0.0, background_time - budget)
+        return background_time <= budget

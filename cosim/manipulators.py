@@ -1,0 +1,119 @@
+"""Manipulators: parts of a run that change variables at the sampling instants (libcosim's term).
+
+One interface (`Manipulator`), three hooks at the instants the run loop has, in this order at each t_k:
+`measure` (the measurement y_k before the controller reads it), `apply` (the inputs about to be applied from
+t_k, and anything else set then, e.g. parameters), `advanced` (the plant after the sample's advance, at
+t_{k+1}). `columns` are its recorded per-step values (Result.disturbances, CSV columns), `added_inputs` the
+inputs it sets that the controller does not (recorded as u:NAME). `Manipulation` is a base that does nothing,
+so a part overrides only its hook. The disturbances of a `cosim.disturbances.Realization` are three of them.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from cosim.disturbances import Realization
+from cosim.plants.base import Plant
+
+
+@runtime_checkable
+class Manipulator(Protocol):
+    """Changes variables at t_k (module docstring)."""
+
+    columns: Mapping[str, np.ndarray]
+    added_inputs: tuple[str, ...]
+
+    def measure(self, k: int, y: np.ndarray) -> np.ndarray:
+        """The measurement the controller sees at t_k (in `controller.measurement_names` order)."""
+
+    def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        """Change `inputs` (by name, applied from t_k) in place; set what else changes at t_k on `plant`."""
+
+    def advanced(self, k: int, plant: Plant) -> None:
+        """Change the plant after its advance to t_{k+1}."""
+
+
+class Manipulation:
+    """A manipulator that changes nothing: subclass it and override the hooks you need."""
+
+    columns: Mapping[str, np.ndarray] = {}
+    added_inputs: tuple[str, ...] = ()
+
+    def measure(self, k: int, y: np.ndarray) -> np.ndarray:
+        return y
+
+    def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        """Nothing applied."""
+
+    def advanced(self, k: int, plant: Plant) -> None:
+        """Nothing changed."""
+
+
+class StateDisturbance(Manipulation):
+    """x_{k+1} = f(x_k, u_k) + w_k: adds w_k to the named states after each sample's advance (columns w:NAME)."""
+
+    def __init__(self, states: Mapping[str, np.ndarray], state_names: tuple[str, ...]) -> None:
+        self.columns = {f"w:{n}": w for n, w in states.items()}
+        self._states = [(state_names.index(n), w) for n, w in states.items()]
+
+    def advanced(self, k: int, plant: Plant) -> None:
+        x = plant.get_state()
+        for i, w in self._states:
+            x[i] += w[k]
+        plant.set_state(x)
+
+
+class InputDisturbance(Manipulation):
+    """Noise on inputs held over each sample: added to the controller's value (columns d:NAME) or, for an input
+    the controller does not set, the value itself (recorded as u:NAME)."""
+
+    def __init__(self, inputs: Mapping[str, np.ndarray], additive: tuple[str, ...]) -> None:
+        self._additive = [(n, inputs[n]) for n in additive]
+        self._replacing = [(n, w) for n, w in inputs.items() if n not in additive]
+        self.columns = {f"d:{n}": w for n, w in self._additive}
+        self.added_inputs = tuple(n for n, _ in self._replacing)
+
+    def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        for n, w in self._additive:
+            inputs[n] += float(w[k])
+        for n, w in self._replacing:
+            inputs[n] = float(w[k])
+
+    def schedule(self, table: np.ndarray, names: tuple[str, ...]) -> None:
+        """The same on a whole open-loop schedule (rows k = 0.., columns `names`), in place."""
+        n = len(table)
+        for name, w in self._additive:
+            table[:, names.index(name)] += w[:n]
+        for name, w in self._replacing:
+            table[:, names.index(name)] = w[:n]
+
+
+class ParameterDisturbance(Manipulation):
+    """Sets tunable parameters to their trajectory's value at each t_k (columns p:NAME)."""
+
+    def __init__(self, parameters: Mapping[str, np.ndarray]) -> None:
+        self.columns = {f"p:{n}": v for n, v in parameters.items()}
+        self._parameters = list(parameters.items())
+
+    def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        plant.set_parameters({n: float(v[k]) for n, v in self._parameters})
+
+
+def hooks(manipulators: Sequence[Manipulator], name: str) -> list[Callable[..., Any]]:
+    """The bound `name` hooks of `manipulators`, leaving out those a Manipulation subclass does not override
+    (so the run loop calls no empty hook per step)."""
+    default = getattr(Manipulation, name)
+    return [getattr(m, name) for m in manipulators if getattr(type(m), name, None) is not default]
+
+
+def disturbance_manipulators(w: Realization, plant: Plant) -> list[Manipulation]:
+    """The manipulators of a realization, in the order of its recorded columns (w:, d:, p:); none if empty."""
+    parts: list[Manipulation] = []
+    if w.states:
+        parts.append(StateDisturbance(w.states, tuple(plant.state_names)))
+    if w.inputs:
+        parts.append(InputDisturbance(w.inputs, w.additive_inputs))
+    if w.parameters:
+        parts.append(ParameterDisturbance(w.parameters))
+    return parts

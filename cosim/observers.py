@@ -1,0 +1,65 @@
+"""Observers: parts of a run that see every completed sample and the run's end, and change nothing.
+
+One interface (`Observer`): `observe(k0, k1, tables)` after samples k0..k1-1 are done (one sample per call in
+the per-sample loop, a block in the open-loop path), reading them from the run's tables (cosim.record), and
+`finish(result, error)` once. The master's own are `ResultFiles` (CSV rows as the run goes, then NPZ and
+manifest) and `ProgressReport` (the progress callback or bar); a user passes theirs to `run_closed_loop`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol, runtime_checkable
+
+from cosim.errors import TerminationRequested
+from cosim.record import RunTables
+from cosim.results import Result, ResultWriter
+
+
+@runtime_checkable
+class Observer(Protocol):
+    """Sees the samples as they complete; must not change the tables."""
+
+    def observe(self, k0: int, k1: int, tables: RunTables) -> None:
+        """Samples k0..k1-1 are done: `tables.time[k]`, `.outputs[k]` (at t_k), `.inputs[k]` (on [t_k, t_k+1)),
+        `.disturbance_columns[j][k]`, `.diagnostics_at(k)` hold them."""
+
+    def finish(self, result: Result, error: BaseException | None) -> None:
+        """The run ended: completed, `TerminationRequested` (the FMU ended it) or another error."""
+
+
+class ResultFiles:
+    """The run folder (cosim.results.ResultWriter): a CSV row per sample as it completes, the last instant's
+    outputs at the end (unless a failure interrupted the run), then NPZ and manifest."""
+
+    def __init__(self, out_dir: str | Path, manifest: Mapping[str, Any]) -> None:
+        self.writer = ResultWriter(out_dir, manifest)
+
+    def observe(self, k0: int, k1: int, tables: RunTables) -> None:
+        time, outputs, inputs, columns = tables.time, tables.outputs, tables.inputs, tables.disturbance_columns
+        output_names = tables.output_names
+        input_names = [f"u:{n}" for n in tables.input_names]
+        write_row = self.writer.write_row
+        for k in range(k0, k1):
+            write_row({"time": time[k], **dict(zip(output_names, outputs[k].tolist())),
+                       **dict(zip(input_names, inputs[k].tolist())),
+                       **{n: c[k] for n, c in zip(tables.disturbance_names, columns)},
+                       **tables.diagnostics_at(k)})
+
+    def finish(self, result: Result, error: BaseException | None) -> None:
+        if (error is None or isinstance(error, TerminationRequested)) and len(result.time) > len(result.inputs):
+            self.writer.write_row({"time": float(result.time[-1]),
+                                   **dict(zip(result.output_names, result.outputs[-1].tolist()))})
+        self.writer.finish(result, error)
+
+
+class ProgressReport:
+    """Calls `progress(done, n_steps)` after every sample or block (cosim.progress.closed_loop_progress)."""
+
+    def __init__(self, progress: Callable[[int, int], None], n_steps: int) -> None:
+        self.progress, self.n_steps = progress, n_steps
+
+    def observe(self, k0: int, k1: int, tables: RunTables) -> None:
+        self.progress(k1, self.n_steps)
+
+    def finish(self, result: Result, error: BaseException | None) -> None:
+        """Nothing to close: the callback's owner closes its bar."""
