@@ -2,6 +2,10 @@
 
 Time is an integer count of ticks (t_n = t_start + n * tick, no float drift). The master knows nothing
 of MPC: any object with `input_names`, `measurement_names`, `reset()` and `control(k, t, y)` will do.
+`run_closed_loop` assembles a run from parts, as libcosim's execution is cut (docs/master.md): the run loop
+(cosim.execution), an algorithm that steps the plant (cosim.algorithms), the timing mode's part (cosim.timing),
+manipulators that change variables at t_k (cosim.manipulators) and observers that see every sample
+(cosim.observers), over the run's tables (cosim.record).
 """
 from __future__ import annotations
 
@@ -237,11 +241,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
                 start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
     part = timing.part(timebase.tick, substeps, timebase.sample_time, getattr(controller, "lookahead", 1))
-    tables = RunTables(n_steps, plant.output_names,
-                       tuple(controller.input_names) + tuple(n for m in parts for n in m.added_inputs),
-                       {name: column for m in parts for name, column in m.columns.items()},
-                       ("online_latency", "applied_delay", "plant_time")
-                       + (("background_time", "background_budget") if background else ()), part.real_time, meta)
+    tables = _tables(plant, controller, n_steps, parts, background, part.real_time, meta)
     watchers = ([ResultFiles(out_dir, meta)] if out_dir is not None else []) \
         + ([ProgressReport(progress, n_steps)] if progress else []) + list(observers)
     execution = Execution(plant, controller, tables, start=timebase.start_time, tick=timebase.tick,
@@ -250,6 +250,17 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     blocks = (isinstance(controller, OpenLoop) and isinstance(plant, SampledPlant) and timing.mode == "ideal"
               and not background and substeps == 1 and all(hasattr(m, "schedule") for m in parts))
     return _execute(execution.run_blocks if blocks else execution.run_samples, tables, watchers)
+
+
+def _tables(plant: Plant, controller: Controller, n_steps: int, manipulators: Sequence[Manipulator],
+            background: bool, real_time: bool, manifest: dict[str, Any]) -> RunTables:
+    """The run's tables: the controller's inputs then the manipulators' own, their recorded columns, and the
+    timing columns (background ones for a BackgroundController, deadline_met unless ideal)."""
+    return RunTables(n_steps, plant.output_names,
+                     tuple(controller.input_names) + tuple(n for m in manipulators for n in m.added_inputs),
+                     {name: column for m in manipulators for name, column in m.columns.items()},
+                     ("online_latency", "applied_delay", "plant_time")
+                     + (("background_time", "background_budget") if background else ()), real_time, manifest)
 
 
 def _prepare(plant: Plant, controller: BackgroundController, t_0: float) -> float:

@@ -5,7 +5,8 @@ the controller's call (or a fixed latency), rounded up to the master's tick, u_{
 `advanced-step`: as `delayed` for the online call, plus a background call after u_k is applied whose result
 is dropped when it is not ready by t_{k+1} (the deadline); a call that ran past its deadline delays the next
 one, which gets the rest of its own sample as its budget. The first input, u_0, is applied at t_0 in every mode:
-the first solve is made before the plant starts (docs/advanced_step.md).
+the first solve is made before the plant starts (docs/advanced_step.md). `Timing` names the mode; `Timing.part`
+gives the run loop (cosim.execution) the mode's part: IdealTiming, DelayedTiming or AdvancedStepTiming.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ class BackgroundController(Protocol):
     seconds left to the deadline (None without a clock: ideal timing, or final), which a controller may use to
     stop its work in time. `drop_background()`: the last background result came after its deadline and must not
     be used. An optional `lookahead` M (default 1) moves that deadline to t_{k+M}: the result of the call after
-    u_k gives u_{k+M}. A late call also takes time from the next one on its processor (cosim.master).
+    u_k gives u_{k+M}. A late call also takes time from the next one on its processor (AdvancedStepTiming).
     """
 
     def prepare(self, t: float, y: Any) -> None: ...
