@@ -68,12 +68,11 @@ class Execution:
             for change in changes:
                 change(k, plant)
             plant_time = perf_counter() - t1
-            background_diag, met = background(k, t_k, latency) if background else \
-                (None, timing.deadline(k, latency, None, None, False))
+            background_diag, met = background(k, t_k, latency) if background else (None, None)
             applied[k] = [inputs[n] for n in applied_names]
             latencies[k], delays[k], plant_times[k] = latency, delay * tick, plant_time
-            if deadline_met is not None:
-                deadline_met[k] = bool(met)
+            if deadline_met is not None:  # a clock: the online call's deadline, or the background call's
+                deadline_met[k] = bool(met if background else timing.deadline(k, latency, None, None, False))
             tables.done = k + 1
             if diag:
                 add_diagnostics(diag, k)

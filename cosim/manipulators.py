@@ -9,6 +9,7 @@ so a part overrides only its hook. The disturbances of a `cosim.disturbances.Rea
 """
 from __future__ import annotations
 
+from types import MappingProxyType
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -37,7 +38,7 @@ class Manipulator(Protocol):
 class Manipulation:
     """A manipulator that changes nothing: subclass it and override the hooks you need."""
 
-    columns: Mapping[str, np.ndarray] = {}
+    columns: Mapping[str, np.ndarray] = MappingProxyType({})  # read-only: a subclass assigns its own
     added_inputs: tuple[str, ...] = ()
 
     def measure(self, k: int, y: np.ndarray) -> np.ndarray:
