@@ -23,7 +23,8 @@ from cosim.timing import IdealTiming
 
 
 class Execution:
-    """One run of `controller` on `plant` for `n_steps` samples (module docstring); `run_samples()` or `run_blocks()` fills `tables`."""
+    """One run of `controller` on `plant` over the samples of `tables` (module docstring): `run_samples()` or
+    `run_blocks()` fills them."""
 
     def __init__(self, plant: Plant, controller: Any, tables: RunTables, *, start: float, tick: float,
                  substeps: int, timing: IdealTiming, background: bool, manipulators: Sequence[Manipulator],
