@@ -42,6 +42,7 @@ class Manipulation:
     added_inputs: tuple[str, ...] = ()
 
     def measure(self, k: int, y: np.ndarray) -> np.ndarray:
+        """y_k unchanged."""
         return y
 
     def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
@@ -59,6 +60,7 @@ class StateDisturbance(Manipulation):
         self._states = [(state_names.index(n), w) for n, w in states.items()]
 
     def advanced(self, k: int, plant: Plant) -> None:
+        """x_{k+1} += w_k on the named states."""
         x = plant.get_state()
         for i, w in self._states:
             x[i] += w[k]
@@ -76,6 +78,7 @@ class InputDisturbance(Manipulation):
         self.added_inputs = tuple(n for n, _ in self._replacing)
 
     def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        """Add w_k to the controller's inputs, set the others to their drawn values."""
         for n, w in self._additive:
             inputs[n] += float(w[k])
         for n, w in self._replacing:
@@ -98,6 +101,7 @@ class ParameterDisturbance(Manipulation):
         self._parameters = list(parameters.items())
 
     def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
+        """Set each parameter to its value at t_k (before the plant advances)."""
         plant.set_parameters({n: float(v[k]) for n, v in self._parameters})
 
 

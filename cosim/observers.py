@@ -35,6 +35,7 @@ class ResultFiles:
         self.writer = ResultWriter(out_dir, manifest)
 
     def observe(self, k0: int, k1: int, tables: RunTables) -> None:
+        """A CSV row per sample: time, outputs, u:NAME inputs, disturbance columns, diagnostics, timing."""
         time, outputs, inputs, columns = tables.time, tables.outputs, tables.inputs, tables.disturbance_columns
         output_names = tables.output_names
         input_names = [f"u:{n}" for n in tables.input_names]
@@ -46,6 +47,7 @@ class ResultFiles:
                        **tables.diagnostics_at(k)})
 
     def finish(self, result: Result, error: BaseException | None) -> None:
+        """The last instant's row, then NPZ and manifest moved into the run folder (ResultWriter.finish)."""
         if (error is None or isinstance(error, TerminationRequested)) and len(result.time) > len(result.inputs):
             self.writer.write_row({"time": float(result.time[-1]),
                                    **dict(zip(result.output_names, result.outputs[-1].tolist()))})
@@ -59,6 +61,7 @@ class ProgressReport:
         self.progress, self.n_steps = progress, n_steps
 
     def observe(self, k0: int, k1: int, tables: RunTables) -> None:
+        """Report k1 of n_steps done."""
         self.progress(k1, self.n_steps)
 
     def finish(self, result: Result, error: BaseException | None) -> None:

@@ -114,10 +114,12 @@ class DelayedTiming(IdealTiming):
     real_time = True
 
     def delay(self, k: int, latency: float) -> int:
+        """Timing.delay_ticks of the call's latency; 0 for u_0 (its solve is made before t_0)."""
         return self.timing.delay_ticks(latency, self.tick, self.substeps) if k else 0
 
     def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
                  final: bool) -> bool | None:
+        """The online call within its sample; a background call within M samples less the online call."""
         if background_time is None:
             return latency <= self.wall_sample
         return final or background_time <= self.lookahead * self.wall_sample - latency
@@ -133,12 +135,14 @@ class AdvancedStepTiming(DelayedTiming):
         self.overrun = [0.0] * lookahead  # [s] past its deadline that the last background of each processor ran
 
     def budget(self, k: int, latency: float, final: bool) -> float | None:
+        """M wall samples less the later of the online call's end and the processor's overrun (class docstring)."""
         if final:  # the final call has no deadline
             return None
         return self.lookahead * self.wall_sample - max(latency, self.overrun[k % self.lookahead])
 
     def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
                  final: bool) -> bool | None:
+        """The background call within its budget; its overrun is kept for the next call on its processor."""
         if budget is None or background_time is None:
             return super().deadline(k, latency, background_time, budget, final)
         self.overrun[k % self.lookahead] = max(0.0, background_time - budget)
