@@ -5,7 +5,8 @@ the controller's call (or a fixed latency), rounded up to the master's tick, u_{
 `advanced-step`: as `delayed` for the online call, plus a background call after u_k is applied whose result
 is dropped when it is not ready by t_{k+1} (the deadline); a call that ran past its deadline delays the next
 one, which gets the rest of its own sample as its budget. The first input, u_0, is applied at t_0 in every mode:
-the first solve is made before the plant starts (docs/advanced_step.md).
+the first solve is made before the plant starts (docs/advanced_step.md). `Timing` names the mode; `Timing.part`
+gives the run loop (cosim.execution) the mode's part: IdealTiming, DelayedTiming or AdvancedStepTiming.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ class BackgroundController(Protocol):
     seconds left to the deadline (None without a clock: ideal timing, or final), which a controller may use to
     stop its work in time. `drop_background()`: the last background result came after its deadline and must not
     be used. An optional `lookahead` M (default 1) moves that deadline to t_{k+M}: the result of the call after
-    u_k gives u_{k+M}. A late call also takes time from the next one on its processor (cosim.master).
+    u_k gives u_{k+M}. A late call also takes time from the next one on its processor (AdvancedStepTiming).
     """
 
     def prepare(self, t: float, y: Any) -> None: ...
@@ -75,3 +76,74 @@ class Timing:
             return 0
         tau = self.latency if self.latency is not None else wall_seconds / self.time_unit
         return min(math.ceil(tau / tick - 1e-9), substeps)
+
+    def part(self, tick: float, substeps: int, sample_time: float, lookahead: int = 1) -> "IdealTiming":
+        """The run's timing part for this mode: `tick` and `sample_time` in model time, `lookahead` the
+        background controller's M (1 without one)."""
+        parts = {"ideal": IdealTiming, "delayed": DelayedTiming, "advanced-step": AdvancedStepTiming}
+        return parts[self.mode](self, tick, substeps, sample_time, lookahead)
+
+
+class IdealTiming:
+    """u_k applied at t_k, no clock: no deadline, and a background call gets no budget."""
+
+    real_time = False
+
+    def __init__(self, timing: Timing, tick: float, substeps: int, sample_time: float, lookahead: int) -> None:
+        self.timing, self.tick, self.substeps, self.lookahead = timing, tick, substeps, lookahead
+        self.wall_sample = sample_time * timing.time_unit  # [s] from t_k to t_k+1 on the wall clock
+
+    def delay(self, k: int, latency: float) -> int:
+        """Ticks from t_k until u_k is applied, for an online call of `latency` wall seconds."""
+        return 0
+
+    def budget(self, k: int, latency: float, final: bool) -> float | None:
+        """Wall seconds step k's background call may take (None: no deadline to meet)."""
+        return None
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        """Whether step k met its deadline (None: no clock, not recorded)."""
+        return None
+
+
+class DelayedTiming(IdealTiming):
+    """u_k applied at t_k + tau_k (u_0 at t_0); the online call, and the background call of a controller with
+    one, are due at t_{k+1} (t_{k+M})."""
+
+    real_time = True
+
+    def delay(self, k: int, latency: float) -> int:
+        """Timing.delay_ticks of the call's latency; 0 for u_0 (its solve is made before t_0)."""
+        return self.timing.delay_ticks(latency, self.tick, self.substeps) if k else 0
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        """The online call within its sample; a background call within M samples less the online call."""
+        if background_time is None:
+            return latency <= self.wall_sample
+        return final or background_time <= self.lookahead * self.wall_sample - latency
+
+
+class AdvancedStepTiming(DelayedTiming):
+    """As delayed, and each background call (but the final) gets a budget to its deadline t_{k+M}: it starts
+    when the online call is done and the processor's previous background call (step k - M, due at t_k) has
+    finished; a call past its budget is dropped and its overrun taken from the next on its processor."""
+
+    def __init__(self, timing: Timing, tick: float, substeps: int, sample_time: float, lookahead: int) -> None:
+        super().__init__(timing, tick, substeps, sample_time, lookahead)
+        self.overrun = [0.0] * lookahead  # [s] past its deadline that the last background of each processor ran
+
+    def budget(self, k: int, latency: float, final: bool) -> float | None:
+        """M wall samples less the later of the online call's end and the processor's overrun (class docstring)."""
+        if final:  # the final call has no deadline
+            return None
+        return self.lookahead * self.wall_sample - max(latency, self.overrun[k % self.lookahead])
+
+    def deadline(self, k: int, latency: float, background_time: float | None, budget: float | None,
+                 final: bool) -> bool | None:
+        """The background call within its budget; its overrun is kept for the next call on its processor."""
+        if budget is None or background_time is None:
+            return super().deadline(k, latency, background_time, budget, final)
+        self.overrun[k % self.lookahead] = max(0.0, background_time - budget)
+        return background_time <= budget
