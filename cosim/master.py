@@ -40,9 +40,11 @@ class Controller(Protocol):
     input_names: Sequence[str]
     measurement_names: Sequence[str]
 
-    def reset(self) -> None: ...
+    def reset(self) -> None:
+        """Forget the previous run (warm starts, memories) before t_0."""
 
-    def control(self, k: int, t: float, y: np.ndarray) -> Any: ...
+    def control(self, k: int, t: float, y: np.ndarray) -> Any:
+        """u_k, or (u_k, diagnostics), from the measurement y_k at t_k (step k)."""
 
 
 @runtime_checkable
@@ -65,15 +67,18 @@ class ConstantInput:
 
     @property
     def input_names(self) -> tuple[str, ...]:
+        """The names of the held inputs, as the mapping gave them."""
         return tuple(self.values)
 
     def reset(self) -> None:
         """Nothing to reset."""
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
+        """The same input at every step."""
         return np.fromiter(self.values.values(), dtype=float, count=len(self.values))
 
     def schedule(self, times: np.ndarray) -> np.ndarray:
+        """The same input at every sampling instant of `times`, one row each."""
         return np.tile(self.control(0, 0.0, np.zeros(0)), (len(times), 1))
 
 
@@ -108,15 +113,18 @@ class InputSequence:
 
     @property
     def input_names(self) -> tuple[str, ...]:
+        """The names of the sequence's columns."""
         return self._names
 
     def reset(self) -> None:
         """Nothing to reset."""
 
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
+        """The row in force at t (the first row before its time, the last row after the table ends)."""
         return self.schedule(np.array([t]))[0]
 
     def schedule(self, times: np.ndarray) -> np.ndarray:
+        """The rows for the sampling instants `times`, as `control` would give them."""
         t = np.asarray(times, dtype=float)
         i = np.searchsorted(self._times, t + 1e-9 * np.maximum(1.0, np.abs(t)), side="right") - 1
         return self._values[np.maximum(i, 0)]
@@ -130,9 +138,11 @@ class PerStep:
         self.inner, self.input_names, self.measurement_names = inner, inner.input_names, inner.measurement_names
 
     def reset(self) -> None:
+        """Reset the wrapped controller."""
         self.inner.reset()
 
     def control(self, k: int, t: float, y: np.ndarray) -> Any:
+        """The wrapped controller's answer at step k."""
         return self.inner.control(k, t, y)
 
 
@@ -155,10 +165,12 @@ class PIController:
 
     @property
     def input_names(self) -> tuple[str, ...]:
+        """The one manipulated input."""
         return (self.input,)
 
     @property
     def measurement_names(self) -> tuple[str, ...]:
+        """The one measured output."""
         return (self.measurement,)
 
     def reset(self) -> None:
@@ -166,6 +178,7 @@ class PIController:
         self._u, self._e = self.u0, None
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
+        """u_k by the velocity-form PI law on e_k = setpoint - y_k, clipped to [u_min, u_max]; diagnostics: the error."""
         e = self.setpoint - float(y[0])
         de = 0.0 if self._e is None else e - self._e
         self._u = float(np.clip(self._u + self.Kp * (de + self.sample_time / self.Ti * e),
@@ -190,6 +203,7 @@ class TimeBase:
 
     @property
     def tick(self) -> float:
+        """The master's time step [model time]: sample_time / substeps."""
         return self.sample_time / self.substeps
 
     def at(self, n: int) -> float:

@@ -32,11 +32,14 @@ class BackgroundController(Protocol):
     u_k gives u_{k+M}. A late call also takes time from the next one on its processor (AdvancedStepTiming).
     """
 
-    def prepare(self, t: float, y: Any) -> None: ...
+    def prepare(self, t: float, y: Any) -> None:
+        """The first solve at t_0 from the first measurement y_0, before the plant starts."""
 
-    def background(self, k: int, t: float, final: bool, budget: float | None) -> dict: ...
+    def background(self, k: int, t: float, final: bool, budget: float | None) -> dict:
+        """Step k's background work for the next input; returns diagnostics of step k."""
 
-    def drop_background(self) -> None: ...
+    def drop_background(self) -> None:
+        """Discard the last background result: it came after its deadline."""
 
 
 @dataclass(frozen=True)

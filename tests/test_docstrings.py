@@ -27,25 +27,6 @@ SKIP_MODULES = {"cosim.__main__"}   # runs the CLI when imported
 # the lead empties this list once those branches are merged. Exact names only, no patterns.
 ALLOWED_MISSING: frozenset[str] = frozenset({
     "controllers.advanced_step.AdvancedStepMPC.manifest",
-    "cosim.master.ConstantInput.control",
-    "cosim.master.ConstantInput.input_names",
-    "cosim.master.ConstantInput.schedule",
-    "cosim.master.Controller.control",
-    "cosim.master.Controller.reset",
-    "cosim.master.InputSequence.control",
-    "cosim.master.InputSequence.input_names",
-    "cosim.master.InputSequence.schedule",
-    "cosim.master.PIController.control",
-    "cosim.master.PIController.input_names",
-    "cosim.master.PIController.measurement_names",
-    "cosim.master.PerStep.control",
-    "cosim.master.PerStep.reset",
-    "cosim.master.TimeBase.tick",
-    "cosim.plants.isolated.IsolatedPlant.closed",
-    "cosim.plants.isolated.IsolatedPlant.model_description",
-    "cosim.timing.BackgroundController.background",
-    "cosim.timing.BackgroundController.drop_background",
-    "cosim.timing.BackgroundController.prepare",
 })
 
 

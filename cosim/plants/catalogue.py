@@ -251,10 +251,14 @@ class Catalogue:
 # -- reading the model description -------------------------------------------------------------------
 
 def interface_of(md: ModelDescription, kind: str) -> InterfaceType | None:
+    """The description's ModelExchange or CoSimulation element (`kind`), None when the FMU lacks it."""
     return md.modelExchange if kind == "ModelExchange" else md.coSimulation
 
 
 def choose_interface(path: Path, md: ModelDescription, requested: Interface) -> str:
+    """The interface to step the FMU with: `requested`, or for "auto" Model Exchange when offered (CVode and
+    events under our control), else Co-Simulation; refused when the FMU offers neither or not the requested one.
+    For Model Exchange the derivative list is checked: its states are the integrator's (informative for CS)."""
     offered = [k for k in ("ModelExchange", "CoSimulation") if interface_of(md, k) is not None]
     if not offered:
         raise FMUFileError(f"{path}: the FMU offers neither ModelExchange nor CoSimulation")

@@ -58,6 +58,7 @@ class FMULog:
         self._observers.append(observer)
 
     def add(self, status: int, category: bytes | None, message: bytes | None) -> None:
+        """Keep one message (status, category, text), pass it to the user's logger and every observer."""
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
         text = f"[{label}] {_decode(category)}: {_decode(message)}"
         self.messages.append(text)
@@ -67,6 +68,7 @@ class FMULog:
             observer(text)
 
     def fmi3(self, environment: object, status: int, category: bytes, message: bytes) -> None:
+        """The FMI 3 logMessage callback: `add` the message (the instance environment is unused)."""
         self.add(status, category, message)
 
     def report(self) -> str:
@@ -147,6 +149,7 @@ class Instance:
         """fmi2SetupExperiment; FMI 3.0 passes these to enter_initialization_mode instead."""
 
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        """fmi*EnterInitializationMode (FMI 3.0 takes the tolerance and start time here)."""
         raise NotImplementedError
 
     def update_discrete_states(self) -> tuple:
@@ -172,6 +175,8 @@ class Instance:
 
 
 class FMI2Instance(Instance):
+    """FMI 2.0 through fmpy's FMU2Model / FMU2Slave; its logger routed per instance by componentEnvironment."""
+
     accessors = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
                  "Enumeration": ("getInteger", "setInteger"), "Boolean": ("getBoolean", "setBoolean")}
     module, prefix = fmpy.fmi2, "fmi2"
@@ -188,15 +193,19 @@ class FMI2Instance(Instance):
         fmu.instantiate(callbacks=callbacks, loggingOn=log.logging_on)
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
+        """fmi2SetupExperiment with the tolerance and start time (no stop time)."""
         self.fmu.setupExperiment(tolerance=tolerance, startTime=start_time)
 
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        """fmi2EnterInitializationMode (the experiment was set up before)."""
         self.fmu.enterInitializationMode()
 
     def update_discrete_states(self) -> tuple:
+        """fmi2NewDiscreteStates: one step of the event iteration."""
         return self.fmu.newDiscreteStates()
 
     def derivatives(self) -> Callable[..., None]:
+        """fmi2GetDerivatives, the raw getter of the state derivatives."""
         return self.fmu.fmi2GetDerivatives
 
     def do_step(self, t: float, h: float) -> StepOutcome:
@@ -215,10 +224,13 @@ class FMI2Instance(Instance):
         return StepOutcome(False, False, None)
 
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
+        """The refused doStep as FMI 2 plants have always said it: 'WHERE failed: ERROR'."""
         return f"{where} failed: {e}"
 
 
 class FMI3Instance(Instance):
+    """FMI 3.0 through fmpy's FMU3Model / FMU3Slave (Co-Simulation without event mode or early return)."""
+
     accessors = {**{t: (f"get{t}", f"set{t}") for t in ("Float64", "Float32", "Int8", "UInt8", "Int16", "UInt16",
                                                          "Int32", "UInt32", "Int64", "UInt64", "Boolean")},
                  "Enumeration": ("getInt64", "setInt64")}
@@ -232,19 +244,24 @@ class FMI3Instance(Instance):
         fmu.instantiate(loggingOn=log.logging_on, logMessage=log.fmi3, **options)
 
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
+        """fmi3EnterInitializationMode with the tolerance and start time."""
         self.fmu.enterInitializationMode(tolerance=tolerance, startTime=start_time)
 
     def update_discrete_states(self) -> tuple:
+        """fmi3UpdateDiscreteStates: one step of the event iteration."""
         return self.fmu.updateDiscreteStates()
 
     def derivatives(self) -> Callable[..., None]:
+        """fmi3GetContinuousStateDerivatives, the raw getter of the state derivatives."""
         return self.fmu.fmi3GetContinuousStateDerivatives
 
     def do_step(self, t: float, h: float) -> StepOutcome:
+        """fmi3DoStep; an early return or a termination request comes back in the StepOutcome."""
         _, terminate, early_return, last_time = self.fmu.doStep(t, h)
         return StepOutcome(bool(terminate), bool(early_return), last_time if early_return else None)
 
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
+        """The refused doStep as FMI 3 plants have always said it: 'ERROR during WHERE at t=T'."""
         return f"{e} during {where} at t={t!r}"
 
 

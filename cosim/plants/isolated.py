@@ -125,6 +125,7 @@ class IsolatedPlant:
 
     @property
     def closed(self) -> bool:
+        """True once the worker has been stopped (close, a crash or a timeout)."""
         return self._closed
 
     @property
@@ -139,6 +140,7 @@ class IsolatedPlant:
 
     @property
     def model_description(self) -> Any:
+        """The FMU's model description (fmpy's ModelDescription), read by the worker."""
         return self._call("reading the model description", "getattr", "model_description")
 
     def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:

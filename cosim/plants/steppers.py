@@ -81,6 +81,7 @@ class Stepper:
             raise self.fmi_error(e, what) from e
 
     def fmi_error(self, e: FMICallException, what: str) -> SimulationError:
+        """A SimulationError naming the FMU, the failed call (`what`), the plant time and the FMU log."""
         return SimulationError(f"{self.name}: {e} during {what} at t={self.time!r}{self._log.report()}")
 
 
@@ -101,6 +102,7 @@ class ModelExchangeStepper(Stepper):
         self._needs_reinit = False
 
     def restart(self, start_time: float) -> None:
+        """As Stepper.restart, and no time event pending."""
         super().restart(start_time)
         self._next_event_time = None
 
@@ -236,6 +238,7 @@ class CoSimulationStepper(Stepper):
         self._grid: tuple[float, float, int] | None = None  # (origin, h, n): time is origin + n * h
 
     def restart(self, start_time: float) -> None:
+        """As Stepper.restart, and no communication grid yet (the next step starts one)."""
         super().restart(start_time)
         self._grid = None
 
@@ -293,6 +296,7 @@ class CoSimulationStepper(Stepper):
         self.time, self._grid = saved_time, None
 
     def add_to_state(self, w: np.ndarray) -> None:
+        """Refused: a Co-Simulation FMU's states are internal to it."""
         raise CosimError(f"add_to_state needs a Model Exchange FMU; {self.name} runs as Co-Simulation, "
                          f"whose states are internal (disturb its inputs or parameters instead)")
 
