@@ -1,0 +1,97 @@
+"""What every estimator shares: the controller's model over one sample, the sensors' measurement model y = h(x, u),
+and covariances given by variable name.
+
+The step is `controllers.radau.radau_step` with the OCP's own model, element length and parameters (the function
+`CollocationOCP` predicts with), so an estimator and the controller it feeds see one discrete model.
+"""
+from __future__ import annotations
+
+import difflib
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from controllers.ocp import OCPProblem
+from controllers.radau import radau_step
+from cosim.errors import OptionError, VariableError
+
+Covariance = Mapping[str, float] | np.ndarray  # variances by name [unit^2], or a full symmetric matrix
+
+
+def covariance(names: Sequence[str], given: Covariance | None, default: float, what: str) -> np.ndarray:
+    """A symmetric positive definite matrix over `names`: a dict of variances by name (others `default`), or a
+    full matrix in `names` order. OptionError names the entry at fault and what would be valid."""
+    n = len(names)
+    if isinstance(given, np.ndarray) or (given is not None and not isinstance(given, Mapping)):
+        M = np.asarray(given, dtype=float)
+        if M.shape != (n, n) or not np.allclose(M, M.T, rtol=0, atol=1e-14 * max(1.0, np.abs(M).max())):
+            raise OptionError(f"{what}: a {M.shape} matrix; expected a symmetric ({n}, {n}) one over {list(names)}")
+    else:
+        unknown = sorted(set(given or {}) - set(names))
+        if unknown:
+            raise VariableError(f"{what}: no variable {unknown[0]!r}; valid: {', '.join(names)}")
+        M = np.diag([float((given or {}).get(name, default)) for name in names])
+    if not np.all(np.isfinite(M)) or np.linalg.eigvalsh(M).min() <= 0.0:
+        raise OptionError(f"{what}: must be finite and positive definite (variances > 0), got {M.tolist()}")
+    return M
+
+
+class SampledModel:
+    """x_{k+1} = F(x_k, u_k) + w_k and y_k = h(x_k, u_k) + v_k on the controller's model, with Jacobians.
+
+    F: one 3-point Radau element of length problem.h (the OCP's step), u held over it; h: the `sensors`, each a
+    state or an extra output of problem.model (VariableError with close names otherwise). CasADi Functions,
+    built once: `step(x, u) -> (x_next, dF/dx)`, `measure(x, u) -> (y, dh/dx)`.
+    """
+
+    def __init__(self, problem: OCPProblem, sensors: Sequence[str], degree: int = 3) -> None:
+        model = problem.model
+        self.problem, self.degree = problem, degree
+        self.state_names: tuple[str, ...] = tuple(model.state_names)
+        self.sensor_names: tuple[str, ...] = tuple(sensors)
+        if not self.sensor_names:
+            raise OptionError(f"sensors: none given; valid: {', '.join(model.state_names + model.extra_output_names)}")
+        self.nx, self.nu, self.ny = len(model.states), len(model.inputs), len(self.sensor_names)
+        self.p = np.asarray(problem.p, dtype=float)
+        self.radau = radau_step(model.ode_function(), problem.h, degree)  # the OCP's step (CollocationOCP._step)
+        x, u = ca.MX.sym("x", self.nx), ca.MX.sym("u", self.nu)
+        x_next = self.radau(x, u, self.p)[0]
+        self.step = ca.Function("estimator_step", [x, u], [x_next, ca.jacobian(x_next, x)], ["x", "u"], ["x_next", "A"])
+        xs, us, ps = model.symbols()
+        y = measurement(model, self.sensor_names)(xs, us, ps)
+        y = ca.substitute(y, ps, ca.DM(self.p)) if self.p.size else y
+        self.h = ca.Function("h_sensors", [xs, us], [y], ["x", "u"], ["y"])  # symbolic use: the MHE's NLP
+        self.measure = ca.Function("estimator_measure", [xs, us], [y, ca.jacobian(y, xs)], ["x", "u"], ["y", "C"])
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """F(x, u) and its Jacobian A = dF/dx (nx x nx)."""
+        x_next, A = self.step(x, u)
+        return np.asarray(x_next).ravel(), np.asarray(A)
+
+    def output(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """h(x, u) and its Jacobian C = dh/dx (ny x nx)."""
+        y, C = self.measure(x, u)
+        return np.asarray(y).ravel(), np.asarray(C)
+
+
+def measurement(model, sensors: Sequence[str]) -> ca.Function:
+    """Function (x, u, p) -> the sensors' values, each a state or an extra output of `model` (VariableError with
+    close-name suggestions otherwise)."""
+    x, u, p = model.symbols()
+    outputs = model.output_function()(x, u, p)
+    states, extra = model.state_names, model.extra_output_names
+    rows = []
+    for name in sensors:
+        if name in states:
+            rows.append(x[states.index(name)])
+        elif name in extra:
+            rows.append(outputs[extra.index(name)])
+        else:
+            close = difflib.get_close_matches(name, states + extra, n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise VariableError(f"sensor {name!r} is neither a state nor an output of model {model.name!r} (valid: "
+                                f"{', '.join(states + extra)}){hint}")
+    if len(set(sensors)) != len(sensors):
+        raise OptionError(f"sensors: {list(sensors)} names a sensor twice")
+    return ca.Function("sensors", [x, u, p], [ca.vertcat(*rows)], ["x", "u", "p"], ["y"])

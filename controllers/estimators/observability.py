@@ -1,0 +1,70 @@
+"""Which states a sensor set cannot see, on the model's linearization at a steady state.
+
+The observable subspace of (A, C) is the smallest A'-invariant subspace holding range(C') (the range of the observability
+matrix' transpose; Kailath, Linear Systems, 1980). It is grown as an orthonormal Krylov basis, V <- orth[V, A'V] (stable where the powers
+C A^j of the observability matrix overflow on large models); a direction counts when its singular value exceeds
+RANK_TOL times the scale of [C; A]. A state is named unobservable when a share of its unit vector above
+SHARE_TOL lies outside that subspace.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from controllers.estimators.model import measurement
+from cosim.errors import OptionError
+from fmus.model import ModelDefinition
+
+RANK_TOL = 1e-9    # relative singular-value threshold of the rank decisions
+SHARE_TOL = 1e-6   # squared norm of a state's unit vector outside the observable subspace above which it is named
+
+
+def linearization(model: ModelDefinition, sensors: Sequence[str], x: np.ndarray, u: np.ndarray,
+                  p: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A = df/dx and C = dh/dx of the continuous-time model at (x, u, p) (p: default the start values)."""
+    xs, us, ps = model.symbols()
+    f = model.ode_function()(xs, us, ps)
+    y = measurement(model, sensors)(xs, us, ps)
+    jac = ca.Function("linearization", [xs, us, ps], [ca.jacobian(f, xs), ca.jacobian(y, xs)])
+    A, C = jac(x, u, model.p0 if p is None else p)
+    return np.asarray(A), np.asarray(C)
+
+
+def observable_basis(A: np.ndarray, C: np.ndarray, tol: float = RANK_TOL) -> np.ndarray:
+    """An orthonormal basis (nx x rank) of the observable subspace of (A, C)."""
+    scale = max(np.linalg.norm(A, 2), np.linalg.norm(C, 2), 1e-300)
+    V = _orth(C.T, tol * scale, np.zeros((A.shape[0], 0)))
+    while V.shape[1] < A.shape[0]:
+        grown = _orth(A.T @ V, tol * scale, V)
+        if grown.shape[1] == V.shape[1]:
+            break
+        V = grown
+    return V
+
+
+def _orth(M: np.ndarray, tol: float, V: np.ndarray) -> np.ndarray:
+    """V extended by the directions of M outside range(V) whose singular values exceed tol."""
+    R = M - V @ (V.T @ M)
+    U, s, _ = np.linalg.svd(R, full_matrices=False)
+    return np.hstack([V, U[:, s > tol]])
+
+
+def unobservable_states(model: ModelDefinition, sensors: Sequence[str], x: np.ndarray, u: np.ndarray,
+                        p: np.ndarray | None = None, tol: float = RANK_TOL) -> list[str]:
+    """Names of the states `sensors` cannot see on the linearization at (x, u, p), in state order ([] if none)."""
+    A, C = linearization(model, sensors, x, u, p)
+    V = observable_basis(A, C, tol)
+    outside = 1.0 - np.sum(V ** 2, axis=1)  # ||(I - V V') e_i||^2
+    return [name for name, share in zip(model.state_names, outside) if share > SHARE_TOL]
+
+
+def check_observable(model: ModelDefinition, sensors: Sequence[str], x: np.ndarray, u: np.ndarray,
+                     p: np.ndarray | None = None, tol: float = RANK_TOL) -> None:
+    """OptionError, one line, when the sensors leave states unobservable (for the CLI to refuse before any solve)."""
+    hidden = unobservable_states(model, sensors, x, u, p, tol)
+    if hidden:
+        raise OptionError(f"--measure {','.join(sensors)}: model {model.name!r} is not observable from these sensors "
+                          f"(linearization at the steady state, rank tolerance {tol:g}); cannot see "
+                          f"{', '.join(hidden)}; add a sensor that depends on them")
