@@ -1,0 +1,190 @@
+"""`MHE`: moving-horizon estimation over the last N_e samples on the controller's model (do-mpc's `MHE` is the anchor).
+
+At t_k the window holds the nodes z_0..z_N (N = N_e; z_N is the estimate of x_k) and solves, once transcribed:
+
+    min  ||z_s - xbar||^2_{P^-1} + sum_{i>=s} ||w_i||^2_{Q^-1} + sum_{j>=s} ||y_j - h(z_j, u_j)||^2_{R^-1}
+    s.t. z_{i+1} = Z_i[:, d] + w_i,  Z_i the 3-point Radau collocation of the element from z_i under u_i (the OCP's)
+         x_lb <= z_j <= x_ub
+
+(Rao, Rawlings & Mayne 2003). The arrival cost (xbar, P) is the prior at the window's first sample from an EKF that
+runs N samples behind ("filtering" update): on a linear Gaussian model the estimate then equals the Kalman filter's.
+Until N samples exist (k < N) the window holds s = N - k padded nodes pinned to xbar by their bounds, weighted zero.
+NLP parameters: xbar, P^-1, the one-hot a (arrival node), the masks of the weighted samples, the window's y and u.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from controllers.estimators.ekf import EKF
+from controllers.estimators.model import Covariance
+from controllers.ocp import ACCEPTABLE, SUCCESS, OCPProblem, SolverOptions
+from controllers.radau import element_residual, symbol_type
+from cosim.errors import ControllerError, OptionError, VariableError
+
+Bounds = Mapping[str, float]
+
+
+class MHE:
+    """Moving-horizon estimator of `problem`'s model from `sensors`, over N_e samples (N_e >= 1).
+
+    Q, R, P0, x0: as `EKF` (variances by name [unit^2], the prior mean), shared with the arrival-cost EKF.
+    x_lb, x_ub: hard bounds on the estimated states by name [state unit]; default the model variables' min and max
+    (e.g. concentrations >= 0). solver: IPOPT settings (SolverOptions); the first solve after `reset` is cold, every
+    later one starts from the previous solution shifted by one sample, primal and dual.
+    """
+
+    def __init__(self, problem: OCPProblem, sensors: Sequence[str], N_e: int = 10, *, Q: Covariance | None = None,
+                 R: Covariance | None = None, P0: Covariance | None = None, x0: np.ndarray | None = None,
+                 x_lb: Bounds | None = None, x_ub: Bounds | None = None, solver: SolverOptions = SolverOptions(),
+                 degree: int = 3) -> None:
+        if not isinstance(N_e, int) or N_e < 1:
+            raise OptionError(f"MHE N_e={N_e!r}: the horizon must be an integer >= 1 samples")
+        solver.check()
+        self.arrival = EKF(problem, sensors, Q=Q, R=R, P0=P0, x0=x0, degree=degree)
+        self.model, self.N, self.options = self.arrival.model, N_e, solver
+        m = self.model
+        self.x_lb = _bounds(problem, x_lb, "min")
+        self.x_ub = _bounds(problem, x_ub, "max")
+        self._nlp, self._n_block = self._transcribe(problem, degree)
+        base = {"print_time": False, "error_on_fail": False}
+        self._cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
+        self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=True)})
+        self.n_w, self.n_g = self._nlp["x"].numel(), self._nlp["g"].numel()
+        self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])
+        self.reset()
+
+    state_names = property(lambda self: self.model.state_names)
+    sensor_names = property(lambda self: self.model.sensor_names)
+
+    @property
+    def manifest(self) -> dict:
+        return {**self.arrival.manifest, "estimator": "MHE", "N_e": self.N, "x_lb": self.x_lb.tolist(),
+                "x_ub": self.x_ub.tolist(), "arrival": "filtering EKF"}
+
+    def _transcribe(self, problem: OCPProblem, d: int) -> tuple[dict, int]:
+        """The NLP dict (variables z_0, then per element [Z_i, w_i, z_{i+1}]) and the size of one element block."""
+        m, N = self.model, self.N
+        nx, nu, ny = m.nx, m.nu, m.ny
+        residual = element_residual(problem.model.ode_function(), problem.h, d)
+        sym = symbol_type(residual)
+        xbar, Pinv = sym.sym("xbar", nx), sym.sym("Pinv", nx, nx)
+        a, mask_y, mask_w = sym.sym("a", N + 1), sym.sym("mask_y", N + 1), sym.sym("mask_w", N)
+        Y, U = sym.sym("Y", ny, N + 1), sym.sym("U", nu, N + 1)  # U[:, j]: the input held when y_j was taken
+        Qinv, Rinv = np.linalg.inv(self.arrival.Q), np.linalg.inv(self.arrival.R)
+        z = [sym.sym("z_0", nx)]
+        w_vars, g = [z[0]], []
+        for i in range(N):
+            Zc, w_i, z_next = sym.sym(f"Z_{i}", nx * d), sym.sym(f"w_{i}", nx), sym.sym(f"z_{i + 1}", nx)
+            g += [residual(z[i], Zc, U[:, i + 1], problem.p), z_next - Zc[-nx:] - w_i]  # collocation, then w_i
+            w_vars += [Zc, w_i, z_next]
+            z.append(z_next)
+        e = sum(a[j] * z[j] for j in range(N + 1)) - xbar
+        f = ca.bilin(Pinv, e, e)  # arrival cost
+        for i in range(N):
+            f += mask_w[i] * ca.bilin(Qinv, w_vars[2 + 3 * i], w_vars[2 + 3 * i])
+        for j in range(N + 1):
+            r = Y[:, j] - m.h(z[j], U[:, j])
+            f += mask_y[j] * ca.bilin(Rinv, r, r)
+        p = ca.vertcat(xbar, ca.vec(Pinv), a, mask_y, mask_w, ca.vec(Y), ca.vec(U))
+        return {"x": ca.vertcat(*w_vars), "p": p, "f": f, "g": ca.vertcat(*g)}, nx * d + 2 * nx
+
+    def reset(self) -> None:
+        """Forget the window and the warm start; the arrival EKF goes back to (x0, P0)."""
+        self.arrival.reset()
+        self._y: deque = deque(maxlen=self.N + 2)
+        self._u: deque = deque(maxlen=self.N + 2)  # the input held at each measurement
+        self._nodes: np.ndarray | None = None       # the last solution's z_0..z_N
+        self._lam: tuple[np.ndarray, np.ndarray] | None = None
+
+    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
+        """One sample: append (y_k, u_{k-1}), move the arrival cost, solve; (x_k estimate, diagnostics) with IPOPT's
+        status, iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
+        m = self.model
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if y.shape != (m.ny,) or not np.all(np.isfinite(y)):
+            raise ControllerError(f"MHE: measurement {y} must be {m.ny} finite values ordered as {list(m.sensor_names)}")
+        held = self.arrival.u0 if u_prev is None else np.asarray(u_prev, dtype=float).reshape(m.nu)
+        if u_prev is not None and not self._y:
+            raise ControllerError("MHE: u_prev given before any measurement; call reset() and start at k = 0")
+        self._y.append(y)
+        self._u.append(held)
+        if len(self._y) == self.N + 2:  # y_{k-N-1} leaves the window: its information moves into the arrival cost
+            self.arrival.correct(self._y[0], self._u[0])
+            self.arrival.predict(self._u[1])
+            self._y.popleft()
+            self._u.popleft()
+        return self._solve()
+
+    def _solve(self) -> tuple[np.ndarray, dict]:
+        """The NLP on the current window, from the shifted previous solution."""
+        m, N = self.model, self.N
+        s = N + 1 - len(self._y)                        # padded nodes 0..s-1
+        xbar, P = self.arrival.x, self.arrival.P
+        Y = np.column_stack([np.zeros((m.ny, s)), *self._y]) if s else np.column_stack(list(self._y))
+        U = np.column_stack([np.tile(self.arrival.u0[:, None], s), *self._u]) if s else np.column_stack(list(self._u))
+        Pinv = np.linalg.inv(P)
+        a, mask_y, mask_w = np.zeros(N + 1), (np.arange(N + 1) >= s).astype(float), (np.arange(N) >= s).astype(float)
+        a[s] = 1.0
+        p = np.concatenate([xbar, Pinv.ravel(order="F"), a, mask_y, mask_w, Y.ravel(order="F"), U.ravel(order="F")])
+        lbx, ubx = np.full(self.n_w, -np.inf), np.full(self.n_w, np.inf)
+        for j, iz in enumerate(self._iz):
+            lo, hi = (xbar, xbar) if j < s else (self.x_lb, self.x_ub)
+            lbx[iz:iz + m.nx], ubx[iz:iz + m.nx] = lo, hi
+        cold = self._lam is None
+        guess, lam_x, lam_g = self._guess(xbar, U, s)
+        solver = self._cold if cold else self._warm
+        t0 = time.perf_counter()
+        out = solver(x0=guess, lam_x0=lam_x, lam_g0=lam_g, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        wall = time.perf_counter() - t0
+        stats = solver.stats()
+        status = str(stats["return_status"])
+        ok = status == SUCCESS or (self.options.accept_acceptable and status == ACCEPTABLE)
+        sol = np.asarray(out["x"]).ravel()
+        if ok:
+            self._lam = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
+            self._nodes = np.stack([sol[iz:iz + m.nx] for iz in self._iz])
+        else:  # keep the guess: its last node is the model's prediction from the last estimate
+            self._nodes = np.stack([guess[iz:iz + m.nx] for iz in self._iz])
+        diag = {f"arrival_weight:{n}": float(v) for n, v in zip(m.state_names, np.diag(Pinv))}
+        diag.update(est_status=status, est_success=ok, est_iterations=int(stats["iter_count"]), est_solve_time=wall,
+                    est_cold=cold)
+        return self._nodes[-1].copy(), diag
+
+    def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, padded
+        nodes at xbar, each element's collocation states from its node (w_i closes the gap); duals shifted alike."""
+        m, N, nb = self.model, self.N, self._n_block
+        nodes = np.tile(xbar, (N + 1, 1))
+        if self._nodes is not None:
+            nodes[:N] = self._nodes[1:]
+            nodes[N] = m.predict(self._nodes[-1], U[:, N])[0]
+        nodes[:s] = xbar
+        w = np.empty(self.n_w)
+        w[:m.nx] = nodes[0]
+        for i in range(N):
+            x_next, Zc = m.radau(nodes[i], U[:, i + 1], m.p)
+            block = slice(m.nx + i * nb, m.nx + (i + 1) * nb)
+            w[block] = np.concatenate([np.asarray(Zc).ravel(), nodes[i + 1] - np.asarray(x_next).ravel(), nodes[i + 1]])
+        if self._lam is None:
+            return w, np.zeros(self.n_w), np.zeros(self.n_g)
+        lam_x, lam_g = np.zeros(self.n_w), np.zeros(self.n_g)
+        old_x, old_g = self._lam
+        lam_x[:m.nx] = old_x[m.nx + nb - m.nx:m.nx + nb]      # z_0 <- old z_1
+        lam_x[m.nx:m.nx + (N - 1) * nb] = old_x[m.nx + nb:]  # blocks 0..N-2 <- old 1..N-1
+        ng = self.n_g // N
+        lam_g[:(N - 1) * ng] = old_g[ng:]
+        return w, lam_x, lam_g
+
+
+def _bounds(problem: OCPProblem, given: Bounds | None, side: str) -> np.ndarray:
+    """State bounds by name over the model's states; missing ones from the model variables' `side` (min or max)."""
+    names = problem.model.state_names
+    unknown = sorted(set(given or {}) - set(names))
+    if unknown:
+        raise VariableError(f"MHE x_{'lb' if side == 'min' else 'ub'}: no state {unknown[0]!r}; valid: {', '.join(names)}")
+    return np.array([float((given or {}).get(v.name, getattr(v, side))) for v in problem.model.states])
