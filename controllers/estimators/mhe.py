@@ -58,8 +58,18 @@ class MHE:
         self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])
         self.reset()
 
-    state_names = property(lambda self: self.model.state_names)
-    sensor_names = property(lambda self: self.model.sensor_names)
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.model.state_names
+
+    @property
+    def sensor_names(self) -> tuple[str, ...]:
+        return self.model.sensor_names
+
+    @property
+    def x0(self) -> np.ndarray:
+        """The prior mean at k = 0 [state units]."""
+        return self.arrival.x0.copy()
 
     @property
     def manifest(self) -> dict:

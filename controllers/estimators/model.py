@@ -88,10 +88,12 @@ def measurement(model, sensors: Sequence[str]) -> ca.Function:
         elif name in extra:
             rows.append(outputs[extra.index(name)])
         else:
-            close = difflib.get_close_matches(name, states + extra, n=3)
+            valid = states + extra
+            lowered = [v.lower() for v in valid]
+            close = [valid[lowered.index(c)] for c in difflib.get_close_matches(name.lower(), lowered, n=3)]
             hint = f"; did you mean {', '.join(close)}?" if close else ""
             raise VariableError(f"sensor {name!r} is neither a state nor an output of model {model.name!r} (valid: "
-                                f"{', '.join(states + extra)}){hint}")
+                                f"{', '.join(valid)}){hint}")
     if len(set(sensors)) != len(sensors):
         raise OptionError(f"sensors: {list(sensors)} names a sensor twice")
     return ca.Function("sensors", [x, u, p], [ca.vertcat(*rows)], ["x", "u", "p"], ["y"])

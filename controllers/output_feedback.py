@@ -1,0 +1,99 @@
+"""`OutputFeedback`: a controller that sees the plant's sensors, not its state: an estimator on the controller's model
+turns each measurement into the state estimate, which the wrapped MPC (any formulation) takes as its state.
+
+For the master it is an ordinary Controller (`input_names`, `measurement_names` = the sensors, `reset`, `control`);
+the estimator runs inside `control`, so its wall time is part of the measured latency (delayed timing). Wrapping an
+advanced-step controller (`cosim.timing.BackgroundController`) gives `BackgroundOutputFeedback`, which passes the
+background calls through: the background NLP starts from the prediction of the estimate, the online update corrects
+it with the next estimate.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from cosim.errors import OptionError
+from cosim.timing import BackgroundController
+
+
+class Estimator(Protocol):
+    """A state estimator: `update(y_k, u_{k-1})` (u None at k = 0) -> (x_k estimate in `state_names` order,
+    diagnostics); `x0` the prior mean; `reset()` back to it."""
+
+    state_names: Sequence[str]
+    sensor_names: Sequence[str]
+    x0: np.ndarray
+
+    def reset(self) -> None: ...
+
+    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]: ...
+
+
+class OutputFeedback:
+    """`controller` (e.g. controllers.mpc.MPC) fed with `estimator`'s estimate of the state from the sensors.
+
+    Diagnostics per step: the controller's own, the estimator's (EKF: covariance diagonal `P:NAME`; MHE: arrival
+    weight `arrival_weight:NAME`, `est_status`, `est_iterations`), the estimate `xhat:NAME` [state unit] and the
+    estimator's wall time `est_time` [s].
+    """
+
+    def __init__(self, estimator: Estimator, controller: Any) -> None:
+        if len(controller.measurement_names) != len(estimator.state_names):
+            raise OptionError(f"OutputFeedback: the estimator estimates {len(estimator.state_names)} states "
+                              f"({', '.join(estimator.state_names)}), the controller reads "
+                              f"{len(controller.measurement_names)} ({', '.join(controller.measurement_names)})")
+        self.estimator, self.controller = estimator, controller
+        self.input_names: tuple[str, ...] = tuple(controller.input_names)
+        self.measurement_names: tuple[str, ...] = tuple(estimator.sensor_names)
+        self._xhat_keys = tuple(f"xhat:{n}" for n in estimator.state_names)
+        self._u: np.ndarray | None = None
+
+    @property
+    def name(self) -> str:
+        return getattr(self.controller, "name", type(self.controller).__name__)
+
+    @property
+    def manifest(self) -> dict:
+        return {**getattr(self.controller, "manifest", {}), "estimator": getattr(self.estimator, "manifest", {})}
+
+    def reset(self) -> None:
+        """Both back to k = 0: the estimator to its prior, the controller to a cold start."""
+        self.estimator.reset()
+        self.controller.reset()
+        self._u = None
+
+    def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Estimate x_k from the sensors' y_k and the input held since t_{k-1}, then u_k = controller(x_k)."""
+        t0 = time.perf_counter()
+        xhat, est_diag = self.estimator.update(y, self._u)
+        est_time = time.perf_counter() - t0
+        out = self.controller.control(k, t, xhat)
+        u, diag = out if isinstance(out, tuple) else (out, {})
+        self._u = np.asarray(u, dtype=float).reshape(-1).copy()
+        return u, {**diag, **est_diag, **dict(zip(self._xhat_keys, map(float, xhat))), "est_time": est_time}
+
+
+class BackgroundOutputFeedback(OutputFeedback):
+    """OutputFeedback around an advanced-step controller: prepare at the prior mean, background calls passed through."""
+
+    def __init__(self, estimator: Estimator, controller: BackgroundController) -> None:
+        super().__init__(estimator, controller)
+        self.lookahead = getattr(controller, "lookahead", 1)
+
+    def prepare(self, t: float, y: np.ndarray) -> None:
+        """The first solve before the plant starts, at the estimator's prior mean (y_0 is used by control(0))."""
+        self.controller.prepare(t, self.estimator.x0)
+
+    def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
+        return self.controller.background(k, t, final, budget)
+
+    def drop_background(self) -> None:
+        self.controller.drop_background()
+
+
+def output_feedback(estimator: Estimator, controller: Any) -> OutputFeedback:
+    """The OutputFeedback for `controller`: with background calls when it has them (advanced-step timing)."""
+    cls = BackgroundOutputFeedback if isinstance(controller, BackgroundController) else OutputFeedback
+    return cls(estimator, controller)

@@ -1,0 +1,277 @@
+"""The estimators (controllers.estimators) against independent references, and output feedback in closed loop.
+
+References: a Kalman filter written out with numpy on a linear model whose one-element Radau IIA map is formed from
+the method's stability function (the (2, 3) Pade approximant of exp), not from controllers.radau; the true state of
+a noise-free nonlinear system; the CSTR's own equations for observability; the full-state closed loop on the FMU.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from controllers import cstr as C
+from controllers import formulations as F
+from controllers.estimators.ekf import EKF
+from controllers.estimators.mhe import MHE
+from controllers.estimators.observability import check_observable, unobservable_states
+from controllers.mpc import MPC
+from controllers.ocp import OCPProblem
+from controllers.output_feedback import OutputFeedback
+from cosim.errors import OptionError, VariableError
+from cosim.master import run_closed_loop
+from fmus import cstr
+from fmus.model import ModelDefinition, Variable
+from scenarios import cstr_common as CC
+
+A_LIN = np.array([[-0.5, 0.2, 0.0], [0.1, -0.3, 0.4], [0.0, -0.2, -0.1]])  # [1/min]
+B_LIN = np.array([[1.0], [0.0], [0.5]])
+H_LIN = 0.7  # [min]
+SENSORS = ["x1", "y13"]  # a state and an extra output y13 = x1 + 2 x3
+Q_LIN = np.array([[2e-3, 5e-4, 0.0], [5e-4, 1e-3, 0.0], [0.0, 0.0, 3e-3]])  # a full matrix: the matrix path
+R_LIN = {"x1": 4e-3, "y13": 1e-2}
+P0_LIN = {"x1": 0.5, "x2": 0.2, "x3": 1.0}
+X0_PRIOR = np.array([0.3, -0.2, 0.1])
+
+
+def linear_model(A: np.ndarray = A_LIN) -> ModelDefinition:
+    """dx/dt = A x + B u with three states and outputs x1 (a state) and y13 = x1 + 2 x3."""
+    return ModelDefinition(
+        name="linear", states=tuple(Variable(f"x{i + 1}", 0.0) for i in range(3)),
+        inputs=(Variable("u", 0.0),), parameters=(),
+        rhs=lambda x, u, p: ca.mtimes(ca.DM(A), x) + ca.mtimes(ca.DM(B_LIN), u),
+        extra_outputs=lambda x, u, p: {"y13": x[0] + 2 * x[2]})
+
+
+def problem_of(model: ModelDefinition, h: float, x_ss: np.ndarray, u_ss: np.ndarray) -> OCPProblem:
+    """An OCPProblem carrying what an estimator reads (model, h, p); the costs and bounds are placeholders."""
+    nx, nu = len(model.states), len(model.inputs)
+    zero = lambda x, u: ca.SX(0)  # noqa: E731
+    return OCPProblem(model=model, h=h, N=1, x_ss=x_ss, u_ss=u_ss, Lec=zero, Ltr=zero, u_lb=np.full(nu, -np.inf),
+                      u_ub=np.full(nu, np.inf), x_lb=np.full(nx, -np.inf), x_ub=np.full(nx, np.inf))
+
+
+def radau_map(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """x+ = Ad x + Bd u of one 3-stage Radau IIA step with u held: R(hM) on the system augmented by u' = 0, with
+    R(z) = (1 + 2z/5 + z^2/20) / (1 - 3z/5 + 3z^2/20 - z^3/60), the method's stability function (Hairer & Wanner,
+    Solving ODEs II, Sec. IV.5)."""
+    n, m = B.shape
+    M = h * np.block([[A, B], [np.zeros((m, n + m))]])
+    I = np.eye(n + m)
+    R = np.linalg.solve(I - 3 * M / 5 + 3 * M @ M / 20 - M @ M @ M / 60, I + 2 * M / 5 + M @ M / 20)
+    return R[:n, :n], R[:n, n:]
+
+
+def linear_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inputs u_0..u_{n-2}, true states and measurements y_0..y_{n-1} of the linear model, Gaussian w_k and v_k."""
+    rng = np.random.default_rng(seed)
+    Ad, Bd = radau_map(A_LIN, B_LIN, H_LIN)
+    Cm = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 2.0]])
+    x = X0_PRIOR + rng.multivariate_normal(np.zeros(3), np.diag(list(P0_LIN.values())))
+    U = rng.uniform(-1, 1, (n - 1, 1))
+    X, Y = [], []
+    for k in range(n):
+        X.append(x)
+        Y.append(Cm @ x + rng.normal(0, np.sqrt(list(R_LIN.values()))))
+        if k < n - 1:
+            x = Ad @ x + Bd @ U[k] + rng.multivariate_normal(np.zeros(3), Q_LIN)
+    return U, np.array(X), np.array(Y)
+
+
+def numpy_kalman(U: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The textbook Kalman filter (predict, then K = P C' (C P C' + R)^-1, P = (I - K C) P): means and covariances."""
+    Ad, Bd = radau_map(A_LIN, B_LIN, H_LIN)
+    Cm, R = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 2.0]]), np.diag(list(R_LIN.values()))
+    x, P = X0_PRIOR.copy(), np.diag(list(P0_LIN.values()))
+    xs, Ps = [], []
+    for k, y in enumerate(Y):
+        if k:
+            x, P = Ad @ x + Bd @ U[k - 1], Ad @ P @ Ad.T + Q_LIN
+        K = P @ Cm.T @ np.linalg.inv(Cm @ P @ Cm.T + R)
+        x, P = x + K @ (y - Cm @ x), (np.eye(3) - K @ Cm) @ P
+        xs.append(x)
+        Ps.append(P)
+    return np.array(xs), np.array(Ps)
+
+
+def run_estimator(est, U: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, list[dict]]:
+    est.reset()
+    out = [est.update(y, None if k == 0 else U[k - 1]) for k, y in enumerate(Y)]
+    return np.array([x for x, _ in out]), [d for _, d in out]
+
+
+def test_the_radau_reference_is_the_controllers_step():
+    """The Pade map is the step the estimators take (so the KF below is independent of controllers.radau)."""
+    ekf = EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS)
+    Ad, Bd = radau_map(A_LIN, B_LIN, H_LIN)
+    x, u = np.array([0.4, -1.0, 2.0]), np.array([0.3])
+    x_next, A = ekf.model.predict(x, u)
+    np.testing.assert_allclose(x_next, Ad @ x + Bd @ u, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A, Ad, rtol=0, atol=1e-12)
+
+
+def test_ekf_on_a_linear_model_is_the_kalman_filter():
+    """Means and covariances over 25 samples equal the numpy KF's to 1e-10 (the Joseph form and the standard form
+    agree in exact arithmetic; the rest is round-off and the step's Newton tolerance 1e-12)."""
+    U, _, Y = linear_data(25, seed=3)
+    ekf = EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, Q=Q_LIN, R=R_LIN, P0=P0_LIN,
+              x0=X0_PRIOR)
+    xs, diags = run_estimator(ekf, U, Y)
+    x_ref, P_ref = numpy_kalman(U, Y)
+    np.testing.assert_allclose(xs, x_ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ekf.P, P_ref[-1], rtol=0, atol=1e-10)
+    np.testing.assert_allclose([[d[f"P:x{i + 1}"] for i in range(3)] for d in diags],
+                               [np.diag(P) for P in P_ref], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("N_e", [1, 4])
+def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian_model(N_e):
+    """Linear model, Gaussian noise, no bounds: the window's objective is the negative log posterior of its states
+    given its data and a prior that summarizes all earlier data exactly (the lagged KF's), so its last node is the
+    KF's mean (Rao, Rawlings & Mayne 2003). The NLP is an unconstrained QP, which IPOPT solves by one exact Newton
+    step: agreement to 1e-8 (measured 1e-12), in the growing phase (k < N_e) and the sliding one."""
+    U, _, Y = linear_data(12, seed=5)
+    mhe = MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, N_e, Q=Q_LIN, R=R_LIN,
+              P0=P0_LIN, x0=X0_PRIOR)
+    xs, diags = run_estimator(mhe, U, Y)
+    x_ref, _ = numpy_kalman(U, Y)
+    assert all(d["est_success"] for d in diags) and diags[0]["est_cold"] and not diags[-1]["est_cold"]
+    np.testing.assert_allclose(xs, x_ref, rtol=0, atol=1e-8)
+
+
+def second_order_cstr() -> ModelDefinition:
+    """The CSTR with a second-order reaction k cA^2: nonlinear in the state, so the EKF's linearization is inexact."""
+    base = cstr.definition()
+    def rhs(x, u, p):
+        q, (V, k, cAf) = u[0], (p[0], p[1], p[2])
+        return ca.vertcat(q / V * (cAf - x[0]) - k * x[0] ** 2, -q / V * x[1] + k * x[0] ** 2)
+    return ModelDefinition(name="cstr2", states=base.states, inputs=base.inputs, parameters=base.parameters, rhs=rhs)
+
+
+def noise_free_run(est, n: int, x_true0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates and true states of the second-order CSTR under a varying q, simulated by the estimator's own step."""
+    x, u, X, Xhat = x_true0.copy(), None, [], []
+    est.reset()
+    for k in range(n):
+        xhat, d = est.update(x[[1]], u)
+        assert d.get("est_success", True), d["est_status"]
+        X.append(x)
+        Xhat.append(xhat)
+        u = np.array([12.0 + 6.0 * np.sin(0.7 * k)])
+        x = est.model.predict(x, u)[0]
+    return np.array(Xhat), np.array(X)
+
+
+def test_mhe_without_noise_recovers_the_true_state():
+    """From cB alone, no noise, a model nonlinear in cA. With the true prior the true trajectory has zero cost: the
+    MHE returns it at every sample to IPOPT's tolerance (1e-7; measured 1e-10). From a prior 0.15 mol/L off with a
+    weak weight (P0 = 1), the error falls below 1e-6 mol/L once the window is full (k >= N_e = 5; measured 3e-8) and
+    below 1e-9 by k = 14 (measured 1e-13); at k = 1 the MHE, which re-linearizes on its window, is 10 times closer
+    on cA than the EKF (measured 9.7e-5 against 1.6e-3 mol/L)."""
+    pb = problem_of(second_order_cstr(), C.H, C.X_SS, C.U_SS)
+    options = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": 1e-4})
+    exact = MHE(pb, ["cB"], 5, P0={"cA": 1e-2, "cB": 1e-2}, x0=C.X0, **options)
+    xhat, x = noise_free_run(exact, 12, C.X0)
+    np.testing.assert_allclose(xhat, x, rtol=0, atol=1e-7)
+    off = dict(P0={"cA": 1.0, "cB": 1.0}, x0=C.X0 + np.array([0.15, -0.15]), **options)
+    xhat, x = noise_free_run(MHE(pb, ["cB"], 5, **off), 15, C.X0)
+    err = np.abs(xhat - x)
+    assert np.all(err[5:] < 1e-6) and np.all(err[-1] < 1e-9)
+    xhat_ekf, _ = noise_free_run(EKF(pb, ["cB"], **off), 2, C.X0)
+    assert err[1, 0] < 0.1 * abs(xhat_ekf[1, 0] - x[1, 0])
+
+
+def test_observability_from_the_cstr_equations():
+    """(28a): dcA/dt = q/V (cAf - cA) - k cA has no cB, and cA is not an output of cB: from cA alone cB cannot be seen;
+    from cB alone both can (dcB/dt has k cA)."""
+    model = cstr.definition()
+    assert unobservable_states(model, ["cA"], C.X_SS, C.U_SS) == ["cB"]
+    assert unobservable_states(model, ["cB"], C.X_SS, C.U_SS) == []
+    assert unobservable_states(model, ["cA", "cB"], C.X_SS, C.U_SS) == []
+    with pytest.raises(OptionError, match=r"--measure cA: .*cannot see cB"):
+        check_observable(model, ["cA"], C.X_SS, C.U_SS)
+    check_observable(model, ["cB"], C.X_SS, C.U_SS)
+
+
+def test_observability_of_the_linear_model_through_an_output():
+    """x2 enters x1' and x3' (A[0,1], A[2,1]), x3 enters x2': everything is seen through x1, or through y13 = x1 + 2 x3.
+    Without A[0,1] and A[2,1], x1' = -0.5 x1 sees nothing else, and y13 sees x1 and x3, never x2."""
+    origin = (np.zeros(3), np.zeros(1))
+    assert unobservable_states(linear_model(), ["x1"], *origin) == []
+    assert unobservable_states(linear_model(), ["y13"], *origin) == []
+    hidden = A_LIN.copy()
+    hidden[0, 1] = hidden[2, 1] = 0.0
+    assert unobservable_states(linear_model(hidden), ["x1"], *origin) == ["x2", "x3"]
+    assert unobservable_states(linear_model(hidden), ["y13"], *origin) == ["x2"]
+
+
+def test_bad_sensors_and_covariances_are_named():
+    pb = C.problem(N=2)
+    with pytest.raises(VariableError, match=r"sensor 'cb' .*did you mean cB"):
+        EKF(pb, ["cb"])
+    with pytest.raises(OptionError, match="EKF R: must be finite and positive definite"):
+        EKF(pb, ["cB"], R={"cB": 0.0})
+    with pytest.raises(VariableError, match="EKF Q: no variable 'cC'"):
+        EKF(pb, ["cB"], Q={"cC": 1.0})
+    with pytest.raises(OptionError, match="MHE N_e=0"):
+        MHE(pb, ["cB"], 0)
+
+
+class NoisySensors:
+    """A tiny stand-in for the master's measurement-noise manipulator: adds seeded N(0, sigma^2) to every sensor."""
+
+    def __init__(self, inner, sigma: float, seed: int) -> None:
+        self.inner, self.sigma, self.seed = inner, sigma, seed
+        self.input_names, self.measurement_names = inner.input_names, inner.measurement_names
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self.inner.reset()
+
+    def control(self, k: int, t: float, y: np.ndarray):
+        return self.inner.control(k, t, y + self.sigma * self.rng.standard_normal(len(y)))
+
+
+SIGMA_CB = 0.005  # [mol/L] measurement noise on cB
+
+
+@pytest.fixture(scope="module")
+def cstr_output_feedback(cstr_fmu_file):
+    """eMPC-sc 0.99 on the CSTR FMU with Table 2's state noise (seed 0): from the full state, and from cB alone
+    (noise sigma 0.005, seed 1) through the EKF and the MHE (N_e = 10), tuned to the noise: Q = 0.01^2, R = 0.005^2,
+    prior at the true x_0 with P0 = 0.01^2."""
+    from cosim.plants.fmu import FMUPlant
+    plant = FMUPlant(cstr_fmu_file)
+    options = dict(sample_time=C.H, n_steps=10, disturbances=CC.noise(0), start_values=CC.START)
+    tuning = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-4, "cB": 1e-4}, x0=C.X0)
+    runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)}
+    for name, est in (("ekf", EKF(C.problem(), ["cB"], **tuning)), ("mhe", MHE(C.problem(), ["cB"], 10, **tuning))):
+        ctrl = NoisySensors(OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99))), SIGMA_CB, seed=1)
+        runs[name] = run_closed_loop(plant, ctrl, **options)
+    plant.close()
+    return runs
+
+
+def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_feedback):
+    """Table 2's sum within 1 % of the full-state loop's (measured 0.50 %, under its goal of 0.5 % by a hair: the
+    estimate's error is ~0.007 mol/L on cA, comparable to the state noise 0.01), cA's RMSE below 0.01 mol/L."""
+    runs = cstr_output_feedback
+    full = CC.accumulated_cost(runs["full"])
+    for name in ("ekf", "mhe"):
+        r = runs[name]
+        d = r.diagnostics
+        assert np.all(d["success"]) and not np.any(d["fallback"])
+        assert CC.accumulated_cost(r) == pytest.approx(full, rel=1e-2)
+        assert CC.accumulated_cost(r) != full  # the estimate, not the state, drove it
+        rmse = np.sqrt(np.mean((d["xhat:cA"] - r.output("cA")[:-1]) ** 2))
+        assert rmse < 0.01
+        assert np.all(d["est_time"] > 0)
+    assert np.all(runs["mhe"].diagnostics["est_success"])
+
+
+def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
+    """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
+    arrival cost the MHE's estimates are the EKF's (1e-6: IPOPT's barrier on the inactive bounds; measured 1e-13)."""
+    ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
+    for n in ("cA", "cB"):
+        np.testing.assert_allclose(mhe[f"xhat:{n}"], ekf[f"xhat:{n}"], rtol=0, atol=1e-6)
