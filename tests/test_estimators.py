@@ -15,11 +15,13 @@ from controllers import formulations as F
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
 from controllers.estimators.observability import check_observable, unobservable_states
+from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
-from controllers.output_feedback import OutputFeedback
+from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
 from cosim.errors import OptionError, VariableError
 from cosim.master import run_closed_loop
+from cosim.timing import Timing
 from fmus import cstr
 from fmus.model import ModelDefinition, Variable
 from scenarios import cstr_common as CC
@@ -112,7 +114,8 @@ def test_the_radau_reference_is_the_controllers_step():
 
 def test_ekf_on_a_linear_model_is_the_kalman_filter():
     """Means and covariances over 25 samples equal the numpy KF's to 1e-10 (the Joseph form and the standard form
-    agree in exact arithmetic; the rest is round-off and the step's Newton tolerance 1e-12)."""
+    agree in exact arithmetic; the rest is round-off and the step's Newton tolerance 1e-12;
+    measured 1.2e-14)."""
     U, _, Y = linear_data(25, seed=3)
     ekf = EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, Q=Q_LIN, R=R_LIN, P0=P0_LIN,
               x0=X0_PRIOR)
@@ -129,14 +132,16 @@ def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian
     """Linear model, Gaussian noise, no bounds: the window's objective is the negative log posterior of its states
     given its data and a prior that summarizes all earlier data exactly (the lagged KF's), so its last node is the
     KF's mean (Rao, Rawlings & Mayne 2003). The NLP is an unconstrained QP, which IPOPT solves by one exact Newton
-    step: agreement to 1e-8 (measured 1e-12), in the growing phase (k < N_e) and the sliding one."""
+    step (1 iteration each, measured): agreement to 1e-10 (measured 6e-15), while the window grows (k < N_e) and while
+    it slides."""
     U, _, Y = linear_data(12, seed=5)
     mhe = MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, N_e, Q=Q_LIN, R=R_LIN,
               P0=P0_LIN, x0=X0_PRIOR)
     xs, diags = run_estimator(mhe, U, Y)
     x_ref, _ = numpy_kalman(U, Y)
     assert all(d["est_success"] for d in diags) and diags[0]["est_cold"] and not diags[-1]["est_cold"]
-    np.testing.assert_allclose(xs, x_ref, rtol=0, atol=1e-8)
+    assert all(d["est_iterations"] == 1 for d in diags)
+    np.testing.assert_allclose(xs, x_ref, rtol=0, atol=1e-10)
 
 
 def second_order_cstr() -> ModelDefinition:
@@ -232,7 +237,21 @@ class NoisySensors:
         return self.inner.control(k, t, y + self.sigma * self.rng.standard_normal(len(y)))
 
 
+class NoisyBackgroundSensors(NoisySensors):
+    """NoisySensors around an advanced-step controller: its background calls passed through."""
+
+    def prepare(self, t: float, y: np.ndarray) -> None:
+        self.inner.prepare(t, y)
+
+    def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
+        return self.inner.background(k, t, final, budget)
+
+    def drop_background(self) -> None:
+        self.inner.drop_background()
+
+
 SIGMA_CB = 0.005  # [mol/L] measurement noise on cB
+TUNING = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-4, "cB": 1e-4}, x0=C.X0)
 
 
 @pytest.fixture(scope="module")
@@ -243,9 +262,8 @@ def cstr_output_feedback(cstr_fmu_file):
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
     options = dict(sample_time=C.H, n_steps=10, disturbances=CC.noise(0), start_values=CC.START)
-    tuning = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-4, "cB": 1e-4}, x0=C.X0)
     runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)}
-    for name, est in (("ekf", EKF(C.problem(), ["cB"], **tuning)), ("mhe", MHE(C.problem(), ["cB"], 10, **tuning))):
+    for name, est in (("ekf", EKF(C.problem(), ["cB"], **TUNING)), ("mhe", MHE(C.problem(), ["cB"], 10, **TUNING))):
         ctrl = NoisySensors(OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99))), SIGMA_CB, seed=1)
         runs[name] = run_closed_loop(plant, ctrl, **options)
     plant.close()
@@ -253,8 +271,9 @@ def cstr_output_feedback(cstr_fmu_file):
 
 
 def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_feedback):
-    """Table 2's sum within 1 % of the full-state loop's (measured 0.50 %, under its goal of 0.5 % by a hair: the
-    estimate's error is ~0.007 mol/L on cA, comparable to the state noise 0.01), cA's RMSE below 0.01 mol/L."""
+    """Table 2's sum within 1 % of the full-state loop's (measured 0.504 % for both estimators, and the lower cost of
+    the two loops; the issue's goal is 0.5 %), cA's RMSE below 0.01 mol/L (measured 0.0066, against the state noise's
+    0.01)."""
     runs = cstr_output_feedback
     full = CC.accumulated_cost(runs["full"])
     for name in ("ekf", "mhe"):
@@ -271,7 +290,30 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
 
 def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
     """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
-    arrival cost the MHE's estimates are the EKF's (1e-6: IPOPT's barrier on the inactive bounds; measured 1e-13)."""
+    arrival cost the MHE's estimates are the EKF's (1e-8: IPOPT's tolerance and its barrier on the inactive bounds;
+    measured 1.3e-12)."""
     ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
     for n in ("cA", "cB"):
-        np.testing.assert_allclose(mhe[f"xhat:{n}"], ekf[f"xhat:{n}"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(mhe[f"xhat:{n}"], ekf[f"xhat:{n}"], rtol=0, atol=1e-8)
+
+
+def test_output_feedback_around_the_advanced_step_controller(cstr_fmu_file):
+    """`output_feedback` gives an advanced-step controller its background calls: prepared at the prior mean, each
+    input the sensitivity-corrected one, applied one 1 s tick late (the EKF and the update take well under a second),
+    the cost within 1 % of the ideal output-feedback loop's (measured 0.12 %, 6 steps, N = 40)."""
+    from cosim.plants.fmu import FMUPlant
+    plant = FMUPlant(cstr_fmu_file)
+    options = dict(sample_time=C.H, n_steps=6, disturbances=CC.noise(0), start_values=CC.START, substeps=60)
+    pb = C.problem(N=40)  # a shorter horizon than the paper's 100 keeps the test fast; the mechanism is the same
+    ideal_ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), MPC(pb, F.stabilizing(0.99)))
+    ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), AdvancedStepMPC(pb, F.stabilizing(0.99)))
+    assert type(ideal_ctrl) is OutputFeedback and isinstance(ctrl, BackgroundOutputFeedback)
+    ideal = run_closed_loop(plant, NoisySensors(ideal_ctrl, SIGMA_CB, seed=1), **options)
+    advanced = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1),
+                               timing=Timing("advanced-step", time_unit=60.0), **options)
+    plant.close()
+    d = advanced.diagnostics
+    assert np.all(d["deadline_met"]) and not np.any(d["fallback"])
+    np.testing.assert_allclose(d["applied_delay"], [0.0] + [1 / 60] * 5)
+    assert CC.accumulated_cost(advanced) == pytest.approx(CC.accumulated_cost(ideal), rel=1e-2)
+    assert np.max(np.abs(advanced.input("q") - ideal.input("q"))) > 1e-3  # corrected predictions, not re-solves

@@ -1,6 +1,7 @@
 """`EKF`: the discrete-time extended Kalman filter on the controller's model (do-mpc's `EKF` is the anchor).
 
-Time update over one sample by the OCP's Radau step F, with A = dF/dx from CasADi (Simon, Optimal State Estimation, 2006, Sec. 13.2):
+Time update over one sample by the OCP's Radau step F, with A = dF/dx from CasADi (Simon, Optimal State
+Estimation, 2006, Sec. 13.2):
     x^-_k = F(x_{k-1}, u_{k-1}),   P^-_k = A P_{k-1} A' + Q
 Measurement update with C = dh/dx at x^-_k, in Joseph form (symmetric and positive semi-definite by construction):
     S = C P^- C' + R,  K = P^- C' S^-1,  x_k = x^-_k + K (y_k - h(x^-_k)),  P_k = (I - K C) P^- (I - K C)' + K R K'
@@ -13,7 +14,6 @@ import numpy as np
 
 from controllers.estimators.model import Covariance, SampledModel, covariance
 from controllers.ocp import OCPProblem
-from cosim.errors import ControllerError
 
 Q_DEFAULT = 1e-4   # [unit^2] process-noise variance of a state Q leaves out
 R_DEFAULT = 1e-4   # [unit^2] measurement-noise variance of a sensor R leaves out
@@ -78,10 +78,7 @@ class EKF:
     def correct(self, y: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
         """Measurement update with y (sensor order; u: the input held when y was taken, default the last one);
         returns the innovation y - h(x^-)."""
-        y = np.asarray(y, dtype=float).reshape(-1)
-        if y.shape != (self.model.ny,) or not np.all(np.isfinite(y)):
-            raise ControllerError(f"EKF: measurement {y} must be {self.model.ny} finite values ordered as "
-                                  f"{list(self.sensor_names)}")
+        y = self.model.checked(y, "EKF")
         y_pred, C = self.model.output(self._x, self._u if u is None else u)
         S = C @ self._P @ C.T + self.R
         K = np.linalg.solve(S, C @ self._P).T  # S and P symmetric: K = P C' S^-1

@@ -115,9 +115,7 @@ class MHE:
         """One sample: append (y_k, u_{k-1}), move the arrival cost, solve; (x_k estimate, diagnostics) with IPOPT's
         status, iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
         m = self.model
-        y = np.asarray(y, dtype=float).reshape(-1)
-        if y.shape != (m.ny,) or not np.all(np.isfinite(y)):
-            raise ControllerError(f"MHE: measurement {y} must be {m.ny} finite values ordered as {list(m.sensor_names)}")
+        y = m.checked(y, "MHE")
         held = self.arrival.u0 if u_prev is None else np.asarray(u_prev, dtype=float).reshape(m.nu)
         if u_prev is not None and not self._y:
             raise ControllerError("MHE: u_prev given before any measurement; call reset() and start at k = 0")
@@ -196,5 +194,6 @@ def _bounds(problem: OCPProblem, given: Bounds | None, side: str) -> np.ndarray:
     names = problem.model.state_names
     unknown = sorted(set(given or {}) - set(names))
     if unknown:
-        raise VariableError(f"MHE x_{'lb' if side == 'min' else 'ub'}: no state {unknown[0]!r}; valid: {', '.join(names)}")
+        what = "x_lb" if side == "min" else "x_ub"
+        raise VariableError(f"MHE {what}: no state {unknown[0]!r}; valid: {', '.join(names)}")
     return np.array([float((given or {}).get(v.name, getattr(v, side))) for v in problem.model.states])

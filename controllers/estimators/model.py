@@ -14,7 +14,7 @@ import numpy as np
 
 from controllers.ocp import OCPProblem
 from controllers.radau import radau_step
-from cosim.errors import OptionError, VariableError
+from cosim.errors import ControllerError, OptionError, VariableError
 
 Covariance = Mapping[str, float] | np.ndarray  # variances by name [unit^2], or a full symmetric matrix
 
@@ -63,6 +63,14 @@ class SampledModel:
         y = ca.substitute(y, ps, ca.DM(self.p)) if self.p.size else y
         self.h = ca.Function("h_sensors", [xs, us], [y], ["x", "u"], ["y"])  # symbolic use: the MHE's NLP
         self.measure = ca.Function("estimator_measure", [xs, us], [y, ca.jacobian(y, xs)], ["x", "u"], ["y", "C"])
+
+    def checked(self, y: np.ndarray, who: str) -> np.ndarray:
+        """y as ny finite floats in sensor order (ControllerError naming `who` otherwise)."""
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if y.shape != (self.ny,) or not np.all(np.isfinite(y)):
+            raise ControllerError(f"{who}: measurement {y} must be {self.ny} finite values ordered as "
+                                  f"{list(self.sensor_names)}")
+        return y
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """F(x, u) and its Jacobian A = dF/dx (nx x nx)."""
