@@ -3,9 +3,9 @@ turns each measurement into the state estimate, which the wrapped MPC (any formu
 
 For the master it is an ordinary Controller (`input_names`, `measurement_names` = the sensors, `reset`, `control`);
 the estimator runs inside `control`, so its wall time is part of the measured latency (delayed timing). Wrapping an
-advanced-step controller (`cosim.timing.BackgroundController`) gives `BackgroundOutputFeedback`, which passes the
-background calls through: the background NLP starts from the prediction of the estimate, the online update corrects
-it with the next estimate.
+advanced-step controller (`cosim.timing.BackgroundController`) or an advanced-step estimator gives
+`BackgroundOutputFeedback` (`output_feedback` picks): the background NLP starts from the prediction of the estimate,
+the online update corrects it with the next estimate.
 """
 from __future__ import annotations
 
@@ -76,24 +76,40 @@ class OutputFeedback:
 
 
 class BackgroundOutputFeedback(OutputFeedback):
-    """OutputFeedback around an advanced-step controller: prepare at the prior mean, background calls passed through."""
+    """OutputFeedback with background calls, for an advanced-step controller (`AdvancedStepMPC`), an advanced-step
+    estimator (`AdvancedStepMHE`, anything with `background(u)`), or both: after u_k is applied the estimator
+    prepares its next update, then the controller its next input, in the budget that is left."""
 
-    def __init__(self, estimator: Estimator, controller: BackgroundController) -> None:
+    def __init__(self, estimator: Estimator, controller: Any) -> None:
         super().__init__(estimator, controller)
+        self._controller_bg = isinstance(controller, BackgroundController)
+        self._estimator_bg = callable(getattr(estimator, "background", None))
         self.lookahead = getattr(controller, "lookahead", 1)
 
     def prepare(self, t: float, y: np.ndarray) -> None:
-        """The first solve before the plant starts, at the estimator's prior mean (y_0 is used by control(0))."""
-        self.controller.prepare(t, self.estimator.x0)
+        """The controller's first solve before the plant starts, at the estimator's prior mean (y_0 is used by
+        control(0))."""
+        if self._controller_bg:
+            self.controller.prepare(t, self.estimator.x0)
 
     def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
-        return self.controller.background(k, t, final, budget)
+        diag: dict = {}
+        t0 = time.perf_counter()
+        if self._estimator_bg and not final:
+            diag.update(self.estimator.background(self._u))
+        if self._controller_bg:
+            left = None if budget is None else budget - (time.perf_counter() - t0)
+            diag.update(self.controller.background(k, t, final, left))
+        return diag
 
     def drop_background(self) -> None:
-        self.controller.drop_background()
+        if self._estimator_bg:
+            self.estimator.drop_background()
+        if self._controller_bg:
+            self.controller.drop_background()
 
 
 def output_feedback(estimator: Estimator, controller: Any) -> OutputFeedback:
-    """The OutputFeedback for `controller`: with background calls when it has them (advanced-step timing)."""
-    cls = BackgroundOutputFeedback if isinstance(controller, BackgroundController) else OutputFeedback
-    return cls(estimator, controller)
+    """The OutputFeedback for the pair: with background calls when the controller or the estimator has them."""
+    background = isinstance(controller, BackgroundController) or callable(getattr(estimator, "background", None))
+    return (BackgroundOutputFeedback if background else OutputFeedback)(estimator, controller)

@@ -19,14 +19,17 @@ from typing import Mapping, Sequence
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
 from controllers.estimators.ekf import EKF
 from controllers.estimators.model import Covariance
 from controllers.ocp import ACCEPTABLE, SUCCESS, OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
+from controllers.sensitivity import KKTFactorization
 from cosim.errors import ControllerError, OptionError, VariableError
 
 Bounds = Mapping[str, float]
+ACTIVE_TOL = 1e-6  # a bound multiplier above this counts as active in `sensitivity` (IPOPT leaves ~mu/distance)
 
 
 class MHE:
@@ -56,6 +59,11 @@ class MHE:
         self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=True)})
         self.n_w, self.n_g = self._nlp["x"].numel(), self._nlp["g"].numel()
         self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])
+        lam = ca.SX.sym("lam_g", self.n_g) if isinstance(self._nlp["x"], ca.SX) else ca.MX.sym("lam_g", self.n_g)
+        grad_L = ca.gradient(self._nlp["f"] + ca.dot(lam, self._nlp["g"]), self._nlp["x"])
+        self._kkt = {"hess": self._warm.get_function("nlp_hess_l"), "jac": self._warm.get_function("nlp_jac_g"),
+                     "cross": ca.Function("mhe_cross", [self._nlp["x"], self._nlp["p"], lam],
+                                          [ca.jacobian(grad_L, self._y_N), ca.jacobian(self._nlp["g"], self._y_N)])}
         self.reset()
 
     @property
@@ -84,7 +92,9 @@ class MHE:
         sym = symbol_type(residual)
         xbar, Pinv = sym.sym("xbar", nx), sym.sym("Pinv", nx, nx)
         a, mask_y, mask_w = sym.sym("a", N + 1), sym.sym("mask_y", N + 1), sym.sym("mask_w", N)
-        Y, U = sym.sym("Y", ny, N + 1), sym.sym("U", nu, N + 1)  # U[:, j]: the input held when y_j was taken
+        self._y_N = sym.sym("y_N", ny)  # the newest measurement: its own symbol, for `sensitivity`
+        Y = ca.horzcat(sym.sym("Y", ny, N), self._y_N)  # vec(Y) keeps the column-major order of the parameters
+        U = sym.sym("U", nu, N + 1)  # U[:, j]: the input held when y_j was taken
         Qinv, Rinv = np.linalg.inv(self.arrival.Q), np.linalg.inv(self.arrival.R)
         z = [sym.sym("z_0", nx)]
         w_vars, g = [z[0]], []
@@ -100,7 +110,7 @@ class MHE:
         for j in range(N + 1):
             r = Y[:, j] - m.h(z[j], U[:, j])
             f += mask_y[j] * ca.bilin(Rinv, r, r)
-        p = ca.vertcat(xbar, ca.vec(Pinv), a, mask_y, mask_w, ca.vec(Y), ca.vec(U))
+        p = ca.vertcat(xbar, ca.vec(Pinv), a, mask_y, mask_w, ca.vec(Y[:, :N]), self._y_N, ca.vec(U))
         return {"x": ca.vertcat(*w_vars), "p": p, "f": f, "g": ca.vertcat(*g)}, nx * d + 2 * nx
 
     def reset(self) -> None:
@@ -110,32 +120,42 @@ class MHE:
         self._u: deque = deque(maxlen=self.N + 2)  # the input held at each measurement
         self._nodes: np.ndarray | None = None       # the last solution's z_0..z_N
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
+        self._solved: tuple[dict, dict] | None = None  # the last successful solve's arguments and outputs
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
-        """One sample: append (y_k, u_{k-1}), move the arrival cost, solve; (x_k estimate, diagnostics) with IPOPT's
-        status, iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
+        """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with IPOPT's status,
+        iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
+        self.push(y, u_prev)
+        return self.solve()
+
+    def push(self, y: np.ndarray, u_prev: np.ndarray | None) -> None:
+        """Append y_k and the input held since t_{k-1} (None at k = 0) to the window; when y_{k-N-1} leaves it, its
+        information moves into the arrival cost (the lagged EKF corrects with it and predicts one sample)."""
         m = self.model
         y = m.checked(y, "MHE")
-        held = self.arrival.u0 if u_prev is None else np.asarray(u_prev, dtype=float).reshape(m.nu)
         if u_prev is not None and not self._y:
             raise ControllerError("MHE: u_prev given before any measurement; call reset() and start at k = 0")
         self._y.append(y)
-        self._u.append(held)
-        if len(self._y) == self.N + 2:  # y_{k-N-1} leaves the window: its information moves into the arrival cost
+        self._u.append(self.arrival.u0 if u_prev is None else np.asarray(u_prev, dtype=float).reshape(m.nu))
+        if len(self._y) == self.N + 2:
             self.arrival.correct(self._y[0], self._u[0])
             self.arrival.predict(self._u[1])
             self._y.popleft()
             self._u.popleft()
-        return self._solve()
 
-    def _solve(self) -> tuple[np.ndarray, dict]:
-        """The NLP on the current window, from the shifted previous solution."""
+    def replace_newest(self, y: np.ndarray) -> None:
+        """Put y in place of the window's newest measurement (a predicted one, in advanced-step MHE)."""
+        if not self._y:
+            raise ControllerError("MHE: no measurement in the window to replace")
+        self._y[-1] = self.model.checked(y, "MHE")
+
+    def _window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """NLP parameters and variable bounds of the current window, its inputs U and the number s of padded nodes."""
         m, N = self.model, self.N
         s = N + 1 - len(self._y)                        # padded nodes 0..s-1
-        xbar, P = self.arrival.x, self.arrival.P
-        Y = np.column_stack([np.zeros((m.ny, s)), *self._y]) if s else np.column_stack(list(self._y))
-        U = np.column_stack([np.tile(self.arrival.u0[:, None], s), *self._u]) if s else np.column_stack(list(self._u))
-        Pinv = np.linalg.inv(P)
+        xbar, Pinv = self.arrival.x, np.linalg.inv(self.arrival.P)
+        Y = np.column_stack([np.zeros((m.ny, s)), *self._y])
+        U = np.column_stack([np.tile(self.arrival.u0[:, None], s), *self._u])
         a, mask_y, mask_w = np.zeros(N + 1), (np.arange(N + 1) >= s).astype(float), (np.arange(N) >= s).astype(float)
         a[s] = 1.0
         p = np.concatenate([xbar, Pinv.ravel(order="F"), a, mask_y, mask_w, Y.ravel(order="F"), U.ravel(order="F")])
@@ -143,11 +163,18 @@ class MHE:
         for j, iz in enumerate(self._iz):
             lo, hi = (xbar, xbar) if j < s else (self.x_lb, self.x_ub)
             lbx[iz:iz + m.nx], ubx[iz:iz + m.nx] = lo, hi
+        return p, lbx, ubx, U, s
+
+    def solve(self) -> tuple[np.ndarray, dict]:
+        """The NLP on the current window from the shifted previous solution: (estimate of the newest state, diagnostics)."""
+        m = self.model
+        p, lbx, ubx, U, s = self._window()
         cold = self._lam is None
-        guess, lam_x, lam_g = self._guess(xbar, U, s)
+        guess, lam_x, lam_g = self._guess(self.arrival.x, U, s)
         solver = self._cold if cold else self._warm
+        args = dict(x0=guess, lam_x0=lam_x, lam_g0=lam_g, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
         t0 = time.perf_counter()
-        out = solver(x0=guess, lam_x0=lam_x, lam_g0=lam_g, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        out = solver(**args)
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = str(stats["return_status"])
@@ -155,13 +182,40 @@ class MHE:
         sol = np.asarray(out["x"]).ravel()
         if ok:
             self._lam = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
-            self._nodes = np.stack([sol[iz:iz + m.nx] for iz in self._iz])
+            self._solved = (args, out)
         else:  # keep the guess: its last node is the model's prediction from the last estimate
-            self._nodes = np.stack([guess[iz:iz + m.nx] for iz in self._iz])
-        diag = {f"arrival_weight:{n}": float(v) for n, v in zip(m.state_names, np.diag(Pinv))}
+            sol, self._solved = guess, None
+        self._nodes = np.stack([sol[iz:iz + m.nx] for iz in self._iz])
+        diag = {f"arrival_weight:{n}": float(v) for n, v in zip(m.state_names, p[m.nx:m.nx + m.nx ** 2:m.nx + 1])}
         diag.update(est_status=status, est_success=ok, est_iterations=int(stats["iter_count"]), est_solve_time=wall,
                     est_cold=cold)
         return self._nodes[-1].copy(), diag
+
+    def sensitivity(self) -> np.ndarray:
+        """d z_N / d y_N (nx x ny) at the last successful solve, from its KKT system with the active set fixed.
+
+        Free variables: all but the pinned nodes and the bounds whose multipliers exceed ACTIVE_TOL (IPOPT leaves
+        ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an equality) and the
+        right-hand side d(grad_w L, g)/d y_N, solved by controllers.sensitivity.KKTFactorization (one
+        factorization, ny adjoint solves, its residual checked). casadi's own nlpsol sensitivity returned zeros on
+        this NLP (variables with a zero Hessian block), measured with casadi 3.8.2.
+        """
+        if self._solved is None:
+            raise ControllerError("MHE: no successful solve to take the sensitivity at")
+        t0 = time.perf_counter()
+        args, out = self._solved
+        w, p, lam_g = out["x"], args["p"], out["lam_g"]
+        lam_x = np.asarray(out["lam_x"]).ravel()
+        free = np.flatnonzero((args["lbx"] < args["ubx"]) & (np.abs(lam_x) <= ACTIVE_TOL))
+        H = self._kkt["hess"](w, p, 1.0, lam_g).sparse()
+        H = (H + sp.triu(H, 1).T)[free][:, free]          # casadi returns the upper triangle
+        J = self._kkt["jac"](w, p)[1].sparse()[:, free]
+        Lwy, gy = (m.sparse() for m in self._kkt["cross"](w, p, lam_g))
+        M = sp.bmat([[H, J.T], [J, None]], format="csc")
+        rhs = sp.vstack([Lwy[free], gy], format="csc")
+        kkt = KKTFactorization(M, rhs, free.size, t0)
+        rows = np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))
+        return kkt.gain(rows)
 
     def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, padded
