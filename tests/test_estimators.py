@@ -12,6 +12,7 @@ import pytest
 
 from controllers import cstr as C
 from controllers import formulations as F
+from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
 from controllers.estimators.observability import check_observable, unobservable_states
@@ -186,6 +187,69 @@ def test_mhe_without_noise_recovers_the_true_state():
     assert err[1, 0] < 0.1 * abs(xhat_ekf[1, 0] - x[1, 0])
 
 
+@pytest.mark.parametrize("samples", [3, 8], ids=["growing window", "sliding window"])
+def test_mhe_sensitivity_is_first_order_against_a_resolve(samples):
+    """Advanced-step MHE's update z_N + K dy against the re-solved window, on the nonlinear CSTR with noise: the
+    error falls as |dy|^2 (one decade of dy, two of error: ratio 100 within 20 %; measured 99.95 and 99.99), and K
+    is the central finite difference of the re-solves (step 1e-4) to 1e-8 (measured 2e-12)."""
+    pb = problem_of(second_order_cstr(), C.H, C.X_SS, C.U_SS)
+    mhe = MHE(pb, ["cB"], 5, Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": 1e-4}, P0={"cA": 1e-2, "cB": 1e-2}, x0=C.X0)
+    rng = np.random.default_rng(0)
+    x, u = C.X0.copy(), None
+    for k in range(samples):
+        mhe.update(x[[1]] + 0.01 * rng.standard_normal(1), u)
+        u = np.array([12.0 + 6.0 * np.sin(0.7 * k)])
+        x = mhe.model.predict(x, u)[0] + 0.01 * rng.standard_normal(2)
+    y = x[[1]]
+    mhe.push(y, u)
+    z_N, _ = mhe.solve()
+    K = mhe.sensitivity()[:, 0]
+
+    def resolved(dy: float) -> np.ndarray:
+        mhe.replace_newest(y + dy)
+        return mhe.solve()[0]
+
+    errors = [np.max(np.abs(resolved(dy) - z_N - K * dy)) for dy in (1e-2, 1e-3)]
+    assert errors[0] / errors[1] == pytest.approx(100.0, rel=0.2)
+    np.testing.assert_allclose(K, (resolved(1e-4) - resolved(-1e-4)) / 2e-4, rtol=0, atol=1e-8)
+
+
+def test_advanced_step_mhe_on_a_linear_model_is_the_mhe():
+    """On the linear Gaussian data the window's NLP is a QP, so the sensitivity update is exact: the advanced-step
+    estimates are the MHE's (and the KF's) to 1e-9 (measured 6e-15); every update after k = 0 is a sensitivity one."""
+    U, _, Y = linear_data(12, seed=5)
+    make = lambda: MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, 4, Q=Q_LIN,  # noqa: E731
+                       R=R_LIN, P0=P0_LIN, x0=X0_PRIOR)
+    reference, _ = run_estimator(make(), U, Y)
+    est = AdvancedStepMHE(make())
+    est.reset()
+    xs, statuses = [], []
+    for k, y in enumerate(Y):
+        xhat, d = est.update(y, None if k == 0 else U[k - 1])
+        xs.append(xhat)
+        statuses.append(d["est_status"])
+        if k < len(U):
+            assert est.background(U[k])["est_bg_status"] == "Solve_Succeeded"
+    assert statuses[0] == "Solve_Succeeded" and set(statuses[1:]) == {"sensitivity update"}
+    np.testing.assert_allclose(xs, reference, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(xs, numpy_kalman(U, Y)[0], rtol=0, atol=1e-9)
+
+
+def test_a_dropped_background_result_is_replaced_by_a_solve():
+    U, _, Y = linear_data(4, seed=5)
+    est = AdvancedStepMHE(MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, 2, Q=Q_LIN,
+                              R=R_LIN, P0=P0_LIN, x0=X0_PRIOR))
+    est.update(Y[0], None)
+    est.background(U[0])
+    est.drop_background()
+    xhat, d = est.update(Y[1], U[0])
+    assert d["est_status"] == "Solve_Succeeded" and d["est_iterations"] > 0
+    np.testing.assert_allclose(xhat, numpy_kalman(U, Y)[0][1], rtol=0, atol=1e-9)
+    with pytest.raises(Exception, match="background call assumed"):
+        est.background(U[1])
+        est.update(Y[2], U[1] + 1.0)
+
+
 def test_observability_from_the_cstr_equations():
     """(28a): dcA/dt = q/V (cAf - cA) - k cA has no cB, and cA is not an output of cB: from cA alone cB cannot be seen;
     from cB alone both can (dcB/dt has k cA)."""
@@ -266,6 +330,9 @@ def cstr_output_feedback(cstr_fmu_file):
     for name, est in (("ekf", EKF(C.problem(), ["cB"], **TUNING)), ("mhe", MHE(C.problem(), ["cB"], 10, **TUNING))):
         ctrl = NoisySensors(OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99))), SIGMA_CB, seed=1)
         runs[name] = run_closed_loop(plant, ctrl, **options)
+    as_mhe = AdvancedStepMHE(MHE(C.problem(), ["cB"], 5, **TUNING))
+    ctrl = output_feedback(as_mhe, MPC(C.problem(), F.stabilizing(0.99)))
+    runs["as-mhe"] = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1), **options)
     plant.close()
     return runs
 
@@ -276,7 +343,7 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
     0.01)."""
     runs = cstr_output_feedback
     full = CC.accumulated_cost(runs["full"])
-    for name in ("ekf", "mhe"):
+    for name in ("ekf", "mhe", "as-mhe"):
         r = runs[name]
         d = r.diagnostics
         assert np.all(d["success"]) and not np.any(d["fallback"])
@@ -290,11 +357,14 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
 
 def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
     """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
-    arrival cost the MHE's estimates are the EKF's (1e-8: IPOPT's tolerance and its barrier on the inactive bounds;
+    arrival cost the MHE's estimates (N_e = 10, and advanced-step with N_e = 5) are the EKF's (1e-8: IPOPT's tolerance and its barrier on the inactive bounds;
     measured 1.3e-12)."""
     ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
+    as_mhe = cstr_output_feedback["as-mhe"].diagnostics
+    assert list(as_mhe["est_status"][1:]) == ["sensitivity update"] * 9
     for n in ("cA", "cB"):
         np.testing.assert_allclose(mhe[f"xhat:{n}"], ekf[f"xhat:{n}"], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(as_mhe[f"xhat:{n}"], ekf[f"xhat:{n}"], rtol=0, atol=1e-8)
 
 
 def test_output_feedback_around_the_advanced_step_controller(cstr_fmu_file):

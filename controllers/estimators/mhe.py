@@ -20,12 +20,13 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 from controllers.estimators.ekf import EKF
 from controllers.estimators.model import Covariance
 from controllers.ocp import ACCEPTABLE, SUCCESS, OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
-from controllers.sensitivity import KKTFactorization
+from controllers.sensitivity import RESIDUAL_TOL
 from cosim.errors import ControllerError, OptionError, VariableError
 
 Bounds = Mapping[str, float]
@@ -195,14 +196,14 @@ class MHE:
         """d z_N / d y_N (nx x ny) at the last successful solve, from its KKT system with the active set fixed.
 
         Free variables: all but the pinned nodes and the bounds whose multipliers exceed ACTIVE_TOL (IPOPT leaves
-        ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an equality) and the
-        right-hand side d(grad_w L, g)/d y_N, solved by controllers.sensitivity.KKTFactorization (one
-        factorization, ny adjoint solves, its residual checked). casadi's own nlpsol sensitivity returned zeros on
-        this NLP (variables with a zero Hessian block), measured with casadi 3.8.2.
+        ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an equality) times
+        [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU with one step of iterative refinement, the residual checked
+        against controllers.sensitivity.RESIDUAL_TOL. casadi's own nlpsol sensitivity returned zeros on this NLP
+        (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would construct a PARDISO
+        solver per call, whose library search took 1.3 to 2.7 s here (docs/estimation.md).
         """
         if self._solved is None:
             raise ControllerError("MHE: no successful solve to take the sensitivity at")
-        t0 = time.perf_counter()
         args, out = self._solved
         w, p, lam_g = out["x"], args["p"], out["lam_g"]
         lam_x = np.asarray(out["lam_x"]).ravel()
@@ -212,10 +213,17 @@ class MHE:
         J = self._kkt["jac"](w, p)[1].sparse()[:, free]
         Lwy, gy = (m.sparse() for m in self._kkt["cross"](w, p, lam_g))
         M = sp.bmat([[H, J.T], [J, None]], format="csc")
-        rhs = sp.vstack([Lwy[free], gy], format="csc")
-        kkt = KKTFactorization(M, rhs, free.size, t0)
-        rows = np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))
-        return kkt.gain(rows)
+        b = -sp.vstack([Lwy[free], gy]).toarray()
+        try:
+            lu = splu(M)
+        except RuntimeError as e:
+            raise ControllerError(f"MHE: the KKT matrix ({M.shape[0]} rows) is singular: {e}") from None
+        d = lu.solve(b)
+        d += lu.solve(b - M @ d)
+        rel = np.linalg.norm(b - M @ d) / max(np.linalg.norm(b), 1e-300)
+        if not np.isfinite(rel) or rel > RESIDUAL_TOL:
+            raise ControllerError(f"MHE: KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g}")
+        return d[np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))]
 
     def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, padded
