@@ -145,6 +145,20 @@ def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian
     np.testing.assert_allclose(xs, x_ref, rtol=0, atol=1e-10)
 
 
+def test_mhe_keeps_its_state_bounds():
+    """A bound the true x2 keeps (x2 >= -1.14; its least value is -1.1345) and the KF breaks (-1.1499 at k = 6): every
+    MHE estimate keeps it (IPOPT's result is projected onto the bounds), and at k = 6 the MHE is closer to the truth."""
+    U, X, Y = linear_data(12, seed=5)
+    x_kf, _ = numpy_kalman(U, Y)
+    mhe = MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, 4, Q=Q_LIN, R=R_LIN,
+              P0=P0_LIN, x0=X0_PRIOR, x_lb={"x2": -1.14})
+    xs, diags = run_estimator(mhe, U, Y)
+    assert all(d["est_success"] for d in diags)
+    assert X[:, 1].min() > -1.14 and x_kf[6, 1] < -1.145
+    assert np.all(xs[:, 1] >= -1.14)
+    assert abs(xs[6, 1] - X[6, 1]) < abs(x_kf[6, 1] - X[6, 1])
+
+
 def second_order_cstr() -> ModelDefinition:
     """The CSTR with a second-order reaction k cA^2: nonlinear in the state, so the EKF's linearization is inexact."""
     base = cstr.definition()
