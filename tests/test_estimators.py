@@ -15,7 +15,7 @@ from controllers import formulations as F
 from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
-from controllers.estimators.observability import check_observable, unobservable_states
+from controllers.estimators.observability import check_observable, observable_basis, unobservable_states
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
@@ -288,6 +288,25 @@ def test_observability_of_the_linear_model_through_an_output():
     assert unobservable_states(linear_model(hidden), ["y13"], *origin) == ["x2"]
 
 
+def test_observable_basis_of_a_rotated_kalman_decomposition():
+    """A = T [[A11, 0], [A21, A22]] T', C = [C1, 0] T' with random blocks: the observable subspace is the span of
+    T's first r columns (r = the size of A11, (A11, C1) generically observable). Over 100 random systems of 8 states
+    the basis has r columns and spans it to 1e-8 (where numpy's matrix_rank of the observability matrix, built from
+    powers up to A^7, was measured to miscount)."""
+    rng = np.random.default_rng(1)
+    n = 8
+    for _ in range(100):
+        r, p = int(rng.integers(1, n)), int(rng.integers(1, 3))
+        A = np.block([[rng.standard_normal((r, r)), np.zeros((r, n - r))],
+                      [rng.standard_normal((n - r, r)), rng.standard_normal((n - r, n - r))]])
+        Cm = np.hstack([rng.standard_normal((p, r)), np.zeros((p, n - r))])
+        T = np.linalg.qr(rng.standard_normal((n, n)))[0]
+        V = observable_basis(T @ A @ T.T, Cm @ T.T)
+        W = T[:, :r]
+        assert V.shape[1] == r and np.linalg.norm(W - V @ (V.T @ W)) < 1e-8
+        np.testing.assert_allclose(V.T @ V, np.eye(r), rtol=0, atol=1e-12)
+
+
 def test_bad_sensors_and_covariances_are_named():
     pb = C.problem(N=2)
     with pytest.raises(VariableError, match=r"sensor 'cb' .*did you mean cB"):
@@ -366,6 +385,7 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
         rmse = np.sqrt(np.mean((d["xhat:cA"] - r.output("cA")[:-1]) ** 2))
         assert rmse < 0.01
         assert np.all(d["est_time"] > 0)
+        assert np.all(d["online_latency"] >= d["est_time"])  # the estimator runs inside the timed control call
     assert np.all(runs["mhe"].diagnostics["est_success"])
 
 

@@ -33,22 +33,25 @@ def linearization(model: ModelDefinition, sensors: Sequence[str], x: np.ndarray,
 
 
 def observable_basis(A: np.ndarray, C: np.ndarray, tol: float = RANK_TOL) -> np.ndarray:
-    """An orthonormal basis (nx x rank) of the observable subspace of (A, C)."""
+    """An orthonormal basis (nx x rank) of the observable subspace of (A, C): block Krylov on A' from range(C'),
+    each step applying A' to the directions the last one added (the images of the older ones are in V already)."""
     scale = max(np.linalg.norm(A, 2), np.linalg.norm(C, 2), 1e-300)
     V = _orth(C.T, tol * scale, np.zeros((A.shape[0], 0)))
-    while V.shape[1] < A.shape[0]:
-        grown = _orth(A.T @ V, tol * scale, V)
-        if grown.shape[1] == V.shape[1]:
-            break
-        V = grown
+    new = V
+    while new.shape[1] and V.shape[1] < A.shape[0]:
+        grown = _orth(A.T @ new, tol * scale, V)
+        new, V = grown[:, V.shape[1]:], grown
     return V
 
 
 def _orth(M: np.ndarray, tol: float, V: np.ndarray) -> np.ndarray:
-    """V extended by the directions of M outside range(V) whose singular values exceed tol."""
+    """V extended by the directions of M outside range(V) whose singular values exceed tol (projected out twice, so
+    the basis stays orthonormal to round-off; at most nx columns)."""
     R = M - V @ (V.T @ M)
+    R = R - V @ (V.T @ R)
     U, s, _ = np.linalg.svd(R, full_matrices=False)
-    return np.hstack([V, U[:, s > tol]])
+    keep = U[:, s > tol][:, :V.shape[0] - V.shape[1]]
+    return np.hstack([V, keep])
 
 
 def unobservable_states(model: ModelDefinition, sensors: Sequence[str], x: np.ndarray, u: np.ndarray,
