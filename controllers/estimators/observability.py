@@ -1,9 +1,10 @@
 """Which states a sensor set cannot see, on the model's linearization at a steady state.
 
 The observable subspace of (A, C) is the smallest A'-invariant subspace holding range(C'), the range of the
-observability matrix' transpose (Kailath, Linear Systems, 1980). It is grown as an orthonormal Krylov basis,
-V <- orth[V, A'V], stable where the powers C A^j of the observability matrix overflow on large models; a direction
-counts when its singular value exceeds RANK_TOL times the scale of [C; A]. A state is named unobservable when a
+observability matrix' transpose (Kailath, Linear Systems, 1980). It is grown as an orthonormal block Krylov basis,
+V <- orth[V, A' V_new] (Gram-Schmidt twice, then an SVD), stable where the powers C A^j of the observability matrix
+lose rank to round-off (numpy's matrix_rank of it miscounts on 8-state random systems); a direction counts when its
+singular value exceeds RANK_TOL times the scale of [C; A]. A state is named unobservable when a
 share of its unit vector above SHARE_TOL lies outside that subspace.
 """
 from __future__ import annotations
