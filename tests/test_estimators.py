@@ -264,6 +264,28 @@ def test_a_dropped_background_result_is_replaced_by_a_solve():
         est.update(Y[2], U[1] + 1.0)
 
 
+@pytest.mark.parametrize("kind", ["EKF", "MHE", "AdvancedStepMHE"])
+def test_an_mx_model_gives_the_sx_estimates(kind):
+    """A controller model in MX (as one that calls an FMU is, controllers.fmu_model) builds the same estimators:
+    equal estimates over 8 samples to 1e-12 (measured 1e-16)."""
+    import dataclasses
+    rng = np.random.default_rng(0)
+    Y, U = 0.5 + 0.1 * rng.standard_normal((8, 1)), 12.0 + rng.standard_normal((7, 1))
+    make = {"EKF": lambda pb: EKF(pb, ["cB"], x0=C.X0), "MHE": lambda pb: MHE(pb, ["cB"], 3, x0=C.X0),
+            "AdvancedStepMHE": lambda pb: AdvancedStepMHE(MHE(pb, ["cB"], 3, x0=C.X0))}[kind]
+    runs = []
+    for model in (cstr.definition(), dataclasses.replace(cstr.definition(), symbolic=ca.MX)):
+        est = make(C.problem(N=2, model=model))
+        est.reset()
+        xs = []
+        for k, y in enumerate(Y):
+            xs.append(est.update(y, None if k == 0 else U[k - 1])[0])
+            if kind == "AdvancedStepMHE" and k < len(U):
+                est.background(U[k])
+        runs.append(np.array(xs))
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-12)
+
+
 def test_observability_from_the_cstr_equations():
     """(28a): dcA/dt = q/V (cAf - cA) - k cA has no cB, and cA is not an output of cB: from cA alone cB cannot be seen;
     from cB alone both can (dcB/dt has k cA)."""
