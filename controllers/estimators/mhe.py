@@ -2,7 +2,7 @@
 
 At t_k the window holds the nodes z_0..z_N (N = N_e; z_N is the estimate of x_k) and solves, once transcribed:
 
-    min  ||z_s - xbar||^2_{P^-1} + sum_{i>=s} ||w_i||^2_{Q^-1} + sum_{j>=s} ||y_j - h(z_j, u_j)||^2_{R^-1}
+    min  ||z_s - xbar||^2_{P^-1} + sum_{i>=s} ||w_i||^2_{Q^-1} + sum_{j>=s} ||y_j - h(z_j, u_{j-1})||^2_{R^-1}
     s.t. z_{i+1} = Z_i[:, d] + w_i,  Z_i the 3-point Radau collocation of the element from z_i under u_i (the OCP's)
          x_lb <= z_j <= x_ub
 
@@ -54,17 +54,15 @@ class MHE:
         m = self.model
         self.x_lb = _bounds(problem, x_lb, "min")
         self.x_ub = _bounds(problem, x_ub, "max")
+        self._y_N = symbol_type(problem.model.ode_function()).sym("y_N", m.ny)  # the newest measurement
         self._nlp, self._n_block = self._transcribe(problem, degree)
-        base = {"print_time": False, "error_on_fail": False}
-        self._cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
-        self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=True)})
         self.n_w, self.n_g = self._nlp["x"].numel(), self._nlp["g"].numel()
         self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])
-        lam = ca.SX.sym("lam_g", self.n_g) if isinstance(self._nlp["x"], ca.SX) else ca.MX.sym("lam_g", self.n_g)
-        grad_L = ca.gradient(self._nlp["f"] + ca.dot(lam, self._nlp["g"]), self._nlp["x"])
-        self._kkt = {"hess": self._warm.get_function("nlp_hess_l"), "jac": self._warm.get_function("nlp_jac_g"),
-                     "cross": ca.Function("mhe_cross", [self._nlp["x"], self._nlp["p"], lam],
-                                          [ca.jacobian(grad_L, self._y_N), ca.jacobian(self._nlp["g"], self._y_N)])}
+        base = {"print_time": False, "error_on_fail": False}
+        self._cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
+        shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
+        self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
+        self._kkt = self._kkt_functions()
         self.reset()
 
     @property
@@ -85,6 +83,17 @@ class MHE:
         return {**self.arrival.manifest, "estimator": "MHE", "N_e": self.N, "x_lb": self.x_lb.tolist(),
                 "x_ub": self.x_ub.tolist(), "arrival": "filtering EKF"}
 
+    def _kkt_functions(self) -> dict[str, ca.Function]:
+        """The pieces of the KKT system `sensitivity` needs: the Hessian of the Lagrangian and the constraint Jacobian
+        (the solver's own), and their cross derivatives with respect to the newest measurement y_N."""
+        nlp = self._nlp
+        lam = type(nlp["x"]).sym("lam_g", self.n_g)
+        grad_L = ca.gradient(nlp["f"] + ca.dot(lam, nlp["g"]), nlp["x"])
+        cross = ca.Function("mhe_cross", [nlp["x"], nlp["p"], lam],
+                            [ca.jacobian(grad_L, self._y_N), ca.jacobian(nlp["g"], self._y_N)])
+        return {"hess": self._warm.get_function("nlp_hess_l"), "jac": self._warm.get_function("nlp_jac_g"),
+                "cross": cross}
+
     def _transcribe(self, problem: OCPProblem, d: int) -> tuple[dict, int]:
         """The NLP dict (variables z_0, then per element [Z_i, w_i, z_{i+1}]) and the size of one element block."""
         m, N = self.model, self.N
@@ -93,8 +102,8 @@ class MHE:
         sym = symbol_type(residual)
         xbar, Pinv = sym.sym("xbar", nx), sym.sym("Pinv", nx, nx)
         a, mask_y, mask_w = sym.sym("a", N + 1), sym.sym("mask_y", N + 1), sym.sym("mask_w", N)
-        self._y_N = sym.sym("y_N", ny)  # the newest measurement: its own symbol, for `sensitivity`
-        Y = ca.horzcat(sym.sym("Y", ny, N), self._y_N)  # vec(Y) keeps the column-major order of the parameters
+        # the newest measurement y_N is a symbol of its own (for `sensitivity`); vec(Y) keeps the parameters' order
+        Y = ca.horzcat(sym.sym("Y", ny, N), self._y_N)
         U = sym.sym("U", nu, N + 1)  # U[:, j]: the input held when y_j was taken
         Qinv, Rinv = np.linalg.inv(self.arrival.Q), np.linalg.inv(self.arrival.R)
         z = [sym.sym("z_0", nx)]
