@@ -26,9 +26,11 @@ class Estimator(Protocol):
     sensor_names: Sequence[str]
     x0: np.ndarray
 
-    def reset(self) -> None: ...
+    def reset(self) -> None:
+        """Back to the prior (x0, its covariance) at k = 0."""
 
-    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]: ...
+    def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
+        """The estimate of x_k from y_k (sensor order) and the input held since t_{k-1}, with diagnostics."""
 
 
 class OutputFeedback:
@@ -52,10 +54,12 @@ class OutputFeedback:
 
     @property
     def name(self) -> str:
+        """The wrapped controller's label (e.g. "eMPC-sc 0.99")."""
         return getattr(self.controller, "name", type(self.controller).__name__)
 
     @property
     def manifest(self) -> dict:
+        """The controller's manifest with the estimator's settings under "estimator"."""
         return {**getattr(self.controller, "manifest", {}), "estimator": getattr(self.estimator, "manifest", {})}
 
     def reset(self) -> None:
@@ -93,6 +97,8 @@ class BackgroundOutputFeedback(OutputFeedback):
             self.controller.prepare(t, self.estimator.x0)
 
     def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
+        """After u_k is applied: the estimator's background call (not after the final step), then the
+        controller's with the budget [s] that is left; their diagnostics merged."""
         diag: dict = {}
         t0 = time.perf_counter()
         if self._estimator_bg and not final:
@@ -103,6 +109,7 @@ class BackgroundOutputFeedback(OutputFeedback):
         return diag
 
     def drop_background(self) -> None:
+        """The last background results came too late: both parts discard theirs."""
         if self._estimator_bg:
             self.estimator.drop_background()
         if self._controller_bg:

@@ -42,21 +42,26 @@ class AdvancedStepMHE:
 
     @property
     def state_names(self) -> tuple[str, ...]:
+        """The estimated states, in the model's order (the order of every estimate)."""
         return self.mhe.state_names
 
     @property
     def sensor_names(self) -> tuple[str, ...]:
+        """The sensors, in the order `update` reads y."""
         return self.mhe.sensor_names
 
     @property
     def x0(self) -> np.ndarray:
+        """The prior mean at k = 0 [state units]."""
         return self.mhe.x0
 
     @property
     def manifest(self) -> dict:
+        """The MHE's settings, labelled advanced-step."""
         return {**self.mhe.manifest, "estimator": "advanced-step MHE"}
 
     def reset(self) -> None:
+        """The MHE back to its prior; any background result forgotten."""
         self.mhe.reset()
         self._xhat: np.ndarray | None = None
         self._pushed: np.ndarray | None = None   # the input of the predicted measurement in the window

@@ -44,10 +44,12 @@ class EKF:
 
     @property
     def state_names(self) -> tuple[str, ...]:
+        """The estimated states, in the model's order (the order of every estimate)."""
         return self.model.state_names
 
     @property
     def sensor_names(self) -> tuple[str, ...]:
+        """The sensors, in the order `update` reads y."""
         return self.model.sensor_names
 
     @property
@@ -62,6 +64,7 @@ class EKF:
 
     @property
     def manifest(self) -> dict:
+        """The settings behind the estimates (sensors, the diagonals of Q, R, P0 [unit^2], x0), for manifest.json."""
         return {"estimator": "EKF", "sensors": list(self.sensor_names), "Q": np.diag(self.Q).tolist(),
                 "R": np.diag(self.R).tolist(), "P0": np.diag(self.P0).tolist(), "x0": self.x0.tolist()}
 

@@ -67,10 +67,12 @@ class MHE:
 
     @property
     def state_names(self) -> tuple[str, ...]:
+        """The estimated states, in the model's order (the order of every estimate)."""
         return self.model.state_names
 
     @property
     def sensor_names(self) -> tuple[str, ...]:
+        """The sensors, in the order `update` reads y."""
         return self.model.sensor_names
 
     @property
@@ -80,6 +82,7 @@ class MHE:
 
     @property
     def manifest(self) -> dict:
+        """The arrival EKF's settings plus the horizon, the state bounds and the arrival-cost update."""
         return {**self.arrival.manifest, "estimator": "MHE", "N_e": self.N, "x_lb": self.x_lb.tolist(),
                 "x_ub": self.x_ub.tolist(), "arrival": "filtering EKF"}
 
