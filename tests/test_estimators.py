@@ -413,8 +413,8 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
 
 def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
     """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
-    arrival cost the MHE's estimates (N_e = 10, and advanced-step with N_e = 5) are the EKF's (1e-8: IPOPT's tolerance and its barrier on the inactive bounds;
-    measured 1.3e-12)."""
+    arrival cost the MHE's estimates (N_e = 10, and advanced-step with N_e = 5) are the EKF's (1e-8: IPOPT's tolerance
+    and its barrier on the inactive bounds; measured 1.3e-12)."""
     ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
     as_mhe = cstr_output_feedback["as-mhe"].diagnostics
     assert list(as_mhe["est_status"][1:]) == ["sensitivity update"] * 9
