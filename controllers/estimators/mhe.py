@@ -179,7 +179,7 @@ class MHE:
         return p, lbx, ubx, U, s
 
     def solve(self) -> tuple[np.ndarray, dict]:
-        """The NLP on the current window from the shifted previous solution: (the newest state's estimate, diagnostics)."""
+        """The NLP on the window from the shifted previous solution: (the newest state's estimate, diagnostics)."""
         m = self.model
         p, lbx, ubx, U, s = self._window()
         cold = self._lam is None
