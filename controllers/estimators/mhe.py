@@ -8,8 +8,10 @@ At t_k the window holds the nodes z_0..z_N (N = N_e; z_N is the estimate of x_k)
 
 (Rao, Rawlings & Mayne 2003). The arrival cost (xbar, P) is the prior at the window's first sample from an EKF that
 runs N samples behind ("filtering" update): on a linear Gaussian model the estimate then equals the Kalman filter's.
-Until N samples exist (k < N) the window holds s = N - k padded nodes pinned to xbar by their bounds, weighted zero.
-NLP parameters: xbar, P^-1, the one-hot a (arrival node), the masks of the weighted samples, the window's y and u.
+Until N samples exist (k < N) the first s = N - k elements hold their state (z_{i+1} = z_i, w_i pinned to 0 by
+its bounds, their measurements weighted zero), so the arrival cost on z_0 is on the state at t_0. NLP parameters: xbar,
+P^-1, the hold switches, the measurement mask, the window's y and u. (A one-hot parameter placing the arrival cost on
+node s instead made the Hessian dense over all nodes: the train's NLP did not build in 15 minutes.)
 """
 from __future__ import annotations
 
@@ -57,7 +59,8 @@ class MHE:
         self._y_N = symbol_type(problem.model.ode_function()).sym("y_N", m.ny)  # the newest measurement
         self._nlp, self._n_block = self._transcribe(problem, degree)
         self.n_w, self.n_g = self._nlp["x"].numel(), self._nlp["g"].numel()
-        self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])
+        self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])  # z_j
+        self._iw = self._iz[1:] - m.nx  # w_i
         base = {"print_time": False, "error_on_fail": False}
         self._cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
         shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
@@ -104,7 +107,7 @@ class MHE:
         residual = element_residual(problem.model.ode_function(), problem.h, d)
         sym = symbol_type(residual)
         xbar, Pinv = sym.sym("xbar", nx), sym.sym("Pinv", nx, nx)
-        a, mask_y, mask_w = sym.sym("a", N + 1), sym.sym("mask_y", N + 1), sym.sym("mask_w", N)
+        hold, mask_y = sym.sym("hold", N), sym.sym("mask_y", N + 1)  # hold_i = 1: element i keeps z_i (k < N)
         # the newest measurement y_N is a symbol of its own (for `sensitivity`); vec(Y) keeps the parameters' order
         Y = ca.horzcat(sym.sym("Y", ny, N), self._y_N)
         U = sym.sym("U", nu, N + 1)  # U[:, j]: the input held when y_j was taken
@@ -113,17 +116,17 @@ class MHE:
         w_vars, g = [z[0]], []
         for i in range(N):
             Zc, w_i, z_next = sym.sym(f"Z_{i}", nx * d), sym.sym(f"w_{i}", nx), sym.sym(f"z_{i + 1}", nx)
-            g += [residual(z[i], Zc, U[:, i + 1], problem.p), z_next - Zc[-nx:] - w_i]  # collocation, then w_i
+            g += [residual(z[i], Zc, U[:, i + 1], problem.p),                         # collocation, then w_i
+                  z_next - (1 - hold[i]) * (Zc[-nx:] + w_i) - hold[i] * z[i]]
             w_vars += [Zc, w_i, z_next]
             z.append(z_next)
-        e = sum(a[j] * z[j] for j in range(N + 1)) - xbar
-        f = ca.bilin(Pinv, e, e)  # arrival cost
+        f = ca.bilin(Pinv, z[0] - xbar, z[0] - xbar)  # arrival cost
         for i in range(N):
-            f += mask_w[i] * ca.bilin(Qinv, w_vars[2 + 3 * i], w_vars[2 + 3 * i])
+            f += ca.bilin(Qinv, w_vars[2 + 3 * i], w_vars[2 + 3 * i])
         for j in range(N + 1):
             r = Y[:, j] - m.h(z[j], U[:, j])
             f += mask_y[j] * ca.bilin(Rinv, r, r)
-        p = ca.vertcat(xbar, ca.vec(Pinv), a, mask_y, mask_w, ca.vec(Y[:, :N]), self._y_N, ca.vec(U))
+        p = ca.vertcat(xbar, ca.vec(Pinv), hold, mask_y, ca.vec(Y[:, :N]), self._y_N, ca.vec(U))
         return {"x": ca.vertcat(*w_vars), "p": p, "f": f, "g": ca.vertcat(*g)}, nx * d + 2 * nx
 
     def reset(self) -> None:
@@ -169,13 +172,13 @@ class MHE:
         xbar, Pinv = self.arrival.x, np.linalg.inv(self.arrival.P)
         Y = np.column_stack([np.zeros((m.ny, s)), *self._y])
         U = np.column_stack([np.tile(self.arrival.u0[:, None], s), *self._u])
-        a, mask_y, mask_w = np.zeros(N + 1), (np.arange(N + 1) >= s).astype(float), (np.arange(N) >= s).astype(float)
-        a[s] = 1.0
-        p = np.concatenate([xbar, Pinv.ravel(order="F"), a, mask_y, mask_w, Y.ravel(order="F"), U.ravel(order="F")])
+        hold, mask_y = (np.arange(N) < s).astype(float), (np.arange(N + 1) >= s).astype(float)
+        p = np.concatenate([xbar, Pinv.ravel(order="F"), hold, mask_y, Y.ravel(order="F"), U.ravel(order="F")])
         lbx, ubx = np.full(self.n_w, -np.inf), np.full(self.n_w, np.inf)
-        for j, iz in enumerate(self._iz):
-            lo, hi = (xbar, xbar) if j < s else (self.x_lb, self.x_ub)
-            lbx[iz:iz + m.nx], ubx[iz:iz + m.nx] = lo, hi
+        for iz in self._iz:
+            lbx[iz:iz + m.nx], ubx[iz:iz + m.nx] = self.x_lb, self.x_ub
+        for iw in self._iw[:s]:  # the held elements' w_i
+            lbx[iw:iw + m.nx] = ubx[iw:iw + m.nx] = 0.0
         return p, lbx, ubx, U, s
 
     def solve(self) -> tuple[np.ndarray, dict]:
@@ -207,8 +210,8 @@ class MHE:
     def sensitivity(self) -> np.ndarray:
         """d z_N / d y_N (nx x ny) at the last successful solve, from its KKT system with the active set fixed.
 
-        Free variables: all but the pinned nodes and the bounds whose multipliers exceed ACTIVE_TOL (IPOPT leaves
-        ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an equality) times
+        Free variables: all but the pinned w_i of held elements and the bounds whose multipliers exceed ACTIVE_TOL
+        (IPOPT leaves ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an equality) times
         [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU with one step of iterative refinement, the residual checked
         against controllers.sensitivity.RESIDUAL_TOL. casadi's own nlpsol sensitivity returned zeros on this NLP
         (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would construct a PARDISO
@@ -238,20 +241,22 @@ class MHE:
         return d[np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))]
 
     def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, padded
-        nodes at xbar, each element's collocation states from its node (w_i closes the gap); duals shifted alike."""
+        """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, the held
+        elements' nodes at the state of t_0, each element's collocation states from its node (w_i closes the gap, 0 in
+        a held element); duals shifted alike."""
         m, N, nb = self.model, self.N, self._n_block
         nodes = np.tile(xbar, (N + 1, 1))
         if self._nodes is not None:
             nodes[:N] = self._nodes[1:]
             nodes[N] = m.predict(self._nodes[-1], U[:, N])[0]
-        nodes[:s] = xbar
+        nodes[:s] = nodes[s]  # the held elements keep the state at t_0
         w = np.empty(self.n_w)
         w[:m.nx] = nodes[0]
         for i in range(N):
             x_next, Zc = m.radau(nodes[i], U[:, i + 1], m.p)
             block = slice(m.nx + i * nb, m.nx + (i + 1) * nb)
-            w[block] = np.concatenate([np.asarray(Zc).ravel(), nodes[i + 1] - np.asarray(x_next).ravel(), nodes[i + 1]])
+            gap = nodes[i + 1] - np.asarray(x_next).ravel() if i >= s else np.zeros(m.nx)
+            w[block] = np.concatenate([np.asarray(Zc).ravel(), gap, nodes[i + 1]])
         if self._lam is None:
             return w, np.zeros(self.n_w), np.zeros(self.n_g)
         lam_x, lam_g = np.zeros(self.n_w), np.zeros(self.n_g)
