@@ -212,10 +212,10 @@ class MHE:
 
         Free variables: all but the pinned w_i of held elements and the bounds whose multipliers exceed ACTIVE_TOL
         (IPOPT leaves ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an
-        equality) times [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU with one step of iterative refinement, the residual checked
-        against controllers.sensitivity.RESIDUAL_TOL. casadi's own nlpsol sensitivity returned zeros on this NLP
-        (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would construct a PARDISO
-        solver per call, whose library search took 1.3 to 2.7 s here (docs/estimation.md).
+        equality) times [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU with one step of iterative refinement, the
+        residual checked against controllers.sensitivity.RESIDUAL_TOL. casadi's own nlpsol sensitivity returned
+        zeros on this NLP (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would build a
+        PARDISO solver per call, whose library search took 1.3 to 2.7 s here (docs/estimation.md).
         """
         if self._solved is None:
             raise ControllerError("MHE: no successful solve to take the sensitivity at")
