@@ -8,6 +8,11 @@ kmol) for c = 1, 2 and i = 1..41; manipulated inputs LT1, VB1, D1, B1, LT2, VB2,
 disturbance inputs F (kmol/min), zA, zB (1); tunable parameter qF (liquid fraction of the feed, 1).
 Extra outputs: product purities xD1_A, xD2_B, xB2_C and column holdups col1.holdup, col2.holdup (kmol).
 State order: x1A(1..41), x1B(1..41), M1(1..41), x2A, x2B, M2. Time in minutes.
+
+Each column is also a model of its own (`column_definition`, for a system of two FMUs): states xA[i], xB[i],
+M[i]; inputs LT, VB, D, B, F, zA, zB; parameter qF; outputs beyond the states: the bottoms stream
+bottoms.F (kmol/min), bottoms.xA, bottoms.xB, bottoms.xC (1) and holdup (kmol). Column 2's feed inputs are
+column 1's bottoms outputs (`SERIES_FEED`). The train and the columns share `_column` and `_bottoms`.
 """
 from __future__ import annotations
 
@@ -37,6 +42,9 @@ MANIPULATED = ("LT1", "VB1", "D1", "B1", "LT2", "VB2", "D2", "B2")
 DISTURBANCES = ("F", "zA", "zB")
 PURITY_MIN = 0.95            # required product purities: xD1_A, xD2_B, xB2_C
 N_STATES = len(COLUMNS) * len(QUANTITIES) * NT  # 246
+COLUMN_INPUTS = ("LT", "VB", "D", "B", "F", "zA", "zB")  # a column model's inputs, in the order of `_column`
+SERIES_FEED = {"F": "bottoms.F", "zA": "bottoms.xA", "zB": "bottoms.xB"}  # column 2 feed input <- column 1 output
+SERIES_QF = 1.0              # column 2 is fed with column 1's reboiler liquid: saturated, qF = 1
 
 
 def state_index(column: str, quantity: str, stage: int) -> int:
@@ -160,9 +168,14 @@ def _column(xA: ca.SX, xB: ca.SX, M: ca.SX, LT: ca.SX, VB: ca.SX, D: ca.SX, B: c
     return [*dxA, *dxB, *dM]
 
 
-def _split(x: ca.SX) -> tuple[ca.SX, ...]:
-    """The six 41-blocks x1A, x1B, M1, x2A, x2B, M2 of the state vector."""
-    return tuple(x[k * NT:(k + 1) * NT] for k in range(6))
+def _bottoms(xA: ca.SX, xB: ca.SX, B: ca.SX) -> dict[str, ca.SX]:
+    """The bottoms stream of one column: flow B and the reboiler liquid's composition (stage 1)."""
+    return {"bottoms.F": B, "bottoms.xA": xA[0], "bottoms.xB": xB[0], "bottoms.xC": 1 - xA[0] - xB[0]}
+
+
+def _split(x: ca.SX, blocks: int = 6) -> tuple[ca.SX, ...]:
+    """The 41-blocks of a state vector: x1A, x1B, M1, x2A, x2B, M2 (train) or xA, xB, M (one column)."""
+    return tuple(x[k * NT:(k + 1) * NT] for k in range(blocks))
 
 
 def _rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
@@ -170,37 +183,58 @@ def _rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
     LT1, VB1, D1, B1, LT2, VB2, D2, B2, F, zA, zB = (u[k] for k in range(11))
     qF = p[0]
     col1 = _column(x1A, x1B, M1, LT1, VB1, D1, B1, F, zA, zB, qF)
-    # column 2 is fed at its stage NF with column 1's bottoms: flow B1, reboiler liquid, saturated liquid
-    col2 = _column(x2A, x2B, M2, LT2, VB2, D2, B2, B1, x1A[0], x1B[0], 1.0)
+    bottoms1 = _bottoms(x1A, x1B, B1)   # column 2 is fed at its stage NF with column 1's bottoms
+    col2 = _column(x2A, x2B, M2, LT2, VB2, D2, B2, *(bottoms1[SERIES_FEED[n]] for n in ("F", "zA", "zB")),
+                   SERIES_QF)
     return ca.vertcat(*col1, *col2)
 
 
 def _outputs(x: ca.SX, u: ca.SX, p: ca.SX) -> dict[str, ca.SX]:
     x1A, _, M1, x2A, x2B, M2 = _split(x)
-    return {"xD1_A": x1A[NT - 1], "xD2_B": x2B[NT - 1], "xB2_C": 1 - x2A[0] - x2B[0],
+    return {"xD1_A": x1A[NT - 1], "xD2_B": x2B[NT - 1], "xB2_C": _bottoms(x2A, x2B, u[7])["bottoms.xC"],
             "col1.holdup": ca.sum1(M1), "col2.holdup": ca.sum1(M2)}
 
 
-def _states() -> tuple[Variable, ...]:
+def _column_rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
+    """dx/dt of one column model: x = (xA, xB, M), u in `COLUMN_INPUTS` order, p = (qF,)."""
+    return ca.vertcat(*_column(*_split(x, 3), *(u[k] for k in range(len(COLUMN_INPUTS))), p[0]))
+
+
+def _column_outputs(x: ca.SX, u: ca.SX, p: ca.SX) -> dict[str, ca.SX]:
+    xA, xB, M = _split(x, 3)
+    return {**_bottoms(xA, xB, u[COLUMN_INPUTS.index("B")]), "holdup": ca.sum1(M)}
+
+
+def _column_states(column: str, prefix: str) -> tuple[Variable, ...]:
+    """One column's 123 states, named `{prefix}xA[i]` etc., starting at the paper's x0."""
     x0 = initial_state()
     meaning = {"xA": ("1", "liquid mole fraction of A"), "xB": ("1", "liquid mole fraction of B"),
                "M": ("kmol", "liquid holdup")}
     out = []
-    for c in COLUMNS:
-        for q in QUANTITIES:
-            unit, text = meaning[q]
-            for i in range(1, NT + 1):
-                out.append(Variable(state_name(c, q, i), float(x0[state_index(c, q, i)]), unit,
-                                    f"{c} stage {i}: {text}"))
+    for q in QUANTITIES:
+        unit, text = meaning[q]
+        for i in range(1, NT + 1):
+            out.append(Variable(f"{prefix}{q}[{i}]", float(x0[state_index(column, q, i)]), unit,
+                                f"{column} stage {i}: {text}"))
     return tuple(out)
 
 
-def _manipulated(name: str, start: float) -> Variable:
+def _flow(kind: str, column: int, start: float, name: str) -> Variable:
     """LT and VB carry the hard bounds 0..10 of the paper's code; D and B have none (only soft >= 0)."""
     flows = {"LT": "reflux", "VB": "boilup", "D": "distillate", "B": "bottoms"}
-    kind = name[:-1]
     bounds = {"min": 0.0, "max": 10.0} if kind in ("LT", "VB") else {}
-    return Variable(name, start, "kmol/min", f"column {name[-1]} {flows[kind]} flow", **bounds)
+    return Variable(name, start, "kmol/min", f"column {column} {flows[kind]} flow", **bounds)
+
+
+def _feed(column: int, F: float, zA: float, zB: float) -> list[Variable]:
+    """The feed inputs F (kmol/min), zA, zB (1) of a column."""
+    return [Variable("F", F, "kmol/min", f"feed flow to column {column}", min=0.0),
+            Variable("zA", zA, "1", "mole fraction of A in the feed", min=0.0, max=1.0),
+            Variable("zB", zB, "1", "mole fraction of B in the feed", min=0.0, max=1.0)]
+
+
+def _qF(column: int, start: float) -> Variable:
+    return Variable("qF", start, "1", f"liquid fraction of the feed to column {column}", min=0.0)
 
 
 def definition() -> ModelDefinition:
@@ -209,17 +243,42 @@ def definition() -> ModelDefinition:
     Manipulated inputs start at the reference steady state, disturbances at F = 1.41, zF = (0.4, 0.2).
     """
     ref = reference_steady_state()
-    inputs = [_manipulated(n, float(v)) for n, v in zip(MANIPULATED, ref["u"])]
-    inputs += [Variable("F", float(ref["d"][0]), "kmol/min", "feed flow to column 1", min=0.0),
-               Variable("zA", float(ref["d"][1]), "1", "mole fraction of A in the feed", min=0.0, max=1.0),
-               Variable("zB", float(ref["d"][2]), "1", "mole fraction of B in the feed", min=0.0, max=1.0)]
+    inputs = [_flow(n[:-1], int(n[-1]), float(v), n) for n, v in zip(MANIPULATED, ref["u"])]
+    inputs += _feed(1, *map(float, ref["d"]))
     return ModelDefinition(
         name="distillation",
         description="Two ternary distillation columns in series (Griffith, Zavala, Biegler 2017, Sec. 6.2)",
-        states=_states(),
+        states=tuple(v for c in COLUMNS for v in _column_states(c, f"{c}.")),
         inputs=tuple(inputs),
-        parameters=(Variable("qF", float(ref["p"][0]), "1", "liquid fraction of the feed to column 1",
-                             min=0.0),),
+        parameters=(_qF(1, float(ref["p"][0])),),
         rhs=_rhs,
         extra_outputs=_outputs,
+    )
+
+
+def column_definition(column: int) -> ModelDefinition:
+    """Column 1 or 2 of the train as a model of its own: 123 states at the paper's x0, equations of the train.
+
+    Flows start at the reference steady state. Column 1's feed starts at the nominal disturbance, qF at the
+    reference; column 2's feed at column 1's bottoms (reference B1, composition of x0), qF = 1 (`SERIES_QF`).
+    """
+    if column not in (1, 2):
+        raise VariableError(f"distillation column {column!r} does not exist; valid: 1, 2")
+    ref, c = reference_steady_state(), f"col{column}"
+    flows = dict(zip(MANIPULATED, map(float, ref["u"])))
+    inputs = [_flow(kind, column, flows[f"{kind}{column}"], kind) for kind in COLUMN_INPUTS[:4]]
+    if column == 1:
+        feed, qF = tuple(map(float, ref["d"])), float(ref["p"][0])
+    else:
+        x0 = initial_state()
+        feed = (flows["B1"], float(x0[state_index("col1", "xA", 1)]), float(x0[state_index("col1", "xB", 1)]))
+        qF = SERIES_QF
+    return ModelDefinition(
+        name=f"distillation_{c}",
+        description=f"Column {column} of the ternary distillation train (Griffith, Zavala, Biegler 2017, Sec. 6.2)",
+        states=_column_states(c, ""),
+        inputs=tuple(inputs + _feed(column, *feed)),
+        parameters=(_qF(column, qF),),
+        rhs=_column_rhs,
+        extra_outputs=_column_outputs,
     )
