@@ -10,7 +10,7 @@ Extra outputs: product purities xD1_A, xD2_B, xB2_C and column holdups col1.hold
 State order: x1A(1..41), x1B(1..41), M1(1..41), x2A, x2B, M2. Time in minutes.
 
 Each column is also a model of its own (`column_definition`, for a system of two FMUs): states xA[i], xB[i],
-M[i]; inputs LT, VB, D, B, F, zA, zB; parameter qF; outputs beyond the states: the bottoms stream
+M[i]; inputs LT, VB, D, B, F, zA, zB; parameter qF (column 1 only); outputs beyond the states: the bottoms stream
 bottoms.F (kmol/min), bottoms.xA, bottoms.xB, bottoms.xC (1) and holdup (kmol). Column 2's feed inputs are
 column 1's bottoms outputs (`SERIES_FEED`). The train and the columns share `_column` and `_bottoms`.
 """
@@ -195,9 +195,13 @@ def _outputs(x: ca.SX, u: ca.SX, p: ca.SX) -> dict[str, ca.SX]:
             "col1.holdup": ca.sum1(M1), "col2.holdup": ca.sum1(M2)}
 
 
-def _column_rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
-    """dx/dt of one column model: x = (xA, xB, M), u in `COLUMN_INPUTS` order, p = (qF,)."""
-    return ca.vertcat(*_column(*_split(x, 3), *(u[k] for k in range(len(COLUMN_INPUTS))), p[0]))
+def _column_rhs(qF: float | None):
+    """The rhs (x, u, p) -> dx/dt of one column: x = (xA, xB, M), u in `COLUMN_INPUTS` order; p = (qF,) if qF
+    is None, else p = () and qF fixed (column 2: the train's very expressions, where qF is the number SERIES_QF)."""
+    def rhs(x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
+        inputs = (u[k] for k in range(len(COLUMN_INPUTS)))
+        return ca.vertcat(*_column(*_split(x, 3), *inputs, p[0] if qF is None else qF))
+    return rhs
 
 
 def _column_outputs(x: ca.SX, u: ca.SX, p: ca.SX) -> dict[str, ca.SX]:
@@ -259,8 +263,9 @@ def definition() -> ModelDefinition:
 def column_definition(column: int) -> ModelDefinition:
     """Column 1 or 2 of the train as a model of its own: 123 states at the paper's x0, equations of the train.
 
-    Flows start at the reference steady state. Column 1's feed starts at the nominal disturbance, qF at the
-    reference; column 2's feed at column 1's bottoms (reference B1, composition of x0), qF = 1 (`SERIES_QF`).
+    Flows start at the reference steady state. Column 1's feed starts at the nominal disturbance, its tunable
+    qF at the reference; column 2's feed at column 1's bottoms (reference B1, composition of x0), and its qF
+    is fixed at SERIES_QF as in the train (no parameter).
     """
     if column not in (1, 2):
         raise VariableError(f"distillation column {column!r} does not exist; valid: 1, 2")
@@ -268,17 +273,17 @@ def column_definition(column: int) -> ModelDefinition:
     flows = dict(zip(MANIPULATED, map(float, ref["u"])))
     inputs = [_flow(kind, column, flows[f"{kind}{column}"], kind) for kind in COLUMN_INPUTS[:4]]
     if column == 1:
-        feed, qF = tuple(map(float, ref["d"])), float(ref["p"][0])
+        feed, parameters = tuple(map(float, ref["d"])), (_qF(1, float(ref["p"][0])),)
     else:
         x0 = initial_state()
         feed = (flows["B1"], float(x0[state_index("col1", "xA", 1)]), float(x0[state_index("col1", "xB", 1)]))
-        qF = SERIES_QF
+        parameters = ()
     return ModelDefinition(
         name=f"distillation_{c}",
         description=f"Column {column} of the ternary distillation train (Griffith, Zavala, Biegler 2017, Sec. 6.2)",
         states=_column_states(c, ""),
         inputs=tuple(inputs + _feed(column, *feed)),
-        parameters=(_qF(column, qF),),
-        rhs=_column_rhs,
+        parameters=parameters,
+        rhs=_column_rhs(None if column == 1 else SERIES_QF),
         extra_outputs=_column_outputs,
     )

@@ -1,0 +1,56 @@
+"""The distillation train as a system of two column FMUs (issue 30, item 4): the FMUs, the SSP, the names.
+
+Components col1 and col2 are `fmus.distillation.column_definition(1)` and `(2)` exported by `fmus.build`.
+Column 1's bottoms stream (outputs bottoms.F, bottoms.xA, bottoms.xB) is column 2's feed (inputs F, zA, zB),
+as `fmus.distillation.SERIES_FEED` says; column 2's qF is SERIES_QF (saturated liquid), fixed in its model.
+The system's variables are COMPONENT.VARIABLE; `train_names` maps the single train FMU's names onto them.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from cosim.plants.system import Connection, System
+from cosim.ssp import structure_of, write_ssp
+from fmus.build import build_fmu
+from fmus.distillation import (COLUMNS, DISTURBANCES, MANIPULATED, NT, SERIES_FEED, column_definition,
+                               definition)
+
+SSP_NAME = "distillation_train"
+
+
+def connections() -> list[Connection]:
+    """col1.bottoms.F -> col2.F, col1.bottoms.xA -> col2.zA, col1.bottoms.xB -> col2.zB (units equal)."""
+    return [Connection(f"{COLUMNS[0]}.{output}", f"{COLUMNS[1]}.{feed}") for feed, output in SERIES_FEED.items()]
+
+
+def build_column_fmus(out_dir: Path | str | None = None, force: bool = False) -> dict[str, Path]:
+    """Component name -> FMU path of each column (FMI 3.0 ME, built or taken from the cache in `out_dir`)."""
+    return {c: build_fmu(column_definition(i), out_dir, force) for i, c in enumerate(COLUMNS, start=1)}
+
+
+def write_train_ssp(path: str | os.PathLike | None = None, out_dir: Path | str | None = None) -> Path:
+    """Write the train as an SSP of the two column FMUs (default: `out_dir`/distillation_train.ssp).
+
+    The FMUs are stored as resources/distillation_col{1,2}.fmu; the default experiment is 0..60 min.
+    """
+    fmus = build_column_fmus(out_dir)
+    target = Path(path) if path is not None else next(iter(fmus.values())).parent / f"{SSP_NAME}.ssp"
+    with System.from_fmus(fmus, connections()) as system:
+        structure = structure_of(system, {c: f"resources/{p.name}" for c, p in fmus.items()}, name=SSP_NAME,
+                                 start_time=0.0, stop_time=60.0)
+    return write_ssp(target, structure, fmus)
+
+
+def train_names() -> dict[str, str]:
+    """The single train FMU's variables (states, inputs, parameter, extra outputs) -> the system's names.
+
+    States keep their names (col1.xA[1] is component col1's xA[1]); LT1 -> col1.LT, F -> col1.F, qF -> col1.qF;
+    the purities are column outputs: xD1_A -> col1.xA[41], xD2_B -> col2.xB[41], xB2_C -> col2.bottoms.xC.
+    """
+    names = {n: n for n in definition().state_names}
+    names.update({n: f"col{n[-1]}.{n[:-1]}" for n in MANIPULATED})
+    names.update({n: f"{COLUMNS[0]}.{n}" for n in (*DISTURBANCES, "qF")})
+    names.update({"xD1_A": f"col1.xA[{NT}]", "xD2_B": f"col2.xB[{NT}]", "xB2_C": "col2.bottoms.xC",
+                  "col1.holdup": "col1.holdup", "col2.holdup": "col2.holdup"})
+    return names
