@@ -120,8 +120,8 @@ def test_gauss_seidel_converges_to_the_train_at_first_order(train_ssp, train_sta
         # column 1 sees nothing of column 2: only the two CVode runs (rtol 1e-8) differ
         np.testing.assert_allclose(xs[:, :N_COL], train_states[:, :N_COL], rtol=1e-6, atol=1e-9)
         errors[h] = diff[:, N_COL:].max()
-    # first order: halving h halves the error (measured ratios 1.85 and 1.92); error below 0.01 h
-    # (measured 5e-3 h) in mole fractions and kmol
+    # first order: halving h halves the error (measured ratios 1.86 and 1.92); error below 0.01 h
+    # (measured 4.8e-3 h to 5.3e-3 h) in mole fractions and kmol
     assert 1.7 < errors[0.5] / errors[0.25] < 2.2 and 1.7 < errors[0.25] / errors[0.125] < 2.2, errors
     assert all(e < 0.01 * h for h, e in errors.items()), errors
 
