@@ -1,45 +1,28 @@
-"""The distillation train as a system of two column FMUs (issue 30, item 4): the FMUs, the SSP, the names.
+"""The distillation train as a system of two column FMUs (issue 30, item 4): components, connections, names.
 
 Components col1 and col2 are `fmus.distillation.column_definition(1)` and `(2)` exported by `fmus.build`.
 Column 1's bottoms stream (outputs bottoms.F, bottoms.xA, bottoms.xB) is column 2's feed (inputs F, zA, zB),
 as `fmus.distillation.SERIES_FEED` says; column 2's qF is SERIES_QF (saturated liquid), fixed in its model.
-The system's variables are COMPONENT.VARIABLE; `train_names` maps the single train FMU's names onto them.
+A system's variables are COMPONENT.VARIABLE; `train_names` maps the single train FMU's names onto them.
+This is model data only (fmus/ imports nothing above it): the SSP is written by scenarios.distillation_system.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from cosim.plants.system import Connection, System
-from cosim.ssp import structure_of, write_ssp
 from fmus.build import build_fmu
 from fmus.distillation import (COLUMNS, DISTURBANCES, MANIPULATED, NT, SERIES_FEED, column_definition,
                                definition)
 
-SSP_NAME = "distillation_train"
 
-
-def connections() -> list[Connection]:
-    """col1.bottoms.F -> col2.F, col1.bottoms.xA -> col2.zA, col1.bottoms.xB -> col2.zB (units equal)."""
-    return [Connection(f"{COLUMNS[0]}.{output}", f"{COLUMNS[1]}.{feed}") for feed, output in SERIES_FEED.items()]
+def connections() -> list[tuple[str, str]]:
+    """(start, end) of each wire: col1.bottoms.F -> col2.F, col1.bottoms.xA -> col2.zA, col1.bottoms.xB -> col2.zB."""
+    return [(f"{COLUMNS[0]}.{output}", f"{COLUMNS[1]}.{feed}") for feed, output in SERIES_FEED.items()]
 
 
 def build_column_fmus(out_dir: Path | str | None = None, force: bool = False) -> dict[str, Path]:
     """Component name -> FMU path of each column (FMI 3.0 ME, built or taken from the cache in `out_dir`)."""
     return {c: build_fmu(column_definition(i), out_dir, force) for i, c in enumerate(COLUMNS, start=1)}
-
-
-def write_train_ssp(path: str | os.PathLike | None = None, out_dir: Path | str | None = None) -> Path:
-    """Write the train as an SSP of the two column FMUs (default: `out_dir`/distillation_train.ssp).
-
-    The FMUs are stored as resources/distillation_col{1,2}.fmu; the default experiment is 0..60 min.
-    """
-    fmus = build_column_fmus(out_dir)
-    target = Path(path) if path is not None else next(iter(fmus.values())).parent / f"{SSP_NAME}.ssp"
-    with System.from_fmus(fmus, connections()) as system:
-        structure = structure_of(system, {c: f"resources/{p.name}" for c, p in fmus.items()}, name=SSP_NAME,
-                                 start_time=0.0, stop_time=60.0)
-    return write_ssp(target, structure, fmus)
 
 
 def train_names() -> dict[str, str]:

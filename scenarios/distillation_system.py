@@ -1,0 +1,130 @@
+"""The distillation train as a system of two column FMUs (an SSP), open loop beside the single train FMU.
+
+`write_train_ssp` writes the train as an SSP of the column FMUs of fmus.train_system. The study runs that system
+with Gauss-Seidel or Jacobi at communication steps h under `schedule`, next to the single train FMU (FMUPlant),
+and prints the largest state difference per h: first order in h. Column 1, upstream, equals the train up to the
+CVode tolerance; column 2 sees column 1's bottoms once per step. Equality with the train comes with strong
+coupling (one CVode over both columns' states).
+
+    python -m scenarios.distillation_system [--steps 1,0.5,0.25,0.125] [--algorithm gauss-seidel]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from cosim.plants.base import Plant
+from cosim.plants.fmu import FMUPlant
+from cosim.plants.system import ALGORITHMS, System
+from cosim.ssp import load_ssp, structure_of, write_ssp
+from fmus import distillation as dist
+from fmus.build import build_fmu
+from fmus.train_system import build_column_fmus, connections, train_names
+
+SSP_NAME = "distillation_train"
+T_END, SAMPLE = 10.0, 1.0   # min: states compared at t = 0, 1, ..., 10
+STEP_TIME = 5.0             # min: the inputs change once, here
+N_COL = dist.N_STATES // 2  # 123 states per column
+
+
+def write_train_ssp(path: str | os.PathLike | None = None, out_dir: Path | str | None = None) -> Path:
+    """Write the train as an SSP of the two column FMUs (default: next to them, distillation_train.ssp).
+
+    out_dir: where the column FMUs are built or cached (fmus.build's default folder when None). The FMUs are
+    stored as resources/distillation_col{1,2}.fmu; the default experiment is 0..60 min.
+    """
+    fmus = build_column_fmus(out_dir)
+    target = Path(path) if path is not None else next(iter(fmus.values())).parent / f"{SSP_NAME}.ssp"
+    with System.from_fmus(fmus, connections()) as system:
+        structure = structure_of(system, {c: f"resources/{p.name}" for c, p in fmus.items()}, name=SSP_NAME,
+                                 start_time=0.0, stop_time=60.0)
+    return write_ssp(target, structure, fmus)
+
+
+def schedule() -> np.ndarray:
+    """The train's 11 inputs per sample (ZOH rows, `dist.definition().input_names` order).
+
+    Reference inputs with zA = 0.45 (feed richer in A than the nominal 0.4) from t = 0; B1 +2 % and LT2 -2 % from
+    STEP_TIME. The states start at the paper's x0.
+    """
+    ref = dist.reference_steady_state()
+    u = np.r_[ref["u"], ref["d"][0], 0.45, ref["d"][2]]
+    later = u.copy()
+    later[dist.MANIPULATED.index("B1")] *= 1.02
+    later[dist.MANIPULATED.index("LT2")] *= 0.98
+    return np.array([u if t < STEP_TIME else later for t in np.arange(0.0, T_END, SAMPLE)])
+
+
+def run_open_loop(plant: Plant, input_names: Sequence[str], h: float) -> np.ndarray:
+    """States at t = 0, SAMPLE, ..., T_END of `plant` reset and advanced in steps h (SAMPLE/h an integer) under
+    `schedule`, whose columns are set as `input_names` (the train's names, or the system's via `train_names`)."""
+    plant.reset()
+    per_sample = round(SAMPLE / h)
+    xs = [np.array(plant.get_state(), dtype=float)]
+    for k, row in enumerate(schedule()):
+        plant.set_inputs(dict(zip(input_names, row.tolist())))
+        for j in range(1, per_sample + 1):
+            plant.advance(k * SAMPLE + j * h)
+        xs.append(np.array(plant.get_state(), dtype=float))
+    return np.array(xs)
+
+
+def system_input_names() -> list[str]:
+    """The system's names of the train's inputs, in the train's order (the columns of `schedule`)."""
+    names = train_names()
+    return [names[n] for n in dist.definition().input_names]
+
+
+def step_study(ssp: Path, steps: Sequence[float], algorithm: str = "gauss-seidel") -> list[dict[str, float]]:
+    """Per communication step h: the largest |x_system - x_train| over the samples, for column 1 and column 2
+    (mole fractions and kmol together), and the system run's wall time (s)."""
+    with FMUPlant(build_fmu(dist.definition())) as train:
+        reference = run_open_loop(train, dist.definition().input_names, SAMPLE)
+    rows = []
+    for h in steps:
+        start = time.perf_counter()
+        with load_ssp(ssp, algorithm=algorithm, step_size=h) as system:
+            diff = np.abs(run_open_loop(system, system_input_names(), h) - reference)
+        rows.append({"h": h, "col1": float(diff[:, :N_COL].max()), "col2": float(diff[:, N_COL:].max()),
+                     "seconds": time.perf_counter() - start})
+    return rows
+
+
+def _steps(text: str) -> list[float]:
+    """--steps: comma-separated positive divisors of SAMPLE (argparse reports the error, exit 2)."""
+    try:
+        steps = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        steps = []
+    if not steps or not all(h > 0 and abs(SAMPLE / h - round(SAMPLE / h)) < 1e-9 for h in steps):
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated steps in min that divide {SAMPLE:g}, "
+                                         f"e.g. 1,0.5,0.25")
+    return steps
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Write the SSP, run the step study and print one row per h; exit 0 (2 on bad options, from argparse)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=_steps, default=[1.0, 0.5, 0.25, 0.125],
+                        help="comma-separated communication steps in min, each dividing 1 (default 1,0.5,0.25,0.125)")
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default="gauss-seidel", help="master algorithm")
+    args = parser.parse_args(argv)
+    ssp = write_train_ssp()
+    print(f"{ssp}: {args.algorithm}, {T_END:g} min open loop from x0, beside the single train FMU")
+    print(f"{'h (min)':>8} {'col1 max|dx|':>13} {'col2 max|dx|':>13} {'ratio':>6} {'time (s)':>9}")
+    previous = None
+    for row in step_study(ssp, args.steps, args.algorithm):
+        ratio = f"{previous / row['col2']:.2f}" if previous else ""
+        print(f"{row['h']:>8g} {row['col1']:>13.2e} {row['col2']:>13.2e} {ratio:>6} {row['seconds']:>9.1f}")
+        previous = row["col2"]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
