@@ -105,4 +105,5 @@ def test_gauss_seidel_converges_to_the_train_at_first_order(train_ssp):
 def test_strong_coupling_equals_the_single_train(train_ssp):
     # issue 30's goal: relative 1e-6 in every state; atol 1e-8 = 100 x CVode's atol for the small impurities
     with np.load(REFERENCE) as ref, load_ssp(train_ssp, algorithm="strong", step_size=SAMPLE) as system:
-        np.testing.assert_allclose(run_open_loop(system, system_input_names(), SAMPLE), ref["states"], rtol=1e-6, atol=1e-8)
+        states = run_open_loop(system, system_input_names(), SAMPLE)
+        np.testing.assert_allclose(states, ref["states"], rtol=1e-6, atol=1e-8)
