@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from controllers.formulations import Formulation
-from controllers.mpc import MPC
+from controllers.mpc import MPC, check_sampling
 from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
+from controllers.recursion import SCData
 from controllers.sensitivity import LINEAR_SOLVER, BarrierKKT, KKTFactorization
 from cosim.errors import ControllerError, OptionError
 
@@ -47,7 +48,7 @@ class Prepared:
     factorization: KKTFactorization | None
     K: np.ndarray
     outcome: Outcome
-    sc: tuple[float, float] | None
+    sc: SCData | None
 
 
 def solver_options(options: SolverOptions) -> SolverOptions:
@@ -57,9 +58,13 @@ def solver_options(options: SolverOptions) -> SolverOptions:
     return replace(options, extra={**options.extra, "honor_original_bounds": "no"})
 
 
-class AdvancedStepMPC(MPC):
+class AdvancedStepMPC:
     """Advanced-step NMPC of one formulation (module docstring); a BackgroundController for cosim.master.
 
+    It holds one `MPC` (`mpc`) and runs its OCP in two phases, as acados runs RTI's preparation and feedback on
+    one solver: `background` prepares (solve at x_hat, factorize, gain), `control` feeds back (correct, clip).
+    V_k and Ltr(x_k, u_k) of (10)-(11g) live in `mpc.recursion` (controllers.recursion), advanced here with the
+    applied plan.
     `lookahead`: M, the samples a background solve may take (module docstring; the master's deadline).
     `prediction`: how x_hat is advanced (CollocationOCP.predict): "integrator" (default) for a continuous plant such
     as an FMU, where one Radau element of the train is 0.05 off in a holdup (docs/notes/advanced_step.md);
@@ -99,16 +104,29 @@ class AdvancedStepMPC(MPC):
         self._last_iterate: float | None = None  # when the running solve's last iterate was seen
         self._longest_iteration = 0.0  # [s] of the running solve so far
         self._gain_time = 0.0  # the longest KKT factorization and gain [s]: the reserve a budgeted solve leaves
-        super().__init__(replace(problem, solver=solver_options(problem.solver)), formulation,
-                         iteration_callback=self._watch, **options)
+        self.mpc = MPC(replace(problem, solver=solver_options(problem.solver)), formulation,
+                       iteration_callback=self._watch, **options)
+        self.ocp, self.formulation = self.mpc.ocp, formulation
+        self.input_names, self.measurement_names = self.mpc.input_names, self.mpc.measurement_names
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
+        self.reset()
+
+    @property
+    def name(self) -> str:
+        """The formulation's table label, e.g. "eMPC-sc 0.99"."""
+        return self.formulation.name
 
     @property
     def manifest(self) -> dict:
-        return {**super().manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
+        """The MPC's manifest with the advanced-step settings, for the run's manifest.json."""
+        return {**self.mpc.manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
                 "lookahead": self.lookahead, "prediction": self.prediction, "safeguard": self.safeguard,
                 "budget": "stops the background NLP in time; a feasible stopped iterate is used"}
+
+    def Ltr(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The tracking stage cost Ltr(x, u) of (10)/(11g) (MPC.Ltr)."""
+        return self.mpc.Ltr(x, u)
 
     @property
     def prepared(self) -> Prepared | None:
@@ -116,8 +134,10 @@ class AdvancedStepMPC(MPC):
         return self._due.get(self._newest) if self._newest is not None else None
 
     def reset(self) -> None:
-        """Forget the background result and the applied plan as well (the next run starts with `prepare`)."""
-        super().reset()
+        """Forget the MPC's recursion and warm start, the background results and the applied plan (the next run
+        starts with `prepare`)."""
+        self.mpc.reset()
+        self._t_prev: float | None = None
         self._due: dict[int, Prepared] = {}  # background results by the step whose input they give
         self._newest: int | None = None      # that step of the newest one
         self._last: Prepared | None = None   # the background result the last corrected input came from
@@ -127,8 +147,8 @@ class AdvancedStepMPC(MPC):
 
     def prepare(self, t: float, y: np.ndarray) -> None:
         """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
-        x = self._measured(y)
-        guess, cold = (self._guess, False) if self._guess is not None else (self.ocp.cold_guess(x), True)
+        x = self.mpc.measured(y)
+        guess, cold = self.mpc.guess(x)
         first = self._solve_at(x, guess, None, cold)
         if first.factorization is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: the first solve at x_0 failed "
@@ -136,9 +156,10 @@ class AdvancedStepMPC(MPC):
         self._due, self._newest = {0: first}, 0
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Online: u = clip(u_0* + K (x - x_hat)) from the background result, or the shifted plan when it is missing."""
-        x = self._measured(y)
-        self._check_sampling(t)
+        """Online (the feedback phase): u = clip(u_0* + K (x - x_hat)) from the background result, or from the
+        shifted plan when it is missing."""
+        x = self.mpc.measured(y)
+        check_sampling(self.name, self.ocp.problem.h, self._t_prev, t)
         pb, prep = self.ocp.problem, self._due.pop(k, None)
         self._due = {due: r for due, r in self._due.items() if due > k}  # none is older than its step
         if prep is not None and prep.factorization is not None:
@@ -203,47 +224,54 @@ class AdvancedStepMPC(MPC):
         return stop or now + self._longest_iteration > self._stop_at
 
     def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
-        """After u_k is applied: the applied plan's V (10) and certificate, then (unless final) the NLP for k + M,
-        stopped in time for its gain when `budget` [wall s, from this call] is given (class docstring)."""
+        """After u_k is applied (the preparation phase): the applied plan's V (10) and certificate, then (unless
+        final) the NLP for k + M, stopped in time for its gain when `budget` [wall s, from this call] is given
+        (class docstring)."""
         started = time.perf_counter()
         if self._applied is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
         x, u, dx, plan = self._applied
         applied, moved = self._applied_plan(x, u, dx, plan)
         self._applied_last = applied
-        V_prev, sc_prev = self._V, self._sc_of_step()
-        d = self._diagnostics(Outcome("", True, 0, 0.0), applied, V_prev, sc_prev)
+        recursion = self.mpc.recursion
+        d = self.mpc.diagnostics(Outcome("", True, 0, 0.0), applied, recursion.data)  # certified against (11g)_k
         d = {key: d[key] for key in d if key not in ("status", "success", "fallback", "iterations", "solve_time")}
         d["plan_moved"] = moved
-        self._V, self._Ltr_prev = applied.V, float(self._Ltr(x, u))
+        recursion.advance(applied.V, x, u)  # (10): V_k of the applied plan, and Ltr(x_k, u_k)
         if not final:
-            sc = (self._V, self._Ltr_prev) if self.formulation.stabilizing else None
-            late, self._late = self._late, None
-            M = self.lookahead
-            if late is not None and late.outcome.success:  # solved one step before this solve's own target
-                start = self.ocp.shift(late.plan.iterate)
-            else:
-                start = applied.iterate
-                for _ in range(M):
-                    start = self.ocp.shift(start)
-            try:
-                x_hat = self.ocp.predict(x, u, self.prediction)
-                for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
-                    x_hat = self.ocp.predict(x_hat, applied.u[j], self.prediction)
-            except RuntimeError as e:  # the model cannot be integrated there: no NLP, u_{k+M} is a fallback
-                why = str(e).strip().splitlines()[-1]
-                self._due[k + M] = Prepared(x, applied, None, np.zeros((self.ocp.nu, self.ocp.nx)),
-                                            Outcome(f"prediction_failed: {why}", False, 0, math.nan), sc)
-            else:
-                if budget is not None:
-                    self._stop_at = started + budget - self._gain_time
-                try:
-                    self._due[k + M] = self._solve_at(x_hat, start, sc, False)
-                finally:
-                    self._stop_at = self._last_iterate = None
-                    self._longest_iteration = 0.0
-            self._newest = k + M
+            sc = recursion.data if self.formulation.stabilizing else None
+            stop_at = None if budget is None else started + budget - self._gain_time
+            self._due[k + self.lookahead] = self._solve_ahead(x, u, applied, sc, stop_at)
+            self._newest = k + self.lookahead
         return d
+
+    def _solve_ahead(self, x: np.ndarray, u: np.ndarray, applied: Plan, sc: SCData | None,
+                     stop_at: float | None) -> Prepared:
+        """The NLP for k + M at x_hat_{k+M}, predicted from (x_k, u_k) through the applied plan's next inputs, warm
+        from the late result shifted (when one was dropped) else the applied plan shifted M times; it stops
+        iterating at perf_counter time `stop_at` (None: never). A failed prediction gives no NLP: a fallback."""
+        late, self._late = self._late, None
+        M = self.lookahead
+        if late is not None and late.outcome.success:  # solved one step before this solve's own target
+            start = self.ocp.shift(late.plan.iterate)
+        else:
+            start = applied.iterate
+            for _ in range(M):
+                start = self.ocp.shift(start)
+        try:
+            x_hat = self.ocp.predict(x, u, self.prediction)
+            for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
+                x_hat = self.ocp.predict(x_hat, applied.u[j], self.prediction)
+        except RuntimeError as e:  # the model cannot be integrated there: no NLP, u_{k+M} is a fallback
+            why = str(e).strip().splitlines()[-1]
+            return Prepared(x, applied, None, np.zeros((self.ocp.nu, self.ocp.nx)),
+                            Outcome(f"prediction_failed: {why}", False, 0, math.nan), sc)
+        self._stop_at = stop_at
+        try:
+            return self._solve_at(x_hat, start, sc, False)
+        finally:
+            self._stop_at = self._last_iterate = None
+            self._longest_iteration = 0.0
 
     def drop_background(self) -> None:
         """The newest background result came after its deadline: its input comes from the shifted applied plan.
@@ -253,10 +281,6 @@ class AdvancedStepMPC(MPC):
         """
         self._late = self._due.pop(self._newest, None) if self._newest is not None else None
         self._newest = None
-
-    def _sc_of_step(self) -> tuple[float, float] | None:
-        """The (11g) data the current step was certified against: (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), None at k = 0."""
-        return (self._V, self._Ltr_prev) if self._V is not None else None
 
     def _applied_plan(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, plan: Plan) -> tuple[Plan, bool]:
         """The plan moved to the measured state by the sensitivity (first order), with the applied input as v_0,
@@ -271,7 +295,7 @@ class AdvancedStepMPC(MPC):
         w[self._u_rows] = u
         return self.ocp.decode(replace(plan.iterate, w=w), x), moved
 
-    def _solve_at(self, x_hat: np.ndarray, guess: Iterate, sc: tuple[float, float] | None,
+    def _solve_at(self, x_hat: np.ndarray, guess: Iterate, sc: SCData | None,
                   cold: bool) -> Prepared:
         """Solve at x_hat and factorize there. Without a factorization (IPOPT failed, or the KKT system is singular
         or ill-conditioned) the result is not usable: the next input falls back on the applied plan."""

@@ -2,6 +2,8 @@
 
 It satisfies the master's Controller protocol: `input_names`, `measurement_names`, `reset()` and
 `control(k, t, y) -> (u_k, diagnostics)`. The master knows nothing of MPC; this knows nothing of FMUs.
+Its parts are public for a controller that holds one and runs the OCP in two phases (controllers.advanced_step):
+`ocp`, `measured`, `guess`, `recursion` (the one owner of V_k and Ltr(x_k, u_k) of (10)-(11g)), `diagnostics`.
 """
 from __future__ import annotations
 
@@ -14,9 +16,17 @@ import numpy as np
 
 from controllers.formulations import Formulation
 from controllers.ocp import CollocationOCP, Iterate, IterationCallback, OCPProblem, Outcome, Plan
+from controllers.recursion import SCData, VRecursion
 from cosim.errors import ControllerError, OptionError
 
 DESCENT_TOL = 1e-6  # descent certificate tolerance: 100 x IPOPT tol, which bounds the violation of (11g)
+
+
+def check_sampling(name: str, h: float, t_prev: float | None, t: float) -> None:
+    """Sampling must be every h: the warm start shifts by one element (OptionError naming the controller otherwise)."""
+    if t_prev is not None and abs(t - t_prev - h) > 1e-9 * max(1.0, h):
+        raise OptionError(f"MPC {name!r}: called at t={t} after t={t_prev}; the sampling "
+                          f"interval must equal the element length h={h}")
 
 
 class MPC:
@@ -47,7 +57,7 @@ class MPC:
         self.safe_input = None if safe_input is None else self._check_safe_input(safe_input)
         self.descent_tol = descent_tol
         x, u = ca.SX.sym("x", self.ocp.nx), ca.SX.sym("u", self.ocp.nu)
-        self._Ltr = ca.Function("Ltr", [x, u], [self.ocp.Ltr(x, u)])
+        self.recursion = VRecursion(ca.Function("Ltr", [x, u], [self.ocp.Ltr(x, u)]))
         self.reset()
 
     @property
@@ -64,28 +74,32 @@ class MPC:
 
     def Ltr(self, x: np.ndarray, u: np.ndarray) -> float:
         """The tracking stage cost Ltr(x, u) of (10)/(11g) (the formulation's own, else the problem's)."""
-        return float(self._Ltr(x, u))
+        return self.recursion.Ltr(x, u)
 
     def reset(self) -> None:
         """Forget the recursion state and the warm start: the next call is a k = 0 solve without (11g)."""
         self._guess: Iterate | None = self._start  # warm start of the next solve: the shifted plan
         self._guess_x: np.ndarray | None = None  # state the shifted plan starts from (its prediction)
-        self._V: float | None = None          # V_{k-1} (10)
-        self._Ltr_prev: float | None = None   # Ltr(x_{k-1}, u_{k-1}) of the measured state and applied input
+        self.recursion.reset()
         self._t_prev: float | None = None
+
+    def guess(self, x: np.ndarray) -> tuple[Iterate, bool]:
+        """The next solve's initial guess at the measured x, and whether it is the OCP's cold guess: the shifted plan
+        of the last solve, else (after a reset) `start`, else the cold guess."""
+        if self._guess is None:
+            return self.ocp.cold_guess(x), True
+        return self._guess, False
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """Solve the OCP at the measured state y (ordered as measurement_names) and return (u_k, diagnostics).
 
         Sampling must be every h (the warm start shifts by one element).
         """
-        x = self._measured(y)
-        self._check_sampling(t)
-        cold = self._guess is None
-        guess = self.ocp.cold_guess(x) if cold else self._guess
-        sc = (self._V, self._Ltr_prev) if self._V is not None else None
+        x = self.measured(y)
+        check_sampling(self.name, self.ocp.problem.h, self._t_prev, t)
+        guess, cold = self.guess(x)
+        sc = self.recursion.data
         outcome, solved = self.ocp.solve(x, guess, sc, cold=cold)
-        V_prev = self._V
         if outcome.success:
             plan = solved
         elif self._guess_x is not None:  # the failed iterate is discarded; the shifted plan is applied
@@ -98,12 +112,11 @@ class MPC:
         u = plan.u[0] if plan is not None else self.safe_input
         if plan is not None:
             self._guess, self._guess_x = self.ocp.shift(plan.iterate), plan.x[1]
-            self._V = plan.V
-        self._Ltr_prev = float(self._Ltr(x, u))
+        self.recursion.advance(plan.V if plan is not None else None, x, u)
         self._t_prev = t
-        return u.copy(), {**self._diagnostics(outcome, plan, V_prev, sc), "cold": cold}
+        return u.copy(), {**self.diagnostics(outcome, plan, sc), "cold": cold}
 
-    def _measured(self, y: np.ndarray) -> np.ndarray:
+    def measured(self, y: np.ndarray) -> np.ndarray:
         """The measurement as the model's state vector (ControllerError unless nx finite values)."""
         x = np.asarray(y, dtype=float).reshape(-1)
         if x.shape != (self.ocp.nx,) or not np.all(np.isfinite(x)):
@@ -111,18 +124,11 @@ class MPC:
                                   f"ordered as {self.measurement_names}")
         return x
 
-    def _check_sampling(self, t: float) -> None:
-        """Sampling must be every h: the warm start shifts by one element (OptionError otherwise)."""
-        h = self.ocp.problem.h
-        if self._t_prev is not None and abs(t - self._t_prev - h) > 1e-9 * max(1.0, h):
-            raise OptionError(f"MPC {self.name!r}: called at t={t} after t={self._t_prev}; the sampling "
-                              f"interval must equal the element length h={h}")
-
-    def _diagnostics(self, outcome: Outcome, plan: Plan | None, V_prev: float | None,
-                     sc: tuple[float, float] | None) -> dict:
+    def diagnostics(self, outcome: Outcome, plan: Plan | None, sc: SCData | None) -> dict:
         """Per-step record: IPOPT's outcome (status, success, iterations, solve_time [s], fallback; `cold`
         is added by the caller: True when IPOPT started from the cold guess) and, of
-        the applied `plan`, objective (11a), V (10), Lec_pred, the largest slacks, pred_x and pred_u.
+        the applied `plan`, objective (11a), V (10), Lec_pred, the largest slacks, pred_x and pred_u;
+        `sc` = (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), the (11g) data the step was certified against.
 
         eMPC-sc adds S, lambda_sc (multiplier of (11g), "price of stability"), descent_margin and
         descent_ok; the margin is nan and descent_ok True when there is nothing to certify (k = 0).
@@ -135,7 +141,7 @@ class MPC:
         if self.formulation.stabilizing:
             margin = nan
             if plan is not None and sc is not None:  # (10)+(11g): V_k - V_{k-1} + delta Ltr_{k-1} - S_k <= 0
-                margin = plan.V - V_prev + self.formulation.delta * sc[1] - plan.S
+                margin = plan.V - sc[0] + self.formulation.delta * sc[1] - plan.S
             d.update(S=plan.S if plan else nan, lambda_sc=plan.lambda_sc if outcome.success else nan,
                      descent_margin=margin, descent_ok=bool(math.isnan(margin) or margin <= self.descent_tol))
         nx, nu, N = self.ocp.nx, self.ocp.nu, self.ocp.N
