@@ -339,7 +339,6 @@ class CollocationOCP:
         residual = element_residual(pb.model.ode_function(), pb.h, d)
         sym = symbol_type(residual)  # SX, or MX when the model calls an FMU
         soft, n_pts, n_soft = self._soft, len(self._points), len(self._soft_lb)
-        hi, lo = np.flatnonzero(np.isfinite(self._soft_ub)), np.flatnonzero(np.isfinite(self._soft_lb))
         x_k = sym.sym("x_k", nx)                                         # (11c) z_0 = x_k
         sc_data = sym.sym("sc", 2 if form.stabilizing else 0)  # [V_{k-1}, Ltr(x_{k-1}, u_{k-1})]
         states, inputs = pb.model.state_names, pb.model.input_names
@@ -358,26 +357,12 @@ class CollocationOCP:
             Lec_sum += l_ec
             b.con(residual(z, ca.vec(Zc), v, pb.p), 0.0, 0.0,           # (11b), collocated
                   [f"collocation_{i}[{j}]" for j in range(nx * d)])
-            for col, r in enumerate(self._points):                     # (11d): x_lb - eps <= z <= x_ub + eps
-                zs, e = ca.vertcat(Zc[soft.tolist(), r], self._c(Zc[:, r])), E[:, col]
-                if hi.size:
-                    b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, self._soft_ub[hi],
-                          [f"ub_{i}.{soft_names[j]}@{r}" for j in hi])
-                if lo.size:
-                    b.con(zs[lo.tolist()] + e[lo.tolist()], self._soft_lb[lo], np.inf,
-                          [f"lb_{i}.{soft_names[j]}@{r}" for j in lo])
+            self._soft_rows(b, i, Zc, E, soft_names)                    # (11d)
             slacks.append(ca.vec(E))
             z = Zc[:, d - 1]  # Radau's last point is the element end: z_{i+1}
         self._block_w, self._block_g = b.n_w // pb.N, b.n_g // pb.N
         obj += pb.rho * ca.sum1(ca.vertcat(*slacks))
-        if pb.endpoint == "l1":
-            # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
-            s_end = b.var("s_end", nx, 0.0, np.inf, [f"s_end.{x}" for x in states])
-            b.con(z - pb.x_ss - s_end, -np.inf, 0.0, [f"end_ub.{x}" for x in states])
-            b.con(z - pb.x_ss + s_end, 0.0, np.inf, [f"end_lb.{x}" for x in states])
-            obj += pb.rho * ca.sum1(s_end)
-        else:  # (11f) as rho ||z_N - x_ss||^2: its multiplier shrinks with the deviation instead of sitting at rho
-            obj += pb.rho * ca.sumsqr(z - pb.x_ss)
+        obj += self._endpoint(b, z)                                     # (11f)
         g_sparse, g_sc = ca.vertcat(*b.g), sym(0, 1)
         if form.stabilizing:
             S = b.var("S", 1, 0.0, np.inf, ["S"])
@@ -387,6 +372,32 @@ class CollocationOCP:
         nlp = {"x": ca.vertcat(*b.w), "p": ca.vertcat(x_k, sc_data), "f": obj, "g": ca.vertcat(g_sparse, g_sc)}
         self.transcription = Transcription(nlp["x"], nlp["p"], x_k, nlp["f"], nlp["g"])
         return b, nlp, g_sparse, g_sc, V, Lec_sum, ca.sumsqr(z - pb.x_ss)
+
+    def _soft_rows(self, b: _Builder, i: int, Zc: ca.SX, E: ca.SX, soft_names: list[str]) -> None:
+        """(11d) of element i at each soft-bound point r: x_lb - eps <= z <= x_ub + eps, also for the path
+        constraints c (the rows of the finite bounds only)."""
+        soft = self._soft
+        hi, lo = np.flatnonzero(np.isfinite(self._soft_ub)), np.flatnonzero(np.isfinite(self._soft_lb))
+        for col, r in enumerate(self._points):
+            zs, e = ca.vertcat(Zc[soft.tolist(), r], self._c(Zc[:, r])), E[:, col]
+            if hi.size:
+                b.con(zs[hi.tolist()] - e[hi.tolist()], -np.inf, self._soft_ub[hi],
+                      [f"ub_{i}.{soft_names[j]}@{r}" for j in hi])
+            if lo.size:
+                b.con(zs[lo.tolist()] + e[lo.tolist()], self._soft_lb[lo], np.inf,
+                      [f"lb_{i}.{soft_names[j]}@{r}" for j in lo])
+
+    def _endpoint(self, b: _Builder, z: ca.SX) -> ca.SX:
+        """The objective term of the soft endpoint (11f) at z_N, with its variables and rows added to `b`."""
+        pb, states = self.problem, self.problem.model.state_names
+        if pb.endpoint == "l1":
+            # (11f) as |z_N - x_ss| <= s_end = s_ss,L + s_ss,U
+            s_end = b.var("s_end", self.nx, 0.0, np.inf, [f"s_end.{x}" for x in states])
+            b.con(z - pb.x_ss - s_end, -np.inf, 0.0, [f"end_ub.{x}" for x in states])
+            b.con(z - pb.x_ss + s_end, 0.0, np.inf, [f"end_lb.{x}" for x in states])
+            return pb.rho * ca.sum1(s_end)
+        # (11f) as rho ||z_N - x_ss||^2: its multiplier shrinks with the deviation instead of sitting at rho
+        return pb.rho * ca.sumsqr(z - pb.x_ss)
 
     def _solvers(self, nlp: dict, g_sparse: ca.SX, g_sc: ca.SX) -> tuple[ca.Function, ca.Function]:
         """The cold and the warm IPOPT instance; the warm one reuses the cold one's derivative functions.
