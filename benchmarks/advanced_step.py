@@ -2,7 +2,7 @@
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
                                        [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...]
-                                       [--prediction integrator|element] --json F
+                                       [--prediction integrator|element] [--load N] --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -16,6 +16,9 @@ Each loop's run (per-step diagnostics: IPOPT iterations, solve and background ti
 `--lookahead M`: the advanced-step controller's background solves may take M samples (AdvancedStepMPC); `--loops`
 runs only some of the three (e.g. `advanced_step` again with another M beside an earlier run's ideal loop).
 `--prediction element` predicts x_hat with one Radau element instead of CVODES (the measured comparison).
+`--load N` starts N CPU-bound processes beside the benchmark (benchmarks/cpu_load.py), stopped when it ends; the
+JSON's "load" records them and the load averages at the start and the end. Per loop the JSON counts every solve
+stopped short (`stopped`, feasible or not, by status), the fallbacks, and the inputs from finished solves.
 """
 from __future__ import annotations
 
@@ -33,16 +36,21 @@ from controllers import cstr as C
 from controllers import distillation as D
 from controllers.advanced_step import STOPPED_FEASIBLE, AdvancedStepMPC
 from controllers.formulations import Formulation
-from controllers.ocp import PREDICTIONS, Iterate, OCPProblem
+from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem
 from cosim.disturbances import Realization
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
 from cosim.results import Result, write_json_atomic
+from cpu_load import cpu_load, loadavg  # the sibling module (benchmarks/)
 from fmus import distillation
 from scenarios import study
 
 FD_DIRECTIONS = 3     # random directions of the finite-difference check
+# a solve stopped short of convergence: by the budget or a callback (IPOPT's User_Requested_Stop, used when feasible:
+# stopped_feasible) or by one of IPOPT's limits
+STOP_STATUSES = (STOPPED, STOPPED_FEASIBLE, "Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded",
+                 "Maximum_Iterations_Exceeded")
 
 
 @dataclass
@@ -123,12 +131,27 @@ def _spread(values: np.ndarray) -> dict | None:
     return {"median": float(np.median(values)), "max": float(values.max())} if values.size else None
 
 
+def stopped(status: np.ndarray) -> np.ndarray:
+    """Per step: was the solve behind it (the background solve meant for it, in advanced-step) stopped short,
+    feasible or not (STOP_STATUSES; an advanced-step status may carry a suffix after its IPOPT status)."""
+    return np.array([str(s).startswith(STOP_STATUSES) for s in status], dtype=bool)
+
+
+def solve_counts(d: dict) -> dict:
+    """Every stopped solve (feasible or not; by status), the fallbacks, and the inputs from finished solves
+    (neither a fallback nor stopped short): the honest figure when a budget makes deadline misses impossible."""
+    stop = stopped(d["status"])
+    by_status = {str(s): int(np.sum(d["status"][stop] == s)) for s in np.unique(d["status"][stop])}
+    return {"stopped": int(np.sum(stop)), "stopped_by_status": by_status, "fallbacks": int(np.sum(d["fallback"])),
+            "finished_inputs": int(np.sum(~stop & ~d["fallback"])), "inputs": int(len(d["status"]))}
+
+
 def loop_summary(res: Result, cost: float) -> dict:
     """What one finished loop shows on its own: cost, latency, IPOPT's iterations and time per solve behind the
-    inputs, background time, misses and fallbacks."""
+    inputs, background time, misses, stopped solves, fallbacks and inputs from finished solves."""
     d = res.diagnostics
     solved = ~d["fallback"]
-    out = {"cost": cost, "online_latency_s": latency_summary(res), "fallbacks": int(np.sum(d["fallback"])),
+    out = {"cost": cost, "online_latency_s": latency_summary(res), **solve_counts(d),
            "iterations": _spread(d["iterations"][solved]), "solve_time_s": _spread(d["solve_time"][solved])}
     if "background_time" in d:
         out.update(background_s=float(np.max(d["background_time"][:-1])),
@@ -141,9 +164,11 @@ LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed
 
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
-        loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator") -> dict:
+        loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator",
+        load: dict | None = None) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
-    its completed steps are summarized (cost None, the plant's error under "failed")."""
+    its completed steps are summarized (cost None, the plant's error under "failed"). `load`: the record of
+    the --load processes (cpu_load), written into the partial and the final JSON."""
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
@@ -167,7 +192,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
         wall[label] = time.perf_counter() - t0
         done = {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()}
         write_json_atomic(partial, {"system": system.name, "steps": steps, "loops": done, "failed": failures,
-                                    "wall_s": wall})  # finished loops survive a stop before the last one
+                                    "wall_s": wall, "load": {**(load or {}), "loadavg_now": loadavg()}})  # finished loops survive a stop before the last one
     plant.close()
     out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
@@ -175,7 +200,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
            "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
-           "wall_s": wall}
+           "wall_s": wall, "load": load}
     if "advanced_step" not in results:
         return out
     ctrl, res = results["advanced_step"]
@@ -191,8 +216,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
                                      "max": float(d["online_latency"].max())},
                 "background_s": _spread(background),
                 "deadline_misses": int(np.sum(~d["deadline_met"])),
-                "stopped_feasible": int(np.sum(d["status"] == STOPPED_FEASIBLE)),
-                "fallbacks": int(np.sum(d["fallback"])),
+                "stopped_feasible": int(np.sum(d["status"] == STOPPED_FEASIBLE)), **solve_counts(d),
                 "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
                 "sensitivity_check": {"max_rel_error": rel, "fd_move": fd_move}})
     return out
@@ -213,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loops", default=",".join(LOOPS), help=f"comma-separated, of {', '.join(LOOPS)} (default all)")
     parser.add_argument("--fd-move", type=float, default=1e-2, metavar="DU",
                         help="the finite-difference steps move u_0 by about DU (default 1e-2)")
+    parser.add_argument("--load", type=int, default=0, metavar="N",
+                        help="CPU-bound processes to run beside the benchmark, stopped at its end (default 0)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
@@ -223,15 +249,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--fd-move {args.fd_move}: must be > 0")
     if args.lookahead < 1:
         parser.error(f"--lookahead {args.lookahead}: must be >= 1")
+    if args.load < 0:
+        parser.error(f"--load {args.load}: the number of CPU-bound processes, must be >= 0")
     loops = tuple(v.strip() for v in args.loops.split(",") if v.strip())
     if not loops or set(loops) - set(LOOPS):
         parser.error(f"--loops {args.loops!r}: give some of {', '.join(LOOPS)}")
-    system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     runs = args.out if args.out is not None else args.json.with_name(args.json.stem + "-runs")
-    out = run(system, args.steps, args.conditions == "uncertain", args.json.with_name(args.json.stem + ".partial.json"),
-              runs, args.lookahead, loops, args.fd_move, args.prediction)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
+    with cpu_load(args.load) as load:  # stopped on the way out, whatever ends the run
+        system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
+        out = run(system, args.steps, args.conditions == "uncertain",
+                  args.json.with_name(args.json.stem + ".partial.json"), runs, args.lookahead, loops, args.fd_move,
+                  args.prediction, load)
+        load["loadavg_end"] = loadavg()
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
     return 0
