@@ -29,7 +29,9 @@ def cpu_load(n: int) -> Iterator[dict]:
     """N spinning child processes for the duration of the block; yields the record for the benchmark's JSON
     ({"processes": n, "pids", "loadavg_start"}; the caller may add "loadavg_end" before the block ends).
 
-    SIGTERM to the benchmark is turned into SystemExit while the block runs, so the children are stopped then too.
+    SIGTERM to the benchmark is turned into SystemExit while the block runs, so the children are stopped then too
+    (one that arrives inside an IPOPT solve surfaces first as that solve's NonIpopt_Exception_Thrown: casadi catches
+    it in the iteration callback; the run then ends with the controller's error, its children stopped all the same).
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 0:
         raise ValueError(f"--load {n!r}: the number of CPU-bound processes to start, an integer >= 0")
