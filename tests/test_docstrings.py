@@ -26,7 +26,6 @@ SKIP_MODULES = {"cosim.__main__"}   # runs the CLI when imported
 # Names lacking a docstring in files other helpers were rewriting when this test was added (issue 28);
 # the lead empties this list once those branches are merged. Exact names only, no patterns.
 ALLOWED_MISSING: frozenset[str] = frozenset({
-    "controllers.advanced_step.AdvancedStepMPC.manifest",
 })
 
 
