@@ -43,7 +43,6 @@ from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
 from cosim.results import Result, write_json_atomic
 from cpu_load import cpu_load, loadavg  # the sibling module (benchmarks/)
-from fmus import distillation
 from scenarios import study
 
 FD_DIRECTIONS = 3     # random directions of the finite-difference check
@@ -80,9 +79,9 @@ def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
     start, _ = S.stored_first_solve(start_dir, D.N, "literal", max_cpu_time)
     if start is None:
         raise SystemExit(f"the first solve (continuation) in {start_dir} did not converge")
-    return System("distillation", lambda: study.make_plant(distillation.definition(), D.H, "fmu"),
+    return System("distillation", lambda: S.make_plant("fmu"),
                   D.problem(solver=D.solver_options(form, max_cpu_time)), form, S.start_values(),
-                  lambda: S.noise(7), lambda res: S.accumulated_cost(res)[0],
+                  lambda: S.noise(7), S.TRAIN.accumulated_cost,
                   {"start": start, "safe_input": D.U_SS})
 
 

@@ -33,7 +33,8 @@ from controllers import formulations as F
 from controllers.ocp import SolverOptions
 from cosim.results import Result
 from fmus import cstr
-from scenarios.cstr_common import K, PLANTS, START, make_plant, noise, run
+from scenarios.cstr_common import K, START, make_plant, noise, run
+from scenarios.study import PLANTS
 from scenarios.cstr_tables import run_tables
 
 DIFFERENCES = (

@@ -1,4 +1,4 @@
-"""Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1); the paper's tables: scenarios.study.
+"""Problem data of the CSTR study (Griffith, Zavala, Biegler 2017, Sec. 6.1); plant, noise, KPI: scenarios.cstr_common.
 
 Costs and settings as docs/models.md (CSTR) gives them: Ltr (30) with the Gershgorin weights as they stand,
 rho = 1e4 and no IPOPT scaling, h = 1 min, N = 100, x0 = (0.1, 1).
@@ -12,10 +12,10 @@ from controllers import formulations as F
 from controllers.ocp import OCPProblem, SolverOptions
 from fmus import cstr
 
-X0 = np.array([0.1, 1.0])           # initial state (cA, cB) [mol/L]
-X_SS = np.array([0.5, 0.5])         # steady state [mol/L]
-U_SS = np.array([12.0])             # steady flow q [L/min]
-LSS = -6.0                          # Lec(x_ss, u_ss)
+X0 = np.array([0.1, 1.0])           # initial state (cA, cB) [mol/L] of the closed loops (Sec. 6.1)
+X_SS = np.array([0.5, 0.5])         # steady state (cA*, cB*) [mol/L]: the optimum of (6), Sec. 6.1
+U_SS = np.array([12.0])             # steady flow q* [L/min] of (6)
+LSS = -6.0                          # Lss = Lec(x_ss, u_ss) of (29), the offset of Tables 1-2
 H = 1.0                             # element length = sample time [min]
 N = 100                             # horizon [elements]
 DELTAS = (0.99, 0.9, 0.7, 0.5, 0.3, 0.1, 0.01)

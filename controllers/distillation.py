@@ -1,4 +1,4 @@
-"""Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2); Table 4: scenarios.study.
+"""Problem data of the distillation study (Griffith, Zavala, Biegler 2017, Sec. 6.2); Table 4: distillation_study.
 
 As docs/models.md (distillation) describes: the controller manipulates the 8 flows with F, zA, zB held nominal;
 Lec uses the nominal F; three Ltr: unit-weight quadratic for tracking (3), the 979 weights of the
@@ -19,7 +19,7 @@ starts on the line from x_0 to x_ss (simulating u_ss from x_0 overflows the drum
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Callable, Literal
+from typing import Callable, Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -27,12 +27,13 @@ import numpy as np
 from controllers import formulations as Fm
 from controllers.continuation import ContinuationStep, continuation
 from controllers.ocp import Iterate, OCPProblem, SolverOptions
+from controllers.steady_state import SteadyState, solve_steady_state
 from fmus import distillation as dist
 from fmus.model import ModelDefinition
 
 H = 1.0                      # element length = sample time [min]
 N = 25                       # horizon [elements]
-LSS = -0.2235483             # Lec at the reference steady state (paper: -0.223)
+LSS = -0.2235483             # Lec at the reference steady state, the optimum of (6) (paper: -0.223)
 SMT = 0.01                   # smoothing of |a| in the Ltr of (11g): sqrt(a^2 + smt^2) - smt
 RHO = 1e4
 NOMINAL = {"F": 1.41, "zA": 0.4, "zB": 0.2}  # held inputs of the controller model (kmol/min, 1, 1)
@@ -41,9 +42,10 @@ OMEGAS = (1.0, 0.75, 0.5, 0.25)
 CONTINUATION = (1.0, 0.3, 0.1, 0.03)  # eMPC-reg weights on the way to the economic first solve (docs/notes/solver.md)
 WeightMapping = Literal["literal", "semantic"]
 LtrWeights = Literal["unit", "gershgorin"]
+LTR_WEIGHTS: tuple[str, ...] = get_args(LtrWeights)
 
 _REF = dist.reference_steady_state()
-X_SS, U_SS = _REF["x"], _REF["u"]
+X_SS, U_SS = _REF["x"], _REF["u"]  # the published steady state: the optimum of (6), as steady_state() finds it
 
 
 def controller_model() -> ModelDefinition:
@@ -52,8 +54,20 @@ def controller_model() -> ModelDefinition:
 
 
 def Lec(x: ca.SX, u: ca.SX) -> ca.SX:
-    """Economic stage cost of Sec. 6.2 at the nominal feed F = 1.41 (the controller's, docs/models.md)."""
+    """The controller's economic stage cost: Lec of Sec. 6.2 (after (38); fmus.distillation.Lec, whose prices
+    it is) on the 8 flows u at the nominal feed F = 1.41, which the controller does not see move (docs/models.md)."""
     return dist.Lec(u, NOMINAL["F"])
+
+
+def steady_state() -> SteadyState:
+    """Problem (6) for the train: Lec, the paper's bounds and purities, nominal F and zF, end-stage holdups fixed.
+
+    Started from the reference steady state; the optimum is unique (a flat start reaches the same point).
+    """
+    ref = dist.reference_steady_state()
+    return solve_steady_state(dist.definition(), dist.economic_stage_cost, **dist.bounds(),  # (6a)-(6c)
+                              fixed=dist.steady_state_fixed(),
+                              x_guess=ref["x"], u_guess=np.concatenate([ref["u"], ref["d"]]))
 
 
 def purities(x: ca.SX) -> ca.SX:

@@ -23,7 +23,7 @@ from cosim.paths import check_output_dir
 from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
 from scenarios import study
-from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, plot, run, stage_cost
+from scenarios.cstr_common import K, accumulated_cost, make_plant, noise, plot, run, stage_cost
 
 HEADER = (f"{'k':>3} {'t':>5} {'cA':>7} {'cB':>7} {'q':>7} {'Lec-Lss':>8} {'accum':>9} {'V_k':>10} "
           f"{'margin':>10} {'iter':>4} {'ms':>6}  status")
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise", action="store_true",
                         help="add the paper's state noise w_k ~ N(0, 0.01^2) (Table 2's right column)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
-    parser.add_argument("--plant", choices=PLANTS, default="fmu",
+    parser.add_argument("--plant", choices=study.PLANTS, default="fmu",
                         help="fmu: the CSTR FMU (CVODE), built on first use; collocation: the paper's plant")
     parser.add_argument("--out", type=Path, default=Path("results/cstr_closed_loop"),
                         help="output directory (default results/cstr_closed_loop)")

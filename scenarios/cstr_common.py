@@ -1,57 +1,35 @@
-"""What the CSTR scenarios share (Griffith, Zavala & Biegler 2017, Sec. 6.1): plant, noise, loop, KPI, plot.
+"""The CSTR study (Griffith, Zavala & Biegler 2017, Sec. 6.1) as its scripts run it: `CSTR`, and its plot.
 
-Tables (`cstr_tables`), figures (`cstr_figures`) and the main job (`cstr_closed_loop`) all run the paper's
-closed loop x_0 = (0.1, 1), h = 1 min through the master, on the FMU plant or the paper's own Radau plant;
-the parts every study shares come from `scenarios.study`.
+Tables (`cstr_tables`), figures (`cstr_figures`), the main job (`cstr_closed_loop`) and the sweep (`cstr_sweep`) all
+run the paper's closed loop x_0 = (0.1, 1), h = 1 min through the master, on the FMU plant or the paper's own Radau
+plant. The controller's problem (Lec (29), Ltr (30), the steady state of (6)) is controllers.cstr; what the plant
+sees (its noise w_k) and the KPI of Table 2 are `CSTR`, a scenarios.study.Study.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from controllers import cstr as C
-from cosim.disturbances import DisturbanceModel, Realization
-from cosim.master import Controller, run_closed_loop
-from cosim.plants.base import Plant
+from cosim.disturbances import DisturbanceModel
 from cosim.plots import plot_closed_loop
 from cosim.results import Result
 from fmus import cstr
 from scenarios import study
 
-K = 9                  # last sampling instant of the Table 2 sum (10 terms)
-NOISE_STD = 0.01       # [mol/L] standard deviation of w_k on cA and cB (Sec. 6.1)
-PLANTS = study.PLANTS
-START = dict(zip(cstr.definition().state_names, C.X0))
+NOISE_STD = 0.01       # [mol/L] standard deviation of the additive state noise w_k on cA and cB (Sec. 6.1)
 BOUNDS = {"cB": (0.45, 1.0), "q": (10.0, 20.0)}  # (11d) soft state bounds, (11e) hard input bounds
 
+_MODEL = cstr.definition()
+CSTR = study.Study(model=_MODEL, h=C.H, x0=C.X0,
+                   disturbances=DisturbanceModel(states={name: NOISE_STD for name in _MODEL.state_names}),
+                   Lec=C.Lec, Lss=C.LSS, cost_states=tuple(_MODEL.state_names),
+                   cost_inputs=tuple(_MODEL.input_names), K=9)  # Table 2: sum_{k=0}^{9} (Lec - Lss), 10 terms
 
-def make_plant(kind: str) -> Plant:
-    """The CSTR plant: "fmu" (our FMU, built on first use; CVODE) or "collocation" (the paper's Radau plant)."""
-    return study.make_plant(cstr.definition(), C.H, kind)
-
-
-def noise(seed: int, n_steps: int = K + 1) -> Realization:
-    """Additive state noise w_k ~ N(0, NOISE_STD^2 I) for k < n_steps, one realization per seed; steps
-    k = 0..K are always Table 2's draw for this seed (study.noise)."""
-    return study.noise(DisturbanceModel(states={name: NOISE_STD for name in START}), K + 1, n_steps, C.H, seed)
-
-
-def run(plant: Plant, controller: Controller, n_steps: int, disturbances: Realization | None = None,
-        **options) -> Result:
-    """The closed loop from x_0 = (0.1, 1) sampled every h = 1 min; `options` go to run_closed_loop."""
-    return run_closed_loop(plant, controller, sample_time=C.H, n_steps=n_steps, disturbances=disturbances,
-                           start_values=START, **options)
-
-
-def stage_cost(result: Result) -> np.ndarray:
-    """Lec(x_k, u_k) - Lss (29) for each step, from the plant's data and the applied inputs."""
-    return study.stage_costs(result, C.Lec, C.LSS, list(START), cstr.definition().input_names)
-
-
-def accumulated_cost(result: Result, last: int = K) -> float:
-    """Table 2's KPI sum_{k=0}^{last} (Lec(x_k, u_k) - Lss), over the steps the run has."""
-    return study.accumulated_cost(stage_cost(result), last)
+# The study's names as its scripts and tests use them (the methods of CSTR, not copies).
+K = CSTR.K
+START = CSTR.start_values()
+make_plant, noise, run = CSTR.make_plant, CSTR.noise, CSTR.run
+stage_cost, accumulated_cost = CSTR.stage_costs, CSTR.accumulated_cost
 
 
 def plot(result: Result, path: str | Path, title: str) -> Path:

@@ -21,7 +21,8 @@ from cosim.paths import check_output_dir
 from cosim.plots import plot_comparison
 from cosim.progress import closed_loop_progress
 from cosim.results import Result
-from scenarios.cstr_common import BOUNDS, PLANTS, START, make_plant, noise, run
+from scenarios import study
+from scenarios.cstr_common import BOUNDS, START, make_plant, noise, run
 
 # figure: (label, tolerance on |x_k - x_ss|_inf + |u_k - u_ss| for "settled"; under noise the state
 # jitters by ~0.01-0.03 mol/L and q by ~0.3 L/min around the steady state)
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run both figures' closed loops, write two PNGs into --out, print settling steps; exit code 0."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
-    parser.add_argument("--plant", choices=PLANTS, default="fmu", help="plant (default fmu)")
+    parser.add_argument("--plant", choices=study.PLANTS, default="fmu", help="plant (default fmu)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[C.N, 20],
                         help="horizons N (default 100 20)")
     parser.add_argument("--steps", type=int, default=300, help="closed-loop steps of 1 min (default 300)")

@@ -14,6 +14,7 @@ from controllers import formulations
 from controllers.mpc import MPC
 from cosim.errors import OptionError
 from scenarios import cstr_common as common
+from scenarios import study
 
 FORMULATIONS = ("tracking", "economic", "reg", "sc")
 
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--omega", type=float, default=1.0)
     ap.add_argument("--N", type=int, default=C.N)
     ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--plant", choices=common.PLANTS, default="fmu")
+    ap.add_argument("--plant", choices=study.PLANTS, default="fmu")
     args = ap.parse_args(argv)
     out = case(args.formulation, args.delta, args.omega, args.N, args.seed, plant=args.plant)
     print(f"{out['case']}: accumulated cost {out['accumulated_cost']:.4f}, {out['iterations']} IPOPT "

@@ -20,7 +20,7 @@ from cosim.plants.base import Plant
 from cosim.plants.collocation import CollocationPlant
 from cosim.progress import progress_bar
 from scenarios import study
-from scenarios.cstr_common import K, PLANTS, accumulated_cost, make_plant, noise, run
+from scenarios.cstr_common import K, accumulated_cost, make_plant, noise, run
 
 TABLE1_STEP = 4       # Table 1: the 5th NLP, x0 counted as step 1
 
@@ -75,7 +75,7 @@ def print_tables(tables: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run both tables on the chosen plant, print them, optionally write JSON; exit code 0."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--plant", choices=PLANTS, default="fmu",
+    parser.add_argument("--plant", choices=study.PLANTS, default="fmu",
                         help="fmu: our CSTR FMU (CVODE); collocation: the paper's Radau plant")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noise realization (default 0)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the tables as JSON to FILE")

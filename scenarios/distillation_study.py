@@ -21,11 +21,8 @@ from controllers import distillation as D
 from controllers.continuation import ContinuationStep
 from controllers.ocp import Iterate
 from controllers.radau import radau_step
-from controllers.steady_state import SteadyState, solve_steady_state
-from cosim.disturbances import DisturbanceModel, InputDisturbance, Realization
+from cosim.disturbances import DisturbanceModel, InputDisturbance
 from cosim.errors import OptionError, SimulationError
-from cosim.master import run_closed_loop
-from cosim.plants.base import Plant
 from cosim.progress import closed_loop_progress
 from cosim.results import Result
 from cosim.sweep import Case, SweepStore, run_sweep
@@ -33,9 +30,7 @@ from fmus import distillation
 from scenarios import study
 
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
-NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise (Sec. 6.2)
-LTR_WEIGHTS = ("unit", "gershgorin")
-TIMINGS = study.TIMINGS
+NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise w_k on (35)'s feed F, zA, zB (Sec. 6.2)
 MODULE = "scenarios.distillation_study"
 
 
@@ -49,46 +44,27 @@ class Table4Case(Case):
         return Case(self.function, {k: v for k, v in self.config.items() if k != "first_solve_file"}).case_id
 
 
-def steady_state() -> SteadyState:
-    """Problem (6) for the train: Lec, the paper's bounds and purities, nominal F and zF, end-stage holdups fixed.
-
-    Started from the reference steady state; the optimum is unique (a flat start reaches the same point).
-    """
-    model = distillation.definition()
-    ref = distillation.reference_steady_state()
-    return solve_steady_state(model, distillation.economic_stage_cost, **distillation.bounds(),
-                              fixed=distillation.steady_state_fixed(),
-                              x_guess=ref["x"], u_guess=np.concatenate([ref["u"], ref["d"]]))
-
-
-def noise(seed: int) -> Realization:
-    """F = 1.41 + w_F, zA = 0.4 + w_zA, zB = 0.2 + w_zB held over each step k = 0..K, one draw per seed."""
-    inputs = {n: InputDisturbance(std, nominal=D.NOMINAL[n]) for n, std in NOISE_STD.items()}
-    return study.noise(DisturbanceModel(inputs=inputs), K + 1, K + 1, D.H, seed)
+TRAIN = study.Study(model=distillation.definition(), h=D.H, x0=distillation.initial_state(),
+                    disturbances=DisturbanceModel(inputs={n: InputDisturbance(std, nominal=D.NOMINAL[n])
+                                                          for n, std in NOISE_STD.items()}),
+                    Lec=D.Lec, Lss=D.LSS, cost_states=(), cost_inputs=distillation.MANIPULATED, K=K)
+# The study's names as its scripts, benchmarks and tests use them (the methods of TRAIN, not copies): the train as
+# plant, "fmu" (CVODE: the true process) or "collocation" (the authors' plant, the controller's discretization);
+# F = 1.41 + w_F, zA = 0.4 + w_zA, zB = 0.2 + w_zB held over each step k = 0..K, one draw per seed.
+make_plant, noise, start_values = TRAIN.make_plant, TRAIN.noise, TRAIN.start_values
 
 
 def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]:
-    """Table 4's sum_{k=0}^{last} (Lec(u_k) - Lss) with the nominal F (the controller's Lec), and its terms."""
-    terms = study.stage_costs(result, D.Lec, D.LSS, (), distillation.MANIPULATED)[:last + 1]
+    """Table 4's KPI sum_{k=0}^{last} (Lec(u_k) - Lss) of TRAIN's stage costs, and those terms (a case's record)."""
+    terms = TRAIN.stage_costs(result)[:last + 1]
     return study.accumulated_cost(terms, last), terms.tolist()
-
-
-def start_values() -> dict[str, float]:
-    """The paper's initial state by state name (the plant's start values)."""
-    return dict(zip(distillation.definition().state_names, map(float, distillation.initial_state())))
-
-
-def make_plant(kind: str) -> Plant:
-    """The train as plant: "fmu" (our FMU, CVODE: the true process) or "collocation" (the authors' plant, one
-    3-point Radau element of 1 min per sample: the controller's own discretization)."""
-    return study.make_plant(distillation.definition(), D.H, kind)
 
 
 def check_options(names: Sequence[str], conditions: Sequence[str], plant: str, ltr: str, timing: str) -> None:
     """Refuse unknown rows, conditions, plant kinds, Ltr weights and timing modes (OptionError naming the valid)."""
     for what, given, valid in (("case", names, list(study.DISTILLATION_TABLE4)),
                                ("condition", conditions, study.CONDITIONS), ("plant kind", [plant], study.PLANTS),
-                               ("Ltr weights", [ltr], LTR_WEIGHTS), ("timing", [timing], TIMINGS)):
+                               ("Ltr weights", [ltr], D.LTR_WEIGHTS), ("timing", [timing], study.TIMINGS)):
         unknown = [g for g in given if g not in valid]
         if unknown:
             raise OptionError(f"{what} {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}")
@@ -150,7 +126,7 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
     """Sweep case: one Table 4 row under one condition from x0 (K + 1 solves), with per-step solver data.
 
     seed: the feed noise realization (the "uncertain" condition only); max_cpu_time: IPOPT budget per solve [s];
-    plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: TIMINGS, with
+    plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: study.TIMINGS, with
     `lookahead` and `prediction` for advanced-step (AdvancedStepMPC: the samples a background solve may take, how
     it predicts x_hat; None: study.prediction_of(plant)). Economic and
     eMPC-sc rows read the stored record of `first_solve` (its case id, part of the row's identity, and its file).
@@ -179,8 +155,7 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
     p = make_plant(plant)
     try:
         with closed_loop_progress(f"{case} ({condition})") as progress:
-            res = run_closed_loop(p, ctrl, sample_time=D.H, n_steps=K + 1, start_values=start_values(),
-                                  disturbances=noise(seed) if seed is not None else None, progress=progress, **loop)
+            res = TRAIN.run(p, ctrl, K + 1, noise(seed) if seed is not None else None, progress=progress, **loop)
     except SimulationError as e:  # the plant failed: the record keeps the steps it completed (cosim.sweep)
         done = getattr(e, "partial_result", None)
         if done is not None and done.n_steps:

@@ -28,7 +28,7 @@ from scenarios import study
 
 
 def _run_steady_state(args: argparse.Namespace) -> int:
-    ss = S.steady_state()
+    ss = D.steady_state()
     ref = distillation.reference_steady_state()
     print(f"IPOPT {ss.status}: {ss.iterations} iterations, {ss.solve_time:.3f} s")
     print(f"L_ss = {ss.Lss:.7f}   (paper: {study.DISTILLATION_LSS})")
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plant", choices=study.PLANTS, default="fmu",
                         help="fmu: our FMU (CVODE, the true process); collocation: the authors' plant, one Radau "
                         "element per sample")
-    parser.add_argument("--ltr", choices=S.LTR_WEIGHTS, default="unit",
+    parser.add_argument("--ltr", choices=D.LTR_WEIGHTS, default="unit",
                         help="Ltr of Tracking and eMPC-sc: unit (the authors' code) or gershgorin (the paper's "
                         "x'Qx + u'Ru)")
     parser.add_argument("--timing", choices=study.TIMINGS, default="ideal",

@@ -2,10 +2,12 @@
 
 The CSTR (Tables 1-2) and the distillation train (Table 4) are run the same way: one plant built from the model
 definition, one seeded noise realization for every case, the accumulated cost sum_k (Lec(x_k, u_k) - Lss) from the
-plant's data, and a table of the paper's value, ours and the difference.
+plant's data, and a table of the paper's value, ours and the difference. A `Study` holds one case study's data
+(scenarios.cstr_common.CSTR, scenarios.distillation_study.TRAIN) and binds them to these functions once.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -16,6 +18,7 @@ from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from cosim.disturbances import DisturbanceModel, Realization
 from cosim.errors import OptionError
+from cosim.master import Controller, run_closed_loop
 from cosim.plants.base import Plant
 from cosim.plants.collocation import CollocationPlant
 from cosim.plants.fmu import FMUPlant
@@ -142,6 +145,51 @@ def stage_costs(result: Result, Lec: StageCost, Lss: float, states: Sequence[str
 def accumulated_cost(costs: np.ndarray, last: int) -> float:
     """The tables' KPI sum_{k=0}^{last} (Lec(x_k, u_k) - Lss), over the steps there are."""
     return float(np.sum(costs[:last + 1]))
+
+
+@dataclass(frozen=True)
+class Study:
+    """One case study of Sec. 6 as its tables run it: the plant's model, sample time, x_0, the noise w_k and the KPI.
+
+    Its methods are the study's plant factory, noise realization, closed loop and KPI: the functions of this module
+    with the study's data, so that every script, sweep, benchmark and test of a study draws the same numbers.
+    """
+
+    model: ModelDefinition           # the plant (fmus/): its FMU, or its collocation plant
+    h: float                         # sample time = one Radau element of the controller [min]
+    x0: np.ndarray                   # closed-loop initial state, in model.state_names order
+    disturbances: DisturbanceModel   # w_k of the "uncertain" condition (CONDITIONS)
+    Lec: StageCost                   # the KPI's economic stage cost Lec(x, u) (the controller's)
+    Lss: float                       # Lec(x_ss, u_ss) at the steady state of (6)
+    cost_states: tuple[str, ...]     # the plant states that are Lec's x, by name
+    cost_inputs: tuple[str, ...]     # the applied inputs that are Lec's u, by name
+    K: int = 9                       # last sampling instant of the tables' sum_{k=0}^{K} (10 terms)
+
+    def start_values(self) -> dict[str, float]:
+        """x_0 by state name: the plant's start values."""
+        return dict(zip(self.model.state_names, map(float, self.x0)))
+
+    def make_plant(self, kind: str) -> Plant:
+        """The study's plant of `kind` (PLANTS): its FMU, or the paper's Radau plant of element length h."""
+        return make_plant(self.model, self.h, kind)
+
+    def noise(self, seed: int, n_steps: int | None = None) -> Realization:
+        """The realization of w_k for k < n_steps (default K + 1); steps k = 0..K are always the table's draw."""
+        return noise(self.disturbances, self.K + 1, self.K + 1 if n_steps is None else n_steps, self.h, seed)
+
+    def run(self, plant: Plant, controller: Controller, n_steps: int, disturbances: Realization | None = None,
+            **options: Any) -> Result:
+        """The closed loop from x_0 sampled every h; `options` go to run_closed_loop."""
+        return run_closed_loop(plant, controller, sample_time=self.h, n_steps=n_steps, disturbances=disturbances,
+                               start_values=self.start_values(), **options)
+
+    def stage_costs(self, result: Result) -> np.ndarray:
+        """Lec(x_k, u_k) - Lss for each step of `result` (stage_costs)."""
+        return stage_costs(result, self.Lec, self.Lss, self.cost_states, self.cost_inputs)
+
+    def accumulated_cost(self, result: Result, last: int | None = None) -> float:
+        """The tables' KPI sum_{k=0}^{last} (Lec(x_k, u_k) - Lss) (default last = K), over the steps there are."""
+        return accumulated_cost(self.stage_costs(result), self.K if last is None else last)
 
 
 def with_averages(paper: Mapping[str, tuple[float, ...]], averages: Mapping[str, tuple[float, ...]],

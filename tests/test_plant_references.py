@@ -8,7 +8,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from controllers.steady_state import solve_steady_state
+from controllers import distillation as D
 from cosim.master import ConstantInput, InputSequence, run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from fmus import build, cstr, distillation
@@ -82,9 +82,7 @@ def test_distillation_steady_state_stays_put_for_an_hour(distillation_fmu):
     """
     model = distillation.definition()
     ref = distillation.reference_steady_state()
-    ss = solve_steady_state(model, distillation.economic_stage_cost, **distillation.bounds(),
-                            fixed=distillation.steady_state_fixed(), x_guess=ref["x"],
-                            u_guess=np.r_[ref["u"], ref["d"]])
+    ss = D.steady_state()
     assert ss.success and np.max(np.abs(ss.x - ref["x"])) < 1e-4
     plant = FMUPlant(distillation_fmu, rtol=1e-10, atol=1e-12)
     inputs = dict(zip(distillation.MANIPULATED, map(float, ss.u[:8])), F=1.41, zA=0.4, zB=0.2)
