@@ -147,7 +147,7 @@ def accumulated_cost(costs: np.ndarray, last: int) -> float:
     return float(np.sum(costs[:last + 1]))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Study:
     """One case study of Sec. 6 as its tables run it: the plant's model, sample time, x_0, the noise w_k and the KPI.
 
@@ -158,8 +158,8 @@ class Study:
     model: ModelDefinition           # the plant (fmus/): its FMU, or its collocation plant
     h: float                         # sample time = one Radau element of the controller [min]
     x0: np.ndarray                   # closed-loop initial state, in model.state_names order
-    disturbances: DisturbanceModel   # w_k of the "uncertain" condition (CONDITIONS)
-    Lec: StageCost                   # the KPI's economic stage cost Lec(x, u) (the controller's)
+    disturbances: DisturbanceModel   # w_k of (1) in the "uncertain" condition (CONDITIONS)
+    Lec: StageCost                   # the KPI's economic stage cost Lec(x, u): the controller's (29) / Sec. 6.2
     Lss: float                       # Lec(x_ss, u_ss) at the steady state of (6)
     cost_states: tuple[str, ...]     # the plant states that are Lec's x, by name
     cost_inputs: tuple[str, ...]     # the applied inputs that are Lec's u, by name
