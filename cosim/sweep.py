@@ -8,6 +8,8 @@ exception with a JSON-able dict `partial`, what the case had done, keeps it in t
 "crashed" (its worker process died, e.g. of a segfault or the OOM killer's SIGKILL: rerun on every resume).
 A sweep holds a lock on its folder (OUT/.sweep.lock, with its pid) for its lifetime: a second sweep on the same
 folder refuses. A sweep has at most MAX_CASES cases (100 000) unless max_cases says otherwise.
+A case over `case_timeout` seconds is ended and "failed" ("timed out after S s"), the sweep going on. SIGINT or
+SIGTERM ends the workers (and what their cases started), keeps every finished case and raises SweepInterrupted.
 """
 from __future__ import annotations
 
@@ -15,22 +17,23 @@ import contextlib
 import fcntl
 import hashlib
 import importlib
+import inspect
 import itertools
 import json
+import keyword
 import math
-import multiprocessing as mp
 import os
-import signal
 import time
 import traceback
 import warnings
 from dataclasses import dataclass, field
-from multiprocessing.connection import Connection, wait
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
-from cosim.errors import OptionError
+from cosim.errors import OptionError, SimulationError
 from cosim.paths import check_output_dir
+from cosim.pool import Pool, Stop, stop_on_signals
+from cosim.records import check_result, json_safe
 from cosim.results import write_json_atomic
 
 MAX_CASES = 100_000             # cases of one sweep unless max_cases raises it (a grid is counted before it is made)
@@ -57,15 +60,82 @@ class Case:
 
 def grid(function: str, /, max_cases: int = MAX_CASES, **axes: Iterable[Any]) -> list[Case]:
     """The cartesian product of the axes as cases, in a deterministic order; an OptionError, before any case
-    is made, when there would be more than `max_cases` (so no axis may be named max_cases)."""
+    is made, when there would be more than `max_cases` (so no axis may be named max_cases), when an axis is
+    empty, repeats a value or is no parameter of the function (imported to check its signature)."""
     values = {name: list(axis) for name, axis in axes.items()}
     count = math.prod(len(v) for v in values.values())
     if count > max_cases:
         sizes = " x ".join(f"{len(v)} {name}" for name, v in values.items())
         raise OptionError(f"the grid has {count} cases ({sizes}), more than the limit of {max_cases}; split it, "
                           f"or raise the limit (max_cases, cosim sweep --max-cases)")
+    for name, axis in values.items():
+        _check_axis(name, axis)
+    _check_parameters(function, list(values))
     names = list(values)
     return [Case(function, dict(zip(names, combo))) for combo in itertools.product(*values.values())]
+
+
+def _check_axis(name: str, axis: list[Any]) -> None:
+    """An axis is a keyword argument's name with at least one value, each value once."""
+    if not name.isidentifier() or keyword.iskeyword(name):
+        raise OptionError(f"grid axis {name!r} is not a valid parameter name (letters, digits, _)")
+    if not axis:
+        raise OptionError(f"grid axis {name!r} has no values: the grid would have no cases")
+    seen: set[str] = set()
+    for value in axis:
+        text = json.dumps(value, sort_keys=True, default=str)
+        if text in seen:
+            raise OptionError(f"grid axis {name!r} has the value {value!r} more than once (its cases would run "
+                              f"twice)")
+        seen.add(text)
+
+
+def _check_parameters(function: str, names: Sequence[str]) -> None:
+    """Every axis is a parameter of the case function and every parameter without a default has an axis."""
+    try:
+        parameters = inspect.signature(resolve(function)).parameters
+    except (TypeError, ValueError):  # a builtin or C function without a signature: its calls will tell
+        return
+    if any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        return
+    from cosim.variables import suggest
+    named = [n for n, p in parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    for name in names:
+        if name not in named:
+            raise OptionError(f"grid axis {name!r} is not a parameter of {function}{suggest(name, named)}; its "
+                              f"parameters: {', '.join(named) or 'none'}")
+    missing = [n for n in named if parameters[n].default is parameters[n].empty and n not in names]
+    if missing:
+        raise OptionError(f"{function} needs {', '.join(missing)} (no default); give a grid axis for each")
+
+
+def parse_grid(texts: Sequence[str]) -> dict[str, list[Any]]:
+    """The axes of `cosim sweep --grid NAME=V1,V2,...` options (values as JSON where they parse: numbers,
+    true/false, null; else strings); an OptionError names the option text and what is wrong."""
+    axes: dict[str, list[Any]] = {}
+    for text in texts:
+        name, sep, values = text.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise OptionError(f"--grid {text!r}: expected NAME=V1,V2,... (a parameter name, '=', values)")
+        if name == "max_cases":
+            raise OptionError(f"--grid {text!r}: max_cases is the name of an option (--max-cases), not an axis")
+        if name in axes:
+            raise OptionError(f"--grid {text!r}: axis {name!r} given twice; give each axis once as NAME=V1,V2")
+        items = [v.strip() for v in values.split(",")]
+        empty = [i for i, v in enumerate(items, start=1) if not v]
+        if empty:
+            raise OptionError(f"--grid {text!r}: value {empty[0]} of {name!r} is empty (two commas, or a comma at "
+                              f"an end); expected NAME=V1,V2,...")
+        axes[name] = [_grid_value(v) for v in items]
+    return axes
+
+
+def _grid_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def resolve(function: str) -> Callable[..., Mapping[str, Any]]:
@@ -83,19 +153,34 @@ def resolve(function: str) -> Callable[..., Mapping[str, Any]]:
 
 
 def run_case(case: Case) -> dict[str, Any]:
-    """Run one case in this process and return its record (status, result or error, wall time)."""
+    """Run one case in this process and return its record (status, result or error, wall time).
+
+    A result that is not the documented mapping (cosim.records) fails the case, the message naming the key."""
     t0 = time.perf_counter()
     try:
-        result = dict(resolve(case.function)(**case.config))
-        record = {"status": "completed", "result": result}
+        returned = resolve(case.function)(**case.config)
     except (Exception, SystemExit) as e:  # the case's failure is data for the sweep, not the sweep's failure
-        record = {"status": "failed", "error": f"{type(e).__name__}: {e}",
-                  "traceback": traceback.format_exc(limit=8)}
-        partial = getattr(e, "partial", None)
-        if isinstance(partial, dict):
-            record["partial"] = partial
+        record = _failure(e)
+    else:
+        try:
+            record = {"status": "completed", "result": check_result(returned)}
+        except (OptionError, RecursionError) as e:
+            record = {"status": "failed", "error": f"{case.function} {e}"}
     record.update(case_id=case.case_id, function=case.function, config=dict(case.config),
                   wall_time=time.perf_counter() - t0)
+    return record
+
+
+def _failure(error: BaseException) -> dict[str, Any]:
+    """The record of a case that raised `error`, with the JSON-able `partial` it carries, if any."""
+    record = {"status": "failed", "error": f"{type(error).__name__}: {error}",
+              "traceback": traceback.format_exc(limit=8)}
+    partial = getattr(error, "partial", None)
+    if isinstance(partial, dict):
+        try:
+            record["partial"] = check_result(partial)
+        except (OptionError, RecursionError) as e:
+            record["error"] += f" (its partial record was dropped: it {e})"
     return record
 
 
@@ -135,7 +220,7 @@ class SweepStore:
 
     def save(self, record: Mapping[str, Any]) -> None:
         """Store a finished case's record as `cases/<case_id>.json`, atomically (write_json_atomic)."""
-        write_json_atomic(self.dir / f"{record['case_id']}.json", record)
+        write_json_atomic(self.dir / f"{record['case_id']}.json", json_safe(record))
 
 
 class SweepWarning(UserWarning):
@@ -178,130 +263,114 @@ def folder_lock(out_dir: Path) -> Iterator[None]:
 Progress = Callable[[int, int, dict], None]
 
 
+class SweepInterrupted(SimulationError):
+    """SIGINT or SIGTERM stopped the sweep: its workers were ended, every finished case is kept (`records`, and
+    OUT/cases/). A failed run for the CLI (exit 1); the same sweep again runs the cases that are left."""
+
+    def __init__(self, message: str, records: dict[str, dict[str, Any]]) -> None:
+        super().__init__(message)
+        self.records = records
+
+
 def run_sweep(cases: Iterable[Case], out_dir: str | Path, *, workers: int | None = None,
               dask: Any = None, retry_failed: bool = False,
               progress: Progress | None = None, max_cases: int = MAX_CASES,
-              dask_timeout: float = DASK_TIMEOUT) -> dict[str, dict[str, Any]]:
+              dask_timeout: float = DASK_TIMEOUT, case_timeout: float | None = None) -> dict[str, dict[str, Any]]:
     """Run every case not already stored in `out_dir`; return all records by case id.
 
     workers=0 runs serially in this process; workers=None uses every core; `dask` is a scheduler
     address or a `dask.distributed.Client` (an address must answer within `dask_timeout` seconds). Each
     record is stored the moment its case finishes; crashed cases are rerun, failed ones with retry_failed.
+    case_timeout: seconds a case may run in a local worker before it is ended and recorded as failed ("timed
+    out after S s"); None waits forever. SIGINT / SIGTERM raise SweepInterrupted once the workers are ended.
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
-        raise OptionError(f"workers={workers!r}; it must be an integer >= 1 (0: serially in this process)")
-    if not (isinstance(dask_timeout, (int, float)) and math.isfinite(dask_timeout) and dask_timeout > 0):
-        raise OptionError(f"dask_timeout={dask_timeout!r}; it must be a positive finite number of seconds")
+    _check_options(workers, dask, dask_timeout, case_timeout)
     cases = list(itertools.islice(cases, max_cases + 1))
     if len(cases) > max_cases:
         raise OptionError(f"the sweep has more than {max_cases} cases (the limit); split it or raise max_cases")
     ids = [c.case_id for c in cases]
-    if len(set(ids)) != len(ids):
-        raise OptionError("the sweep has duplicate cases (same function and config)")
+    seen: set[str] = set()
+    for case in cases:
+        if case.case_id in seen:
+            raise OptionError(f"the sweep has case {case.case_id} ({case.function}, {dict(case.config)}) twice")
+        seen.add(case.case_id)
     out = check_output_dir(out_dir, "sweep folder")
     store = SweepStore(out)
-    with folder_lock(out):
+    with folder_lock(out), stop_on_signals():
         records: dict[str, dict[str, Any]] = {}
-        todo = []
-        for case in cases:
-            record = store.load(case)
-            if record is not None and (record["status"] == "completed"
-                                       or record["status"] == "failed" and not retry_failed):
-                records[case.case_id] = record
+        try:
+            todo = [case for case in cases if not _keep(store.load(case), retry_failed, records)]
+
+            def finished(record: dict[str, Any]) -> None:
+                record = json_safe(record)
+                store.save(record)
+                records[record["case_id"]] = record
+                if progress:
+                    progress(len(records), len(cases), record)
+
+            if dask is not None:
+                _run_dask(todo, dask, finished, dask_timeout)
+            elif workers == 0:
+                for case in todo:
+                    finished(run_case(case))
             else:
-                todo.append(case)
-        done = len(records)
-
-        def finished(record: dict[str, Any]) -> None:
-            nonlocal done
-            store.save(record)
-            records[record["case_id"]] = record
-            done += 1
-            if progress:
-                progress(done, len(cases), record)
-
-        if dask is not None:
-            _run_dask(todo, dask, finished, dask_timeout)
-        elif workers == 0:
-            for case in todo:
-                finished(run_case(case))
-        else:
-            _run_pool(todo, workers or os.cpu_count() or 1, finished)
+                _run_pool(todo, workers or os.cpu_count() or 1, finished, case_timeout)
+        except Stop as stop:
+            raise SweepInterrupted(f"stopped by {stop.name}: {len(records)} of {len(cases)} cases finished, kept in "
+                                   f"{store.dir}; the same sweep again runs the other {len(cases) - len(records)}",
+                                   records) from None
     return {cid: records[cid] for cid in ids}
 
 
+def _check_options(workers: Any, dask: Any, dask_timeout: Any, case_timeout: Any) -> None:
+    """OptionError for a worker count, Dask timeout or case timeout that is not valid (or not possible)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise OptionError(f"workers={workers!r}; it must be an integer >= 1 (0: serially in this process)")
+    if not (isinstance(dask_timeout, (int, float)) and math.isfinite(dask_timeout) and dask_timeout > 0):
+        raise OptionError(f"dask_timeout={dask_timeout!r}; it must be a positive finite number of seconds")
+    if case_timeout is None:
+        return
+    if isinstance(case_timeout, bool) or not (isinstance(case_timeout, (int, float)) and math.isfinite(case_timeout)
+                                              and case_timeout > 0):
+        raise OptionError(f"case_timeout={case_timeout!r} (cosim sweep --case-timeout); it must be a positive finite "
+                          f"number of seconds, or None")
+    if dask is not None or workers == 0:
+        where = "on Dask" if dask is not None else "serially in this process (workers=0)"
+        raise OptionError(f"case_timeout cannot end a case run {where}; use local workers (workers >= 1)")
+
+
+def _keep(record: dict[str, Any] | None, retry_failed: bool, records: dict[str, dict[str, Any]]) -> bool:
+    """Whether a stored record stands (completed, or failed and not retried); if so it goes into `records`."""
+    if record is None or record["status"] == "crashed" or record["status"] == "failed" and retry_failed:
+        return False
+    records[record["case_id"]] = record
+    return True
+
+
 def write_summary(out_dir: str | Path, records: Mapping[str, Mapping[str, Any]]) -> Path:
-    """OUT/summary.json: the counts by status and every record, written atomically."""
+    """OUT/summary.json: the counts by status and every record, written atomically as strict JSON (a NaN or
+    infinity is null, and named in its record's "nonfinite")."""
     path = Path(out_dir) / "summary.json"
     counts = {status: sum(r["status"] == status for r in records.values()) for status in STATUSES}
-    write_json_atomic(path, {"cases": len(records), **counts, "records": dict(records)})
+    write_json_atomic(path, {"cases": len(records), **counts,
+                             "records": {cid: json_safe(r) for cid, r in records.items()}})
     return path
 
 
-def _worker(conn: Connection) -> None:
-    """Worker process loop: receive a Case, send back its record, until told to stop (None) or orphaned."""
-    while True:
-        try:
-            case = conn.recv()
-        except EOFError:  # the sweep process is gone
-            return
-        if case is None:
-            return
-        conn.send(run_case(case))
-
-
-def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None]) -> None:
-    """Our own process pool: one case per worker at a time; a worker that dies fails only its case."""
-    ctx = mp.get_context("spawn")
+def _run_pool(todo: list[Case], workers: int, finished: Callable[[dict], None],
+              case_timeout: float | None) -> None:
+    """Our own process pool (cosim.pool): one case per worker at a time; a worker that dies fails only its case,
+    a case over case_timeout is ended; every worker is ended on the way out, however it is left."""
+    pool = Pool(workers, run_case, case_timeout)
     queue = list(reversed(todo))
-    busy: dict[Connection, tuple[Any, Case]] = {}
-    idle: list[tuple[Any, Connection]] = []
-
-    def start() -> tuple[Any, Connection]:
-        parent, child = ctx.Pipe()
-        # not daemonic, so that a case may start processes of its own (cosim.plants.IsolatedPlant does);
-        # the finally clause below ends every worker, and an orphaned worker exits at EOF on its pipe
-        proc = ctx.Process(target=_worker, args=(child,), daemon=False)
-        proc.start()
-        child.close()
-        return proc, parent
-
     try:
-        while queue or busy:
-            while queue and len(busy) < workers:
-                proc, conn = idle.pop() if idle else start()
-                case = queue.pop()
-                conn.send(case)
-                busy[conn] = (proc, case)
-            for conn in wait(list(busy)):
-                proc, case = busy.pop(conn)
-                try:
-                    record = conn.recv()
-                    idle.append((proc, conn))
-                except EOFError:  # the worker died: a native crash in an FMU or solver, or a kill
-                    proc.join()
-                    record = {"status": "crashed", "case_id": case.case_id, "function": case.function,
-                              "config": dict(case.config),
-                              "error": f"worker process died with exit code {proc.exitcode} "
-                                       f"({_signal_of(proc.exitcode)})"}
+        while queue or pool.busy:
+            while queue and len(pool.busy) < workers:
+                pool.submit(queue.pop())
+            for record in pool.collect():
                 finished(record)
     finally:
-        for proc, conn in idle + [(p, c) for c, (p, _) in busy.items()]:
-            with contextlib.suppress(BrokenPipeError, OSError):  # the worker may already be gone
-                conn.send(None)
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.terminate()
-
-
-def _signal_of(exitcode: int | None) -> str:
-    """'signal 11, SIGSEGV' for a process killed by a signal, else 'signal none'."""
-    if exitcode is None or exitcode >= 0:
-        return "signal none"
-    try:
-        return f"signal {-exitcode}, {signal.Signals(-exitcode).name}"
-    except ValueError:
-        return f"signal {-exitcode}"
+        pool.close()
 
 
 def _run_dask(todo: list[Case], dask: Any, finished: Callable[[dict], None], timeout: float) -> None:
