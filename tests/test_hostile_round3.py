@@ -54,6 +54,18 @@ def marked_pids(marks: Path) -> list[tuple[int, int, Path]]:
     return [(int(w), int(c), Path(f)) for w, c, f in rows]
 
 
+@pytest.fixture
+def marks(tmp_path: Path):
+    """The folder where lingering cases write their pids; what a failing test left running is ended after it."""
+    folder = tmp_path / "marks"
+    folder.mkdir()
+    yield folder
+    for worker, child, _ in marked_pids(folder):
+        for pid in (worker, child):
+            if not gone(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
 def wait_for(condition, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
@@ -65,12 +77,11 @@ def wait_for(condition, timeout: float = 120.0) -> None:
 
 @pytest.mark.parametrize("sig, to_group", [(signal.SIGTERM, False), (signal.SIGINT, True)],
                          ids=["SIGTERM", "ctrl-c"])
-def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Path, sig: int,
+def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Path, marks: Path, sig: int,
                                                                    to_group: bool) -> None:
     """SIGTERM to the sweep, or Ctrl-C (SIGINT to the terminal's process group): one signal ends every worker and
     what its case started, within the grace; the finished case stays stored; exit 1, one line naming the signal."""
-    out, marks, tmp, cwd = tmp_path / "out", tmp_path / "marks", tmp_path / "tmp", tmp_path / "cwd"
-    marks.mkdir()
+    out, tmp, cwd = tmp_path / "out", tmp_path / "tmp", tmp_path / "cwd"
     cwd.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.hostile_cases:lingering",
                              "--grid", "seconds=0,300,301", "--grid", f"marks={marks}", "--workers", "3",
@@ -93,11 +104,11 @@ def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Pat
     assert list(tmp.iterdir()) == [] and list(cwd.iterdir()) == []
 
 
-def test_case_timeout_fails_the_case_and_the_sweep_goes_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_case_timeout_fails_the_case_and_the_sweep_goes_on(tmp_path: Path, marks: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """A case over case_timeout is ended (SIGTERM; SIGKILL after the grace if it ignores that) and recorded as
     failed, "timed out after S s"; the cases queued behind it run; no process or temporary folder is left."""
-    marks, tmp = tmp_path / "marks", tmp_path / "tmp"
-    marks.mkdir()
+    tmp = tmp_path / "tmp"
     tmp.mkdir()
     monkeypatch.setenv("TMPDIR", str(tmp))
     monkeypatch.setattr(tempfile, "tempdir", None)  # the sweep process looks for orphaned folders there too
@@ -130,3 +141,92 @@ def test_case_timeout_refused_where_it_cannot_work(tmp_path: Path, timeout, work
                   case_timeout=timeout)
     assert needle in str(e.value)
     assert not (tmp_path / "cases").exists()
+
+
+# -- 2. malformed grids and case results; 3. NaN in records and summary.json ----------------------------------
+
+@pytest.mark.parametrize("grid_args, needle", [
+    (["--grid", "n", "--grid", "seed=0"], "--grid: expected NAME=V1,V2,..., got 'n'"),
+    (["--grid", "n=", "--grid", "seed=0"], "--grid: expected NAME=V1,V2,..., got 'n='"),
+    (["--grid", "n=1", "--grid", "n=2", "--grid", "seed=0"], "--grid axis n given more than once"),
+    (["--grid", "n=1,1", "--grid", "seed=0"], "grid axis 'n' has the value 1 more than once"),
+    (["--grid", "a b=1"], "grid axis 'a b' is not a valid parameter name"),
+    (["--grid", "nn=1", "--grid", "seed=0"], "grid axis 'nn' is not a parameter of tests.sweep_cases:noisy_sum"),
+    (["--grid", "n=1"], "tests.sweep_cases:noisy_sum needs seed (no default); give a grid axis for each"),
+])
+def test_malformed_grid_is_one_line_before_any_case(tmp_path: Path, grid_args: list[str], needle: str) -> None:
+    out = cosim("sweep", "tests.sweep_cases:noisy_sum", *grid_args, "--out", tmp_path / "out", tmp=tmp_path / "tmp",
+                cwd=tmp_path / "cwd")
+    assert out.returncode == 2, out.stderr
+    one_line(out.stderr, needle)
+    assert not (tmp_path / "out" / "cases").exists() or not list((tmp_path / "out" / "cases").iterdir())
+    assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
+
+
+@pytest.mark.parametrize("texts, needle", [
+    (["n"], "--grid 'n': expected NAME=V1,V2,..."),
+    (["=1"], "--grid '=1': expected NAME=V1,V2,..."),
+    (["n=1,,2"], "--grid 'n=1,,2': value 2 of 'n' is empty"),
+    (["n="], "--grid 'n=': value 1 of 'n' is empty"),
+    (["n=1,"], "--grid 'n=1,': value 2 of 'n' is empty"),
+    (["n=1", " n =2"], "--grid ' n =2': axis 'n' given twice"),
+    (["max_cases=3"], "max_cases is the name of an option (--max-cases), not an axis"),
+])
+def test_parse_grid_names_the_option_at_fault(texts: list[str], needle: str) -> None:
+    with pytest.raises(OptionError) as e:
+        parse_grid(texts)
+    assert needle in str(e.value)
+
+
+def test_parse_grid_values_as_json_where_they_parse() -> None:
+    assert parse_grid(["n=1, 2.5,x", "flag=true,null", "name=sc"]) == \
+        {"n": [1, 2.5, "x"], "flag": [True, None], "name": ["sc"]}
+    with pytest.raises(OptionError, match="grid axis 'n' has no values"):
+        grid("tests.sweep_cases:noisy_sum", n=[], seed=[0])
+
+
+@pytest.mark.parametrize("kind, needle", [
+    ("list", "tests.hostile_cases:returns returned a list ([1, 2]), not a mapping of result names (strings)"),
+    ("int_key", "tests.hostile_cases:returns returned key 7 (int) as the result; keys must be strings"),
+    ("set_value", "tests.hostile_cases:returns returned a set ({1, 2}) at key 'cost'; a value must be a number"),
+    ("nested", "returned a object (<object object at"),
+])
+def test_a_case_returning_what_it_must_not_fails_naming_the_key(tmp_path: Path, kind: str, needle: str) -> None:
+    out = cosim("sweep", "tests.hostile_cases:returns", "--grid", f"kind={kind}", "--workers", "1",
+                "--out", tmp_path / "out", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 1, out.stderr
+    # the CLI reports a failed case with its progress bar's write (stdout today), the summary after it
+    said = (out.stderr + out.stdout).splitlines()
+    assert [line for line in said if line.startswith("case ")] == [line for line in said if needle in line]
+    one_line(said[0] + "\n", f"case kind={kind}-", " failed: ", needle)
+    assert "Traceback" not in out.stdout + out.stderr
+    record, = [json.loads(p.read_text()) for p in (tmp_path / "out" / "cases").glob("*.json")]
+    assert record["status"] == "failed" and needle in record["error"] and "traceback" not in record
+    assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
+    if kind == "nested":
+        assert "at key 'stats.steps[2]'" in record["error"]
+
+
+def strict_json(text: str) -> object:
+    """json.loads that refuses NaN and infinities (which Python's json accepts and writes by default)."""
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} is not JSON")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_nonfinite_results_are_null_in_strict_json_and_said_so(tmp_path: Path) -> None:
+    """NaN and infinities become null in the case record and summary.json, listed in the record's "nonfinite";
+    numpy scalars and arrays are stored as Python numbers and lists."""
+    out = cosim("--quiet", "sweep", "tests.hostile_cases:returns", "--grid", "kind=nonfinite,numpy", "--workers", "1",
+                "--out", tmp_path / "out", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    summary = strict_json((tmp_path / "out" / "summary.json").read_text())
+    assert (summary["cases"], summary["completed"]) == (2, 2)
+    by_kind = {r["config"]["kind"]: r for r in summary["records"].values()}
+    assert by_kind["nonfinite"]["result"] == {"cost": None, "path": [1.0, None, None], "fine": 2.5}
+    assert by_kind["nonfinite"]["nonfinite"] == {"result.cost": "nan", "result.path[1]": "inf",
+                                                 "result.path[2]": "-inf"}
+    assert by_kind["numpy"]["result"] == {"cost": 1.5, "n": 3, "flag": True, "q": [0.0, 1.0, 2.0]}
+    assert "nonfinite" not in by_kind["numpy"]
+    for path in (tmp_path / "out" / "cases").glob("*.json"):
+        assert strict_json(path.read_text())["status"] == "completed"
