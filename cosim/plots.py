@@ -1,10 +1,13 @@
 """Standard figures of a closed loop and comparisons across cases (matplotlib, written as PNG).
 
 Plant data only: states with their bounds, applied inputs, stage cost with its accumulated KPI, V_k with
-the descent margin, and solve time per step (failed solves marked).
+the descent margin, and solve time per step (failed solves marked). A result whose time, outputs or inputs are
+not numbers is refused (ResultFileError naming its file); a per-step diagnostic that cannot be drawn (text, the
+wrong length) is left out with a PlotWarning naming it; a run of one instant is drawn as markers.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -14,27 +17,37 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from cosim.errors import ResultFileError  # noqa: E402
 from cosim.results import Result  # noqa: E402
 
 Bounds = Mapping[str, tuple[float, float]]
 MARKER_MAX = 60  # mark samples only on runs this short; longer ones read better as lines
+DRAWN_DIAGNOSTICS = ("V", "descent_margin", "solve_time", "online_latency", "background_time", "background_budget",
+                     "fallback", "deadline_met")
+
+
+class PlotWarning(UserWarning):
+    """Part of a result cannot be drawn (e.g. a diagnostic of text) and is left out of the figure."""
 
 
 def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str] | None = None,
                      bounds: Bounds | None = None, stage_cost: np.ndarray | None = None,
                      cost_label: str = "stage cost", time_unit: str = "", title: str = "",
-                     units: Mapping[str, str] | None = None) -> Path:
+                     units: Mapping[str, str] | None = None, source: str = "") -> Path:
     """Write the standard closed-loop figure set of `result` to `path` (PNG) and return the path.
 
     `stage_cost` (length K) is the economic stage cost on the plant data, e.g. Lec(x_k, u_k) - Lss, shown
     with its running sum; `time_unit` labels the time axis; `units` (name -> unit, as the FMU declares them)
-    label each curve, and a panel's axis when its curves share one.
+    label each curve, and a panel's axis when its curves share one. `source` names the result's file in
+    errors and warnings (default: the manifest's "source", as a result read from a CSV has).
     """
+    source = source or _source(result)
+    check_plottable(result, source)
     outputs = list(outputs or result.output_names[:6])
     bounds = dict(bounds or {})
     units = dict(units or {})
     inputs = list(result.input_names[:8])
-    diag = result.diagnostics
+    diag = drawable_diagnostics(result, source)
     panels = ["outputs", "inputs"] + (["cost"] if stage_cost is not None else [])
     panels += (["lyapunov"] if "V" in diag else [])
     panels += ["time"] if "solve_time" in diag or "online_latency" in diag else []  # a simulate CSV has none
@@ -108,6 +121,86 @@ def plot_comparison(results: Mapping[str, Result], path: str | Path, *, variable
         ax.invert_yaxis()
         ax.grid(alpha=0.3, axis="x")
     return _save(fig, path, title)
+
+
+def _source(result: Result) -> str:
+    manifest = result.manifest if isinstance(result.manifest, dict) else {}
+    return str(manifest.get("source") or "the result")
+
+
+def check_plottable(result: Result, source: str) -> None:
+    """ResultFileError naming `source` unless time (at least one instant), outputs and inputs are numbers in arrays
+    of the shapes a Result has: K + 1 instants, K + 1 output rows, K input rows."""
+    time = np.asarray(result.time)
+    problem = _not_numbers(time, "time") or (time.ndim != 1 or len(time) == 0) and \
+        f"time has shape {time.shape}, not (K + 1,) with K + 1 >= 1 instants"
+    for what, array, names, rows in (("outputs", result.outputs, result.output_names, len(time)),
+                                     ("inputs", result.inputs, result.input_names, len(time) - 1)):
+        array = np.asarray(array)
+        problem = problem or _not_numbers(array, what, names) or array.shape != (rows, len(names)) and \
+            f"{what} have shape {array.shape}, not ({rows}, {len(names)}) for {len(time)} instants"
+    if problem:
+        raise ResultFileError(f"{source}: {problem}; nothing to draw")
+
+
+def _not_numbers(array: np.ndarray, what: str, names: Sequence[str] = ()) -> str:
+    """'' if `array` holds numbers (or bools), else what it holds, naming `what` (and its columns)."""
+    if np.issubdtype(array.dtype, np.number) or array.dtype == bool:
+        return ""
+    columns = f" ({', '.join(names[:4])}{', ...' if len(names) > 4 else ''})" if names else ""
+    kind = "text" if array.dtype.kind in "US" else f"of type {array.dtype}"
+    return f"{what}{columns}: {kind}, not numbers"
+
+
+def figure_options(manifest: object, source: str) -> tuple[dict[str, str], dict[str, tuple[float, float]], str]:
+    """The units ({name: unit}), bounds ({name: (lo, hi)}) and title (its "scenario") a run's manifest gives
+    its figure. A manifest that is no JSON object is a ResultFileError naming `source`; a units or bounds entry
+    of the wrong shape is left out with a PlotWarning naming it."""
+    if not isinstance(manifest, dict):
+        raise ResultFileError(f"{source}: its manifest is a JSON {type(manifest).__name__}, not an object")
+    units = {n: u for n, u in _entries(manifest, "units", source) if isinstance(u, str) or _skip(source, "units", n, u)}
+    bounds = {}
+    for name, pair in _entries(manifest, "bounds", source):
+        if isinstance(pair, list) and len(pair) == 2 and all(_is_number(b) for b in pair):
+            bounds[name] = (float(pair[0]), float(pair[1]))
+        else:
+            _skip(source, "bounds", name, pair)
+    return units, bounds, str(manifest.get("scenario", ""))
+
+
+def _entries(manifest: dict, key: str, source: str) -> list[tuple[str, object]]:
+    value = manifest.get(key) or {}
+    if isinstance(value, dict):
+        return list(value.items())
+    warnings.warn(f"{source}: manifest {key!r} is a JSON {type(value).__name__}, not an object; not used",
+                  PlotWarning, stacklevel=3)
+    return []
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _skip(source: str, key: str, name: str, value: object) -> bool:
+    what = "[lo, hi], two numbers" if key == "bounds" else "a string"
+    warnings.warn(f"{source}: manifest {key} of {name!r} is {value!r}, not {what}; not used", PlotWarning,
+                  stacklevel=4)
+    return False
+
+
+def drawable_diagnostics(result: Result, source: str) -> dict[str, np.ndarray]:
+    """The per-step diagnostics the figure draws, those that can be: numbers, one per step (K); each other one
+    is left out with a PlotWarning naming it and `source`."""
+    drawable = {}
+    for key in [k for k in DRAWN_DIAGNOSTICS if k in result.diagnostics]:
+        value = np.asarray(result.diagnostics[key])
+        problem = _not_numbers(value, "its values") or value.shape != (result.n_steps,) and \
+            f"its shape is {value.shape}, not ({result.n_steps},), one value per step"
+        if problem:
+            warnings.warn(f"{source}: diagnostic {key!r} is not drawn: {problem}", PlotWarning, stacklevel=3)
+        else:
+            drawable[key] = value
+    return drawable
 
 
 def _labelled(name: str, units: Mapping[str, str]) -> str:

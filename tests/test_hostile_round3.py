@@ -230,3 +230,58 @@ def test_nonfinite_results_are_null_in_strict_json_and_said_so(tmp_path: Path) -
     assert "nonfinite" not in by_kind["numpy"]
     for path in (tmp_path / "out" / "cases").glob("*.json"):
         assert strict_json(path.read_text())["status"] == "completed"
+
+
+# -- 4. `cosim plot` of odd result files --------------------------------------------------------------------
+
+def _npz(path: Path, **changes) -> None:
+    import numpy as np
+    arrays = dict(time=np.array([0.0, 1.0, 2.0]), outputs=np.zeros((3, 1)), inputs=np.zeros((2, 1)),
+                  disturbances=np.zeros((0, 0)), output_names=np.array(["y"]), input_names=np.array(["u"]),
+                  disturbance_names=np.array([], dtype=str), manifest=np.array("{}"))
+    arrays.update(changes)
+    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+
+
+@pytest.mark.parametrize("name, content, needle", [
+    ("header_only.csv", "time,y,u:u\n", "header_only.csv: not a result CSV (expected a 'time' column and at least "
+                                        "one row)"),
+    ("no_time.csv", "y,u:u\n1.0,2\n1.5,\n", "no_time.csv: not a result CSV (expected a 'time' column"),
+    ("text.csv", "time,y,u:u\n0.0,1.0,2\n0.5,abc,\n", "text.csv: a time, output, input or disturbance value is "
+                                                      "not a number (could not convert string to float: 'abc')"),
+    ("no_inputs.npz", dict(inputs=None), "no_inputs.npz' is not a readable result.npz (written by Result.to_npz): "
+                                         "KeyError: 'inputs is not a file in the archive'"),
+    ("text_outputs.npz", dict(outputs=__import__("numpy").array([["a"], ["b"], ["c"]])),
+     "outputs (y): text, not numbers; nothing to draw"),
+])
+def test_plot_of_an_odd_file_is_one_line_naming_it(tmp_path: Path, name: str, content, needle: str) -> None:
+    path = tmp_path / "in" / name
+    path.parent.mkdir()
+    path.write_text(content) if isinstance(content, str) else _npz(path, **content)
+    out = cosim("plot", path, "--out", tmp_path / "in" / "p.png", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 2, out.stderr
+    one_line(out.stderr, needle)
+    assert sorted(p.name for p in path.parent.iterdir()) == [name]
+    assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
+
+
+@pytest.mark.parametrize("name, content, warning", [
+    ("one_row.csv", "time,y,u:u\n0.0,1.5,\n", None),
+    ("text_diagnostic.csv", "time,y,u:u,solve_time\n0.0,1.0,2,fast\n0.5,1.5,,\n",
+     "text_diagnostic.csv: diagnostic 'solve_time' is not drawn: its values: text, not numbers"),
+    ("short_diagnostic.npz", {"diag:V": __import__("numpy").ones(1)},
+     "diagnostic 'V' is not drawn: its shape is (1,), not (2,), one value per step"),
+])
+def test_plot_draws_what_can_be_drawn(tmp_path: Path, name: str, content, warning: str | None) -> None:
+    """One instant: drawn (as markers); a diagnostic that cannot be drawn: left out, with one warning naming it."""
+    path = tmp_path / "in" / name
+    path.parent.mkdir()
+    path.write_text(content) if isinstance(content, str) else _npz(path, **content)
+    out = cosim("plot", path, "--out", tmp_path / "in" / "p.png", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "in" / "p.png").read_bytes()[:4] == b"\x89PNG"
+    if warning is None:
+        assert out.stderr == ""
+    else:
+        one_line(out.stderr, "cosim plot: warning: ", warning)
+    assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []

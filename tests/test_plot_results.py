@@ -77,3 +77,54 @@ def test_plot_refuses_what_is_not_a_result(tmp_path, capsys):
     (tmp_path / "x.csv").write_text("a,b\n1,2\n")
     assert main(["plot", str(tmp_path / "x.csv")]) == 2
     assert "not a result CSV" in capsys.readouterr().err
+
+
+def test_a_run_of_one_instant_is_drawn_as_markers(tmp_path, monkeypatch):
+    from cosim.results import Result
+    drawn = []
+    monkeypatch.setattr(cosim.plots, "_save", lambda fig, path, title: drawn.append(
+        [(line.get_marker(), line.get_xydata().tolist()) for line in fig.axes[0].get_lines()]) or path)
+    one = Result(time=np.array([0.0]), output_names=("y",), outputs=np.array([[1.5]]), input_names=("u",),
+                 inputs=np.zeros((0, 1)))
+    cosim.plots.plot_closed_loop(one, tmp_path / "p.png")
+    assert drawn == [[(".", [[0.0, 1.5]])]]
+
+
+def test_what_cannot_be_drawn_is_refused_or_left_out_naming_it(tmp_path):
+    from cosim.errors import ResultFileError
+    from cosim.plots import PlotWarning, check_plottable, drawable_diagnostics, plot_closed_loop
+    from cosim.results import Result
+
+    def result(**changes):
+        fields = dict(time=np.array([0.0, 1.0]), output_names=("y",), outputs=np.zeros((2, 1)), input_names=("u",),
+                      inputs=np.zeros((1, 1)))
+        return Result(**{**fields, **changes})
+    with pytest.raises(ResultFileError, match=r"^r\.npz: time: text, not numbers; nothing to draw$"):
+        plot_closed_loop(result(time=np.array(["a", "b"])), tmp_path / "p.png", source="r.npz")
+    with pytest.raises(ResultFileError, match=r"^r\.npz: inputs have shape \(2, 1\), not \(1, 1\) for 2 instants"):
+        check_plottable(result(inputs=np.zeros((2, 1))), "r.npz")
+    with pytest.raises(ResultFileError, match=r"time has shape \(0,\), not \(K \+ 1,\) with K \+ 1 >= 1 instants"):
+        check_plottable(result(time=np.zeros(0), outputs=np.zeros((0, 1)), inputs=np.zeros((-1 + 1, 1))), "r.npz")
+    odd = result(diagnostics={"solve_time": np.array([0.1]), "V": np.array(["x"]), "fallback": np.zeros((1, 2))})
+    with pytest.warns(PlotWarning) as seen:
+        assert list(drawable_diagnostics(odd, "r.npz")) == ["solve_time"]
+    assert [str(w.message) for w in seen] == [
+        "r.npz: diagnostic 'V' is not drawn: its values: text, not numbers",
+        "r.npz: diagnostic 'fallback' is not drawn: its shape is (1, 2), not (1,), one value per step"]
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_figure_options_from_an_odd_manifest():
+    from cosim.errors import ResultFileError
+    from cosim.plots import PlotWarning, figure_options
+    manifest = {"units": {"y": "m", "z": 3}, "bounds": {"y": [0, 3], "z": ["a", 1], "w": [1]}, "scenario": "s"}
+    with pytest.warns(PlotWarning) as seen:
+        assert figure_options(manifest, "r.npz") == ({"y": "m"}, {"y": (0.0, 3.0)}, "s")
+    assert [str(w.message) for w in seen] == [
+        "r.npz: manifest units of 'z' is 3, not a string; not used",
+        "r.npz: manifest bounds of 'z' is ['a', 1], not [lo, hi], two numbers; not used",
+        "r.npz: manifest bounds of 'w' is [1], not [lo, hi], two numbers; not used"]
+    with pytest.warns(PlotWarning, match="r.npz: manifest 'bounds' is a JSON int, not an object; not used"):
+        assert figure_options({"bounds": 5}, "r.npz") == ({}, {}, "")
+    with pytest.raises(ResultFileError, match="r.npz: its manifest is a JSON list, not an object"):
+        figure_options([1], "r.npz")
