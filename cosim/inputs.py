@@ -1,15 +1,19 @@
 """Input files of `cosim simulate --input-file`: a `time` column and input columns, each value held until the next row.
 
 The format is the CSV `cosim simulate` writes, so a run replays from its own file: applied inputs may be headed
-`u:NAME`, columns of the FMU's outputs are skipped, and an empty cell keeps the value of the row before.
+`u:NAME`, columns of the FMU's outputs are skipped (also as cosim.csvsafe neutralized them), and an empty cell keeps
+the value of the row before. The file is UTF-8, with or without the byte order mark a spreadsheet writes.
 """
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from cosim.csvsafe import restore
 from cosim.errors import OptionError
 from cosim.master import InputSequence
 from cosim.variables import suggest
@@ -24,15 +28,11 @@ def read_input_file(path: str | Path, input_names: Sequence[str], output_names: 
     """
     path = Path(path)
     constants = dict(constants or {})
-    try:
-        with open(path, newline="") as f:
-            lines = list(csv.reader(f))
-    except OSError as e:
-        raise OptionError(f"--input-file {str(path)!r}: {e.strerror or e}") from None
+    lines = list(csv.reader(io.StringIO(read_text(path), newline="")))
     where = f"--input-file {path.name}"
     if not lines or not lines[0]:
         raise OptionError(f"{where} line 1: no header; expected 'time' and input names ({', '.join(input_names)})")
-    header = [h.strip() for h in lines[0]]
+    header = [restore(h.strip(), output_names) for h in lines[0]]
     if header[0] != "time":
         raise OptionError(f"{where} line 1: the first column must be 'time', got {header[0]!r}")
     columns: list[tuple[int, str]] = []  # (position, input name)
@@ -68,6 +68,25 @@ def read_input_file(path: str | Path, input_names: Sequence[str], output_names: 
     if not table:
         raise OptionError(f"{where}: no data rows after the header (line 1)")
     return InputSequence(table)
+
+
+def read_text(path: Path) -> str:
+    """The text of the UTF-8 file `path`, a leading byte order mark dropped; an OptionError naming the file and
+    the byte offset (and line) of the first byte that is not UTF-8, or the reason it cannot be read."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise OptionError(f"--input-file {str(path)!r}: {e.strerror or e}") from None
+    skip = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
+    try:
+        return data[skip:].decode("utf-8")
+    except UnicodeDecodeError as e:
+        offset = skip + e.start
+        line = data[:offset].count(b"\n") + 1
+        hint = " (it is UTF-16: save it as UTF-8 CSV)" if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) \
+            else " (save it as UTF-8 CSV)"
+        raise OptionError(f"--input-file {path.name}: not UTF-8 text: byte 0x{data[offset]:02x} at byte offset "
+                          f"{offset} (line {line}){hint}") from None
 
 
 def _number(text: str, where: str, line: int, column: str) -> float:

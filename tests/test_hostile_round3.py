@@ -285,3 +285,100 @@ def test_plot_draws_what_can_be_drawn(tmp_path: Path, name: str, content, warnin
     else:
         one_line(out.stderr, "cosim plot: warning: ", warning)
     assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
+
+
+# -- 5. input files that are not UTF-8, or begin with a byte order mark -------------------------------------
+
+def _simulate(fmu: Path, input_file: Path, tmp_path: Path) -> subprocess.CompletedProcess:
+    return cosim("--quiet", "simulate", fmu, "--stop-time", "2", "--step", "0.5", "--input-file", input_file,
+                 "--out", tmp_path / "out.csv", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+
+
+def test_an_input_file_with_a_byte_order_mark_is_read(c3_fmus, tmp_path: Path) -> None:
+    """A spreadsheet's 'CSV UTF-8' begins with a BOM: the first column is still 'time'."""
+    path = tmp_path / "in.csv"
+    path.write_bytes("time,u\r\n0,1.5\r\n1,-2\r\n".encode("utf-8-sig"))
+    out = _simulate(c3_fmus["feedthrough"], path, tmp_path)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split(",") for line in (tmp_path / "out.csv").read_text().splitlines()]
+    assert rows[0] == ["time", "x", "y", "u:u"]
+    assert [float(r[3]) for r in rows[1:-1]] == [1.5, 1.5, -2.0, -2.0]
+    assert [float(r[2]) for r in rows[1:]] == [1.5, 1.5, 1.5, -2.0, -2.0]  # y(t_k) = u on [t_k-1, t_k)
+    assert list((tmp_path / "tmp").iterdir()) == [] and list((tmp_path / "cwd").iterdir()) == []
+
+
+@pytest.mark.parametrize("data, needle", [
+    (b"time,u\n0,1\n1,2\xb0\n", "--input-file in.csv: not UTF-8 text: byte 0xb0 at byte offset 14 (line 3) "
+                               "(save it as UTF-8 CSV)"),
+    (b"\xef\xbb\xbftime,u\n0,1\xe9\n", "byte 0xe9 at byte offset 13 (line 2)"),
+    ("time,u\n0,1\n".encode("utf-16"), "byte 0xff at byte offset 0 (line 1) (it is UTF-16: save it as UTF-8 CSV)"),
+])
+def test_an_input_file_that_is_not_utf8_is_refused_naming_the_byte(c3_fmus, tmp_path: Path, data: bytes,
+                                                                   needle: str) -> None:
+    path = tmp_path / "in.csv"
+    path.write_bytes(data)
+    out = _simulate(c3_fmus["feedthrough"], path, tmp_path)
+    assert out.returncode == 2, out.stderr
+    one_line(out.stderr, "cosim simulate: error: --input-file in.csv: not UTF-8 text: ", needle)
+    assert not (tmp_path / "out.csv").exists()
+    assert list((tmp_path / "tmp").iterdir()) == [] and list((tmp_path / "cwd").iterdir()) == []
+
+
+# -- 6. names that a spreadsheet takes for formulas ---------------------------------------------------------
+
+FORMULA_NAMES = {"x": "=HYPERLINK(\"http://x\")", "y": "@SUM(1)"}
+
+
+@pytest.fixture
+def formula_fmu(c3_fmus, tmp_path: Path) -> Path:
+    """The feedthrough FMU (y = u) with its outputs renamed as formulas: '=HYPERLINK(...)' and '@SUM(1)'."""
+    import zipfile
+    from xml.sax.saxutils import quoteattr
+    dst = tmp_path / "formula.fmu"
+    with zipfile.ZipFile(c3_fmus["feedthrough"]) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            if info.filename == "modelDescription.xml":
+                text = data.decode().replace('variableNamingConvention="structured"', 'variableNamingConvention="flat"')
+                for old, new in FORMULA_NAMES.items():
+                    text = text.replace(f'name="{old}"', f"name={quoteattr(new)}")
+                data = text.replace('name="der(x)"', 'name="der_x"').encode()
+            zout.writestr(info, data)
+    return dst
+
+
+def test_csvsafe_neutralizes_formula_cells_reversibly() -> None:
+    from cosim.csvsafe import neutralize, restore
+    names = ["=1+2", "+A1", "-x", "@SUM(1)", "\tx", "\rx", "'quoted", "''", "x", "u:=x", "", "-", "'"]
+    cells = [neutralize(n) for n in names]
+    assert cells == ["'=1+2", "'+A1", "'-x", "'@SUM(1)", "'\tx", "'\rx", "''quoted", "'''", "x", "u:=x", "", "'-",
+                     "''"]
+    assert [restore(c) for c in cells] == names
+    assert [restore(c, names) for c in cells] == names
+    assert len(set(cells)) == len(names)  # no two names share a cell
+    assert restore("'x") == "'x" and restore("'x", ["x"]) == "'x"  # a quote neutralize would not have added
+    assert restore("'=a", ["=b"]) == "'=a" and restore("'=a", ["'=a", "=a"]) == "=a"  # "'=a" is written "''=a"
+
+
+def test_an_input_file_replays_with_neutralized_output_columns(tmp_path: Path) -> None:
+    from cosim.inputs import read_input_file
+    path = tmp_path / "in.csv"
+    path.write_text("time,'=HYPERLINK(\"http://x\"),'@SUM(1),u:u\n0,1,2,3\n1,1,2,4\n")
+    sequence = read_input_file(path, ["u"], list(FORMULA_NAMES.values()))
+    assert [sequence.control(k, t, None).tolist() for k, t in enumerate([0.0, 1.0])] == [[3.0], [4.0]]
+    with pytest.raises(OptionError, match=r"line 1: \"'@SUM\(1\)\" is not an input of the FMU"):
+        read_input_file(path, ["u"], [list(FORMULA_NAMES.values())[0]])
+
+
+@pytest.mark.xfail(strict=True, reason="cosim.csvsafe.neutralize is not yet wired into cosim.results' CSV writers "
+                                       "(the lead's merge with the observers restructuring)")
+def test_simulate_csv_headers_are_not_formulas_and_read_back_exact(formula_fmu: Path, tmp_path: Path) -> None:
+    from cosim.results import load_result
+    out = cosim("--quiet", "simulate", formula_fmu, "--stop-time", "1", "--step", "0.5", "--input", "u=2",
+                "--out", tmp_path / "out.csv", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 0, out.stderr
+    header = (tmp_path / "out.csv").read_text().splitlines()[0]
+    assert header == "time,\"'=HYPERLINK(\"\"http://x\"\")\",'@SUM(1),u:u"
+    result = load_result(tmp_path / "out.csv")
+    assert result.output_names == tuple(FORMULA_NAMES.values())
+    assert result.output(FORMULA_NAMES["y"]).tolist() == [2.0, 2.0, 2.0]
