@@ -76,6 +76,7 @@ def _worker(conn: Connection, run: RunCase) -> None:
     """Worker process: receive a case, send back run(case), until told to stop (None) or orphaned (EOF)."""
     os.setpgid(0, 0)  # a group of its own: a terminal's Ctrl-C reaches the sweep only, which ends this group
     signal.signal(signal.SIGTERM, _raise_stop)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # started while the sweep held them (Pool.submit)
     try:
         while True:
             try:
@@ -135,11 +136,12 @@ class Pool:
         self.busy: dict[Connection, _Worker] = {}
 
     def submit(self, case: Any) -> None:
-        """Give `case` to an idle worker (started if none is)."""
-        worker = self.idle.pop() if self.idle else self._start()
-        worker.conn.send(case)
-        worker.case, worker.started = case, time.monotonic()
-        self.busy[worker.conn] = worker
+        """Give `case` to an idle worker (started if none is). Signals wait: no worker is ever in neither list."""
+        with _signals_held():
+            worker = self.idle.pop() if self.idle else self._start()
+            worker.case, worker.started = case, time.monotonic()
+            self.busy[worker.conn] = worker
+            worker.conn.send(case)
 
     def _start(self) -> _Worker:
         parent, child = self.ctx.Pipe()
@@ -155,14 +157,16 @@ class Pool:
         if self.case_timeout is not None:
             first = min(w.started for w in self.busy.values())
             timeout = max(0.0, first + self.case_timeout - time.monotonic())
-        records = [self._receive(conn) for conn in wait(list(self.busy), timeout=timeout)]
-        late = [w for w in self.busy.values() if self.case_timeout is not None
-                and time.monotonic() - w.started >= self.case_timeout]
-        for w in late:
-            del self.busy[w.conn]
+        ready = wait(list(self.busy), timeout=timeout)  # where a signal may stop the sweep
         with _signals_held():
+            records = [self._receive(conn) for conn in ready]
+            now = time.monotonic()
+            late = [w for w in self.busy.values() if self.case_timeout is not None
+                    and now - w.started >= self.case_timeout]
+            for w in late:
+                del self.busy[w.conn]
             end_workers(late)
-        return records + [_timed_out(w.case, self.case_timeout, time.monotonic() - w.started) for w in late]
+        return records + [_timed_out(w.case, self.case_timeout, now - w.started) for w in late]
 
     def _receive(self, conn: Connection) -> Record:
         worker = self.busy.pop(conn)
