@@ -75,12 +75,13 @@ def wait_for(condition, timeout: float = 120.0) -> None:
 
 # -- 1. sweeps stopped by a signal, and cases over their time ------------------------------------------------
 
-@pytest.mark.parametrize("sig, to_group", [(signal.SIGTERM, False), (signal.SIGINT, True)],
-                         ids=["SIGTERM", "ctrl-c"])
+@pytest.mark.parametrize("sig, to_group, presses", [(signal.SIGTERM, False, 1), (signal.SIGINT, True, 1),
+                                                    (signal.SIGINT, True, 3)], ids=["SIGTERM", "ctrl-c", "ctrl-c x3"])
 def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Path, marks: Path, sig: int,
-                                                                   to_group: bool) -> None:
+                                                                   to_group: bool, presses: int) -> None:
     """SIGTERM to the sweep, or Ctrl-C (SIGINT to the terminal's process group): one signal ends every worker and
-    what its case started, within the grace; the finished case stays stored; exit 1, one line naming the signal."""
+    what its case started, within the grace; more presses meanwhile change nothing; the finished case stays
+    stored; exit 1, one line naming the signal."""
     out, tmp, cwd = tmp_path / "out", tmp_path / "tmp", tmp_path / "cwd"
     cwd.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.hostile_cases:lingering",
@@ -90,7 +91,9 @@ def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Pat
     wait_for(lambda: len(marked_pids(marks)) == 3 and len(list((out / "cases").glob("*.json"))) == 1)
     pids = marked_pids(marks)
     t0 = time.monotonic()
-    os.killpg(proc.pid, sig) if to_group else proc.send_signal(sig)
+    for _ in range(presses):
+        os.killpg(proc.pid, sig) if to_group else proc.send_signal(sig)
+        time.sleep(0.1)
     _, stderr = proc.communicate(timeout=60)
     assert time.monotonic() - t0 < pool.END_GRACE + 30
     assert proc.returncode == 1, stderr
@@ -102,6 +105,24 @@ def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Pat
     assert [(r["status"], r["result"]) for r in stored] == [("completed", {"slept": 0})]
     assert sorted(p.name for p in out.iterdir()) == [".sweep.lock", "cases"]
     assert list(tmp.iterdir()) == [] and list(cwd.iterdir()) == []
+
+
+def test_a_serial_sweep_stopped_by_sigterm_keeps_its_finished_cases(tmp_path: Path) -> None:
+    """--workers 0: the signal stops the case running in the sweep's own process (its finally clauses run)."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.sweep_cases:slow_sum",
+                             "--grid", "n=2", "--grid", "seed=0,1", "--grid", "seconds=0,300", "--workers", "0",
+                             "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            env=env(tmp_path / "tmp"))
+    wait_for(lambda: len(list((out / "cases").glob("*.json"))) == 1)
+    time.sleep(0.5)  # into the sleep of the second case
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1, stderr
+    one_line(stderr, "stopped by SIGTERM: 1 of 4 cases finished", "the other 3")
+    stored, = [json.loads(p.read_text()) for p in (out / "cases").glob("*.json")]
+    assert stored["status"] == "completed" and stored["config"]["seconds"] == 0
+    assert list((tmp_path / "tmp").iterdir()) == []
 
 
 def test_case_timeout_fails_the_case_and_the_sweep_goes_on(tmp_path: Path, marks: Path,
