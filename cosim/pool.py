@@ -7,6 +7,7 @@ Ending is SIGTERM first (the case's `finally` clauses run, its temporary folders
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing as mp
 import os
 import signal
@@ -20,6 +21,9 @@ from cosim.tempdirs import remove_orphans
 
 END_GRACE = 5.0            # seconds a worker has, after SIGTERM, to end its case before SIGKILL
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+PR_SET_PDEATHSIG = 1       # prctl(2) option (Linux): a signal for this process when its parent dies
+ORPHAN_SIGNAL = signal.SIGHUP  # that signal for a worker: not SIGTERM, which the sweep itself sends (and which
+                               # may come while the dying sweep still has a thread, so getppid cannot tell them apart)
 
 Record = dict[str, Any]
 RunCase = Callable[[Any], Record]
@@ -40,7 +44,7 @@ class Stop(BaseException):
 
 def _raise_stop(signum: int, frame: Any) -> None:
     """Signal handler: raise Stop once; a second signal meanwhile is ignored (one Ctrl-C stops, cleanly)."""
-    for sig in STOP_SIGNALS:
+    for sig in STOP_SIGNALS + ((signum,) if signum not in STOP_SIGNALS else ()):
         signal.signal(sig, signal.SIG_IGN)
     raise Stop(signum)
 
@@ -72,22 +76,48 @@ def _signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
-def _worker(conn: Connection, run: RunCase) -> None:
-    """Worker process: receive a case, send back run(case), until told to stop (None) or orphaned (EOF)."""
+def _worker(conn: Connection, run: RunCase, sweep: int) -> None:
+    """Worker process: receive a case, send back run(case), until told to stop (None) or orphaned (EOF, or
+    SIGTERM from the kernel when the sweep process `sweep` dies, even of SIGKILL). Orphaned, it ends what its
+    cases started (its process group), as the sweep would have."""
     os.setpgid(0, 0)  # a group of its own: a terminal's Ctrl-C reaches the sweep only, which ends this group
     signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(ORPHAN_SIGNAL, _raise_stop)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # started while the sweep held them (Pool.submit)
+    orphaned = False
     try:
-        while True:
-            try:
-                case = conn.recv()
-            except EOFError:  # the sweep process is gone
-                return
-            if case is None:
-                return
-            conn.send(run(case))
-    except Stop:  # ended by the sweep (a timeout or an interrupt); the case's finally clauses have run
+        try:
+            _end_with(sweep)
+            _serve(conn, run)
+        finally:  # the case's own finally clauses have run; from here on no signal may cut this short
+            signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS + (ORPHAN_SIGNAL,))
+    except (EOFError, BrokenPipeError, ConnectionResetError):  # the sweep's end of the pipe is closed
+        orphaned = True
+    except Stop as stop:  # ended by the sweep (a timeout, an interrupt), or by the kernel: the sweep died
+        orphaned = stop.signum == ORPHAN_SIGNAL
+    if orphaned:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        os.killpg(0, signal.SIGTERM)  # what the cases started; this process has it blocked or ignored
+
+
+def _serve(conn: Connection, run: RunCase) -> None:
+    while True:
+        case = conn.recv()
+        if case is None:
+            return
+        conn.send(run(case))
+
+
+def _end_with(sweep: int) -> None:
+    """Linux: ask the kernel for ORPHAN_SIGNAL when the sweep process dies (prctl PR_SET_PDEATHSIG); elsewhere
+    the worker ends at its next read of the closed pipe."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(ORPHAN_SIGNAL))
+    except (OSError, AttributeError):  # not Linux
         return
+    if os.getppid() != sweep:  # it died before the request
+        raise Stop(ORPHAN_SIGNAL)
 
 
 @dataclass
@@ -146,7 +176,7 @@ class Pool:
     def _start(self) -> _Worker:
         parent, child = self.ctx.Pipe()
         # not daemonic, so that a case may start processes of its own (cosim.plants.IsolatedPlant does)
-        proc = self.ctx.Process(target=_worker, args=(child, self.run), daemon=False)
+        proc = self.ctx.Process(target=_worker, args=(child, self.run, os.getpid()), daemon=False)
         proc.start()
         child.close()
         return _Worker(proc, parent)

@@ -107,6 +107,26 @@ def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Pat
     assert list(tmp.iterdir()) == [] and list(cwd.iterdir()) == []
 
 
+def test_workers_of_a_killed_sweep_end_with_it(tmp_path: Path, marks: Path) -> None:
+    """SIGKILL of the sweep process alone (no handler can run): the kernel tells its workers (Linux), which end
+    their cases (finally clauses run, temporary folders go) and what those started; finished cases stay."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the parent-death signal is Linux's (prctl); elsewhere workers end at their next read")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.hostile_cases:lingering",
+                             "--grid", "seconds=0,300", "--grid", f"marks={marks}", "--workers", "2",
+                             "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            env=env(tmp_path / "tmp"))
+    wait_for(lambda: len(marked_pids(marks)) == 2 and len(list((out / "cases").glob("*.json"))) == 1)
+    proc.kill()
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    wait_for(lambda: all(gone(w) and gone(c) for w, c, _ in marked_pids(marks)), timeout=30)
+    assert "Traceback" not in stderr, stderr
+    assert [json.loads(p.read_text())["status"] for p in (out / "cases").glob("*.json")] == ["completed"]
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
 def test_a_serial_sweep_stopped_by_sigterm_keeps_its_finished_cases(tmp_path: Path) -> None:
     """--workers 0: the signal stops the case running in the sweep's own process (its finally clauses run)."""
     out = tmp_path / "out"
