@@ -70,13 +70,13 @@ def read_input_file(path: str | Path, input_names: Sequence[str], output_names: 
     return InputSequence(table)
 
 
-def read_text(path: Path) -> str:
-    """The text of the UTF-8 file `path`, a leading byte order mark dropped; an OptionError naming the file and
-    the byte offset (and line) of the first byte that is not UTF-8, or the reason it cannot be read."""
+def read_text(path: Path, what: str = "--input-file") -> str:
+    """The text of the UTF-8 file `path`, a leading byte order mark dropped; an OptionError naming `what` and the
+    file, and the byte offset (and line) of the first byte that is not UTF-8, or the reason it cannot be read."""
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise OptionError(f"--input-file {str(path)!r}: {e.strerror or e}") from None
+        raise OptionError(f"{what} {str(path)!r}: {e.strerror or e}") from None
     skip = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
     try:
         return data[skip:].decode("utf-8")
@@ -85,7 +85,7 @@ def read_text(path: Path) -> str:
         line = data[:offset].count(b"\n") + 1
         hint = " (it is UTF-16: save it as UTF-8 CSV)" if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) \
             else " (save it as UTF-8 CSV)"
-        raise OptionError(f"--input-file {path.name}: not UTF-8 text: byte 0x{data[offset]:02x} at byte offset "
+        raise OptionError(f"{what} {path.name}: not UTF-8 text: byte 0x{data[offset]:02x} at byte offset "
                           f"{offset} (line {line}){hint}") from None
 
 

@@ -3,6 +3,7 @@
 The group is what lets the sweep end a worker *and* whatever its case started (an IsolatedPlant's worker, a
 solver's helpers) with one signal: on a case's timeout, on SIGINT / SIGTERM of the sweep, and at the end.
 Ending is SIGTERM first (the case's `finally` clauses run, its temporary folders go), SIGKILL after END_GRACE.
+A worker whose sweep died (even of SIGKILL: the kernel tells it, on Linux) ends its case and its group itself.
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ RunCase = Callable[[Any], Record]
 
 
 class Stop(BaseException):
-    """SIGINT or SIGTERM arrived (`signum`). A BaseException, so that a case's `except Exception` lets it pass."""
+    """SIGINT or SIGTERM arrived (`signum`; in a worker also ORPHAN_SIGNAL). A BaseException, so that a case's
+    `except Exception` lets it pass."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signum)
