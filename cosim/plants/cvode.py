@@ -1,11 +1,11 @@
-"""FMPy's CVODE (`fmpy.sundials.CVodeSolver`) as the Model Exchange stepper uses it: a scalar absolute
-tolerance, a large step budget, the derivatives through fmpy's raw function, and all its memory freed.
+"""FMPy's CVODE (`fmpy.sundials.CVodeSolver`) as the Model Exchange steppers use it (one FMU's, or a strongly
+coupled system's): a scalar absolute tolerance, a large step budget, guarded derivatives, all its memory freed.
 """
 from __future__ import annotations
 
 import ctypes
 import math
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
@@ -41,28 +41,40 @@ class HeldInputs:
         """Nothing to apply: inputs were set with fmi*Set before the step and stay constant during it."""
 
 
-def new_solver(fmu: object, get_dx: Callable[..., None], on_error: Callable[[FMICallException], None], nx: int,
-               nz: int, start_time: float, rtol: float, atol: float, max_step: float | None) -> CVodeSolver:
-    """fmpy's CVodeSolver on FMPy's instance `fmu`, with a real absolute tolerance and a large step budget.
+class ContinuousModel(NamedTuple):
+    """The callbacks fmpy's CVodeSolver integrates, each on a ctypes double pointer and a count (set_time on a
+    time): one Model Exchange instance's (ModelExchangeStepper.continuous_model) or a strongly coupled system's."""
 
-    get_dx: fmpy's raw derivatives function (component, dx, nx), called without its getDerivatives wrapper as
-    this runs per RHS; an FMICallException in it goes to `on_error` and fails CVODE (raising inside a ctypes
-    callback would be ignored)."""
-    instance = fmu.component
+    get_x: Callable[..., None]
+    set_x: Callable[..., None]
+    get_dx: Callable[..., None]
+    get_z: Callable[..., None]
+    get_nominals: Callable[..., None]
+    set_time: Callable[[float], None]
 
+
+def guarded(get_dx: Callable[..., None], on_error: Callable[[Exception], None],
+            errors: tuple[type[Exception], ...] = (FMICallException,)) -> Callable[..., None]:
+    """`get_dx(dx, n)` for CVODE's right-hand side: one of `errors` goes to `on_error` and NaN derivatives fail
+    the step (raising inside a ctypes callback would be ignored)."""
     def derivatives(dx: ctypes.POINTER(ctypes.c_double), n: int) -> None:
         try:
-            get_dx(instance, dx, n)
-        except FMICallException as e:
+            get_dx(dx, n)
+        except errors as e:
             on_error(e)
             np.ctypeslib.as_array(dx, (n,))[:] = np.nan
+    return derivatives
 
+
+def new_solver(model: ContinuousModel, nx: int, nz: int, start_time: float, rtol: float, atol: float,
+               max_step: float | None) -> CVodeSolver:
+    """fmpy's CVodeSolver on `model` (its get_dx `guarded`), with a real absolute tolerance and a large step
+    budget."""
     solver = CVodeSolver.__new__(CVodeSolver)
     solver.cvode_mem = None  # fmpy's __del__ reads it: set before __init__ can fail (an FMI error in it)
-    solver.__init__(nx=nx, nz=nz, get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates, get_dx=derivatives,
-                    get_z=fmu.getEventIndicators, get_nominals=fmu.getNominalsOfContinuousStates,
-                    set_time=fmu.setTime, input=HeldInputs(), startTime=start_time,
-                    maxStep=max_step if max_step is not None else math.inf,
+    solver.__init__(nx=nx, nz=nz, get_x=model.get_x, set_x=model.set_x, get_dx=model.get_dx, get_z=model.get_z,
+                    get_nominals=model.get_nominals, set_time=model.set_time, input=HeldInputs(),
+                    startTime=start_time, maxStep=max_step if max_step is not None else math.inf,
                     relativeTolerance=rtol, maxNumSteps=MAX_NUM_STEPS)
     if _CVodeSStolerances(solver.cvode_mem, rtol, atol) != 0:
         raise SimulationError(f"CVodeSStolerances(rtol={rtol}, atol={atol}) failed")

@@ -27,7 +27,7 @@ from cosim.plants.catalogue import (CAUSALITIES, Catalogue, Interface, VariableI
                                     element_values, interface_of, variable_units)
 from cosim.plants.instance import (LOG_LENGTH, FMULog, FMUStateHandle, Logger, Resources, Values,
                                    instance_class)
-from cosim.plants.steppers import STEPPERS
+from cosim.plants.steppers import STEPPERS, Stepper
 from cosim.tempdirs import WorkDir
 
 __all__ = ["CAUSALITIES", "FMUPlant", "Interface", "LOG_LENGTH", "Logger", "VariableInfo", "describe",
@@ -123,6 +123,12 @@ class FMUPlant:
     def events(self) -> list[tuple[float, str]]:
         """Model Exchange events met while integrating since the last reset: (time, "state"|"time"|"step")."""
         return self._stepper.events
+
+    @property
+    def stepper(self) -> Stepper:
+        """How the instance is advanced: a ModelExchangeStepper (also the component API a strongly coupled
+        System integrates with others) or a CoSimulationStepper."""
+        return self._stepper
 
     @property
     def terminated(self) -> TerminationRequested | None:

@@ -3,14 +3,15 @@
 Model Exchange: FMPy's CVODE with time events (stops at nextEventTime), state events (event indicators) and
 step events (completedIntegratorStep), re-initialized after every input, parameter or state change and never
 otherwise. Co-Simulation: one doStep per communication step. A stepper keeps the plant time, the events met and
-the FMU's request to terminate.
+the FMU's request to terminate. A Model Exchange stepper is also the component a strongly coupled system
+integrates with others in one CVODE (cosim.plants.strong): its states, derivatives, event indicators and modes.
 """
 from __future__ import annotations
 
 import contextlib
 import ctypes
 import math
-from typing import Callable, ClassVar, Iterator
+from typing import TYPE_CHECKING, Callable, ClassVar, Iterator
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
@@ -18,8 +19,11 @@ from fmpy.model_description import ModelDescription
 
 from cosim.errors import CosimError, SimulationError, TerminationRequested, ValueRangeError
 from cosim.plants.catalogue import Catalogue, interface_of, state_names
-from cosim.plants.cvode import new_solver
-from cosim.plants.instance import FMULog, FMUStateHandle, Resources
+from cosim.plants.cvode import ContinuousModel, guarded, new_solver
+from cosim.plants.instance import FMULog, FMUStateHandle, Resources, ValueBatch, Values
+
+if TYPE_CHECKING:
+    from cosim.plants.strong import StrongCoupling
 
 Outputs = Callable[[], np.ndarray]
 
@@ -98,27 +102,31 @@ class ModelExchangeStepper(Stepper):
         self._cvode = (rtol, atol, max_step)
         self._needs_step = bool(self._interface.needsCompletedIntegratorStep)
         self._x = np.zeros(self._nx)
-        self._next_event_time: float | None = None
+        self.next_event_time: float | None = None  # the FMU's nextEventTime after its last event iteration
         self._needs_reinit = False
+        self._coupling: StrongCoupling | None = None  # the system that integrates these states, if any
 
     def restart(self, start_time: float) -> None:
         """As Stepper.restart, and no time event pending."""
         super().restart(start_time)
-        self._next_event_time = None
+        self.next_event_time = None
 
     def initialize(self) -> None:
         """The initial event iteration, Continuous-Time Mode, and CVODE created (or re-initialized) at time."""
         try:
-            self._update_discrete_states()
+            self.event_iteration()
         except TerminationRequested as e:  # as fmpy: there is no step to keep, so it is a failure
             raise SimulationError(f"{e} (during initialization)") from None
         res = self._res
         res.fmu.enterContinuousTimeMode()
-        if res.solver is None:
+        if self._coupling is not None:
+            self._coupling.invalidate()
+        elif res.solver is None:
             with self.failure(f"creating the CVODE solver for the {self._nx} continuous states the model "
                               f"description declares"):
-                res.solver = new_solver(res.fmu, res.instance.derivatives(), _on_error(res), self._nx, self._nz,
-                                        self.time, *self._cvode)
+                model = self.continuous_model()
+                res.solver = new_solver(model._replace(get_dx=guarded(model.get_dx, _on_error(res))), self._nx,
+                                        self._nz, self.time, *self._cvode)
         else:
             res.solver.reset(self.time)
         self._needs_reinit = False
@@ -126,22 +134,25 @@ class ModelExchangeStepper(Stepper):
     def apply(self, action: Callable[[], None], event: bool) -> None:
         """Discrete variables change in Event Mode (FMI); CVODE is re-initialized at the next step."""
         if event:
-            self._event_update(action)
+            self.event_update(action)
         else:
             action()
-        self._needs_reinit = True
+        self._changed()
 
     def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
-        """CVODE to t_next, stopping at time events and handling state and step events on the way."""
+        """CVODE to t_next, stopping at time events and handling state and step events on the way (the
+        system's CVODE when strongly coupled)."""
+        if self._coupling is not None:
+            self._coupling.advance(t_next)
+            return None
         res = self._res
         fmu, solver = res.fmu, res.solver
         t = self.time
-        needs_step = self._needs_step
         if self._needs_reinit:
             solver.reset(t)
             self._needs_reinit = False
         while t < t_next:
-            t_event = self._next_event_time
+            t_event = self.next_event_time
             time_event = t_event is not None and t < t_event <= t_next
             t_stop = t_event if time_event else t_next
             res.callback_error = None
@@ -153,9 +164,7 @@ class ModelExchangeStepper(Stepper):
             time_event = time_event and t == t_stop
             try:  # not self.failure(...): this runs at every communication step
                 fmu.setTime(t)
-                step_event = terminate = False
-                if needs_step:
-                    step_event, terminate = fmu.completedIntegratorStep()
+                step_event, terminate = self.completed_integrator_step()
                 if terminate:
                     self.terminate(t, "completedIntegratorStep")
                     return None
@@ -164,7 +173,7 @@ class ModelExchangeStepper(Stepper):
                     self.events.append((t, "state" if state_event else "time" if time_event else "step"))
                     before = outputs() if t == t_next else None
                     try:
-                        self._event_update(None)
+                        self.event_update(None)
                     except TerminationRequested:  # the outputs at t_next stay those before the event
                         return before
                     solver.reset(t)
@@ -181,26 +190,79 @@ class ModelExchangeStepper(Stepper):
         return SimulationError(f"{self.name}: CVODE failed advancing from t={self.time!r} to t={t_next!r}: "
                                f"{detail}{cause}{self._log.report()}")
 
-    def _event_update(self, action: Callable[[], None] | None) -> None:
+    def event_update(self, action: Callable[[], None] | None) -> None:
         """Enter Event Mode, apply `action` (inputs/parameters), iterate discrete states, back to continuous."""
-        fmu = self._res.fmu
-        fmu.enterEventMode()
+        self.enter_event_mode()
         if action is not None:
             action()
-        self._update_discrete_states()
-        fmu.enterContinuousTimeMode()
+        self.event_iteration()
+        self.enter_continuous_time_mode()
 
-    def _update_discrete_states(self) -> None:
+    def event_iteration(self) -> None:
         """The event iteration (newDiscreteStates / updateDiscreteStates until converged); records nextEventTime."""
-        update = self._res.instance.update_discrete_states
-        while True:
-            needed, terminate, _, _, next_defined, next_time = update()
-            if terminate:
-                self.terminate(self.time, "event update")
-                raise self.terminated
-            if not needed:
-                break
-        self._next_event_time = float(next_time) if next_defined else None
+        while self.update_discrete_states():
+            pass
+
+    # -- the Model Exchange component API (this stepper's own CVODE, and a strongly coupled system's) --------
+
+    @property
+    def number_of_states(self) -> int:
+        """numberOfContinuousStates of the model description."""
+        return self._nx
+
+    @property
+    def number_of_event_indicators(self) -> int:
+        """numberOfEventIndicators of the model description."""
+        return self._nz
+
+    def continuous_model(self) -> ContinuousModel:
+        """The instance's continuous-time callbacks for CVODE (fmpy's methods; the raw, status-checked
+        derivatives getter, as it runs per right-hand side); valid until the instance is opened anew."""
+        fmu = self._res.fmu
+        raw_dx, component = self._res.instance.derivatives(), fmu.component
+        return ContinuousModel(fmu.getContinuousStates, fmu.setContinuousStates,
+                               lambda dx, n: raw_dx(component, dx, n), fmu.getEventIndicators,
+                               fmu.getNominalsOfContinuousStates, fmu.setTime)
+
+    def values(self, names: tuple[str, ...]) -> ValueBatch:
+        """The batch that reads or writes these variables with one raw fmi*Get/Set call per type."""
+        return Values(self._res, self._catalogue, {}).batch(names, None)
+
+    def enter_event_mode(self) -> None:
+        self._res.fmu.enterEventMode()
+
+    def enter_continuous_time_mode(self) -> None:
+        self._res.fmu.enterContinuousTimeMode()
+
+    def update_discrete_states(self) -> bool:
+        """One step of the event iteration: True while newDiscreteStatesNeeded; records nextEventTime, raises
+        the FMU's termination request (kept as `terminated`)."""
+        needed, terminate, _, _, next_defined, next_time = self._res.instance.update_discrete_states()
+        if terminate:
+            self.terminate(self.time, "event update")
+            raise self.terminated
+        self.next_event_time = float(next_time) if next_defined else None
+        return bool(needed)
+
+    def completed_integrator_step(self) -> tuple[bool, bool]:
+        """(enterEventMode, terminateSimulation) of completedIntegratorStep; (False, False) when the FMU does
+        not need the call (needsCompletedIntegratorStep=false)."""
+        if not self._needs_step:
+            return False, False
+        step_event, terminate = self._res.fmu.completedIntegratorStep()
+        return bool(step_event), bool(terminate)
+
+    def couple(self, coupling: StrongCoupling | None) -> None:
+        """Let `coupling` integrate these states (a strongly coupled system): `advance` then advances it, and
+        every change of inputs, parameters or states re-initializes its CVODE. None: this stepper's own again."""
+        self._coupling = coupling
+        self._needs_reinit = True
+
+    def _changed(self) -> None:
+        """Inputs, parameters or states changed outside the integrator: re-initialize it before the next step."""
+        self._needs_reinit = True
+        if self._coupling is not None:
+            self._coupling.invalidate()
 
     def get_state(self) -> np.ndarray:
         """The continuous states ordered as `state_names`."""
@@ -219,7 +281,7 @@ class ModelExchangeStepper(Stepper):
         self._x[:] = x
         with self.failure("setContinuousStates"):
             self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
-        self._needs_reinit = True
+        self._changed()
 
     def add_to_state(self, w: np.ndarray) -> None:
         """x += w, ordered as `state_names`."""
