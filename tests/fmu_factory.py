@@ -21,7 +21,8 @@ import fmpy
 import pytest
 
 __all__ = ["c_fmus", "c3_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "c3_fmu",
-           "crash_cs_fmu", "rezip", "in_fresh_process", "C_MODELS", "C3_MODELS"]
+           "crash_cs_fmu", "rezip", "in_fresh_process", "C_MODELS", "C3_MODELS", "COUPLED_MODELS",
+           "coupled_me_fmu"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
 
@@ -72,8 +73,15 @@ def _model_description(name: str, spec: dict, sources: bool) -> str:
     initial = sorted(derivatives + [index[v[0]] for v in spec["vars"] if v[2] == "output" and v[4] == "calculated"])
     units = {v[7]["unit"] for v in spec["vars"] if "unit" in v[7]}
 
+    feedthrough = spec.get("feedthrough")  # output -> the inputs it depends on directly (absent: all)
+
     def unknowns(tag: str, idx: Iterable[int]) -> str:
-        return f"    <{tag}>" + "".join(f'<Unknown index="{i}"/>' for i in idx) + f"</{tag}>\n"
+        def deps(i: int) -> str:
+            name_ = spec["vars"][i - 1][0]
+            if tag != "Outputs" or feedthrough is None:
+                return ""
+            return f' dependencies="{" ".join(str(index[u]) for u in feedthrough[name_])}"'
+        return f"    <{tag}>" + "".join(f'<Unknown index="{i}"{deps(i)}/>' for i in idx) + f"</{tag}>\n"
 
     src = f'<SourceFiles><File name="{name}.c"/></SourceFiles>' if sources else ""
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
@@ -448,3 +456,42 @@ def cs_system_fmu(name: str, out_dir: Path, units: dict[str, str] | None = None,
     subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", "-I", str(headers),
                     str(SOURCES / "fmi2_cs_system.c"), "-o", str(lib)], check=True)
     return _pack(work, out_dir / f"{file_name or name}.fmu")
+
+
+# FMI 2.0 Model Exchange models of fmu_sources/fmi2_me_coupled.c for strongly coupled systems (cosim.plants.strong),
+# as C_MODELS, with the direct feedthrough of each output (ModelStructure <Outputs> dependencies).
+COUPLED_MODELS: dict[str, dict] = {
+    "lag": {"macro": "MODEL_LAG", "nz": 0, "feedthrough": {"x": (), "y": ("u",)}, "vars": [
+        ("x", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
+        ("u", "Real", "input", "continuous", None, 0.0, None, {}),
+        ("y", "Real", "output", "continuous", "calculated", None, None, {}),
+        *((p, "Real", "parameter", "fixed", "exact", v, None, {}) for p, v in (("k", 1.0), ("b", 1.0), ("d", 0.0)))]},
+    "pair": {"macro": "MODEL_PAIR", "nz": 0, "feedthrough": {"x1": (), "x2": (), "y1": (), "y2": ()}, "vars": [
+        ("x1", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("x2", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(x1)", "Real", "local", "continuous", None, None, 0, {}),
+        ("der(x2)", "Real", "local", "continuous", None, None, 1, {}),
+        ("y1", "Real", "output", "continuous", "calculated", None, None, {}),
+        ("y2", "Real", "output", "continuous", "calculated", None, None, {}),
+        *((p, "Real", "parameter", "fixed", "exact", v, None, {}) for p, v in (
+            ("k1", 1.0), ("b1", 1.0), ("d1", 0.0), ("k2", 1.0), ("b2", 1.0), ("d2", 0.0), ("f", 1.0), ("o", 0.0)))]},
+}
+
+
+def coupled_me_fmu(name: str, out_dir: Path) -> Path:
+    """Pack the coupled-system test model `name` ("lag", "pair") as `<out_dir>/<name>.fmu`, gcc-built on the
+    framework of fmi2_me_models.c."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("gcc is needed to compile the C test FMUs")
+    spec = COUPLED_MODELS[name]
+    work = out_dir / f"{name}-tree"
+    lib = work / "binaries" / fmpy.platform / f"{name}{fmpy.sharedLibraryExtension}"
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    (work / "modelDescription.xml").write_text(_model_description(name, spec, sources=False))
+    headers = Path(fmpy.__file__).parent / "c-code"
+    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}",
+                    '-DMODEL_INCLUDE="fmi2_me_coupled.c"', "-I", str(headers), "-I", str(SOURCES),
+                    str(SOURCES / "fmi2_me_models.c"), "-o", str(lib), "-lm"], check=True)
+    return _pack(work, out_dir / f"{name}.fmu")

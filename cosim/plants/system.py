@@ -10,6 +10,9 @@ the FMI unit definitions give; SSP 1.0, 5.3.2.1). Master algorithms, at communic
 - `gauss-seidel`: components step one after another in the topological order of the connection graph, each from
   the newest outputs of those before it. In a cycle of connections the component declared first among those
   left steps first, from the others' outputs at the last communication point.
+- `strong` (Model Exchange FMUPlants only): the components' continuous states in one CVODE, the connected inputs
+  set from the outputs at every right-hand-side evaluation and the events of every component handled
+  (cosim.plants.strong); the communication points are where the system's outputs are read.
 
 An algebraic loop is a cycle of connections and direct feedthrough (an output that depends on an input of the
 same component at the same instant: FMI ModelStructure <Outputs> dependencies). It is refused at construction
@@ -24,7 +27,7 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
 from fmpy import read_model_description
@@ -35,11 +38,13 @@ from cosim.errors import (CosimError, FMUFileError, OptionError, SimulationError
 from cosim.plants.base import Plant
 from cosim.plants.fmu import FMUPlant
 from cosim.plants.isolated import IsolatedPlant
+from cosim.plants.steppers import ModelExchangeStepper
+from cosim.plants.strong import StrongCoupling
 from cosim.variables import suggest
 
-Algorithm = Literal["jacobi", "gauss-seidel"]
+Algorithm = Literal["jacobi", "gauss-seidel", "strong"]
 LoopPolicy = Literal["refuse", "iterate"]
-ALGORITHMS = ("jacobi", "gauss-seidel")
+ALGORITHMS = ("jacobi", "gauss-seidel", "strong")
 LOOP_POLICIES = ("refuse", "iterate")
 TYPE_GROUPS = {"Real": "Real", "Float64": "Real", "Float32": "Real", "Boolean": "Boolean", "Integer": "Integer",
                "Enumeration": "Integer", **{t: "Integer" for t in ("Int8", "UInt8", "Int16", "UInt16", "Int32",
@@ -140,13 +145,18 @@ class _Wire:
     gain: float
     bias: float
 
+    def value(self, outputs: Sequence[Sequence[float]]) -> float:
+        """The input this wire sets, from the outputs of every component (`outputs[component][output]`)."""
+        return self.gain * outputs[self.source][self.output] + self.bias
+
 
 class System:
     """A `Plant` of named component plants and connections between them (see the module docstring).
 
     components: name -> Plant (names without '.'). connections: Connection or (start, end) pairs.
     interfaces: name -> Interface for components whose types, units and feedthrough the plant does not declare
-        itself (`System.from_fmus` reads them from each FMU). algorithm: "jacobi" or "gauss-seidel".
+        itself (`System.from_fmus` reads them from each FMU). algorithm: "jacobi", "gauss-seidel" or "strong"
+        (every component a Model Exchange FMUPlant; CVODE at the smallest rtol, atol and max_step of theirs).
     step_size: communication step in the model's time unit (None: one step per `advance`); the points are
         start_time + k * step_size, k an integer, with a shorter step to an `advance` target off that grid.
     step_sizes: component -> its own step, an integer multiple m of step_size: it steps at every m-th point
@@ -188,6 +198,7 @@ class System:
         self._outputs: list[list[float]] = [[0.0] * len(p.output_names) for p in self.components.values()]
         self._stale = True   # component outputs may have changed since they were read
         self._held_connected: dict[int, dict[str, float]] = {}  # per component: the connected inputs last set
+        self._coupling: StrongCoupling | None = self._strong_coupling() if algorithm == "strong" else None
         self._y: np.ndarray | None = None   # all outputs as one array, built on demand from _outputs
         self._t0 = 0.0
         self.time = 0.0
@@ -420,12 +431,15 @@ class System:
                     starting, ending = self._due(k, t, t_next)
             if self._stale:
                 self._read_outputs()
-            if self._loop_components:
-                self._solve_loops()
-            if self._jacobi:
-                self._jacobi_step(t, starting, ending)
+            if self._coupling is not None:
+                self._strong_step(t)
             else:
-                self._gauss_seidel_step(t, ending)
+                if self._loop_components:
+                    self._solve_loops()
+                if self._jacobi:
+                    self._jacobi_step(t, starting, ending)
+                else:
+                    self._gauss_seidel_step(t, ending)
             self.time = t
 
     def _due(self, k: int, t: float, t_next: float) -> tuple[list[int], list[int]]:
@@ -474,6 +488,8 @@ class System:
 
     def close(self) -> None:
         """Close every component (idempotent as the components are)."""
+        if self._coupling is not None:
+            self._coupling.close()
         for plant in self.components.values():
             plant.close()
 
@@ -523,13 +539,59 @@ class System:
         except Exception as e:
             raise _failure(name, "step", self.time, e) from e
 
-    def _solve_loops(self) -> None:
-        """Fixed-point iteration on the algebraic loops at the current time (states fixed); see the module doc."""
+    def _strong_step(self, t: float) -> None:
+        """The coupled CVODE to t, then each component's own advance (its time, outputs and checks) to t."""
+        try:
+            self._coupling.advance(t)
+        except TerminationRequested as e:
+            name = next((n for n, p in self.components.items() if p.terminated is not None), self.names[0])
+            raise _failure(name, "advance", self.time, e) from e
+        links, outputs, name = self._links, self._outputs, ""
+        try:
+            for i in self._all:
+                name, plant, _ = links[i]
+                plant.advance(t)
+                outputs[i] = plant.get_outputs().tolist()
+        except Exception as e:
+            raise _failure(name, "advance", self.time, e) from e
+
+    def _strong_coupling(self) -> StrongCoupling:
+        """The one CVODE over the components' states (all Model Exchange FMUPlants), exchanging in the order of
+        the connections whose source output feeds through from a connected input of its component."""
+        steppers = []
+        for n, plant in self.components.items():
+            stepper = getattr(plant, "stepper", None)
+            if not isinstance(stepper, ModelExchangeStepper):
+                kind = getattr(plant, "interface", type(plant).__name__)
+                raise OptionError(f"algorithm='strong' integrates Model Exchange FMUs together; component {n!r} is "
+                                  f"{kind} ({type(plant).__name__}); open it with interface='ModelExchange' "
+                                  f"(in process), or use algorithm='jacobi' or 'gauss-seidel'")
+            steppers.append(stepper)
+        if self._multirate:
+            raise OptionError("step_sizes: with algorithm='strong' the components share one integrator; give none")
+
+        def feeds(w: _Wire) -> bool:
+            source = self.names[w.source]
+            driven = [x.end for x in self._wires[w.source]]
+            return bool(self.interfaces[source].depends(w.start.split(".", 1)[1], driven) & set(driven))
+        order = _gauss_seidel_order(self.names, [[w for w in ws if feeds(w)] for ws in self._wires])
+        plants = list(self.components.values())
+        steps = [p.max_step for p in plants if p.max_step is not None]
+        return StrongCoupling(self.names, steppers, [p.output_names for p in plants], self._wires, order,
+                              self._solve_loops, min(p.rtol for p in plants), min(p.atol for p in plants),
+                              min(steps, default=None))
+
+    def _solve_loops(self, exchange: Callable[[int], float] | None = None) -> None:
+        """Fixed-point iteration on the algebraic loops at the current time (states fixed); see the module doc.
+
+        exchange(i): sets component i's connected inputs, reads its outputs, returns the largest relative input
+        change (this system's `_exchange` through the plants, or a strong coupling's inside its CVODE)."""
         if not self._loop_components:
             return
+        exchange = exchange or self._exchange
         change = math.inf
         for _ in range(self.loop_max_iterations):
-            change = max(self._exchange(i) for i in self._loop_components)
+            change = max(exchange(i) for i in self._loop_components)
             if change <= self.loop_tolerance:
                 return
         loop = self.loops[0]
@@ -543,7 +605,7 @@ class System:
         change of an input relative to max(1, |u|) (inf on the first exchange)."""
         name, plant, wires = self._links[i]
         outputs, held = self._outputs, self._held_connected.get(i, {})
-        values = {w.end: w.gain * outputs[w.source][w.output] + w.bias for w in wires}
+        values = {w.end: w.value(outputs) for w in wires}
         with _named(name, "set_inputs", self.time):
             if values:
                 plant.set_inputs(values)

@@ -18,7 +18,7 @@ typedef struct {
     double time, next_event;   /* next_event < 0: no time event pending */
     int resting, failed, logging;
     int terminate;             /* set by a model's event(): fmi2NewDiscreteStates reports terminateSimulation */
-    double r[8];
+    double r[16];
     int i[2];
     fmi2CallbackFunctions cb;
     char name[64];   /* a copy: the caller's instanceName need not outlive fmi2Instantiate */
@@ -86,6 +86,9 @@ static void event(Model *m) {   /* after initialization: the time event at stop_
     else m->next_event = m->r[STOP_AT];
 }
 static void outputs(Model *m) { (void)m; }
+
+#elif defined(MODEL_INCLUDE)   /* a model defined in another file (e.g. fmi2_me_coupled.c) */
+#include MODEL_INCLUDE
 
 #else
 #error "define one of MODEL_BALL, MODEL_TIMER, MODEL_BLOWUP, MODEL_NANOUT, MODEL_STOPPER"

@@ -1,0 +1,267 @@
+"""Strong coupling: the continuous states of a system's Model Exchange components in ONE CVODE (fmpy's, through
+cosim.plants.cvode), the connected inputs set from the outputs at every right-hand-side evaluation.
+
+At each evaluation (states and time set in every component) the outputs are read, then each component's
+connected inputs are set from them in direct-feedthrough order (the order the System gives), its outputs read
+again, and the algebraic loops are solved by the System's fixed-point iteration. Events of every component are
+handled together: CVODE stops at the earliest nextEventTime of all, finds the roots of the concatenated event
+indicators and calls completedIntegratorStep of each after every step; at an event all components enter Event
+Mode and iterate (inputs exchanged, updateDiscreteStates of each) until no component needs another update and
+no connected input changes, then return to Continuous-Time Mode, and CVODE is re-initialized.
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+from fmpy.fmi1 import FMICallException
+
+from cosim.errors import SimulationError, TerminationRequested
+from cosim.plants.cvode import ContinuousModel, free_solver, guarded, new_solver
+from cosim.plants.instance import ValueBatch
+from cosim.plants.steppers import ModelExchangeStepper
+
+MAX_EVENT_ITERATIONS = 100     # sweeps of the system's event iteration before it is called non-converging
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+Exchange = Callable[[int], float]
+
+
+class StrongCoupling:
+    """One CVODE over the components' states, ordered as the components (see the module docstring).
+
+    names, steppers, outputs: the components, their Model Exchange steppers and output names. wires: per
+    component, the System's
+    checked connections into it (`value(outputs)` gives the input). order: the exchange order (feedthrough).
+    solve_loops: the System's fixed-point iteration, given this coupling's exchange of one component.
+    rtol, atol, max_step: CVODE's tolerances and largest step (None: unbounded).
+    """
+
+    def __init__(self, names: Sequence[str], steppers: Sequence[ModelExchangeStepper],
+                 outputs: Sequence[Sequence[str]], wires: Sequence[Sequence], order: Sequence[int], solve_loops: Callable[[Exchange], None], rtol: float, atol: float,
+                 max_step: float | None) -> None:
+        self.names, self._steppers = tuple(names), tuple(steppers)
+        self._wires, self._order, self._solve_loops = [tuple(w) for w in wires], list(order), solve_loops
+        self._tolerances = (rtol, atol, max_step)
+        self._output_names = [tuple(o) for o in outputs]
+        self._nx = [s.number_of_states for s in steppers]
+        self._nz = [s.number_of_event_indicators for s in steppers]
+        self._x_at = np.cumsum([0] + self._nx).tolist()
+        self._z_at = np.cumsum([0] + self._nz).tolist()
+        self._sources = sorted({w.source for ws in self._wires for w in ws})
+        self._models: list[ContinuousModel] = []
+        self._inputs: list[ValueBatch | None] = []
+        self._outputs_batch: list[ValueBatch] = []
+        self.outputs: list[list[float]] = [[] for _ in names]   # per component, as last read
+        self._held: list[np.ndarray | None] = [None] * len(names)
+        self._solver = None
+        self._stale = True      # inputs, parameters or states changed: refresh and re-initialize CVODE
+        self._fresh = False     # the inputs match the states and time last set
+        self._where = ""        # the component being called, for an error inside a CVODE callback
+        self._callback_error: Exception | None = None
+        self.time = 0.0
+        for stepper in steppers:
+            stepper.couple(self)
+
+    def invalidate(self) -> None:
+        """A component's inputs, parameters, states or instance changed: re-initialize before the next step."""
+        self._stale = True
+
+    def close(self) -> None:
+        """Free CVODE and hand the components their own integrators back."""
+        for stepper in self._steppers:
+            stepper.couple(None)
+        if self._solver is not None:
+            solver, self._solver = self._solver, None
+            free_solver(solver)
+
+    # -- the step ------------------------------------------------------------------------------------------
+
+    def advance(self, t_next: float) -> None:
+        """Integrate every component to t_next, handling their events; a termination request raises."""
+        if self._stale:
+            self._restart()
+        if t_next <= self.time:
+            return
+        for stepper in self._steppers:
+            if stepper.terminated is not None:
+                raise stepper.terminated
+        t = self.time
+        while t < t_next:
+            t_event = min((s.next_event_time for s in self._steppers if s.next_event_time is not None),
+                          default=None)
+            time_event = t_event is not None and t < t_event <= t_next
+            t_stop = t_event if time_event else t_next
+            state_event, roots, t = self._cvode_step(t, t_stop, t_next)
+            self._set_time(t)
+            self._exchange_all()
+            steps = [self._call(i, "completedIntegratorStep", s.completed_integrator_step)
+                     for i, s in enumerate(self._steppers)]
+            self.time = t
+            for stepper, (_, terminate) in zip(self._steppers, steps):
+                if terminate:
+                    stepper.terminate(t, "completedIntegratorStep")
+                    if t < t_next:
+                        raise stepper.terminated
+                    return
+            time_event = time_event and t == t_stop
+            if state_event or time_event or any(step for step, _ in steps):
+                self._record(t, roots if state_event else None, time_event, steps)
+                self._event_mode(t)
+                self._solver.reset(t)
+        self.time = t_next
+
+    def _restart(self) -> None:
+        """Take the components' current instances, exchange the inputs, and (re-)initialize CVODE at their time."""
+        steppers = self._steppers
+        self.time = steppers[0].time
+        self._models = [s.continuous_model() for s in steppers]
+        self._inputs = [s.values(tuple(w.end for w in ws)) if ws else None for s, ws in zip(steppers, self._wires)]
+        self._outputs_batch = [s.values(names) for s, names in zip(steppers, self._output_names)]
+        self._held = [None] * len(steppers)
+        self._fresh = False
+        self._exchange_all()
+        if self._solver is None:
+            model = ContinuousModel(self._get_x, self._set_x, guarded(self._get_dx, self._keep, _ERRORS),
+                                    guarded(self._get_z, self._keep, _ERRORS), self._get_nominals, self._set_time)
+            rtol, atol, max_step = self._tolerances
+            self._solver = new_solver(model, self._x_at[-1], self._z_at[-1], self.time, rtol, atol, max_step)
+        else:
+            self._solver.reset(self.time)
+        self._stale = False
+
+    def _cvode_step(self, t: float, t_stop: float, t_next: float) -> tuple[bool, np.ndarray, float]:
+        """One CVODE return (a root, t_stop); its failure, or an FMI error in a callback, as a SimulationError."""
+        self._callback_error = None
+        try:
+            state_event, roots, t = self._solver.step(t, t_stop)
+        except RuntimeError as e:
+            self._stale = True
+            cause = f" ({self._callback_error})" if self._callback_error is not None else ""
+            raise SimulationError(f"strong coupling of {', '.join(self.names)}: CVODE failed advancing from "
+                                  f"t={self.time!r} to t={t_next!r}: {e}{cause}") from e
+        if self._callback_error is not None:
+            self._stale = True
+            raise SimulationError(f"strong coupling: {self._callback_error} at t={t!r}")
+        return state_event, roots, t
+
+    def _record(self, t: float, roots: np.ndarray | None, time_event: bool, steps: list[tuple[bool, bool]]) -> None:
+        """Each component's own events at t: "state" (its indicators crossed), "time" (its nextEventTime), "step"."""
+        for i, stepper in enumerate(self._steppers):
+            if roots is not None and roots[self._z_at[i]:self._z_at[i + 1]].any():
+                stepper.events.append((t, "state"))
+            elif time_event and stepper.next_event_time == t:
+                stepper.events.append((t, "time"))
+            elif steps[i][0]:
+                stepper.events.append((t, "step"))
+
+    def _event_mode(self, t: float) -> None:
+        """Every component in Event Mode, the system's event iteration, back to Continuous-Time Mode."""
+        steppers = self._steppers
+        before = [s.time for s in steppers]   # their communication point, which their own advance moves on
+        for i, stepper in enumerate(steppers):
+            stepper.time = t                   # the time of a termination request in the event update
+            self._call(i, "enterEventMode", stepper.enter_event_mode)
+        for _ in range(MAX_EVENT_ITERATIONS):
+            needed = [self._call(i, "updateDiscreteStates", s.update_discrete_states) for i, s in enumerate(steppers)]
+            self._fresh = False
+            if self._exchange_all() == 0.0 and not any(needed):
+                break
+        else:
+            raise SimulationError(f"strong coupling of {', '.join(self.names)}: the event iteration at t={t!r} did "
+                                  f"not converge in {MAX_EVENT_ITERATIONS} sweeps (inputs or discrete states "
+                                  f"keep changing)")
+        for i, stepper in enumerate(steppers):
+            self._call(i, "enterContinuousTimeMode", stepper.enter_continuous_time_mode)
+            stepper.time = before[i]
+
+    def _call(self, i: int, what: str, call: Callable[[], object]) -> object:
+        """A component's FMI call, its failure a SimulationError naming the component (termination passes)."""
+        try:
+            return call()
+        except FMICallException as e:
+            raise SimulationError(f"component {self.names[i]!r}: {e} during {what} at t={self.time!r}") from e
+
+    # -- the exchange ------------------------------------------------------------------------------------
+
+    def _exchange_all(self) -> float:
+        """Inputs from the outputs: the sources' outputs read, each component's inputs set in order, the loops
+        iterated; the largest change of a connected input relative to max(1, |u|)."""
+        if self._fresh:
+            return 0.0
+        for i in self._sources:
+            self._where = self.names[i]
+            self.outputs[i] = self._outputs_batch[i].read().tolist()
+        change = max((self._exchange(i) for i in self._order), default=0.0)
+        self._solve_loops(self._exchange)
+        self._fresh = True
+        return change
+
+    def _exchange(self, i: int) -> float:
+        """Set component i's connected inputs from the current outputs, read its outputs again; the largest
+        relative change of an input (inf when none was set before)."""
+        self._where = self.names[i]
+        wires, batch = self._wires[i], self._inputs[i]
+        change = 0.0
+        if batch is not None:
+            u = np.array([w.value(self.outputs) for w in wires])
+            held = self._held[i]
+            change = math.inf if held is None else float(np.max(np.abs(u - held) / np.maximum(1.0, np.abs(u))))
+            if change > 0.0:
+                batch.write(u)
+                self._held[i] = u
+        self.outputs[i] = self._outputs_batch[i].read().tolist()
+        return change
+
+    # -- CVODE's callbacks over the concatenated states and event indicators ----------------------------------
+
+    def _set_time(self, t: float) -> None:
+        for i, model in enumerate(self._models):
+            self._where = self.names[i]
+            model.set_time(t)
+        self._fresh = False
+
+    def _set_x(self, x: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        for i, model in enumerate(self._models):
+            if self._nx[i]:
+                self._where = self.names[i]
+                model.set_x(_at(x, self._x_at[i]), self._nx[i])
+        self._fresh = False
+
+    def _get_x(self, x: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        for i, model in enumerate(self._models):
+            if self._nx[i]:
+                model.get_x(_at(x, self._x_at[i]), self._nx[i])
+
+    def _get_nominals(self, x: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        for i, model in enumerate(self._models):
+            if self._nx[i]:
+                model.get_nominals(_at(x, self._x_at[i]), self._nx[i])
+
+    def _get_dx(self, dx: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        self._exchange_all()
+        for i, model in enumerate(self._models):
+            if self._nx[i]:
+                self._where = self.names[i]
+                model.get_dx(_at(dx, self._x_at[i]), self._nx[i])
+
+    def _get_z(self, z: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        self._exchange_all()
+        for i, model in enumerate(self._models):
+            if self._nz[i]:
+                self._where = self.names[i]
+                model.get_z(_at(z, self._z_at[i]), self._nz[i])
+
+    def _keep(self, e: Exception) -> None:
+        """An error inside a CVODE callback, kept with the component it came from (raised after the step)."""
+        if self._callback_error is None:
+            self._callback_error = SimulationError(f"component {self._where!r}: {e}")
+
+
+_ERRORS = (FMICallException, SimulationError, TerminationRequested)
+
+
+def _at(p: ctypes.POINTER(ctypes.c_double), k: int) -> ctypes.POINTER(ctypes.c_double):
+    """The pointer k doubles past p (a component's part of CVODE's vectors)."""
+    return ctypes.cast(ctypes.cast(p, ctypes.c_void_p).value + 8 * k, _DOUBLE_P) if k else p
