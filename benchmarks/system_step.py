@@ -16,7 +16,12 @@ output, free) / steps, median of `--repeat` interleaved runs. stepping_us_per_st
 peer allows it (ours, libcosim, and a bare Python loop of fmpy's setReal / doStep / getReal for reference).
 max_abs_diff: largest difference from our Jacobi run over every output at every step.
 
-    python benchmarks/system_step.py [--steps 2000] [--repeat 7] [--json FILE]
+`--case strong`: two Model Exchange FMUs strongly coupled (System(algorithm="strong"): tests/fmu_factory.py's
+`lag` twice, b.x -> a.u and 0.5 a.y + 0.1 -> b.u, a.y feeding through from a.u) against the same linear system as
+ONE FMU (`pair`), CVODE at rtol 1e-8, atol 1e-10 for both, 10 ms communication steps: max_abs_diff of the states
+and us_per_step of each (the steps alone, median of interleaved runs).
+
+    python benchmarks/system_step.py [--case cs|strong] [--steps 2000] [--repeat 7] [--json FILE]
 """
 from __future__ import annotations
 
@@ -37,7 +42,8 @@ from fmpy.ssp.ssd import Parameter, ParameterSet
 
 from cosim.plants.system import Connection, System
 from cosim.ssp import load_ssp, structure_of, write_ssp
-from tests.fmu_factory import cs_system_fmu
+from cosim.plants.fmu import FMUPlant
+from tests.fmu_factory import coupled_me_fmu, cs_system_fmu
 
 H = 1e-3
 K = -0.5
@@ -131,12 +137,65 @@ def run_bare(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
     return rows, stepping
 
 
+STRONG_H = 0.01
+STRONG = {"k1": 1.0, "b1": 0.8, "d1": 0.5, "k2": 2.0, "b2": 1.5, "d2": 0.0, "f": 0.5, "o": 0.1, "x1": 1.0, "x2": -0.5}
+ME = {"interface": "ModelExchange", "rtol": 1e-8, "atol": 1e-10}
+
+
+def run_states(plant: System | FMUPlant, steps: int) -> tuple[np.ndarray, float]:
+    """(states after each step, seconds of the steps)."""
+    rows = np.empty((steps, len(plant.state_names)))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        plant.advance((k + 1) * STRONG_H)
+        rows[k] = plant.get_state()
+    stepping = time.perf_counter() - t0
+    plant.close()
+    return rows, stepping
+
+
+def strong_case(args: argparse.Namespace) -> dict:
+    """Two ME FMUs strongly coupled against the same model as one FMU (module docstring)."""
+    p = STRONG
+    with tempfile.TemporaryDirectory(prefix="system-strong-") as folder:
+        lag, pair = coupled_me_fmu("lag", Path(folder)), coupled_me_fmu("pair", Path(folder))
+        runners = {
+            "strong": lambda: run_states(System.from_fmus(
+                {"a": lag, "b": lag}, [("b.x", "a.u"), Connection("a.y", "b.u", factor=p["f"], offset=p["o"])],
+                start_values={"a.x": p["x1"], "b.x": p["x2"], **{f"{c}.{v}": p[v + i] for c, i in (("a", "1"), ("b", "2"))
+                                                                for v in ("k", "b", "d")}},
+                plant_options=ME, algorithm="strong", step_size=STRONG_H), args.steps),
+            "one_fmu": lambda: run_states(FMUPlant(pair, start_values=p, **ME), args.steps)}
+        stepping: dict[str, list[float]] = {n: [] for n in runners}
+        results: dict[str, np.ndarray] = {}
+        for _ in range(args.repeat):
+            for name, run in runners.items():
+                results[name], seconds = run()
+                stepping[name].append(seconds)
+    per_step = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in stepping.items()}
+    return {"case": "strong", "steps": args.steps, "components": 2, "step_size": STRONG_H,
+            "max_abs_diff": {"one_fmu": float(np.max(np.abs(results["strong"] - results["one_fmu"])))},
+            "us_per_step": per_step, "ratio": round(per_step["strong"] / per_step["one_fmu"], 2),
+            "repeat": args.repeat, "load_average": os.getloadavg()}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=2000, help="communication steps of 1 ms")
+    ap.add_argument("--case", choices=("cs", "strong"), default="cs",
+                    help="cs: the Co-Simulation system against libcosim and fmpy.ssp; strong: strong coupling")
+    ap.add_argument("--steps", type=int, default=2000, help="communication steps (1 ms; strong: 10 ms)")
     ap.add_argument("--repeat", type=int, default=7, help="interleaved timed runs of each (median reported)")
     ap.add_argument("--json", type=Path, help="write the numbers to this JSON file")
     args = ap.parse_args(argv)
+    out = strong_case(args) if args.case == "strong" else cs_case(args)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def cs_case(args: argparse.Namespace) -> dict:
+    """The Co-Simulation system run by us, libcosim and fmpy.ssp (module docstring)."""
     try:
         from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
         log_output_level(CosimLogLevel.ERROR)
@@ -174,9 +233,6 @@ def main(argv: list[str] | None = None) -> dict:
            "reference": {"us_per_step": per_step, "stepping_us_per_step": per_step_stepping,
                          "max_abs_diff": diff, "final_osc_x": float(ours[-1, 0])},
            "repeat": args.repeat, "load_average": os.getloadavg()}
-    print(json.dumps(out, indent=2))
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
     return out
 
 

@@ -229,9 +229,11 @@ class ModelExchangeStepper(Stepper):
         return Values(self._res, self._catalogue, {}).batch(names, None)
 
     def enter_event_mode(self) -> None:
+        """fmi*EnterEventMode: discrete variables may change, inputs may be set, the event iteration follows."""
         self._res.fmu.enterEventMode()
 
     def enter_continuous_time_mode(self) -> None:
+        """fmi*EnterContinuousTimeMode: back to integrating, after the event iteration converged."""
         self._res.fmu.enterContinuousTimeMode()
 
     def update_discrete_states(self) -> bool:
