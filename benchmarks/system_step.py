@@ -157,14 +157,14 @@ def run_states(plant: System | FMUPlant, steps: int) -> tuple[np.ndarray, float]
 def strong_case(args: argparse.Namespace) -> dict:
     """Two ME FMUs strongly coupled against the same model as one FMU (module docstring)."""
     p = STRONG
+    start = {"a.x": p["x1"], "b.x": p["x2"], **{f"{c}.{v}": p[v + i] for c, i in (("a", "1"), ("b", "2"))
+                                                for v in ("k", "b", "d")}}
     with tempfile.TemporaryDirectory(prefix="system-strong-") as folder:
         lag, pair = coupled_me_fmu("lag", Path(folder)), coupled_me_fmu("pair", Path(folder))
         runners = {
             "strong": lambda: run_states(System.from_fmus(
                 {"a": lag, "b": lag}, [("b.x", "a.u"), Connection("a.y", "b.u", factor=p["f"], offset=p["o"])],
-                start_values={"a.x": p["x1"], "b.x": p["x2"], **{f"{c}.{v}": p[v + i] for c, i in (("a", "1"), ("b", "2"))
-                                                                for v in ("k", "b", "d")}},
-                plant_options=ME, algorithm="strong", step_size=STRONG_H), args.steps),
+                start_values=start, plant_options=ME, algorithm="strong", step_size=STRONG_H), args.steps),
             "one_fmu": lambda: run_states(FMUPlant(pair, start_values=p, **ME), args.steps)}
         stepping: dict[str, list[float]] = {n: [] for n in runners}
         results: dict[str, np.ndarray] = {}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cosim.errors import OptionError
+from cosim.errors import OptionError, TerminationRequested
 from cosim.plants.fmu import FMUPlant
 from cosim.plants.system import Connection, System
 from tests.fmu_factory import c_fmu, coupled_me_fmu, cs_system_fmu
@@ -29,7 +29,7 @@ H, STEPS = 0.1, 50
 def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("strong")
     return {"lag": coupled_me_fmu("lag", out), "pair": coupled_me_fmu("pair", out), "ball": c_fmu("ball", out),
-            "gain": cs_system_fmu("gain", out)}
+            "timer": c_fmu("timer", out), "stopper": c_fmu("stopper", out), "gain": cs_system_fmu("gain", out)}
 
 
 def lags(fmus: dict[str, Path], p: dict[str, float], **options: object) -> System:
@@ -136,10 +136,63 @@ def test_state_events_of_a_component_are_handled_in_the_coupled_integrator(fmus:
     assert lag[:, 0].max() > 0.1
 
 
+def test_time_events_of_a_component_stop_the_coupled_integrator(fmus: dict[str, Path]) -> None:
+    """The timer's sign flips every 0.5 (time events), its free input changed mid-run: the timer as it is alone;
+    the lag it drives (b = 1, d = 0: x' = -x + timer.x) against its exact solution for a piecewise-linear input."""
+    system = System.from_fmus({"timer": fmus["timer"], "lag": fmus["lag"]}, [("timer.x", "lag.u")],
+                              plant_options=ME, algorithm="strong", step_size=0.2)
+    with system, FMUPlant(fmus["timer"], **ME) as alone:
+        coupled, ref = [], []
+        for k in range(1, 16):
+            if k == 6:
+                system.set_inputs({"timer.u": 0.5})
+                alone.set_inputs({"u": 0.5})
+            system.advance(0.2 * k)
+            alone.advance(0.2 * k)
+            coupled.append(system.get_outputs(["timer.x", "lag.x"]))
+            ref.append(alone.get_outputs(["x"])[0])
+        assert system.components["timer"].events == alone.events
+        assert [t for t, _ in alone.events] == pytest.approx([0.5, 1.0, 1.5, 2.0, 2.5, 3.0], abs=1e-12)
+    coupled = np.array(coupled)
+    assert np.allclose(coupled[:, 0], ref, rtol=1e-6, atol=1e-9)
+    slopes = [(0.0, 1.0), (0.5, -1.0), (1.0, 1.5), (1.5, -0.5), (2.0, 1.5), (2.5, -0.5), (3.0, 1.5)]
+    assert np.allclose(coupled[:, 1], [_lag_of_ramps(slopes, 0.2 * k) for k in range(1, 16)], rtol=1e-6,
+                       atol=1e-8)
+
+
+def _lag_of_ramps(slopes: list[tuple[float, float]], t: float) -> float:
+    """x(t) of x' = -x + u(t), x(0) = 0, u continuous piecewise linear from u(0) = 0 with slope s_j from t_j:
+    the response to a ramp starting at t_j is s_j (tau - 1 + exp(-tau)), tau = t - t_j, superposed."""
+    x, previous = 0.0, 0.0
+    for start, slope in slopes:
+        tau = t - start
+        if tau > 0:
+            x += (slope - previous) * (tau - 1 + np.exp(-tau))
+        previous = slope
+    return x
+
+
+def test_a_termination_request_of_a_component_names_it(fmus: dict[str, Path]) -> None:
+    """The stopper asks to terminate at its time event t = 9: the step to 9 is kept, the next one raises."""
+    system = System.from_fmus({"lag": fmus["lag"], "stop": fmus["stopper"]}, [("stop.x", "lag.u")],
+                              plant_options=ME, algorithm="strong", step_size=1.0)
+    with system:
+        system.advance(9.0)
+        assert system.get_outputs(["stop.x"]) == pytest.approx([9.0], rel=1e-8)
+        with pytest.raises(TerminationRequested, match=r"component 'stop'.*t=9"):
+            system.advance(10.0)
+
+
 def test_a_co_simulation_component_is_refused_by_name(fmus: dict[str, Path]) -> None:
-    with pytest.raises(OptionError, match=r"algorithm='strong'.*component 'amp' is CoSimulation"):
+    with pytest.raises(OptionError, match=r"algorithm='strong'.*component 'amp' \(FMUPlant, CoSimulation\)"):
         System.from_fmus({"lag": fmus["lag"], "amp": fmus["gain"]}, [("lag.x", "amp.u")], plant_options={},
                          algorithm="strong")
+
+
+def test_an_isolated_component_is_refused_by_name(fmus: dict[str, Path]) -> None:
+    with pytest.raises(OptionError, match=r"component 'a' \(IsolatedPlant"):
+        System.from_fmus({"a": fmus["lag"], "b": fmus["lag"]}, [("a.x", "b.u")], isolated=True,
+                         plant_options={"interface": "ModelExchange"}, algorithm="strong")
 
 
 def test_component_step_sizes_are_refused_with_strong_coupling(fmus: dict[str, Path]) -> None:

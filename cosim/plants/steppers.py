@@ -143,7 +143,7 @@ class ModelExchangeStepper(Stepper):
         """CVODE to t_next, stopping at time events and handling state and step events on the way (the
         system's CVODE when strongly coupled)."""
         if self._coupling is not None:
-            self._coupling.advance(t_next)
+            self._coupling.advance(t_next, self)
             return None
         res = self._res
         fmu, solver = res.fmu, res.solver
@@ -199,9 +199,15 @@ class ModelExchangeStepper(Stepper):
         self.enter_continuous_time_mode()
 
     def event_iteration(self) -> None:
-        """The event iteration (newDiscreteStates / updateDiscreteStates until converged); records nextEventTime."""
-        while self.update_discrete_states():
-            pass
+        """The event iteration (newDiscreteStates / updateDiscreteStates until converged); records nextEventTime,
+        raises the FMU's termination request (kept as `terminated`)."""
+        while True:
+            needed, terminate = self.update_discrete_states()
+            if terminate:
+                self.terminate(self.time, "event update")
+                raise self.terminated
+            if not needed:
+                return
 
     # -- the Model Exchange component API (this stepper's own CVODE, and a strongly coupled system's) --------
 
@@ -236,15 +242,12 @@ class ModelExchangeStepper(Stepper):
         """fmi*EnterContinuousTimeMode: back to integrating, after the event iteration converged."""
         self._res.fmu.enterContinuousTimeMode()
 
-    def update_discrete_states(self) -> bool:
-        """One step of the event iteration: True while newDiscreteStatesNeeded; records nextEventTime, raises
-        the FMU's termination request (kept as `terminated`)."""
+    def update_discrete_states(self) -> tuple[bool, bool]:
+        """One step of the event iteration: (newDiscreteStatesNeeded, terminateSimulation); records
+        nextEventTime."""
         needed, terminate, _, _, next_defined, next_time = self._res.instance.update_discrete_states()
-        if terminate:
-            self.terminate(self.time, "event update")
-            raise self.terminated
         self.next_event_time = float(next_time) if next_defined else None
-        return bool(needed)
+        return bool(needed), bool(terminate)
 
     def completed_integrator_step(self) -> tuple[bool, bool]:
         """(enterEventMode, terminateSimulation) of completedIntegratorStep; (False, False) when the FMU does

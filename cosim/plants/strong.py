@@ -39,8 +39,8 @@ class StrongCoupling:
     """
 
     def __init__(self, names: Sequence[str], steppers: Sequence[ModelExchangeStepper],
-                 outputs: Sequence[Sequence[str]], wires: Sequence[Sequence], order: Sequence[int], solve_loops: Callable[[Exchange], None], rtol: float, atol: float,
-                 max_step: float | None) -> None:
+                 outputs: Sequence[Sequence[str]], wires: Sequence[Sequence], order: Sequence[int],
+                 solve_loops: Callable[[Exchange], None], rtol: float, atol: float, max_step: float | None) -> None:
         self.names, self._steppers = tuple(names), tuple(steppers)
         self._wires, self._order, self._solve_loops = [tuple(w) for w in wires], list(order), solve_loops
         self._tolerances = (rtol, atol, max_step)
@@ -60,6 +60,7 @@ class StrongCoupling:
         self._fresh = False     # the inputs match the states and time last set
         self._where = ""        # the component being called, for an error inside a CVODE callback
         self._callback_error: Exception | None = None
+        self._pending: dict[ModelExchangeStepper, tuple[float, str]] = {}  # termination requests at t_next
         self.time = 0.0
         for stepper in steppers:
             stepper.couple(self)
@@ -78,39 +79,53 @@ class StrongCoupling:
 
     # -- the step ------------------------------------------------------------------------------------------
 
-    def advance(self, t_next: float) -> None:
-        """Integrate every component to t_next, handling their events; a termination request raises."""
+    def advance(self, t_next: float, caller: ModelExchangeStepper | None = None) -> None:
+        """Integrate every component to t_next, handling their events. A termination request before t_next
+        raises; one at t_next keeps the step and is handed to its component when its own advance (`caller`)
+        reaches t_next, so that its next advance raises it, as one FMU's does."""
         if self._stale:
             self._restart()
+        if caller is not None and self._pending.get(caller) is not None:
+            caller.terminate(*self._pending.pop(caller))
         if t_next <= self.time:
             return
         for stepper in self._steppers:
+            if stepper in self._pending:
+                stepper.terminate(*self._pending.pop(stepper))
             if stepper.terminated is not None:
                 raise stepper.terminated
-        t = self.time
-        while t < t_next:
-            t_event = min((s.next_event_time for s in self._steppers if s.next_event_time is not None),
-                          default=None)
-            time_event = t_event is not None and t < t_event <= t_next
-            t_stop = t_event if time_event else t_next
-            state_event, roots, t = self._cvode_step(t, t_stop, t_next)
-            self._set_time(t)
-            self._exchange_all()
-            steps = [self._call(i, "completedIntegratorStep", s.completed_integrator_step)
-                     for i, s in enumerate(self._steppers)]
-            self.time = t
-            for stepper, (_, terminate) in zip(self._steppers, steps):
-                if terminate:
-                    stepper.terminate(t, "completedIntegratorStep")
-                    if t < t_next:
-                        raise stepper.terminated
-                    return
-            time_event = time_event and t == t_stop
-            if state_event or time_event or any(step for step, _ in steps):
-                self._record(t, roots if state_event else None, time_event, steps)
-                self._event_mode(t)
-                self._solver.reset(t)
-        self.time = t_next
+        t: float | None = self.time
+        while t is not None and t < t_next:
+            t = self._integrate(t, t_next)
+        self.time = t_next if t is not None else self.time
+
+    def _integrate(self, t: float, t_next: float) -> float | None:
+        """One CVODE return from t (stopping at the earliest time event) and the events at the time reached;
+        that time, or None when a component asked to terminate at t_next."""
+        t_event = min((s.next_event_time for s in self._steppers if s.next_event_time is not None), default=None)
+        time_event = t_event is not None and t < t_event <= t_next
+        t_stop = t_event if time_event else t_next
+        state_event, roots, t = self._cvode_step(t, t_stop, t_next)
+        self.time = t
+        self._call("setTime", lambda: self._set_time(t))
+        self._call("the exchange of connected values", self._exchange_all)
+        steps = [self._call("completedIntegratorStep", s.completed_integrator_step, i)
+                 for i, s in enumerate(self._steppers)]
+        request = next((i for i, (_, terminate) in enumerate(steps) if terminate), None)
+        where = "completedIntegratorStep"
+        time_event = time_event and t == t_stop
+        if request is None and (state_event or time_event or any(step for step, _ in steps)):
+            self._record(t, roots if state_event else None, time_event, steps)
+            request, where = self._event_mode(t), "event update"
+            self._solver.reset(t)
+        if request is None:
+            return t
+        stepper = self._steppers[request]
+        if t < t_next:
+            stepper.terminate(t, where)
+            raise stepper.terminated
+        self._pending[stepper] = (t, where)
+        return None
 
     def _restart(self) -> None:
         """Take the components' current instances, exchange the inputs, and (re-)initialize CVODE at their time."""
@@ -121,10 +136,14 @@ class StrongCoupling:
         self._outputs_batch = [s.values(names) for s, names in zip(steppers, self._output_names)]
         self._held = [None] * len(steppers)
         self._fresh = False
-        self._exchange_all()
+        # a request at a time its component is no longer at (it was reset) is void
+        self._pending = {s: r for s, r in self._pending.items() if s.time >= r[0]}
+        self._call("the exchange of connected values", self._exchange_all)
         if self._solver is None:
-            model = ContinuousModel(self._get_x, self._set_x, guarded(self._get_dx, self._keep, _ERRORS),
-                                    guarded(self._get_z, self._keep, _ERRORS), self._get_nominals, self._set_time)
+            model = ContinuousModel(self._keeping(self._get_x), self._keeping(self._set_x),
+                                    guarded(self._get_dx, self._keep, _ERRORS),
+                                    guarded(self._get_z, self._keep, _ERRORS),
+                                    self._keeping(self._get_nominals), self._keeping(self._set_time))
             rtol, atol, max_step = self._tolerances
             self._solver = new_solver(model, self._x_at[-1], self._z_at[-1], self.time, rtol, atol, max_step)
         else:
@@ -156,32 +175,38 @@ class StrongCoupling:
             elif steps[i][0]:
                 stepper.events.append((t, "step"))
 
-    def _event_mode(self, t: float) -> None:
-        """Every component in Event Mode, the system's event iteration, back to Continuous-Time Mode."""
+    def _event_mode(self, t: float) -> int | None:
+        """Every component in Event Mode, the system's event iteration, back to Continuous-Time Mode; the index
+        of a component that asked to terminate (the iteration then stops), else None."""
         steppers = self._steppers
-        before = [s.time for s in steppers]   # their communication point, which their own advance moves on
         for i, stepper in enumerate(steppers):
-            stepper.time = t                   # the time of a termination request in the event update
-            self._call(i, "enterEventMode", stepper.enter_event_mode)
+            self._call("enterEventMode", stepper.enter_event_mode, i)
         for _ in range(MAX_EVENT_ITERATIONS):
-            needed = [self._call(i, "updateDiscreteStates", s.update_discrete_states) for i, s in enumerate(steppers)]
+            updates = [self._call("updateDiscreteStates", s.update_discrete_states, i) for i, s in enumerate(steppers)]
+            request = next((i for i, (_, terminate) in enumerate(updates) if terminate), None)
+            if request is not None:
+                return request
             self._fresh = False
-            if self._exchange_all() == 0.0 and not any(needed):
+            change = self._call("the exchange of connected values", self._exchange_all)
+            if change == 0.0 and not any(needed for needed, _ in updates):
                 break
         else:
             raise SimulationError(f"strong coupling of {', '.join(self.names)}: the event iteration at t={t!r} did "
                                   f"not converge in {MAX_EVENT_ITERATIONS} sweeps (inputs or discrete states "
                                   f"keep changing)")
         for i, stepper in enumerate(steppers):
-            self._call(i, "enterContinuousTimeMode", stepper.enter_continuous_time_mode)
-            stepper.time = before[i]
+            self._call("enterContinuousTimeMode", stepper.enter_continuous_time_mode, i)
+        return None
 
-    def _call(self, i: int, what: str, call: Callable[[], object]) -> object:
-        """A component's FMI call, its failure a SimulationError naming the component (termination passes)."""
+    def _call(self, what: str, call: Callable[[], object], i: int | None = None) -> object:
+        """An FMI call of component i (else of the one the exchange reached), its failure a SimulationError
+        naming the component (a termination request passes)."""
+        if i is not None:
+            self._where = self.names[i]
         try:
             return call()
         except FMICallException as e:
-            raise SimulationError(f"component {self.names[i]!r}: {e} during {what} at t={self.time!r}") from e
+            raise SimulationError(f"component {self._where!r}: {e} during {what} at t={self.time!r}") from e
 
     # -- the exchange ------------------------------------------------------------------------------------
 
@@ -252,6 +277,15 @@ class StrongCoupling:
             if self._nz[i]:
                 self._where = self.names[i]
                 model.get_z(_at(z, self._z_at[i]), self._nz[i])
+
+    def _keeping(self, call: Callable[..., None]) -> Callable[..., None]:
+        """`call` for CVODE, its error kept (raised after the step) rather than lost in the ctypes callback."""
+        def kept(*args: object) -> None:
+            try:
+                call(*args)
+            except _ERRORS as e:
+                self._keep(e)
+        return kept
 
     def _keep(self, e: Exception) -> None:
         """An error inside a CVODE callback, kept with the component it came from (raised after the step)."""

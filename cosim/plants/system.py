@@ -562,10 +562,10 @@ class System:
         for n, plant in self.components.items():
             stepper = getattr(plant, "stepper", None)
             if not isinstance(stepper, ModelExchangeStepper):
-                kind = getattr(plant, "interface", type(plant).__name__)
-                raise OptionError(f"algorithm='strong' integrates Model Exchange FMUs together; component {n!r} is "
-                                  f"{kind} ({type(plant).__name__}); open it with interface='ModelExchange' "
-                                  f"(in process), or use algorithm='jacobi' or 'gauss-seidel'")
+                kind = f"{type(plant).__name__}, {getattr(plant, 'interface', 'no FMU interface')}"
+                raise OptionError(f"algorithm='strong' integrates in-process Model Exchange FMUPlants together; "
+                                  f"component {n!r} ({kind}) is not one: open it with interface='ModelExchange' "
+                                  f"and isolated=False, or use algorithm='jacobi' or 'gauss-seidel'")
             steppers.append(stepper)
         if self._multirate:
             raise OptionError("step_sizes: with algorithm='strong' the components share one integrator; give none")
