@@ -50,6 +50,7 @@ class StrongCoupling:
         self._x_at = np.cumsum([0] + self._nx).tolist()
         self._z_at = np.cumsum([0] + self._nz).tolist()
         self._sources = sorted({w.source for ws in self._wires for w in ws})
+        self._is_source = [i in self._sources for i in range(len(names))]
         self._models: list[ContinuousModel] = []
         self._inputs: list[ValueBatch | None] = []
         self._outputs_batch: list[ValueBatch] = []
@@ -224,19 +225,20 @@ class StrongCoupling:
         return change
 
     def _exchange(self, i: int) -> float:
-        """Set component i's connected inputs from the current outputs, read its outputs again; the largest
-        relative change of an input (inf when none was set before)."""
+        """Set component i's connected inputs from the current outputs, and read its outputs again if they
+        changed and others need them; the largest relative change of an input (inf when none was set before)."""
+        batch = self._inputs[i]
+        if batch is None:
+            return 0.0
         self._where = self.names[i]
-        wires, batch = self._wires[i], self._inputs[i]
-        change = 0.0
-        if batch is not None:
-            u = np.array([w.value(self.outputs) for w in wires])
-            held = self._held[i]
-            change = math.inf if held is None else float(np.max(np.abs(u - held) / np.maximum(1.0, np.abs(u))))
-            if change > 0.0:
-                batch.write(u)
-                self._held[i] = u
-        self.outputs[i] = self._outputs_batch[i].read().tolist()
+        u = np.array([w.value(self.outputs) for w in self._wires[i]])
+        held = self._held[i]
+        change = math.inf if held is None else float(np.max(np.abs(u - held) / np.maximum(1.0, np.abs(u))))
+        if change > 0.0:
+            batch.write(u)
+            self._held[i] = u
+            if self._is_source[i]:
+                self.outputs[i] = self._outputs_batch[i].read().tolist()
         return change
 
     # -- CVODE's callbacks over the concatenated states and event indicators ----------------------------------
@@ -298,4 +300,4 @@ _ERRORS = (FMICallException, SimulationError, TerminationRequested)
 
 def _at(p: ctypes.POINTER(ctypes.c_double), k: int) -> ctypes.POINTER(ctypes.c_double):
     """The pointer k doubles past p (a component's part of CVODE's vectors)."""
-    return ctypes.cast(ctypes.cast(p, ctypes.c_void_p).value + 8 * k, _DOUBLE_P) if k else p
+    return ctypes.cast(ctypes.addressof(p.contents) + 8 * k, _DOUBLE_P) if k else p
