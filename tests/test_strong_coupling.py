@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cosim.errors import OptionError, TerminationRequested
+from cosim.errors import OptionError, SimulationError, TerminationRequested
 from cosim.plants.fmu import FMUPlant
 from cosim.plants.system import Connection, System
 from tests.fmu_factory import c_fmu, coupled_me_fmu, cs_system_fmu
@@ -29,7 +29,8 @@ H, STEPS = 0.1, 50
 def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("strong")
     return {"lag": coupled_me_fmu("lag", out), "pair": coupled_me_fmu("pair", out), "ball": c_fmu("ball", out),
-            "timer": c_fmu("timer", out), "stopper": c_fmu("stopper", out), "gain": cs_system_fmu("gain", out)}
+            "timer": c_fmu("timer", out), "stopper": c_fmu("stopper", out), "blowup": c_fmu("blowup", out),
+            "gain": cs_system_fmu("gain", out)}
 
 
 def lags(fmus: dict[str, Path], p: dict[str, float], **options: object) -> System:
@@ -181,6 +182,15 @@ def test_a_termination_request_of_a_component_names_it(fmus: dict[str, Path]) ->
         assert system.get_outputs(["stop.x"]) == pytest.approx([9.0], rel=1e-8)
         with pytest.raises(TerminationRequested, match=r"component 'stop'.*t=9"):
             system.advance(10.0)
+
+
+def test_a_component_failing_inside_the_right_hand_side_is_named(fmus: dict[str, Path]) -> None:
+    """blowup's fmi2GetDerivatives fails once x > 1e5 (x' = x^2 blows up at t = 1): CVODE stops, the error names
+    the component and the FMI call."""
+    system = System.from_fmus({"lag": fmus["lag"], "boom": fmus["blowup"]}, [("boom.x", "lag.u")],
+                              plant_options={"interface": "ModelExchange"}, algorithm="strong")
+    with system, pytest.raises(SimulationError, match=r"CVODE failed .*component 'boom': fmi2GetDerivatives"):
+        system.advance(2.0)
 
 
 def test_a_co_simulation_component_is_refused_by_name(fmus: dict[str, Path]) -> None:

@@ -31,17 +31,20 @@ Exchange = Callable[[int], float]
 class StrongCoupling:
     """One CVODE over the components' states, ordered as the components (see the module docstring).
 
-    names, steppers, outputs: the components, their Model Exchange steppers and output names. wires: per
-    component, the System's
-    checked connections into it (`value(outputs)` gives the input). order: the exchange order (feedthrough).
-    solve_loops: the System's fixed-point iteration, given this coupling's exchange of one component.
+    names, steppers, outputs: the components, their Model Exchange steppers and output names.
+    wires: per component, the System's checked connections into it (`value(outputs)` gives the input).
+    order: the exchange order (feedthrough). solve_loops: the System's fixed-point iteration, given this
+    coupling's exchange of one component. tolerance: the relative change of a connected input below which the
+    event iteration counts the inputs as settled (the System's loop_tolerance).
     rtol, atol, max_step: CVODE's tolerances and largest step (None: unbounded).
     """
 
     def __init__(self, names: Sequence[str], steppers: Sequence[ModelExchangeStepper],
                  outputs: Sequence[Sequence[str]], wires: Sequence[Sequence], order: Sequence[int],
-                 solve_loops: Callable[[Exchange], None], rtol: float, atol: float, max_step: float | None) -> None:
+                 solve_loops: Callable[[Exchange], None], tolerance: float, rtol: float, atol: float,
+                 max_step: float | None) -> None:
         self.names, self._steppers = tuple(names), tuple(steppers)
+        self._tolerance = tolerance
         self._wires, self._order, self._solve_loops = [tuple(w) for w in wires], list(order), solve_loops
         self._tolerances = (rtol, atol, max_step)
         self._output_names = [tuple(o) for o in outputs]
@@ -189,7 +192,7 @@ class StrongCoupling:
                 return request
             self._fresh = False
             change = self._call("the exchange of connected values", self._exchange_all)
-            if change == 0.0 and not any(needed for needed, _ in updates):
+            if change <= self._tolerance and not any(needed for needed, _ in updates):
                 break
         else:
             raise SimulationError(f"strong coupling of {', '.join(self.names)}: the event iteration at t={t!r} did "

@@ -578,8 +578,8 @@ class System:
         plants = list(self.components.values())
         steps = [p.max_step for p in plants if p.max_step is not None]
         return StrongCoupling(self.names, steppers, [p.output_names for p in plants], self._wires, order,
-                              self._solve_loops, min(p.rtol for p in plants), min(p.atol for p in plants),
-                              min(steps, default=None))
+                              self._solve_loops, self.loop_tolerance, min(p.rtol for p in plants),
+                              min(p.atol for p in plants), min(steps, default=None))
 
     def _solve_loops(self, exchange: Callable[[int], float] | None = None) -> None:
         """Fixed-point iteration on the algebraic loops at the current time (states fixed); see the module doc.
