@@ -47,7 +47,9 @@ class StrongCoupling:
         self._tolerance = tolerance
         self._wires, self._order, self._solve_loops = [tuple(w) for w in wires], list(order), solve_loops
         self._tolerances = (rtol, atol, max_step)
-        self._output_names = [tuple(o) for o in outputs]
+        used = [sorted({w.output for ws in self._wires for w in ws if w.source == i}) for i in range(len(names))]
+        self._read_at = [np.array(u, dtype=np.intp) for u in used]   # the outputs wires read, per component
+        self._read_names = [tuple(outputs[i][k] for k in u) for i, u in enumerate(used)]
         self._nx = [s.number_of_states for s in steppers]
         self._nz = [s.number_of_event_indicators for s in steppers]
         self._x_at = np.cumsum([0] + self._nx).tolist()
@@ -57,8 +59,8 @@ class StrongCoupling:
         self._models: list[ContinuousModel] = []
         self._inputs: list[ValueBatch | None] = []
         self._outputs_batch: list[ValueBatch] = []
-        self.outputs: list[list[float]] = [[] for _ in names]   # per component, as last read
-        self._held: list[np.ndarray | None] = [None] * len(names)
+        self.outputs = [np.zeros(len(o)) for o in outputs]   # per component: its wired outputs as last read
+        self._held: list[list[float] | None] = [None] * len(names)   # connected inputs last written
         self._solver = None
         self._stale = True      # inputs, parameters or states changed: refresh and re-initialize CVODE
         self._fresh = False     # the inputs match the states and time last set
@@ -137,7 +139,7 @@ class StrongCoupling:
         self.time = steppers[0].time
         self._models = [s.continuous_model() for s in steppers]
         self._inputs = [s.values(tuple(w.end for w in ws)) if ws else None for s, ws in zip(steppers, self._wires)]
-        self._outputs_batch = [s.values(names) for s, names in zip(steppers, self._output_names)]
+        self._outputs_batch = [s.values(names) for s, names in zip(steppers, self._read_names)]
         self._held = [None] * len(steppers)
         self._fresh = False
         # a request at a time its component is no longer at (it was reset) is void
@@ -221,7 +223,7 @@ class StrongCoupling:
             return 0.0
         for i in self._sources:
             self._where = self.names[i]
-            self.outputs[i] = self._outputs_batch[i].read().tolist()
+            self.outputs[i][self._read_at[i]] = self._outputs_batch[i].read()
         change = max((self._exchange(i) for i in self._order), default=0.0)
         self._solve_loops(self._exchange)
         self._fresh = True
@@ -234,14 +236,16 @@ class StrongCoupling:
         if batch is None:
             return 0.0
         self._where = self.names[i]
-        u = np.array([w.value(self.outputs) for w in self._wires[i]])
+        outputs = self.outputs
+        u = [w.value(outputs) for w in self._wires[i]]
         held = self._held[i]
-        change = math.inf if held is None else float(np.max(np.abs(u - held) / np.maximum(1.0, np.abs(u))))
-        if change > 0.0:
-            batch.write(u)
-            self._held[i] = u
-            if self._is_source[i]:
-                self.outputs[i] = self._outputs_batch[i].read().tolist()
+        if u == held:   # e.g. CVODE's difference quotients perturbing states that feed nothing
+            return 0.0
+        change = math.inf if held is None else max(abs(a - b) / max(1.0, abs(a)) for a, b in zip(u, held))
+        batch.write(np.array(u))
+        self._held[i] = u
+        if self._is_source[i]:
+            outputs[i][self._read_at[i]] = self._outputs_batch[i].read()
         return change
 
     # -- CVODE's callbacks over the concatenated states and event indicators ----------------------------------
