@@ -467,6 +467,12 @@ COUPLED_MODELS: dict[str, dict] = {
         ("u", "Real", "input", "continuous", None, 0.0, None, {}),
         ("y", "Real", "output", "continuous", "calculated", None, None, {}),
         *((p, "Real", "parameter", "fixed", "exact", v, None, {}) for p, v in (("k", 1.0), ("b", 1.0), ("d", 0.0)))]},
+    "held": {"macro": "MODEL_LAG", "nz": 0, "feedthrough": {"x": (), "y": ("u",)}, "vars": [  # u discrete
+        ("x", "Real", "output", "continuous", "exact", 0.0, None, {}),
+        ("der(x)", "Real", "local", "continuous", None, None, 0, {}),
+        ("u", "Real", "input", "discrete", None, 0.0, None, {}),
+        ("y", "Real", "output", "continuous", "calculated", None, None, {}),
+        *((p, "Real", "parameter", "fixed", "exact", v, None, {}) for p, v in (("k", 1.0), ("b", 1.0), ("d", 0.0)))]},
     "pair": {"macro": "MODEL_PAIR", "nz": 0, "feedthrough": {"x1": (), "x2": (), "y1": (), "y2": ()}, "vars": [
         ("x1", "Real", "output", "continuous", "exact", 0.0, None, {}),
         ("x2", "Real", "output", "continuous", "exact", 0.0, None, {}),
@@ -480,7 +486,7 @@ COUPLED_MODELS: dict[str, dict] = {
 
 
 def coupled_me_fmu(name: str, out_dir: Path) -> Path:
-    """Pack the coupled-system test model `name` ("lag", "pair") as `<out_dir>/<name>.fmu`, gcc-built on the
+    """Pack the coupled-system test model `name` ("lag", "held": lag with a discrete input, "pair") as `<out_dir>/<name>.fmu`, gcc-built on the
     framework of fmi2_me_models.c."""
     gcc = shutil.which("gcc")
     if gcc is None:

@@ -28,7 +28,7 @@ H, STEPS = 0.1, 50
 @pytest.fixture(scope="module")
 def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("strong")
-    return {"lag": coupled_me_fmu("lag", out), "pair": coupled_me_fmu("pair", out), "ball": c_fmu("ball", out),
+    return {**{n: coupled_me_fmu(n, out) for n in ("lag", "held", "pair")}, "ball": c_fmu("ball", out),
             "timer": c_fmu("timer", out), "stopper": c_fmu("stopper", out), "blowup": c_fmu("blowup", out),
             "gain": cs_system_fmu("gain", out)}
 
@@ -203,6 +203,12 @@ def test_an_isolated_component_is_refused_by_name(fmus: dict[str, Path]) -> None
     with pytest.raises(OptionError, match=r"component 'a' \(IsolatedPlant"):
         System.from_fmus({"a": fmus["lag"], "b": fmus["lag"]}, [("a.x", "b.u")], isolated=True,
                          plant_options={"interface": "ModelExchange"}, algorithm="strong")
+
+
+def test_a_connection_into_a_discrete_input_is_refused_by_name(fmus: dict[str, Path]) -> None:
+    with pytest.raises(OptionError, match=r"connection a.x -> b.u: a discrete input"):
+        System.from_fmus({"a": fmus["lag"], "b": fmus["held"]}, [("a.x", "b.u")], plant_options=ME,
+                         algorithm="strong")
 
 
 def test_component_step_sizes_are_refused_with_strong_coupling(fmus: dict[str, Path]) -> None:

@@ -569,6 +569,12 @@ class System:
             steppers.append(stepper)
         if self._multirate:
             raise OptionError("step_sizes: with algorithm='strong' the components share one integrator; give none")
+        for n, wires in zip(self.names, self._wires):
+            for w in wires:
+                if self.components[n].variables[w.end].variability != "continuous":
+                    raise OptionError(f"connection {w.start} -> {n}.{w.end}: a discrete input changes in Event Mode "
+                                      f"only, and algorithm='strong' sets connected inputs at every right-hand side;"
+                                      f" connect continuous inputs, or use algorithm='jacobi' or 'gauss-seidel'")
 
         def feeds(w: _Wire) -> bool:
             source = self.names[w.source]
