@@ -486,8 +486,8 @@ COUPLED_MODELS: dict[str, dict] = {
 
 
 def coupled_me_fmu(name: str, out_dir: Path) -> Path:
-    """Pack the coupled-system test model `name` ("lag", "held": lag with a discrete input, "pair") as `<out_dir>/<name>.fmu`, gcc-built on the
-    framework of fmi2_me_models.c."""
+    """Pack the coupled-system test model `name` ("lag", "held": lag with a discrete input, "pair") as
+    `<out_dir>/<name>.fmu`, gcc-built on the framework of fmi2_me_models.c."""
     gcc = shutil.which("gcc")
     if gcc is None:
         pytest.skip("gcc is needed to compile the C test FMUs")
