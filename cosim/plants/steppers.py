@@ -121,7 +121,7 @@ class ModelExchangeStepper(Stepper):
         res.fmu.enterContinuousTimeMode()
         if self._coupling is not None:
             self._coupling.invalidate()
-        elif res.solver is None:
+        if res.solver is None:  # also when coupled: uncoupled (System.close), the plant steps alone again
             with self.failure(f"creating the CVODE solver for the {self._nx} continuous states the model "
                               f"description declares"):
                 model = self.continuous_model()

@@ -202,7 +202,12 @@ class System:
         self._y: np.ndarray | None = None   # all outputs as one array, built on demand from _outputs
         self._t0 = 0.0
         self.time = 0.0
-        self.reset()
+        try:
+            self.reset()
+        except BaseException:
+            if self._coupling is not None:  # the components step alone again
+                self._coupling.close()
+            raise
 
     @classmethod
     def from_fmus(cls, fmus: Mapping[str, str | os.PathLike], connections: Sequence[Connection | tuple[str, str]]
