@@ -168,7 +168,7 @@ def regularization_weights(mapping: WeightMapping = "literal") -> dict[str, np.n
     yden{c} carries the sum of the two weights the code puts on the same y_den (j = A, B). Parameters
     (F, qF, pV) are constants in (8) and are left out.
     """
-    w = np.asarray(dist._data()["newd_weight_1to979"], dtype=float)
+    w = np.asarray(dist.data()["newd_weight_1to979"], dtype=float)
     if mapping == "literal":
         return _literal(w)
     if mapping == "semantic":

@@ -66,7 +66,7 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
         parameters=tuple(Variable(n, start(n)) for n in dae.p()[:n_par]),
         rhs=f, time_unit=time_unit, symbolic=symbolic,
     ).with_parameters({n: held.get(n, start(n)) for n in fixed})
-    definition._cache["dae"] = dae  # the FmuFunction loads the binary from unzipdir: keep both alive
+    definition.hold(dae)  # the FmuFunction loads the binary from unzipdir: keep both alive
     weakref.finalize(definition, workdir.remove)
     return definition
 

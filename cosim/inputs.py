@@ -6,7 +6,6 @@ the value of the row before. The file is UTF-8, with or without the byte order m
 """
 from __future__ import annotations
 
-import codecs
 import csv
 import io
 import math
@@ -14,6 +13,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from cosim.csvsafe import restore
+from cosim.textfile import read_text
 from cosim.errors import OptionError
 from cosim.master import InputSequence
 from cosim.variables import suggest
@@ -68,25 +68,6 @@ def read_input_file(path: str | Path, input_names: Sequence[str], output_names: 
     if not table:
         raise OptionError(f"{where}: no data rows after the header (line 1)")
     return InputSequence(table)
-
-
-def read_text(path: Path, what: str = "--input-file") -> str:
-    """The text of the UTF-8 file `path`, a leading byte order mark dropped; an OptionError naming `what` and the
-    file, and the byte offset (and line) of the first byte that is not UTF-8, or the reason it cannot be read."""
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise OptionError(f"{what} {str(path)!r}: {e.strerror or e}") from None
-    skip = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
-    try:
-        return data[skip:].decode("utf-8")
-    except UnicodeDecodeError as e:
-        offset = skip + e.start
-        line = data[:offset].count(b"\n") + 1
-        hint = " (it is UTF-16: save it as UTF-8 CSV)" if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) \
-            else " (save it as UTF-8 CSV)"
-        raise OptionError(f"{what} {path.name}: not UTF-8 text: byte 0x{data[offset]:02x} at byte offset "
-                          f"{offset} (line {line}){hint}") from None
 
 
 def _number(text: str, where: str, line: int, column: str) -> float:

@@ -6,6 +6,7 @@ interrupted run loses nothing already computed; NPZ and manifest are replaced at
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import platform
@@ -21,7 +22,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from cosim.csvsafe import neutralize, restore
 from cosim.errors import OptionError, TerminationRequested
+from cosim.textfile import read_text
 
 
 @dataclass
@@ -116,11 +119,10 @@ def result_from_csv(path: str | Path) -> Result:
     diagnostics (floats, or strings where a value is not a number).
     """
     path = Path(path)
-    with open(path, newline="") as f:
-        rows = [r for r in csv.reader(f) if r]
+    rows = [r for r in csv.reader(io.StringIO(read_text(path, "result CSV"), newline="")) if r]
     if not rows or rows[0][:1] != ["time"] or len(rows) < 2:
         raise OptionError(f"{path}: not a result CSV (expected a 'time' column and at least one row)")
-    header, data = rows[0], rows[1:]
+    header, data = [restore(h) for h in rows[0]], rows[1:]  # the exact names behind neutralized cells
     if any(len(r) != len(header) for r in data):
         bad = next(i for i, r in enumerate(data, start=2) if len(r) != len(header))
         raise OptionError(f"{path} line {bad}: {len(data[bad - 2])} fields, the header has {len(header)}")
@@ -239,7 +241,7 @@ class ResultWriter:
         """Append one sampling instant (the header comes from the first row's keys)."""
         if self._header is None:
             self._header = list(row)
-            self._csv.writerow(self._header)
+            self._csv.writerow([neutralize(h) for h in self._header])
         self._csv.writerow([_fmt(row.get(k, "")) for k in self._header])
         self._file.flush()
 
@@ -275,7 +277,7 @@ def write_outputs_csv(result: Result, path: str | Path) -> Path:
     try:
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["time", *result.output_names, *(f"u:{n}" for n in result.input_names)])
+            w.writerow([neutralize(h) for h in ("time", *result.output_names, *(f"u:{n}" for n in result.input_names))])
             for k, (t, row) in enumerate(zip(result.time.tolist(), result.outputs.tolist())):
                 applied = result.inputs[k].tolist() if k < len(result.inputs) else [""] * n_inputs
                 w.writerow([repr(t), *map(repr, row), *(repr(v) if v != "" else "" for v in applied)])

@@ -112,7 +112,8 @@ def steady_state_fixed() -> dict[str, float]:
 
 
 @lru_cache(maxsize=1)
-def _data() -> dict:
+def data() -> dict:
+    """The published data of the train (fmus/data/distillation.json: steady state, weights of newd.dat), read once."""
     return json.loads(resources.files("fmus").joinpath("data/distillation.json").read_text())
 
 
@@ -121,7 +122,7 @@ def reference_steady_state() -> dict[str, np.ndarray]:
 
     Read from the published data (7 significant digits); it is the economic optimum of (6), Lss = -0.2235483.
     """
-    d = _data()
+    d = data()
     x = np.concatenate([d["x1_ref_A"], d["x1_ref_B"], d["M1_ref"], d["x2_ref_A"], d["x2_ref_B"], d["M2_ref"]])
     u = np.array([d[f"{name}_ref"] for name in MANIPULATED])
     return {"x": x, "u": u, "d": np.array([d["F_ref"], 0.4, 0.2]), "p": np.array([d["qF_ref"]])}
@@ -132,7 +133,7 @@ def initial_state() -> np.ndarray:
 
     A high-reflux, over-purified near-steady state holding 54.17 kmol against 43.64 kmol at the reference.
     """
-    d = _data()
+    d = data()
     return np.concatenate([d["x0_col1_A"], d["x0_col1_B"], d["M0_col1"],
                            d["x0_col2_A"], d["x0_col2_B"], d["M0_col2"]])
 

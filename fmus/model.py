@@ -89,6 +89,10 @@ class ModelDefinition:
         sym = self.symbolic.sym
         return sym("x", len(self.states)), sym("u", len(self.inputs)), sym("p", len(self.parameters))
 
+    def hold(self, resource: object) -> None:
+        """Keep `resource` alive as long as this definition: e.g. the DaeBuilder whose functions call an FMU's binary."""
+        self._cache.setdefault("held", []).append(resource)
+
     def ode_function(self) -> ca.Function:
         """The CasADi Function f(x, u, p) -> dx/dt, built once and cached."""
         if "f" not in self._cache:

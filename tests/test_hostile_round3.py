@@ -411,8 +411,6 @@ def test_an_input_file_replays_with_neutralized_output_columns(tmp_path: Path) -
         read_input_file(path, ["u"], [list(FORMULA_NAMES.values())[0]])
 
 
-@pytest.mark.xfail(strict=True, reason="cosim.csvsafe.neutralize is not yet wired into cosim.results' CSV writers "
-                                       "(the lead's merge with the observers restructuring)")
 def test_simulate_csv_headers_are_not_formulas_and_read_back_exact(formula_fmu: Path, tmp_path: Path) -> None:
     from cosim.results import load_result
     out = cosim("--quiet", "simulate", formula_fmu, "--stop-time", "1", "--step", "0.5", "--input", "u=2",
