@@ -8,12 +8,18 @@ from __future__ import annotations
 
 from fmus.errors import CosimError, FMUBuildError, OptionError, VariableError
 
-__all__ = ["CosimError", "FMUBuildError", "VariableError", "ValueRangeError", "FMUFileError", "FMUPlatformError", "SimulationError",
-           "TerminationRequested", "ControllerError", "OptionError", "ResultFileError", "ModelDescriptionWarning"]
+__all__ = ["CosimError", "FMUBuildError", "VariableError", "ValueRangeError", "FMUFileError", "SSPFileError",
+           "FMUPlatformError", "SimulationError", "TerminationRequested", "ControllerError", "OptionError",
+           "ResultFileError", "ModelDescriptionWarning"]
 
 
 class FMUFileError(CosimError):
     """The FMU file cannot be used: missing, not a zip, unsafe entries, no or invalid modelDescription.xml."""
+
+
+class SSPFileError(FMUFileError):
+    """The SSP file cannot be used: missing, not a zip, unsafe entries, no or invalid SystemStructure.ssd, a
+    component source missing. An FMUFileError, so code that catches a bad model file catches this one too."""
 
 
 class FMUPlatformError(CosimError):

@@ -24,9 +24,9 @@ from fmpy.model_description import BaseUnit
 from fmpy.ssp.ssd import Component, ParameterSet, System as SSDSystem, ns, read_ssd
 from lxml import etree
 
-from cosim.errors import FMUFileError, VariableError
+from cosim.errors import SSPFileError, VariableError
 from cosim.paths import check_output_file
-from cosim.plants.archive import ArchiveLimits, check_archive, extract_entries
+from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries
 from cosim.plants.system import Connection, System, TYPE_GROUPS
 from cosim.tempdirs import WorkDir
 from cosim.variables import suggest
@@ -66,19 +66,19 @@ class SystemStructure:
 
 
 def read_structure(path: str | os.PathLike, archive_limits: ArchiveLimits | None = None) -> SystemStructure:
-    """The SystemStructure of an .ssp archive or a bare .ssd file, checked: FMUFileError naming the file."""
+    """The SystemStructure of an .ssp archive or a bare .ssd file, checked: SSPFileError naming the file."""
     path = Path(path)
     zipped = _ssd_archive(path, archive_limits)
     try:
         ssd = read_ssd(zipped, validate=True)
         root = etree.parse(io.BytesIO(zipfile.ZipFile(zipped).read(SSD_ENTRY))).getroot()
     except etree.XMLSyntaxError as e:
-        raise FMUFileError(f"{path}: {SSD_ENTRY if zipped is path else 'the SSD'} is not well-formed XML: "
+        raise SSPFileError(f"{path}: {SSD_ENTRY if zipped is path else 'the SSD'} is not well-formed XML: "
                            f"{e}") from e
     except KeyError as e:  # a ParameterBinding source that is not in the archive
-        raise FMUFileError(f"{path}: {e.args[0] if e.args else e}") from e
+        raise SSPFileError(f"{path}: {e.args[0] if e.args else e}") from e
     except Exception as e:  # fmpy raises a plain Exception for a schema violation
-        raise FMUFileError(f"{path}: invalid SSD: {' '.join(str(e).split())}") from e
+        raise SSPFileError(f"{path}: invalid SSD: {' '.join(str(e).split())}") from e
     system = ssd.system
     _refuse_unsupported(path, system)
     components = [e for e in system.elements if isinstance(e, Component)]
@@ -114,16 +114,16 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
     try:
         if zipfile.is_zipfile(path):
             wanted = set(structure.sources.values())
-            extract_entries(path, work.path, lambda n: n in wanted)
+            extract_entries(path, work.path, lambda n: n in wanted, "SSP")
             folder = work.path
         else:
             folder = path.parent
         fmus = {name: folder / source for name, source in structure.sources.items()}
         for name, fmu in fmus.items():
             if not fmu.is_file():
-                raise FMUFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
+                raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
                                    f"{' from the archive' if folder is work.path else f' (no file {fmu})'}")
-        _check_connectors(path, structure, fmus)
+        _check_connectors(path, structure, fmus, archive_limits)
         return System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
                                 plant_options={"archive_limits": archive_limits, **(plant_options or {})},
                                 **system_options)
@@ -238,19 +238,13 @@ def _ssd_archive(path: Path, limits: ArchiveLimits | None) -> Path | io.BytesIO:
     """The .ssp itself after the zip checks of an .fmu, or a bare .ssd (with the SSV files its bindings name)
     packed in memory as the archive fmpy's reader expects."""
     if path.suffix.lower() != ".ssd":
-        try:
-            names = check_archive(path, limits)
-        except FMUFileError as e:  # every zip check passed; only the FMU's modelDescription.xml is absent
-            if not str(e).endswith("no modelDescription.xml at the top level of the archive"):
-                raise
-            with zipfile.ZipFile(path) as zf:
-                names = zf.namelist()
+        names = check_zip(path, limits, "SSP")
         if SSD_ENTRY not in names:
-            raise FMUFileError(f"{path}: no {SSD_ENTRY} at the top level of the archive (an .ssp holds one); "
+            raise SSPFileError(f"{path}: no {SSD_ENTRY} at the top level of the archive (an .ssp holds one); "
                                f"entries: {', '.join(names[:8]) or 'none'}")
         return path
     if not path.is_file():
-        raise FMUFileError(f"SSD file {str(path)!r} does not exist" if not path.exists()
+        raise SSPFileError(f"SSD file {str(path)!r} does not exist" if not path.exists()
                            else f"SSD {str(path)!r} is not a regular file")
     text = path.read_bytes()
     buffer = io.BytesIO()
@@ -267,20 +261,20 @@ def _binding_sources(path: Path, text: bytes) -> list[str]:
     try:
         root = etree.parse(io.BytesIO(text)).getroot()
     except etree.XMLSyntaxError as e:
-        raise FMUFileError(f"{path}: not well-formed XML: {e}") from e
+        raise SSPFileError(f"{path}: not well-formed XML: {e}") from e
     sources = [b.get("source") for b in root.iter(f"{{{ns['ssd']}}}ParameterBinding", f"{{{ns['ssd']}}}"
                                                   "ParameterMapping") if b.get("source")]
     for source in sources:
         _check_relative(path, source, "parameter binding source")
         if not (path.parent / source).is_file():
-            raise FMUFileError(f"{path}: parameter binding source {source!r} does not exist next to it")
+            raise SSPFileError(f"{path}: parameter binding source {source!r} does not exist next to it")
     return sources
 
 
 def _check_relative(path: Path, source: str, what: str) -> None:
     parts = PurePosixPath(source).parts
     if (not source or source.startswith("/") or "\\" in source or ":" in source or ".." in parts):
-        raise FMUFileError(f"{path}: {what} {source!r} is not a relative path inside the SSP (no '..', URI "
+        raise SSPFileError(f"{path}: {what} {source!r} is not a relative path inside the SSP (no '..', URI "
                            f"scheme, drive letter or leading '/'); give it as e.g. resources/model.fmu")
 
 
@@ -288,14 +282,14 @@ def _refuse_unsupported(path: Path, system: SSDSystem) -> None:
     """Nested systems, signal dictionaries and the system's own connectors are not read yet: refused by name."""
     for element in system.elements:
         if isinstance(element, SSDSystem):
-            raise FMUFileError(f"{path}: nested system {element.name!r} is not supported yet; flatten it into "
+            raise SSPFileError(f"{path}: nested system {element.name!r} is not supported yet; flatten it into "
                                f"components of {system.name!r}")
         if not isinstance(element, Component):
-            raise FMUFileError(f"{path}: element {element.name!r} ({type(element).__name__}) is not supported; "
+            raise SSPFileError(f"{path}: element {element.name!r} ({type(element).__name__}) is not supported; "
                                f"a system here is made of FMU components")
     for c in system.connections:
         if c.startElement is None or c.endElement is None:
-            raise FMUFileError(f"{path}: connection {c.startElement or system.name}.{c.startConnector} -> "
+            raise SSPFileError(f"{path}: connection {c.startElement or system.name}.{c.startConnector} -> "
                                f"{c.endElement or system.name}.{c.endConnector} uses a connector of the system "
                                f"itself, which is not supported yet; the system's inputs are its components' "
                                f"unconnected inputs (COMPONENT.VARIABLE)")
@@ -303,10 +297,10 @@ def _refuse_unsupported(path: Path, system: SSDSystem) -> None:
 
 def _checked_source(path: Path, component: Component) -> str:
     if component.type not in (None, FMU_TYPE):
-        raise FMUFileError(f"{path}: component {component.name!r} has type {component.type!r}; supported: "
+        raise SSPFileError(f"{path}: component {component.name!r} has type {component.type!r}; supported: "
                            f"{FMU_TYPE} (an FMU)")
     if not component.source:
-        raise FMUFileError(f"{path}: component {component.name!r} has no source")
+        raise SSPFileError(f"{path}: component {component.name!r} has no source")
     _check_relative(path, component.source, f"component {component.name!r} source")
     return component.source
 
@@ -341,16 +335,16 @@ def _connection(path: Path, structure: SystemStructure, c: Any, xml: etree._Elem
     t = xml.find("ssc:LinearTransformation", ns)
     factor, offset = (float(t.get("factor", 1.0)), float(t.get("offset", 0.0))) if t is not None else (1.0, 0.0)
     if not (math.isfinite(factor) and math.isfinite(offset)):
-        raise FMUFileError(f"{path}: connection {where}: LinearTransformation factor={factor} offset={offset}")
+        raise SSPFileError(f"{path}: connection {where}: LinearTransformation factor={factor} offset={offset}")
     return Connection(f"{c.startElement}.{c.startConnector}", f"{c.endElement}.{c.endConnector}", factor, offset,
                       xml.get("suppressUnitConversion") == "true")
 
 
-def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str, Path]) -> None:
+def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str, Path],
+                      limits: ArchiveLimits | None) -> None:
     """Every declared connector is a variable of its FMU, of the same kind and type group."""
     for name, connectors in structure.connectors.items():
-        md = read_model_description(fmus[name], validate=False)
-        variables = {v.name: v for v in md.modelVariables}
+        variables = {v.name: v for v in _component_description(path, structure, name, fmus[name], limits)}
         for cname, c in connectors.items():
             v = variables.get(cname)
             if v is None:
@@ -362,3 +356,16 @@ def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str,
             if TYPE_GROUPS.get(v.type, v.type) != TYPE_GROUPS.get(c.type, c.type):
                 raise VariableError(f"{path}: component {name!r} connector {cname!r} is declared {c.type} but the "
                                     f"FMU's variable is {v.type}")
+
+
+def _component_description(path: Path, structure: SystemStructure, name: str, fmu: Path,
+                           limits: ArchiveLimits | None) -> list[Any]:
+    """The model variables of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError names
+    the SSP, the component and its source (not the extraction folder)."""
+    source = structure.sources[name]
+    try:
+        check_archive(fmu, limits)
+        return read_model_description(fmu, validate=False).modelVariables
+    except Exception as e:  # our FMUFileError, or lxml's and fmpy's errors on a damaged model description
+        detail = " ".join(str(e).replace(str(fmu), source).split()) or type(e).__name__
+        raise SSPFileError(f"{path}: component {name!r} source {source!r} is not a usable FMU: {detail}") from e

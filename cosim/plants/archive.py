@@ -1,5 +1,6 @@
 """The FMU file itself: checked before anything is written, extracted with fmpy (only what an instance needs),
-its model description read and validated, its binary for this platform found or built from sources/.
+its model description read and validated, its binary for this platform found or built from sources/. The zip
+checks (`check_zip`) are those of an .ssp too (cosim.ssp); `check_archive` adds the FMU's modelDescription.xml.
 
 Archive limits (`ArchiveLimits`) guard against archive bombs: the zip directory's declared sizes are checked
 before anything is extracted, and Python's zipfile never inflates an entry past its declared size (a lying
@@ -19,13 +20,13 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Literal, Mapping, Sequence
 
 from fmpy import extract, platform, platform_tuple, sharedLibraryExtension
 from fmpy.build import build_platform_binary
 from fmpy.model_description import ModelDescription, ValidationError, read_model_description
 
-from cosim.errors import FMUFileError, FMUPlatformError, OptionError
+from cosim.errors import FMUFileError, FMUPlatformError, OptionError, SSPFileError
 from cosim.plants.description import check_references, check_semantics, lenient
 
 SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
@@ -33,6 +34,8 @@ READABLE_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZ
 RATIO_FLOOR = 1 << 20         # bytes: smaller entries are not held to max_ratio (their damage is bounded)
 LIMIT_ENV = {"size": "EMPC_COSIM_FMU_MAX_SIZE", "ratio": "EMPC_COSIM_FMU_MAX_RATIO",
              "entries": "EMPC_COSIM_FMU_MAX_ENTRIES"}
+ArchiveKind = Literal["FMU", "SSP"]
+ARCHIVE_ERRORS: dict[str, type[FMUFileError]] = {"FMU": FMUFileError, "SSP": SSPFileError}
 
 
 @dataclass(frozen=True)
@@ -69,86 +72,107 @@ class ArchiveLimits:
                     raise OptionError(f"{variable}={text!r} is not a number; it sets ArchiveLimits.{name}") from None
         return cls(**values)
 
-    def check(self, path: Path, infos: Sequence[zipfile.ZipInfo]) -> None:
-        """FMUFileError naming the entry (or the count) that exceeds a limit, and how to raise it."""
-        how = "; if the FMU is trusted, raise the limit with cosim --fmu-limit or $"
+    def check(self, path: Path, infos: Sequence[zipfile.ZipInfo], kind: ArchiveKind = "FMU") -> None:
+        """FMUFileError (SSPFileError for an SSP) naming the entry (or the count) that exceeds a limit, and how
+        to raise it."""
+        error, how = ARCHIVE_ERRORS[kind], f"; if the {kind} is trusted, raise the limit with cosim --fmu-limit or $"
         if len(infos) > self.max_entries:
-            raise FMUFileError(f"{path}: {len(infos)} archive entries, more than the limit of {self.max_entries}"
-                               f"{how}{LIMIT_ENV['entries']}; nothing extracted")
+            raise error(f"{path}: {len(infos)} archive entries, more than the limit of {self.max_entries}"
+                        f"{how}{LIMIT_ENV['entries']}; nothing extracted")
         total = 0
         for info in infos:
             if info.file_size > RATIO_FLOOR and info.file_size > self.max_ratio * max(info.compress_size, 1):
-                raise FMUFileError(f"{path}: entry {info.filename!r} unpacks {info.compress_size} bytes to "
-                                   f"{info.file_size} (ratio {info.file_size / max(info.compress_size, 1):.0f}, "
-                                   f"limit {self.max_ratio:g}): an archive bomb?{how}{LIMIT_ENV['ratio']}; "
-                                   f"nothing extracted")
+                raise error(f"{path}: entry {info.filename!r} unpacks {info.compress_size} bytes to "
+                            f"{info.file_size} (ratio {info.file_size / max(info.compress_size, 1):.0f}, "
+                            f"limit {self.max_ratio:g}): an archive bomb?{how}{LIMIT_ENV['ratio']}; "
+                            f"nothing extracted")
             total += info.file_size
             if total > self.max_size:
-                raise FMUFileError(f"{path}: the entries unpack to more than {self.max_size} bytes (the limit; "
-                                   f"reached at entry {info.filename!r}){how}{LIMIT_ENV['size']}; nothing "
-                                   f"extracted")
+                raise error(f"{path}: the entries unpack to more than {self.max_size} bytes (the limit; reached "
+                            f"at entry {info.filename!r}){how}{LIMIT_ENV['size']}; nothing extracted")
 
 
 def check_archive(path: Path, limits: ArchiveLimits | None = None) -> list[str]:
-    """Refuse a missing, unreadable or truncated file, a non-zip, any entry that could land outside the
-    extraction folder, or one beyond `limits` (default: ArchiveLimits.from_env()); return the entry names."""
-    if not path.exists():
-        raise FMUFileError(f"FMU file {str(path)!r} does not exist")
-    if path.is_dir():
-        raise FMUFileError(f"FMU {str(path)!r} is a directory; give the .fmu file itself (a zip archive), "
-                           f"not an extracted FMU folder")
-    if not path.is_file():
-        raise FMUFileError(f"FMU {str(path)!r} is not a regular file (an .fmu is a zip archive)")
-    if not os.access(path, os.R_OK):
-        raise FMUFileError(f"FMU file {str(path)!r} is not readable by this process (mode "
-                           f"{stat.filemode(path.stat().st_mode)}, owner uid {path.stat().st_uid}); it must be "
-                           f"readable, e.g. chmod u+r")
-    try:
-        with open(path, "rb") as f:
-            head = f.read(4)
-    except OSError as e:
-        raise FMUFileError(f"FMU file {str(path)!r} cannot be read: {e}") from e
-    if not zipfile.is_zipfile(path):
-        if head == b"PK\x03\x04":
-            raise FMUFileError(f"{str(path)!r} is truncated or corrupt: it starts like a zip archive but has no "
-                               f"central directory at its end ({path.stat().st_size} bytes); copy or build the FMU "
-                               f"again")
-        raise FMUFileError(f"{str(path)!r} is not an FMU: not a zip archive")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            infos = zf.infolist()
-    except (zipfile.BadZipFile, OSError) as e:
-        raise FMUFileError(f"{str(path)!r}: cannot read the zip archive: {e}") from e
-    for info in infos:
-        name = info.filename
-        parts = PurePosixPath(name).parts
-        if name.startswith("/") or "\\" in name or (len(name) > 1 and name[1] == ":"):
-            raise FMUFileError(f"{path}: unsafe entry {name!r} (absolute path or drive letter); nothing extracted")
-        if ".." in parts:
-            raise FMUFileError(f"{path}: unsafe entry {name!r} points outside the FMU folder; nothing extracted")
-        if stat.S_ISLNK(info.external_attr >> 16):
-            raise FMUFileError(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
-        if info.flag_bits & 0x1:
-            raise FMUFileError(f"{path}: entry {name!r} is encrypted; an FMU's entries are plain; nothing extracted")
-        if info.compress_type not in READABLE_COMPRESSION:
-            raise FMUFileError(f"{path}: entry {name!r} uses zip compression method {info.compress_type}, which "
-                               f"cannot be read (readable: stored, deflate, bzip2, lzma); nothing extracted")
-    (limits or ArchiveLimits.from_env()).check(path, infos)
-    names = [i.filename for i in infos]
+    """An FMU's archive: the zip checks of `check_zip`, and a modelDescription.xml at its top level; return the
+    entry names."""
+    names = check_zip(path, limits, "FMU")
     if "modelDescription.xml" not in names:
         raise FMUFileError(f"{path}: no modelDescription.xml at the top level of the archive")
     return names
 
 
-def extract_entries(path: Path, unzipdir: Path, include: Callable[[str], bool]) -> None:
-    """fmpy's extract, with a corrupt entry (bad CRC, broken deflate stream) an FMUFileError naming the file."""
+def check_zip(path: Path, limits: ArchiveLimits | None = None, kind: ArchiveKind = "FMU") -> list[str]:
+    """The checks every archive gets, an .fmu or an .ssp (`kind`, which the messages and the error class name):
+    refuse a missing, unreadable or truncated file, a non-zip, any entry that could land outside the extraction
+    folder, or one beyond `limits` (default: ArchiveLimits.from_env()); return the entry names."""
+    _check_file(path, kind)
+    error = ARCHIVE_ERRORS[kind]
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise error(f"{str(path)!r}: cannot read the zip archive: {e}") from e
+    for info in infos:
+        _check_entry(path, info, kind)
+    (limits or ArchiveLimits.from_env()).check(path, infos, kind)
+    return [i.filename for i in infos]
+
+
+def _check_file(path: Path, kind: ArchiveKind) -> None:
+    """The file exists, is a regular readable file and a whole zip archive."""
+    error, suffix = ARCHIVE_ERRORS[kind], f".{kind.lower()}"
+    if not path.exists():
+        raise error(f"{kind} file {str(path)!r} does not exist")
+    if path.is_dir():
+        raise error(f"{kind} {str(path)!r} is a directory; give the {suffix} file itself (a zip archive), "
+                    f"not an extracted {kind} folder")
+    if not path.is_file():
+        raise error(f"{kind} {str(path)!r} is not a regular file (an {suffix} is a zip archive)")
+    if not os.access(path, os.R_OK):
+        raise error(f"{kind} file {str(path)!r} is not readable by this process (mode "
+                    f"{stat.filemode(path.stat().st_mode)}, owner uid {path.stat().st_uid}); it must be "
+                    f"readable, e.g. chmod u+r")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise error(f"{kind} file {str(path)!r} cannot be read: {e}") from e
+    if not zipfile.is_zipfile(path):
+        if head == b"PK\x03\x04":
+            raise error(f"{str(path)!r} is truncated or corrupt: it starts like a zip archive but has no central "
+                        f"directory at its end ({path.stat().st_size} bytes); copy or build the {kind} again")
+        raise error(f"{str(path)!r} is not an {kind}: not a zip archive")
+
+
+def _check_entry(path: Path, info: zipfile.ZipInfo, kind: ArchiveKind) -> None:
+    """An entry that stays inside the extraction folder and can be read: no absolute path, '..', symbolic
+    link, encryption or unreadable compression."""
+    error, name = ARCHIVE_ERRORS[kind], info.filename
+    parts = PurePosixPath(name).parts
+    if name.startswith("/") or "\\" in name or (len(name) > 1 and name[1] == ":"):
+        raise error(f"{path}: unsafe entry {name!r} (absolute path or drive letter); nothing extracted")
+    if ".." in parts:
+        raise error(f"{path}: unsafe entry {name!r} points outside the {kind} folder; nothing extracted")
+    if stat.S_ISLNK(info.external_attr >> 16):
+        raise error(f"{path}: unsafe entry {name!r} is a symbolic link; nothing extracted")
+    if info.flag_bits & 0x1:
+        raise error(f"{path}: entry {name!r} is encrypted; an {kind}'s entries are plain; nothing extracted")
+    if info.compress_type not in READABLE_COMPRESSION:
+        raise error(f"{path}: entry {name!r} uses zip compression method {info.compress_type}, which cannot be "
+                    f"read (readable: stored, deflate, bzip2, lzma); nothing extracted")
+
+
+def extract_entries(path: Path, unzipdir: Path, include: Callable[[str], bool], kind: ArchiveKind = "FMU") -> None:
+    """fmpy's extract, with a corrupt entry (bad CRC, broken deflate stream) an FMUFileError (SSPFileError)
+    naming the file."""
+    error = ARCHIVE_ERRORS[kind]
     try:
         extract(path, unzipdir, include=include)
     except (zipfile.BadZipFile, zlib.error, EOFError) as e:
-        raise FMUFileError(f"{path}: the archive is corrupt, extracting {bad_entry(path, include) or 'it'} "
-                           f"failed: {e}; copy or build the FMU again") from e
+        raise error(f"{path}: the archive is corrupt, extracting {bad_entry(path, include) or 'it'} failed: {e}; "
+                    f"copy or build the {kind} again") from e
     except OSError as e:
-        raise FMUFileError(f"{path}: extracting to {unzipdir} failed: {e}") from e
+        raise error(f"{path}: extracting to {unzipdir} failed: {e}") from e
 
 
 def bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
