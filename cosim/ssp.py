@@ -107,7 +107,7 @@ def read_structure(path: str | os.PathLike, archive_limits: ArchiveLimits | None
 def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = None,
              plant_options: Mapping[str, Any] | None = None, **system_options: Any) -> System:
     """A System of FMUPlants from an .ssp or bare .ssd: parameter bindings as start values, connections as
-    declared; `system_options` go to System (algorithm, step_size, algebraic_loops, ...)."""
+    declared; `system_options` go to System.from_fmus (isolated, algorithm, step_size, algebraic_loops, ...)."""
     path = Path(path)
     structure = read_structure(path, archive_limits)
     work = WorkDir(prefix=f"ssp-{path.stem}-")
@@ -124,9 +124,15 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
                 raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
                                    f"{' from the archive' if folder is work.path else f' (no file {fmu})'}")
         _check_connectors(path, structure, fmus, archive_limits)
-        return System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
-                                plant_options={"archive_limits": archive_limits, **(plant_options or {})},
-                                **system_options)
+        system = System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
+                                  plant_options={"archive_limits": archive_limits, **(plant_options or {})},
+                                  **system_options)
+        try:
+            system.sha256  # each component digests its file now (and keeps it), before the file goes with `work`
+        except BaseException:
+            system.close()
+            raise
+        return system
     finally:
         work.remove()  # each FMUPlant has extracted what it needs into a folder of its own
 

@@ -1,26 +1,36 @@
-"""`cosim simulate`: an open-loop run of any FMU with held inputs (constant or from a file), written as a CSV."""
+"""`cosim simulate`: an open-loop run of an FMU, or of a system of FMUs (.ssp, .ssd), with held inputs (constant
+or from a file), written as a CSV (and, with --manifest, the run's manifest as JSON)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from cosim.cli.experiment import Experiment, declared_experiment, is_system, resolve
+from cosim.cli.models import nonfinite_steps, open_model
 from cosim.cli.options import EXIT_OK, count, fraction, name_values, positive
-from cosim.errors import CosimError, OptionError, SimulationError
+from cosim.errors import CosimError, OptionError, SimulationError, ValueRangeError
 
 MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-steps raises it
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The `simulate` subcommand and its options."""
-    p = sub.add_parser("simulate", help="open-loop run of an FMU with held inputs",
-                       description="Step an FMU from t=0 to --stop-time in steps of --step with inputs "
-                                   "held; write a CSV with time, every output and the applied inputs (u:NAME). "
-                                   "If the FMU asks to terminate, the run ends there (exit 0).")
-    p.add_argument("fmu", type=Path)
-    p.add_argument("--stop-time", type=positive, required=True, help="end time (model time unit)")
-    p.add_argument("--step", type=positive, required=True, help="communication step")
+    p = sub.add_parser("simulate", help="open-loop run of an FMU or a system of FMUs with held inputs",
+                       description="Step an FMU, or a system of FMUs (an .ssp archive or a bare .ssd), from t=0 "
+                                   "to --stop-time in steps of --step with inputs held; write a CSV with time, "
+                                   "every output and the applied inputs (u:NAME; a system's variables are "
+                                   "COMPONENT.VARIABLE). --stop-time, --step and --rtol not given are the "
+                                   "model's DefaultExperiment stopTime, stepSize and tolerance (an SSD declares "
+                                   "only stopTime); --rtol then defaults to 1e-8. If the FMU asks to terminate, "
+                                   "the run ends there (exit 0).")
+    p.add_argument("model", type=Path, metavar="MODEL", help="an .fmu, or a system of FMUs: .ssp or .ssd")
+    p.add_argument("--stop-time", type=positive, default=None,
+                   help="end time (model time unit; default: the DefaultExperiment's stopTime)")
+    p.add_argument("--step", type=positive, default=None,
+                   help="communication step (default: the DefaultExperiment's stepSize; a system's: --step-size)")
     p.add_argument("--input", type=name_values, action="append", default=[], metavar="NAME=VALUE",
                    help="hold input NAME at VALUE (repeatable; an array takes comma-separated values, row-major)")
     p.add_argument("--input-file", type=Path, default=None, metavar="F.csv",
@@ -29,74 +39,122 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=name_values, action="append", default=[], metavar="NAME=VALUE",
                    help="start value of a parameter or state (repeatable; an array takes comma-separated values)")
     p.add_argument("--interface", choices=["auto", "ModelExchange", "CoSimulation"], default="auto")
-    p.add_argument("--rtol", type=fraction, default=1e-8, help="CVode relative tolerance (ME), in (0, 1)")
+    p.add_argument("--rtol", type=fraction, default=None,
+                   help="relative tolerance of CVode (ME) and of a CS FMU, in (0, 1) (default: the "
+                        "DefaultExperiment's tolerance, else 1e-8)")
     p.add_argument("--out", type=Path, required=True, help="CSV file to write (its folder must exist)")
+    p.add_argument("--manifest", type=Path, default=None, metavar="F.json",
+                   help="also write the run's manifest: the model's sha256 (and each component's), the options "
+                        "and where each default came from, package versions, nonfinite_steps")
     p.add_argument("--max-steps", type=count(1), default=MAX_STEPS,
                    help=f"refuse runs of more communication steps (default {MAX_STEPS})")
     p.add_argument("--in-process", action="store_true",
                    help="step the FMU in this process (faster per step; a native crash of the FMU then ends "
                         "cosim itself) instead of a worker process")
+    p.add_argument("--no-validate", dest="validate", action="store_false",
+                   help="skip fmpy's validation of the model description (as FMPy's validate=False); the checks "
+                        "the numbers depend on still run")
+    p.add_argument("--allow-nonfinite", action="store_true",
+                   help="record non-finite outputs as missing values (nan) instead of ending the run; the "
+                        "manifest says so and counts the steps (nonfinite_steps)")
+    system = p.add_argument_group("systems of FMUs (.ssp, .ssd)")
+    system.add_argument("--algorithm", choices=["jacobi", "gauss-seidel", "strong"], default=None,
+                        help="master algorithm (default jacobi; strong: the Model Exchange components in one "
+                             "integrator)")
+    system.add_argument("--step-size", type=positive, default=None, metavar="H",
+                        help="the components' communication step within each --step (default: --step)")
+    system.add_argument("--algebraic-loops", choices=["refuse", "iterate"], default=None,
+                        help="a cycle of direct feedthrough is refused, naming it (default), or solved by "
+                             "fixed-point iteration")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Open-loop run of any FMU with held inputs (constant or from a file); writes a CSV of outputs and inputs.
+    """Open-loop run of an FMU or a system with held inputs (constant or from a file); writes a CSV of outputs
+    and inputs, and the manifest with --manifest.
 
-    The FMU runs in a worker process (IsolatedPlant) unless --in-process, so a native crash is an error here.
-    The FMU asking to terminate ends the run cleanly (exit 0, said on stderr); an FMU error is exit 1. Either
-    way the rows up to the last completed step are written.
+    The FMU (each component FMU) runs in a worker process (IsolatedPlant) unless --in-process, so a native crash
+    is an error here. The FMU asking to terminate ends the run cleanly (exit 0, said on stderr); an FMU error
+    is exit 1. Either way the rows up to the last completed step are written.
     """
     from cosim.paths import check_output_file
-    from cosim.results import write_outputs_csv
 
     out = check_output_file(args.out)
-    n_steps = _communication_steps(args.stop_time, args.step, args.max_steps)
-    if args.in_process:
-        from cosim.plants.fmu import FMUPlant as Plant
-    else:
-        from cosim.plants.isolated import IsolatedPlant as Plant
-    plant = Plant(args.fmu, interface=args.interface, rtol=args.rtol)
+    manifest = check_output_file(args.manifest, "--manifest") if args.manifest is not None else None
+    experiment = resolve(args, declared_experiment(args.model, args.validate))
+    n_steps = _communication_steps(experiment, args.max_steps)
+    plant, described = open_model(args, experiment)
+    record = {"command": "simulate", **described, "experiment": experiment.manifest()}
+    counted: dict[str, Any] = {}  # nonfinite_steps, with --allow-nonfinite
     try:
-        result = _run_open_loop(plant, args, n_steps)
+        result = _run_open_loop(plant, args, experiment.step, n_steps, record)
+        counted = _counted(plant, args)
     except CosimError as e:
         partial = getattr(e, "partial_result", None)
         if partial is None:
             raise
-        write_outputs_csv(partial, out)
+        with contextlib.suppress(CosimError):  # a worker that died cannot say any more
+            counted = _counted(plant, args)
+        _write(partial, out, manifest, {"status": "failed", "error": f"{type(e).__name__}: {e}", **counted})
         if isinstance(e, SimulationError):  # main prints it (exit 1), with what was kept, on one line
             raise SimulationError(f"{e}; the {len(partial.time)} rows up to t={partial.time[-1]:g} are in "
                                   f"{out}") from e
         raise
     finally:
         plant.close()
+    _write(result, out, manifest, counted)
+    _report(args, result, out, counted.get("nonfinite_steps"))
+    return EXIT_OK
+
+
+def _counted(plant: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """{"nonfinite_steps": ...} with --allow-nonfinite (an FMU's count, a system's per component), else {}."""
+    return {"nonfinite_steps": nonfinite_steps(plant)} if args.allow_nonfinite else {}
+
+
+def _write(result: Any, out: Path, manifest: Path | None, extra: dict[str, Any]) -> None:
+    """The CSV, and the manifest (the run's, with `extra`) when --manifest names a file."""
+    from cosim.results import package_versions, write_json_atomic, write_outputs_csv
     write_outputs_csv(result, out)
+    if manifest is not None:
+        write_json_atomic(manifest, {"status": "completed", **result.manifest, **extra, "csv": str(out),
+                                     "versions": package_versions()})
+
+
+def _report(args: argparse.Namespace, result: Any, out: Path, counts: int | dict[str, int] | None) -> None:
+    """What the run did, on one line each: a termination, non-finite outputs recorded, the rows written."""
     if result.manifest.get("status") == "terminated":
         print(f"cosim simulate: stopped at t={result.time[-1]:g}: {result.manifest['termination']}",
+              file=sys.stderr)
+    total = sum(counts.values()) if isinstance(counts, dict) else counts
+    if total:
+        print(f"cosim simulate: {total} step{'s' if total > 1 else ''} had non-finite outputs, recorded as nan "
+              f"(--allow-nonfinite)",
               file=sys.stderr)
     if not args.quiet:
         print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs and "
               f"{len(result.input_names)} inputs to {out}")
-    return EXIT_OK
 
 
-def _communication_steps(stop_time: float, step: float, max_steps: int) -> int:
-    """The number of steps from 0 to `stop_time`, refused when over `max_steps` or not a whole number."""
+def _communication_steps(experiment: Experiment, max_steps: int) -> int:
+    """The number of steps from 0 to the stop time, refused when over `max_steps` or not a whole number."""
+    stop_time, step = experiment.stop_time, experiment.step
     ratio = stop_time / step
     if not ratio <= max_steps + 0.5:
-        raise OptionError(f"--stop-time {stop_time:g} / --step {step:g} is {ratio:.3g} steps, more than "
-                          f"--max-steps {max_steps}; use a larger --step or raise --max-steps")
+        raise OptionError(f"{experiment.label('--stop-time')} / {experiment.label('--step')} is {ratio:.3g} steps, "
+                          f"more than --max-steps {max_steps}; use a larger --step or raise --max-steps")
     n_steps = round(ratio)
     if abs(n_steps * step - stop_time) > 1e-9 * stop_time:
-        raise OptionError(f"--stop-time {stop_time:g} is not a multiple of --step {step:g}")
+        raise OptionError(f"{experiment.label('--stop-time')} is not a multiple of {experiment.label('--step')}")
     return n_steps
 
 
-def _run_open_loop(plant: Any, args: argparse.Namespace, n_steps: int) -> Any:
+def _run_open_loop(plant: Any, args: argparse.Namespace, step: float, n_steps: int, manifest: dict[str, Any]) -> Any:
     """The master's loop over `plant` with the inputs of --input and --input-file held, from --start values."""
     import numpy as np
 
     from cosim.master import ConstantInput, run_closed_loop
-    constants = _element_values(plant, args.input)
+    constants = _element_values(plant, args.input, is_system(args.model))
     plant.set_inputs(constants)  # the plant's check names the causality of a wrong name
     if args.input_file is not None:
         from cosim.inputs import read_input_file
@@ -105,15 +163,23 @@ def _run_open_loop(plant: Any, args: argparse.Namespace, n_steps: int) -> Any:
         controller = ConstantInput(constants)
     # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does)
     first = dict(zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist()))
-    return run_closed_loop(plant, controller, sample_time=args.step, n_steps=n_steps,
-                           start_values={**first, **_element_values(plant, args.start)})
+    starts = _element_values(plant, args.start, is_system(args.model))
+    return run_closed_loop(plant, controller, sample_time=step, n_steps=n_steps, start_values={**first, **starts},
+                           manifest=manifest)
 
 
-def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]]) -> dict[str, float]:
-    """NAME=V1,V2,... options as {element: value}: an array's values go to its elements y[1], y[2], ..."""
+def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]], system: bool) -> dict[str, float]:
+    """NAME=V1,V2,... options as {element: value}: an FMU array's values go to its elements y[1], y[2], ...;
+    a system's variables (COMPONENT.VARIABLE) take one value each."""
     from cosim.plants.fmu import element_values
     out: dict[str, float] = {}
     for name, values in pairs:
+        if system:
+            if len(values) != 1:
+                raise ValueRangeError(f"{name!r}: a system's variables (COMPONENT.VARIABLE) take one value; got "
+                                      f"{len(values)}")
+            out[name] = values[0]
+            continue
         if name not in plant.variables:
             plant.set_inputs({name: values[0]})  # raises the plant's VariableError with suggestions
         out.update(element_values(plant.variables, name, values, plant.path.name))

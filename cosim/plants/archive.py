@@ -201,7 +201,8 @@ def read_description(path: Path, validate: bool = True) -> ModelDescription:
     except ValidationError as e:
         refused = lenient(path, e.problems)
         if refused:
-            raise FMUFileError(f"{path}: invalid modelDescription.xml: {'; '.join(refused)}") from e
+            raise FMUFileError(f"{path}: invalid modelDescription.xml: {'; '.join(refused)} (fmpy's validation; "
+                               f"validate=False, or cosim --no-validate, skips it)") from e
         md = read_model_description(path, validate=False)
     except Exception as e:  # lxml syntax errors and plain Exception land here
         detail = " ".join(str(e).split()) or type(e).__name__
