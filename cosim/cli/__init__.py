@@ -1,4 +1,5 @@
-"""The `cosim` command: build our FMUs, inspect and simulate any FMU, run scenarios and sweeps, plot results.
+"""The `cosim` command: build our FMUs, inspect and simulate any FMU or system of FMUs (SSP), run scenarios and
+sweeps, plot results.
 
 One module per verb (`build_fmus`, `info`, `simulate`, `run`, `sweep`, `plot`), each with its `add_parser` and
 its `run`; this module assembles them and turns errors into one line and an exit code.
@@ -37,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quiet", action="store_true",
                         help="print only results and errors; no progress bars (sets COSIM_QUIET=1)")
     parser.add_argument("--fmu-limit", type=fmu_limit, action="append", default=[], metavar="NAME=VALUE",
-                        help="raise an FMU archive limit checked before extraction (repeatable): size (bytes "
-                             "unpacked, default 2 GiB), ratio (per entry, default 200), entries (default 10000)")
+                        help="raise an archive limit (of an .fmu or .ssp) checked before extraction (repeatable): "
+                             "size (bytes unpacked, default 2 GiB), ratio (per entry, default 200), entries "
+                             "(default 10000)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for verb in VERBS:
         verb.add_parser(sub)

@@ -43,6 +43,17 @@ class Experiment:
             return f"{attribute} {value:g} (the DefaultExperiment; {option} overrides it)"
         return f"{option} {value:g}"
 
+    def n_steps(self, max_steps: int) -> int:
+        """The number of steps from 0 to stop_time, refused when over `max_steps` or not a whole number."""
+        ratio = self.stop_time / self.step
+        if not ratio <= max_steps + 0.5:
+            raise OptionError(f"{self.label('--stop-time')} / {self.label('--step')} is {ratio:.3g} steps, more "
+                              f"than --max-steps {max_steps}; use a larger --step or raise --max-steps")
+        n_steps = round(ratio)
+        if abs(n_steps * self.step - self.stop_time) > 1e-9 * self.stop_time:
+            raise OptionError(f"{self.label('--stop-time')} is not a multiple of {self.label('--step')}")
+        return n_steps
+
     def manifest(self) -> dict[str, Any]:
         """The settings and their origins, as the manifest records them."""
         return {"stop_time": self.stop_time, "step": self.step, "rtol": self.rtol,
@@ -84,7 +95,8 @@ def _fmu_experiment(path: Path, validate: bool) -> dict[str, Any]:
 
 
 def resolve(args: argparse.Namespace, declared: dict[str, float]) -> Experiment:
-    """The run's Experiment from the command line and the model's DefaultExperiment (module docstring)."""
+    """The run's Experiment from the command line and the model's DefaultExperiment (module docstring), checked:
+    a whole number of steps, at most --max-steps."""
     values, origin = {}, {}
     for option, (dest, attribute) in _DECLARED.items():
         given = getattr(args, dest)
@@ -100,11 +112,13 @@ def resolve(args: argparse.Namespace, declared: dict[str, float]) -> Experiment:
         else:
             raise OptionError(f"{option} is required: {args.model.name} declares no DefaultExperiment {attribute}"
                               f"{' (SSP 1.0 has none; --step-size also sets it)' if is_system(args.model) else ''}")
+    experiment = Experiment(values["stop_time"], values["step"], values["rtol"], origin)
+    experiment.n_steps(args.max_steps)
     start = declared.get("startTime", 0.0)
     if start != 0.0:
         warnings.warn(f"{args.model.name}: DefaultExperiment startTime={start:g} is not used; cosim simulate "
-                      f"runs from t=0 to {values['stop_time']:g}", ModelDescriptionWarning, stacklevel=2)
-    return Experiment(values["stop_time"], values["step"], values["rtol"], origin)
+                      f"runs from t=0 to {experiment.stop_time:g}", ModelDescriptionWarning, stacklevel=2)
+    return experiment
 
 
 def _checked(path: Path, option: str, attribute: str, value: float) -> float:

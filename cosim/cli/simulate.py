@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from cosim.cli.experiment import Experiment, declared_experiment, is_system, resolve
+from cosim.cli.experiment import declared_experiment, is_system, resolve
 from cosim.cli.models import nonfinite_steps, open_model
 from cosim.cli.options import EXIT_OK, count, fraction, name_values, positive
-from cosim.errors import CosimError, OptionError, SimulationError, ValueRangeError
+from cosim.errors import CosimError, SimulationError, ValueRangeError
 
 MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-steps raises it
 
@@ -24,8 +24,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "every output and the applied inputs (u:NAME; a system's variables are "
                                    "COMPONENT.VARIABLE). --stop-time, --step and --rtol not given are the "
                                    "model's DefaultExperiment stopTime, stepSize and tolerance (an SSD declares "
-                                   "only stopTime); --rtol then defaults to 1e-8. If the FMU asks to terminate, "
-                                   "the run ends there (exit 0).")
+                                   "only stopTime); --rtol then defaults to 1e-8. Runs start at t=0 (a "
+                                   "DefaultExperiment startTime is not used). If the FMU asks to terminate, the "
+                                   "run ends there (exit 0).")
     p.add_argument("model", type=Path, metavar="MODEL", help="an .fmu, or a system of FMUs: .ssp or .ssd")
     p.add_argument("--stop-time", type=positive, default=None,
                    help="end time (model time unit; default: the DefaultExperiment's stopTime)")
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_file(args.out)
     manifest = check_output_file(args.manifest, "--manifest") if args.manifest is not None else None
     experiment = resolve(args, declared_experiment(args.model, args.validate))
-    n_steps = _communication_steps(experiment, args.max_steps)
+    n_steps = experiment.n_steps(args.max_steps)
     plant, described = open_model(args, experiment)
     record = {"command": "simulate", **described, "experiment": experiment.manifest()}
     counted: dict[str, Any] = {}  # nonfinite_steps, with --allow-nonfinite
@@ -134,19 +135,6 @@ def _report(args: argparse.Namespace, result: Any, out: Path, counts: int | dict
     if not args.quiet:
         print(f"wrote {len(result.time)} rows x {len(result.output_names)} outputs and "
               f"{len(result.input_names)} inputs to {out}")
-
-
-def _communication_steps(experiment: Experiment, max_steps: int) -> int:
-    """The number of steps from 0 to the stop time, refused when over `max_steps` or not a whole number."""
-    stop_time, step = experiment.stop_time, experiment.step
-    ratio = stop_time / step
-    if not ratio <= max_steps + 0.5:
-        raise OptionError(f"{experiment.label('--stop-time')} / {experiment.label('--step')} is {ratio:.3g} steps, "
-                          f"more than --max-steps {max_steps}; use a larger --step or raise --max-steps")
-    n_steps = round(ratio)
-    if abs(n_steps * step - stop_time) > 1e-9 * stop_time:
-        raise OptionError(f"{experiment.label('--stop-time')} is not a multiple of {experiment.label('--step')}")
-    return n_steps
 
 
 def _run_open_loop(plant: Any, args: argparse.Namespace, step: float, n_steps: int, manifest: dict[str, Any]) -> Any:

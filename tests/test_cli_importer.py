@@ -1,0 +1,176 @@
+"""`cosim simulate` and `cosim info` on third-party FMUs as their exporters meant them (issue 32), run as a user
+runs them (a child process): --no-validate as FMPy's validate=False, --allow-nonfinite recording and counting
+non-finite outputs, and the FMU's DefaultExperiment as the defaults of --stop-time, --step and --rtol."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+from typing import Callable
+
+import fmpy
+import numpy as np
+import pytest
+
+from tests.fmu_factory import c_fmu, crash_cs_fmu
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cosim(*args: str | Path) -> subprocess.CompletedProcess:
+    """`python -m cosim ARGS` with this checkout first on the path."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "cosim", *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=env)
+
+
+def one_line(out: subprocess.CompletedProcess, code: int, *needles: str) -> None:
+    assert out.returncode == code, (out.returncode, out.stderr)
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr, out.stderr
+    for needle in needles:
+        assert needle in out.stderr, out.stderr
+
+
+def edited(src: Path, dst: Path, edit: Callable[[str], str]) -> Path:
+    """`src` copied to `dst` with its modelDescription.xml passed through `edit` (which must change it)."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            if info.filename == "modelDescription.xml":
+                new = edit(data.decode())
+                assert new != data.decode()
+                data = new.encode()
+            zout.writestr(info, data)
+    return dst
+
+
+def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+def column(path: Path, name: str) -> np.ndarray:
+    header, rows = read_csv(path)
+    return np.array([float(row[header.index(name)]) for row in rows])
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The factory FMUs these tests edit: timer (FMI 2 ME, x' = a * gain + u, a = +-1 toggled every 0.5), blowup (FMI 2 ME, x' = x^2 from
+    x(0) = 1) and faults (FMI 2 CS, y = 1 / (t - pole))."""
+    out = tmp_path_factory.mktemp("cli_importer")
+    return {"timer": c_fmu("timer", out), "blowup": c_fmu("blowup", out), "faults": crash_cs_fmu(out, "faults")}
+
+
+GAIN = '<ScalarVariable name="gain" valueReference="5" causality="input" variability="discrete"><Integer start="1"/>'
+
+
+def test_no_validate_runs_what_only_fmpy_validation_refuses(models: dict[str, Path], tmp_path: Path) -> None:
+    """An Integer input declared continuous: fmpy's validation refuses it (so do simulate and info, one line
+    naming the variable and --no-validate); with --no-validate both run it, the numbers FMPy's validate=False
+    gives (x' = a * gain + u: 2 up to t = 0.5, where a turns -1, then 0)."""
+    path = edited(models["timer"], tmp_path / "intcont.fmu", lambda xml: xml.replace(
+        GAIN, GAIN.replace('variability="discrete"', 'variability="continuous"')))
+    out = tmp_path / "x.csv"
+    refused = 'intcont.fmu: invalid modelDescription.xml: The variable "gain" (line 10) is of type Integer and ' \
+              'must have variability != "continuous". (fmpy\'s validation; validate=False, or cosim --no-validate, ' \
+              'skips it)'
+    one_line(cosim("simulate", path, "--stop-time", "1", "--step", "0.25", "--out", out), 2, refused)
+    one_line(cosim("info", path), 2, refused)
+    assert not out.exists()
+    done = cosim("--quiet", "simulate", path, "--stop-time", "1", "--step", "0.25", "--input", "u=1", "--rtol",
+                 "1e-10", "--no-validate", "--out", out)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    ref = fmpy.simulate_fmu(str(path), validate=False, stop_time=1.0, output_interval=0.25, relative_tolerance=1e-10,
+                            start_values={"u": 1.0}, record_events=False)
+    np.testing.assert_allclose(column(out, "x"), ref["x"], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(column(out, "x"), [0.0, 0.5, 1.0, 1.0, 1.0], rtol=1e-6, atol=1e-9)
+    listed = cosim("info", path, "--no-validate")
+    assert listed.returncode == 0 and listed.stderr == "", listed.stderr
+    assert any(line.split()[:4] == ["gain", "input", "continuous", "Integer"] for line in listed.stdout.splitlines())
+
+
+def test_no_validate_silences_the_enumeration_warning(models: dict[str, Path], tmp_path: Path) -> None:
+    """An Enumeration declared continuous runs with one warning naming the FMU and the variable; --no-validate
+    (fmpy's validation off) runs it without, to the same numbers."""
+    enum_type = ('<TypeDefinitions><SimpleType name="Gain"><Enumeration><Item name="off" value="0"/>'
+                 '<Item name="on" value="1"/><Item name="double" value="2"/></Enumeration></SimpleType>'
+                 '</TypeDefinitions>\n  <ModelVariables>')
+    path = edited(models["timer"], tmp_path / "enum.fmu", lambda xml: xml.replace(
+        GAIN, GAIN.replace('variability="discrete"><Integer start="1"/>',
+                           'variability="continuous"><Enumeration declaredType="Gain" start="2"/>')).replace(
+        "<ModelVariables>", enum_type, 1))
+    run = ("--quiet", "simulate", path, "--stop-time", "1", "--step", "0.5", "--input", "u=1")
+    warned = cosim(*run, "--out", tmp_path / "a.csv")
+    one_line(warned, 0, "cosim simulate: warning: enum.fmu: variable 'gain' is an Enumeration declared "
+                        "variability='continuous'")
+    quiet = cosim(*run, "--no-validate", "--out", tmp_path / "b.csv")
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    assert column(tmp_path / "b.csv", "x")[1] == pytest.approx(1.0, rel=1e-6)  # x' = a * gain + u = 1 + 1
+
+
+def test_allow_nonfinite_records_and_counts(models: dict[str, Path], tmp_path: Path) -> None:
+    """y = 1/(t - 1) is infinite at t = 1: by default the run stops there (exit 1, one line, the rows before it
+    kept); with --allow-nonfinite it goes on, that cell is nan, the others are FMPy's, stderr and the manifest
+    say so (allow_nonfinite true, nonfinite_steps 1)."""
+    path, out, manifest = models["faults"], tmp_path / "y.csv", tmp_path / "y.json"
+    run = ("simulate", path, "--stop-time", "2", "--step", "0.25", "--start", "pole=1", "--input", "u=1")
+    one_line(cosim(*run, "--out", out), 1, "faults.fmu: non-finite output(s) y=inf at t=1.0; the 4 rows up to "
+                                           "t=0.75 are in")
+    done = cosim("--quiet", *run, "--allow-nonfinite", "--out", out, "--manifest", manifest)
+    one_line(done, 0, "cosim simulate: 1 step had non-finite outputs, recorded as nan (--allow-nonfinite)")
+    y = column(out, "y")
+    ref = fmpy.simulate_fmu(str(path), start_values={"pole": 1.0, "u": 1.0}, stop_time=2.0, output_interval=0.25)
+    assert len(y) == 9 and np.isnan(y[4]) and np.isinf(ref["y"][4])
+    np.testing.assert_allclose(np.delete(y, 4), np.delete(ref["y"], 4), rtol=1e-12)
+    record = json.loads(manifest.read_text())
+    assert record["allow_nonfinite"] is True and record["nonfinite_steps"] == 1 and record["status"] == "completed"
+
+
+DEFAULT_EXPERIMENT = '  <DefaultExperiment startTime="{start}" stopTime="0.5" stepSize="0.05" tolerance="1e-4"/>\n'
+
+
+def test_default_experiment_gives_the_defaults(models: dict[str, Path], tmp_path: Path) -> None:
+    """stopTime 0.5, stepSize 0.05, tolerance 1e-4 (today's defaults: none, none, 1e-8) stand in for options not
+    given: 11 rows to t = 0.5, the same file as with the options spelled out, and CVode at rtol 1e-4 (x = 1/(1-t):
+    an error near 1e-3 at t = 0.5, against 1e-6 at --rtol 1e-8). The manifest says where each value came from."""
+    path = edited(models["blowup"], tmp_path / "de.fmu", lambda xml: xml.replace(
+        "  <ModelVariables>", DEFAULT_EXPERIMENT.format(start=0) + "  <ModelVariables>"))
+    implied, spelled, tight = tmp_path / "implied.csv", tmp_path / "spelled.csv", tmp_path / "tight.csv"
+    done = cosim("simulate", path, "--out", implied, "--manifest", tmp_path / "m.json")
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout == f"wrote 11 rows x 1 outputs and 0 inputs to {implied}\n"
+    for out, options in ((spelled, ("--stop-time", "0.5", "--step", "0.05", "--rtol", "1e-4")),
+                         (tight, ("--rtol", "1e-8"))):
+        assert cosim("--quiet", "simulate", path, *options, "--out", out).returncode == 0
+    assert implied.read_text() == spelled.read_text()
+    t = column(implied, "time")
+    np.testing.assert_allclose(t, np.arange(11) * 0.05, rtol=0, atol=1e-15)
+    loose_error = np.max(np.abs(column(implied, "x") - 1 / (1 - t)))
+    tight_error = np.max(np.abs(column(tight, "x") - 1 / (1 - t)))
+    assert 1e-4 < loose_error < 1e-2 and tight_error < 1e-5
+    record = json.loads((tmp_path / "m.json").read_text())
+    assert record["experiment"] == {"stop_time": 0.5, "step": 0.05, "rtol": 1e-4, "from": {
+        "stop-time": "DefaultExperiment", "step": "DefaultExperiment", "rtol": "DefaultExperiment"}}
+    assert record["rtol"] == 1e-4 and record["n_steps"] == 10
+
+
+def test_default_experiment_missing_or_unusable(models: dict[str, Path], tmp_path: Path) -> None:
+    """No DefaultExperiment: --stop-time and --step are required, as before, named. A startTime other than 0 is
+    a warning (runs start at t = 0); a stepSize that does not divide the stopTime is named as the FMU's."""
+    one_line(cosim("simulate", models["blowup"], "--step", "0.1", "--out", tmp_path / "x.csv"), 2,
+             "--stop-time is required: blowup.fmu declares no DefaultExperiment stopTime")
+    late = edited(models["blowup"], tmp_path / "late.fmu", lambda xml: xml.replace(
+        "  <ModelVariables>", DEFAULT_EXPERIMENT.format(start=0.1) + "  <ModelVariables>"))
+    done = cosim("--quiet", "simulate", late, "--out", tmp_path / "late.csv")
+    one_line(done, 0, "warning: late.fmu: DefaultExperiment startTime=0.1 is not used; cosim simulate runs from "
+                      "t=0 to 0.5")
+    assert column(tmp_path / "late.csv", "time")[0] == 0.0
+    one_line(cosim("simulate", late, "--step", "0.3", "--out", tmp_path / "x.csv"), 2,
+             "stopTime 0.5 (the DefaultExperiment; --stop-time overrides it) is not a multiple of --step 0.3")
