@@ -61,8 +61,8 @@ def column(path: Path, name: str) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The factory FMUs these tests edit: timer (FMI 2 ME, x' = a * gain + u, a = +-1 toggled every 0.5), blowup (FMI 2 ME, x' = x^2 from
-    x(0) = 1) and faults (FMI 2 CS, y = 1 / (t - pole))."""
+    """The factory FMUs these tests edit: timer (FMI 2 ME, x' = a * gain + u, a = +-1 toggled every 0.5), blowup
+    (FMI 2 ME, x' = x^2 from x(0) = 1) and faults (FMI 2 CS, y = 1 / (t - pole))."""
     out = tmp_path_factory.mktemp("cli_importer")
     return {"timer": c_fmu("timer", out), "blowup": c_fmu("blowup", out), "faults": crash_cs_fmu(out, "faults")}
 

@@ -25,23 +25,25 @@ def open_model(args: argparse.Namespace, experiment: Experiment) -> tuple[Any, d
         from cosim.plants.fmu import FMUPlant as Plant
     else:
         from cosim.plants.isolated import IsolatedPlant as Plant
-    return Plant(args.model, **options), {"model": str(args.model), **options}
+    return Plant(args.model, **options), {"model": str(args.model), "isolated": not args.in_process, **options}
 
 
 def _open_system(args: argparse.Namespace, options: dict[str, Any], step_size: float) -> tuple[Any, dict[str, Any]]:
-    """load_ssp with the system options (their defaults: jacobi, refuse) and the components' communication step."""
+    """load_ssp with the system options (their defaults: jacobi, refuse) and the components' communication step;
+    each component in a worker process unless --in-process or strong coupling (which integrates them here)."""
     from fmpy.util import sha256_checksum
 
     from cosim.ssp import load_ssp, read_structure
     algorithm, loops = args.algorithm or "jacobi", args.algebraic_loops or "refuse"
+    isolated = not args.in_process and algorithm != "strong"  # one integrator over in-process Model Exchange FMUs
     sources = read_structure(args.model).sources
     system = load_ssp(args.model, algorithm=algorithm, step_size=step_size, algebraic_loops=loops,
-                      isolated=not args.in_process, plant_options=options)
+                      isolated=isolated, plant_options=options)
     components = {name: {"source": sources[name], "sha256": plant.sha256} for name, plant in system.components.items()}
     return system, {"model": str(args.model), "ssp_sha256": sha256_checksum(args.model), "components": components,
                     "algorithm": system.algorithm, "step_size": system.step_size,
                     "algebraic_loops": system.algebraic_loops, "loop_tolerance": system.loop_tolerance,
-                    "loop_max_iterations": system.loop_max_iterations, **options}
+                    "loop_max_iterations": system.loop_max_iterations, "isolated": isolated, **options}
 
 
 def nonfinite_steps(plant: Any) -> int | dict[str, int]:

@@ -61,7 +61,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     system = p.add_argument_group("systems of FMUs (.ssp, .ssd)")
     system.add_argument("--algorithm", choices=["jacobi", "gauss-seidel", "strong"], default=None,
                         help="master algorithm (default jacobi; strong: the Model Exchange components in one "
-                             "integrator)")
+                             "integrator, in this process)")
     system.add_argument("--step-size", type=positive, default=None, metavar="H",
                         help="the components' communication step within each --step (default: --step)")
     system.add_argument("--algebraic-loops", choices=["refuse", "iterate"], default=None,
