@@ -117,12 +117,16 @@ def test_no_validate_silences_the_enumeration_warning(models: dict[str, Path], t
 
 def test_allow_nonfinite_records_and_counts(models: dict[str, Path], tmp_path: Path) -> None:
     """y = 1/(t - 1) is infinite at t = 1: by default the run stops there (exit 1, one line, the rows before it
-    kept); with --allow-nonfinite it goes on, that cell is nan, the others are FMPy's, stderr and the manifest
-    say so (allow_nonfinite true, nonfinite_steps 1)."""
+    kept, the manifest "failed" with the error); with --allow-nonfinite it goes on, that cell is nan, the others
+    are FMPy's, stderr and the manifest say so (allow_nonfinite true, nonfinite_steps 1)."""
     path, out, manifest = models["faults"], tmp_path / "y.csv", tmp_path / "y.json"
     run = ("simulate", path, "--stop-time", "2", "--step", "0.25", "--start", "pole=1", "--input", "u=1")
-    one_line(cosim(*run, "--out", out), 1, "faults.fmu: non-finite output(s) y=inf at t=1.0; the 4 rows up to "
-                                           "t=0.75 are in")
+    one_line(cosim(*run, "--out", out, "--manifest", manifest), 1, "faults.fmu: non-finite output(s) y=inf at "
+                                                                   "t=1.0; the 4 rows up to t=0.75 are in")
+    failed = json.loads(manifest.read_text())
+    assert failed["status"] == "failed" and "y=inf at t=1.0" in failed["error"] and failed["allow_nonfinite"] is False
+    assert len(read_csv(out)[1]) == 4 and "nonfinite_steps" not in failed
+    one_line(cosim(*run, "--out", out, "--manifest", out), 2, "is the --out file; give the manifest a name of its own")
     done = cosim("--quiet", *run, "--allow-nonfinite", "--out", out, "--manifest", manifest)
     one_line(done, 0, "cosim simulate: 1 step had non-finite outputs, recorded as nan (--allow-nonfinite)")
     y = column(out, "y")

@@ -36,7 +36,7 @@ class Experiment:
     origin: dict[str, str] = field(default_factory=dict)
 
     def label(self, option: str) -> str:
-        """'--step 0.1', or 'stepSize 0.1 (the DefaultExperiment)' when the value is the model's."""
+        """'--step 0.1', or 'stepSize 0.1 (the DefaultExperiment; --step overrides it)' when it is the model's."""
         dest, attribute = _DECLARED[option]
         value = getattr(self, dest)
         if self.origin[option] == "DefaultExperiment":

@@ -11,7 +11,7 @@ from typing import Any, Sequence
 from cosim.cli.experiment import declared_experiment, is_system, resolve
 from cosim.cli.models import nonfinite_steps, open_model
 from cosim.cli.options import EXIT_OK, count, fraction, name_values, positive
-from cosim.errors import CosimError, SimulationError, ValueRangeError
+from cosim.errors import CosimError, OptionError, SimulationError, ValueRangeError
 
 MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-steps raises it
 
@@ -82,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_output_file(args.out)
     manifest = check_output_file(args.manifest, "--manifest") if args.manifest is not None else None
+    if manifest is not None and manifest.resolve() == out.resolve():
+        raise OptionError(f"--manifest {str(manifest)!r} is the --out file; give the manifest a name of its own")
     experiment = resolve(args, declared_experiment(args.model, args.validate))
     n_steps = experiment.n_steps(args.max_steps)
     plant, described = open_model(args, experiment)
