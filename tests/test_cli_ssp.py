@@ -1,6 +1,7 @@
 """`cosim simulate` and `cosim info` on a system of FMUs (an .ssp), as a user runs them (a child process): the
 CSV columns COMPONENT.VARIABLE and numbers equal to the System run in this process, the algorithm options passed
-through, the manifest's digests and settings, and a bad SSP refused with one line (exit 2) before any run."""
+through (strong coupling against the analytic solution), the manifest's digests and settings, and a bad SSP
+refused with one line (exit 2) before any run."""
 from __future__ import annotations
 
 import csv
@@ -18,7 +19,8 @@ import pytest
 from cosim.master import ConstantInput, run_closed_loop
 from cosim.plants.system import Connection, System
 from cosim.ssp import SSD_ENTRY, describe, load_ssp, structure_of, write_ssp
-from tests.fmu_factory import cs_system_fmu
+from tests.fmu_factory import coupled_me_fmu, cs_system_fmu
+from tests.test_strong_coupling import P, X0, analytic, relative
 
 ROOT = Path(__file__).resolve().parents[1]
 CONNECTIONS = [Connection("osc.x", "fb.u", factor=2.0, offset=0.25), Connection("fb.y", "osc.u")]
@@ -121,15 +123,43 @@ def test_system_inputs_and_start_values(ssp: Path, tmp_path: Path) -> None:
     assert np.max(np.abs(table[:, 1:3] - free[:, 1:3])) > 1e-2   # the oscillator felt the held 0.3
 
 
-def test_strong_is_accepted_and_reaches_the_system(ssp: Path, tmp_path: Path) -> None:
-    """`--algorithm strong` is a valid choice passed to the System. Until the System implements it, its own
-    error (one line, exit 2) names the algorithm; argparse does not refuse it."""
-    done = cosim("simulate", ssp, "--step", "0.1", "--algorithm", "strong", "--out", tmp_path / "s.csv")
-    assert "invalid choice" not in done.stderr
-    if done.returncode == 2:
-        one_line(done, 2, "algorithm='strong'")
-    else:  # the System runs it: Model Exchange strong coupling of these CS components is its to refuse or run
-        assert done.returncode in (0, 1) and "Traceback" not in done.stderr, done.stderr
+@pytest.fixture(scope="module")
+def lags(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two Model Exchange `lag` FMUs wired as tests/test_strong_coupling.py wires them (b.x -> a.u, 0.5 a.y + 0.1
+    -> b.u), written as an SSP with its parameters and initial states as bindings."""
+    out = tmp_path_factory.mktemp("cli_lags")
+    lag = coupled_me_fmu("lag", out)
+    wires = [Connection("b.x", "a.u"), Connection("a.y", "b.u", factor=P["f"], offset=P["o"])]
+    bindings = {"a.x": X0[0], "b.x": X0[1], "a.k": P["k1"], "a.b": P["b1"], "a.d": P["d1"], "b.k": P["k2"],
+                "b.b": P["b2"], "b.d": P["d2"]}
+    with System.from_fmus({"a": lag, "b": lag}, wires) as s:
+        structure = structure_of(s, {"a": "resources/a.fmu", "b": "resources/b.fmu"}, name="lags",
+                                 parameters=bindings, start_time=0.0, stop_time=5.0)
+    return write_ssp(out / "lags.ssp", structure, {"a": lag, "b": lag})
+
+
+def test_strong_coupling_from_the_command_line(lags: Path, tmp_path: Path) -> None:
+    """`--algorithm strong`: the two lags' states in one CVODE (in this process, whatever --in-process says),
+    equal to the analytic solution within the integrator's tolerance (rtol 1e-8: measured 2.4e-7 relative, the
+    bound 1e-6 of tests/test_strong_coupling.py); Jacobi on the same 0.1 steps is off by 0.11."""
+    strong, jacobi = tmp_path / "strong.csv", tmp_path / "jacobi.csv"
+    done = cosim("--quiet", "simulate", lags, "--step", "0.1", "--algorithm", "strong", "--out", strong,
+                 "--manifest", tmp_path / "m.json")
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    header, table = read_csv(strong)
+    assert header == ["time", "a.x", "a.y", "b.x", "b.y"] and len(table) == 51
+    exact = analytic(P, table[:, 0])
+    assert relative(table[:, [1, 3]], exact) < 1e-6   # relative to |x| floored at 0.1: b.x crosses zero
+    record = json.loads((tmp_path / "m.json").read_text())
+    assert (record["algorithm"], record["isolated"]) == ("strong", False)
+    assert cosim("--quiet", "simulate", lags, "--step", "0.1", "--out", jacobi).returncode == 0
+    assert relative(read_csv(jacobi)[1][:, [1, 3]], exact) > 1e-3
+
+
+def test_strong_coupling_names_what_it_refuses(ssp: Path, tmp_path: Path) -> None:
+    """Co-Simulation components cannot share one integrator: the System's refusal, one line, exit 2."""
+    one_line(cosim("simulate", ssp, "--step", "0.1", "--algorithm", "strong", "--out", tmp_path / "s.csv"), 2,
+             "algorithm='strong' integrates in-process Model Exchange FMUPlants together; component 'osc'")
 
 
 def test_info_of_an_ssp_is_its_description(ssp: Path) -> None:
