@@ -9,8 +9,8 @@ from __future__ import annotations
 from fmus.errors import CosimError, FMUBuildError, OptionError, VariableError
 
 __all__ = ["CosimError", "FMUBuildError", "VariableError", "ValueRangeError", "FMUFileError", "SSPFileError",
-           "FMUPlatformError", "SimulationError", "TerminationRequested", "ControllerError", "OptionError",
-           "ResultFileError", "ModelDescriptionWarning"]
+           "FMUPlatformError", "SimulationError", "TerminationRequested", "Interrupted", "ControllerError",
+           "OptionError", "ResultFileError", "ModelDescriptionWarning"]
 
 
 class FMUFileError(CosimError):
@@ -46,6 +46,11 @@ class TerminationRequested(CosimError):
 
     def __reduce__(self) -> tuple:  # pickled with its time (an isolated plant sends it across processes)
         return type(self), (str(self), self.time)
+
+
+class Interrupted(SimulationError):
+    """The user stopped the run (Ctrl-C, SIGINT; cosim.interrupts): the finished rows are kept, the run's manifest
+    says "interrupted". An Exception, so that the master hands the completed steps on as its `partial_result`."""
 
 
 class ControllerError(CosimError):

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 from cosim.errors import TerminationRequested
+from cosim.interrupts import Checkpoints
 from cosim.record import RunTables
 from cosim.results import Result, ResultWriter
 
@@ -29,10 +30,12 @@ class Observer(Protocol):
 
 class ResultFiles:
     """The run folder (cosim.results.ResultWriter): a CSV row per sample as it completes, the last instant's
-    outputs at the end (unless a failure interrupted the run), then NPZ and manifest."""
+    outputs at the end (unless a failure interrupted the run), then NPZ and manifest. A Ctrl-C stops the run
+    at the end of the sample in progress (cosim.interrupts.Checkpoints), so that every row kept is whole."""
 
     def __init__(self, out_dir: str | Path, manifest: Mapping[str, Any]) -> None:
         self.writer = ResultWriter(out_dir, manifest)
+        self.interrupt = Checkpoints()
 
     def observe(self, k0: int, k1: int, tables: RunTables) -> None:
         """A CSV row per sample: time, outputs, u:NAME inputs, disturbance columns, diagnostics, timing."""
@@ -45,12 +48,14 @@ class ResultFiles:
                        **dict(zip(input_names, inputs[k].tolist())),
                        **{n: c[k] for n, c in zip(tables.disturbance_names, columns)},
                        **tables.diagnostics_at(k)})
+        self.interrupt.check()
 
     def finish(self, result: Result, error: BaseException | None) -> None:
         """The last instant's row, then NPZ and manifest moved into the run folder (ResultWriter.finish)."""
         if (error is None or isinstance(error, TerminationRequested)) and len(result.time) > len(result.inputs):
             self.writer.write_row({"time": float(result.time[-1]),
                                    **dict(zip(result.output_names, result.outputs[-1].tolist()))})
+        self.interrupt.release()
         self.writer.finish(result, error)
 
 

@@ -5,12 +5,17 @@ applied inputs into them, the run loop the controller's diagnostics and the timi
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from cosim.errors import ControllerError
+from cosim.errors import ControllerError, OptionError
 from cosim.results import Result
+
+# The tables may take at most this share of physical memory: the Result is copied from them at the end (twice
+# the tables), and the plant, the solver and the interpreter need the rest.
+MEMORY_SHARE = 0.25
 
 
 class RunTables:
@@ -21,6 +26,7 @@ class RunTables:
                  disturbances: Mapping[str, np.ndarray], timing_columns: Sequence[str], deadline: bool,
                  manifest: dict[str, Any]) -> None:
         self.output_names, self.input_names = tuple(output_names), tuple(input_names)
+        check_memory(n_steps, 1 + len(self.output_names), len(self.input_names) + len(timing_columns))
         self.disturbance_names = tuple(disturbances)
         self.disturbance_columns = list(disturbances.values())  # the manipulators' arrays, read at t_k
         self.time, self.outputs = np.empty(n_steps + 1), np.empty((n_steps + 1, len(self.output_names)))
@@ -79,6 +85,22 @@ class RunTables:
                       inputs=self.inputs[:done].copy(), disturbance_names=self.disturbance_names,
                       disturbances=disturbances, diagnostics=diagnostics,
                       predictions={key: np.stack(v) for key, v in self.predictions.items()}, manifest=self.manifest)
+
+
+def check_memory(n_steps: int, per_instant: int, per_step: int) -> None:
+    """Refuse, before allocating, tables of `per_instant` floats at t_0..t_K and `per_step` for k < K that would
+    take more than MEMORY_SHARE of physical memory (os.sysconf; unchecked where it is not known)."""
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not POSIX: no figure to check against
+        return
+    need = 8 * ((n_steps + 1) * per_instant + n_steps * per_step)
+    if physical > 0 and need > MEMORY_SHARE * physical:
+        raise OptionError(f"a run of {n_steps} steps needs {need / 2**30:.3g} GiB for its tables ({per_instant} "
+                          f"values per instant, {per_step} per step), more than the limit of "
+                          f"{MEMORY_SHARE * physical / 2**30:.3g} GiB ({MEMORY_SHARE:g} of this machine's "
+                          f"{physical / 2**30:.3g} GiB of memory: the result is copied from them at the end); run "
+                          f"fewer steps (a larger step, an earlier stop time) or split the run")
 
 
 def _column(values: np.ndarray) -> np.ndarray:

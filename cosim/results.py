@@ -1,7 +1,10 @@
 """Closed-loop results: named arrays, per-step controller diagnostics, and their files.
 
 `ResultWriter` streams a CSV row per sampling instant and keeps a JSON manifest current, so an
-interrupted run loses nothing already computed; NPZ and manifest are replaced atomically.
+interrupted run loses nothing already computed; NPZ and manifest are replaced atomically (cosim.paths.output_file:
+a symbolic link is followed, a FIFO or device written through). JSON is strict: NaN and infinities are written
+as null, and where they were is listed under "nonfinite" (cosim.records.json_safe). Every manifest maps each
+CSV column to its unit ("units"; "" where none is declared); CSV headers stay bare names, for other tools.
 """
 from __future__ import annotations
 
@@ -18,12 +21,14 @@ import zlib
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from cosim.csvsafe import neutralize, restore
-from cosim.errors import OptionError, TerminationRequested
+from cosim.errors import Interrupted, OptionError, TerminationRequested
+from cosim.paths import output_file
+from cosim.records import json_safe
 from cosim.textfile import read_text
 
 
@@ -66,12 +71,11 @@ class Result:
                   "output_names": np.array(self.output_names, dtype=str),
                   "input_names": np.array(self.input_names, dtype=str),
                   "disturbance_names": np.array(self.disturbance_names, dtype=str),
-                  "manifest": np.array(json.dumps(self.manifest, default=str))}
+                  "manifest": np.array(json_text(self.manifest))}
         arrays.update({f"diag:{k}": v for k, v in self.diagnostics.items()})
         arrays.update({f"pred:{k}": v for k, v in self.predictions.items()})
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
+        with output_file(path, "wb") as f:
+            np.savez_compressed(f, **arrays)
         return path
 
     @classmethod
@@ -201,35 +205,64 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def json_text(data: Mapping[str, Any]) -> str:
+    """`data` as strict JSON: NaN and infinities are not JSON, so they are null, listed under "nonfinite" (path ->
+    'nan', 'inf' or '-inf') to say why; what JSON has no type for (a Path) is its text."""
+    return json.dumps(json_safe(dict(data)), indent=2, default=str, allow_nan=False)
+
+
 def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
-    """Write JSON through a temporary file and os.replace, so readers never see half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=2, default=str))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write `data` as strict JSON (json_text) through a temporary file and os.replace (cosim.paths.output_file),
+    so readers never see half a file."""
+    with output_file(path, encoding="utf-8") as f:
+        f.write(json_text(data))
+
+
+TIMING_UNITS = {"online_latency": "s", "plant_time": "s", "background_time": "s", "background_budget": "s"}
+
+
+def column_units(columns: Sequence[str], units: Mapping[str, str]) -> dict[str, str]:
+    """`units` (by variable name, "time" the model's time unit) and the unit of every CSV column: u:/w:/d:/p:NAME
+    that of NAME, the wall-clock timing columns seconds, applied_delay model time, "" where none is declared."""
+    def unit(column: str) -> str:
+        if column in TIMING_UNITS:
+            return TIMING_UNITS[column]
+        name = "time" if column == "applied_delay" else column[2:] if column[:2] in PER_STEP_PREFIXES else column
+        return str(units.get(name) or "")
+    return {**units, **{column: unit(column) for column in columns}}
+
+
+def run_status(error: BaseException | None) -> dict[str, Any]:
+    """The manifest entries of a run's end: status "completed", "terminated" (the FMU ended it; `terminated_at`),
+    "interrupted" (Ctrl-C) or "failed", with the error."""
+    if error is None:
+        return {"status": "completed"}
+    if isinstance(error, TerminationRequested):
+        return {"status": "terminated", "terminated_at": error.time, "termination": str(error)}
+    interrupted = isinstance(error, (Interrupted, KeyboardInterrupt))
+    return {"status": "interrupted" if interrupted else "failed", "error": f"{type(error).__name__}: {error}"}
 
 
 class ResultWriter:
     """Streams a run into `out_dir`: result.csv (a row per step, flushed), manifest.json, result.npz.
 
     The manifest's `status` is "running" until `finish`, then "completed", "terminated" (the FMU asked to
-    end the run; with `terminated_at`) or "failed" with the error.
+    end the run; with `terminated_at`), "interrupted" (Ctrl-C: cosim.interrupts) or "failed" with the error.
     The run is written beside, in `out_dir/.partial-run/`, and its files replace those of a previous run in
     `out_dir` only at `finish` (the manifest last), so a killed rerun leaves the previous run whole and its own
-    rows in `.partial-run/`: never the two mixed.
+    rows in `.partial-run/`: never the two mixed. What the previous run's study wrote after its manifest (its
+    summary.json, figures: the files not older than that manifest) goes at `finish` too: nothing stale is left.
     """
 
     FILES = ("result.csv", "result.npz", "manifest.json")  # moved into out_dir in this order at finish
 
     def __init__(self, out_dir: str | Path, manifest: Mapping[str, Any]):
         from cosim.paths import check_output_dir
-        self.out_dir = check_output_dir(out_dir, "out_dir")
+        self.out_dir = Path(os.path.realpath(check_output_dir(out_dir, "out_dir")))  # a link: its folder
         self.partial = self.out_dir / ".partial-run"
         shutil.rmtree(self.partial, ignore_errors=True)  # what a killed run left: superseded by this one
         self.partial.mkdir(parents=True)
+        self.previous = _written_after_manifest(self.out_dir, self.FILES)
         self.manifest = dict(manifest, status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S"),
                              versions=package_versions())
         write_json_atomic(self.partial / "manifest.json", self.manifest)
@@ -246,43 +279,70 @@ class ResultWriter:
         self._file.flush()
 
     def finish(self, result: Result, error: BaseException | None = None) -> None:
-        """Close the CSV, write the NPZ, mark the manifest completed or failed, and move the run into out_dir."""
+        """Close the CSV, write the NPZ, mark the manifest's status (run_status), move the run into out_dir and
+        remove what the previous run left there."""
         self._file.close()
-        self.manifest.update(status="failed" if error else "completed",
-                             finished=time.strftime("%Y-%m-%dT%H:%M:%S"), steps_done=result.n_steps)
-        if isinstance(error, TerminationRequested):
-            self.manifest.update(status="terminated", terminated_at=error.time, termination=str(error))
-        elif error is not None:
-            self.manifest["error"] = f"{type(error).__name__}: {error}"
+        self.manifest.update(run_status(error), finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                             steps_done=result.n_steps,
+                             units=column_units(self._header or ["time", *result.output_names],
+                                                self.manifest.get("units") or {}))
         result.manifest = self.manifest
         result.to_npz(self.partial / "result.npz")
         write_json_atomic(self.partial / "manifest.json", self.manifest)
         for name in self.FILES:
             os.replace(self.partial / name, self.out_dir / name)
         self.partial.rmdir()
+        for stale in self.previous:
+            stale.unlink(missing_ok=True)
+
+
+def _written_after_manifest(folder: Path, own: Sequence[str]) -> list[Path]:
+    """The regular files of `folder` (not `own`) not older than its manifest.json: what the study of the previous
+    run wrote after it (summary.json, figures). [] without a manifest of a run (one with a "status")."""
+    manifest = folder / "manifest.json"
+    try:
+        if not manifest.is_file() or "status" not in json.loads(manifest.read_text(encoding="utf-8")):
+            return []
+        written = manifest.stat().st_mtime_ns
+        return [p for p in folder.iterdir() if p.name not in own and p.is_file() and not p.is_symlink()
+                and p.stat().st_mtime_ns >= written]
+    except (OSError, ValueError, TypeError):  # unreadable or not JSON: not a run's manifest, nothing to judge
+        return []
 
 
 def _fmt(v: Any) -> Any:
     return repr(float(v)) if isinstance(v, (float, np.floating)) else v
 
 
-def write_outputs_csv(result: Result, path: str | Path) -> Path:
-    """Write `time`, every output and then every applied input as `u:NAME` (the `cosim simulate` format).
+def write_outputs_csv(result: Result, path: str | Path, error: BaseException | None = None) -> Path:
+    """Write `time`, every output and then every applied input as `u:NAME` (the `cosim simulate` format), and
+    beside a regular file its manifest (`manifest_path`: status as run_status(error), units of every column).
 
     Row k holds the outputs at t_k and the inputs applied on [t_k, t_k+1); the last row has no inputs (empty).
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     n_inputs = len(result.input_names)
-    try:
-        with open(tmp, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow([neutralize(h) for h in ("time", *result.output_names, *(f"u:{n}" for n in result.input_names))])
-            for k, (t, row) in enumerate(zip(result.time.tolist(), result.outputs.tolist())):
-                applied = result.inputs[k].tolist() if k < len(result.inputs) else [""] * n_inputs
-                w.writerow([repr(t), *map(repr, row), *(repr(v) if v != "" else "" for v in applied)])
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # nothing stray left behind (a full disk, an interrupt)
-        raise
+    header = ["time", *result.output_names, *(f"u:{n}" for n in result.input_names)]
+    with output_file(path, newline="") as f:
+        w = csv.writer(f)
+        w.writerow([neutralize(h) for h in header])
+        for k, (t, row) in enumerate(zip(result.time.tolist(), result.outputs.tolist())):
+            applied = result.inputs[k].tolist() if k < len(result.inputs) else [""] * n_inputs
+            w.writerow([repr(t), *map(repr, row), *(repr(v) if v != "" else "" for v in applied)])
+    if Path(os.path.realpath(path)).is_file():  # not beside a FIFO or a device: there is no file to describe
+        status = run_status(error) if error is not None or "status" not in result.manifest else \
+            {"status": result.manifest["status"]}
+        if error is None and result.n_steps < result.manifest.get("n_steps", result.n_steps) and \
+                "status" not in result.manifest:
+            status = {"status": "incomplete"}  # a partial result whose error the caller did not give
+        write_json_atomic(manifest_path(path), {**result.manifest, **status, "csv": path.name,
+                                                "rows": len(result.time), "steps_done": result.n_steps,
+                                                "units": column_units(header, result.manifest.get("units") or {})})
     return path
+
+
+def manifest_path(csv_path: str | Path) -> Path:
+    """The manifest beside a result CSV: NAME.csv -> NAME.manifest.json."""
+    csv_path = Path(csv_path)
+    return csv_path.with_name((csv_path.name[:-4] if csv_path.name.endswith(".csv") else csv_path.name)
+                              + ".manifest.json")

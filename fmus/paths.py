@@ -1,8 +1,12 @@
 """Output paths checked before any work is done, so a bad one is a one-line OptionError naming the option and
-the path at the start of a run, not a failure after it. Relative paths are relative to the current folder."""
+the path at the start of a run, not a failure after it. Relative paths are relative to the current folder.
+
+What is never replaced: a symbolic link is followed to its target (as the shell's `>` does), a FIFO or a character
+device (`/dev/null`) is written through (cosim.paths.output_file); a block device or a socket is refused."""
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -29,7 +33,16 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> Path:
 def _output_file(out: Path, option: str) -> Path:
     if out.is_dir():
         raise OptionError(f"{option} {str(out)!r} is a directory; give the name of a file to write")
-    folder = out.parent
+    if out.exists() and not out.is_file():  # (through a link) a device, FIFO or socket: written through or refused
+        mode = out.stat().st_mode
+        if not (stat.S_ISFIFO(mode) or stat.S_ISCHR(mode)):
+            kind = "block device" if stat.S_ISBLK(mode) else "socket" if stat.S_ISSOCK(mode) else "special file"
+            raise OptionError(f"{option} {str(out)!r} is a {kind}; give a regular file, a FIFO or a character device "
+                              f"such as /dev/null")
+        if not os.access(out, os.W_OK):
+            raise OptionError(f"{option} {str(out)!r} exists and is not writable")
+        return out
+    folder = Path(os.path.realpath(out)).parent if out.is_symlink() else out.parent  # a link: its target's
     if not folder.is_dir():
         raise OptionError(f"{option} {str(out)!r}: its folder {str(folder)!r} does not exist"
                           f"{' (it is a file)' if folder.exists() else ''}; create it first")
@@ -43,7 +56,11 @@ def _output_file(out: Path, option: str) -> Path:
 
 def _output_dir(out: Path, option: str) -> Path:
     if out.exists() and not out.is_dir():
-        raise OptionError(f"{option} {str(out)!r} is a file; it must be a folder (created if missing)")
+        raise OptionError(f"{option} {str(out)!r} is a {'file' if out.is_file() else 'special file, not a folder'}; "
+                          f"it must be a folder (created if missing)")
+    if out.is_symlink() and not out.exists():  # a dangling link: its target may be an unmounted disk's folder
+        raise OptionError(f"{option} {str(out)!r} is a symbolic link to {os.readlink(out)!r}, which does not "
+                          f"exist; create that folder or give another folder")
     ancestor = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
     if not ancestor.is_dir():
         raise OptionError(f"{option} {str(out)!r}: {str(ancestor)!r} is a file, so the folder cannot be created")
