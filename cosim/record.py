@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from cosim.errors import ControllerError, OptionError
-from cosim.results import Result
+from cosim.results import Result, column_units
 
 # The tables may take at most this share of physical memory: the Result is copied from them at the end (twice
 # the tables), and the plant, the solver and the interpreter need the rest.
@@ -20,7 +20,8 @@ MEMORY_SHARE = 0.25
 
 class RunTables:
     """`time`/`outputs` rows t_0..t_K (`measured` filled) and `inputs` (applied), disturbance columns, diagnostics
-    and the timing columns for k = 0..K-1 (`done` filled)."""
+    and the timing columns for k = 0..K-1 (`done` filled). The manifest's "units" gets every column's unit
+    (cosim.results.column_units; the diagnostics' are added by the run folder's writer, which sees them)."""
 
     def __init__(self, n_steps: int, output_names: Sequence[str], input_names: Sequence[str],
                  disturbances: Mapping[str, np.ndarray], timing_columns: Sequence[str], deadline: bool,
@@ -36,6 +37,9 @@ class RunTables:
         self.diagnostics: dict[str, np.ndarray] = {}
         self.predictions: dict[str, list] = {}
         self.manifest = manifest
+        manifest["units"] = column_units(("time", *self.output_names, *(f"u:{n}" for n in self.input_names),
+                                          *self.disturbance_names, *timing_columns), manifest.get("units") or {},
+                                         self.output_names)
         self.n_steps, self.measured, self.done = n_steps, 0, 0
 
     def step_names(self) -> tuple[str, ...]:

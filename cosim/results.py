@@ -103,14 +103,18 @@ class Result:
                        diagnostics={k[5:]: z[k] for k in z.files if k.startswith("diag:")},
                        predictions={k[5:]: z[k] for k in z.files if k.startswith("pred:")})
         k = len(result.time)
+        # a run that ended early (failed, interrupted) may have an input for each instant it has
+        steps = len(result.inputs) if result.manifest.get("status") in ENDED_EARLY and len(result.inputs) == k \
+            else k - 1
         for name, array, names, rows in (("outputs", result.outputs, result.output_names, k),
-                                         ("inputs", result.inputs, result.input_names, k - 1)):
+                                         ("inputs", result.inputs, result.input_names, steps)):
             if array.ndim != 2 or array.shape != (rows, len(names)):
                 raise ValueError(f"{name} has shape {array.shape}, not ({rows}, {len(names)}) for {k} times "
                                  f"and {len(names)} names")
         return result
 
 
+ENDED_EARLY = ("failed", "interrupted")  # manifest statuses of runs with no measurement after their last input
 PER_STEP_PREFIXES = {"u:": "inputs", "w:": "disturbances", "d:": "disturbances", "p:": "disturbances"}
 
 
@@ -221,14 +225,18 @@ def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
 TIMING_UNITS = {"online_latency": "s", "plant_time": "s", "background_time": "s", "background_budget": "s"}
 
 
-def column_units(columns: Sequence[str], units: Mapping[str, str]) -> dict[str, str]:
-    """`units` (by variable name, "time" the model's time unit) and the unit of every CSV column: u:/w:/d:/p:NAME
-    that of NAME, the wall-clock timing columns seconds, applied_delay model time, "" where none is declared."""
+def column_units(columns: Sequence[str], units: Mapping[str, str], outputs: Sequence[str]) -> dict[str, str]:
+    """`units` (by variable name, "time" the model's time unit) and the unit of every CSV column, which wins where
+    a name is both (a controller's diagnostic "V" is not the plant's parameter V): time and the `outputs` their
+    own, u:/w:/d:/p:NAME that of NAME, the wall-clock timing columns seconds, applied_delay model time, the other
+    columns (diagnostics) "" (none declared)."""
+    plant = {"time", *outputs}
+
     def unit(column: str) -> str:
         if column in TIMING_UNITS:
             return TIMING_UNITS[column]
         name = "time" if column == "applied_delay" else column[2:] if column[:2] in PER_STEP_PREFIXES else column
-        return str(units.get(name) or "")
+        return str(units.get(name) or "") if name in plant or name != column else ""
     return {**units, **{column: unit(column) for column in columns}}
 
 
@@ -285,7 +293,7 @@ class ResultWriter:
         self.manifest.update(run_status(error), finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
                              steps_done=result.n_steps,
                              units=column_units(self._header or ["time", *result.output_names],
-                                                self.manifest.get("units") or {}))
+                                                self.manifest.get("units") or {}, result.output_names))
         result.manifest = self.manifest
         result.to_npz(self.partial / "result.npz")
         write_json_atomic(self.partial / "manifest.json", self.manifest)
@@ -314,35 +322,18 @@ def _fmt(v: Any) -> Any:
     return repr(float(v)) if isinstance(v, (float, np.floating)) else v
 
 
-def write_outputs_csv(result: Result, path: str | Path, error: BaseException | None = None) -> Path:
-    """Write `time`, every output and then every applied input as `u:NAME` (the `cosim simulate` format), and
-    beside a regular file its manifest (`manifest_path`: status as run_status(error), units of every column).
+def write_outputs_csv(result: Result, path: str | Path) -> Path:
+    """Write `time`, every output and then every applied input as `u:NAME` (the `cosim simulate` format), through
+    cosim.paths.output_file (a regular file replaced atomically, a link followed, a FIFO or device written to).
 
     Row k holds the outputs at t_k and the inputs applied on [t_k, t_k+1); the last row has no inputs (empty).
     """
     path = Path(path)
     n_inputs = len(result.input_names)
-    header = ["time", *result.output_names, *(f"u:{n}" for n in result.input_names)]
     with output_file(path, newline="") as f:
         w = csv.writer(f)
-        w.writerow([neutralize(h) for h in header])
+        w.writerow([neutralize(h) for h in ("time", *result.output_names, *(f"u:{n}" for n in result.input_names))])
         for k, (t, row) in enumerate(zip(result.time.tolist(), result.outputs.tolist())):
             applied = result.inputs[k].tolist() if k < len(result.inputs) else [""] * n_inputs
             w.writerow([repr(t), *map(repr, row), *(repr(v) if v != "" else "" for v in applied)])
-    if Path(os.path.realpath(path)).is_file():  # not beside a FIFO or a device: there is no file to describe
-        status = run_status(error) if error is not None or "status" not in result.manifest else \
-            {"status": result.manifest["status"]}
-        if error is None and result.n_steps < result.manifest.get("n_steps", result.n_steps) and \
-                "status" not in result.manifest:
-            status = {"status": "incomplete"}  # a partial result whose error the caller did not give
-        write_json_atomic(manifest_path(path), {**result.manifest, **status, "csv": path.name,
-                                                "rows": len(result.time), "steps_done": result.n_steps,
-                                                "units": column_units(header, result.manifest.get("units") or {})})
     return path
-
-
-def manifest_path(csv_path: str | Path) -> Path:
-    """The manifest beside a result CSV: NAME.csv -> NAME.manifest.json."""
-    csv_path = Path(csv_path)
-    return csv_path.with_name((csv_path.name[:-4] if csv_path.name.endswith(".csv") else csv_path.name)
-                              + ".manifest.json")
