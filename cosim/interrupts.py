@@ -36,7 +36,8 @@ def _handler(signum: int, frame: Any) -> None:
 
 @contextlib.contextmanager
 def stop_on_interrupt() -> Iterator[None]:
-    """SIGINT raises Interrupted inside the block (main thread only; a worker process of a sweep keeps its own)."""
+    """SIGINT raises Interrupted inside the block (main thread only; a worker process of a sweep keeps its own);
+    the previous handler is restored when the block ends normally, SIGINT ignored when it ends by an error."""
     if not _main_thread():
         yield
         return
@@ -44,8 +45,12 @@ def stop_on_interrupt() -> Iterator[None]:
     _State.pending = False
     try:
         yield
-    finally:
+    except BaseException:  # the command ends with its error: more presses must not cut its report short
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise
+    else:
         signal.signal(signal.SIGINT, previous)
+    finally:
         _State.pending = False
 
 
