@@ -61,7 +61,8 @@ def rows(path: Path) -> list[list[str]]:
 
 def test_out_at_dev_null_is_written_through(cstr_fmu: Path, tmp_path: Path) -> None:
     """`--out /dev/null` discards the CSV, as a user means it; the device stays a device."""
-    out = cosim("--quiet", "simulate", cstr_fmu, *STEP, "--out", "/dev/null", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    out = cosim("--quiet", "simulate", cstr_fmu, *STEP, "--out", "/dev/null", tmp=tmp_path / "tmp",
+                cwd=tmp_path / "cwd")
     assert out.returncode == 0 and out.stderr == "", out.stderr
     assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
     assert list((tmp_path / "tmp").iterdir()) == [] and list((tmp_path / "cwd").iterdir()) == []
