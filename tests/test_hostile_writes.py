@@ -200,8 +200,11 @@ def test_ctrl_c_during_simulate_keeps_every_finished_row(cstr_fmu: Path, tmp_pat
 def test_ctrl_c_during_a_closed_loop_then_a_rerun(tmp_path: Path) -> None:
     """A finished run, then a rerun into the same folder stopped by one Ctrl-C: exit 1, one line, no traceback;
     the folder holds the rerun alone: every finished step in result.csv and result.npz, the manifest "interrupted",
-    the previous run's summary.json and figure gone (they describe another run); nothing beside."""
+    the previous run's summary.json and figure gone (they describe another run), a file older than that run
+    kept; nothing beside."""
     folder, tmp = tmp_path / "D", tmp_path / "tmp"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("the user's, older than any run: kept")
     first = cosim("--quiet", "run", "cstr_closed_loop", "--steps", "3", "--N", "20", "--out", folder, tmp=tmp,
                   cwd=tmp_path / "cwd")
     assert first.returncode == 0, first.stderr
@@ -212,7 +215,7 @@ def test_ctrl_c_during_a_closed_loop_then_a_rerun(tmp_path: Path) -> None:
                                        lambda: partial.is_file() and partial.read_text().count("\n") >= 4)
     assert code == 1 and seconds < 30
     one_line(stderr, "cosim run: error: interrupted by SIGINT (Ctrl-C); the finished rows are kept")
-    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "result.csv", "result.npz"]
+    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "notes.txt", "result.csv", "result.npz"]
     manifest = strict_json((folder / "manifest.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["n_steps"] == 50
     done = manifest["steps_done"]
