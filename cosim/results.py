@@ -259,7 +259,7 @@ class ResultWriter:
     The run is written beside, in `out_dir/.partial-run/`, and its files replace those of a previous run in
     `out_dir` only at `finish` (the manifest last), so a killed rerun leaves the previous run whole and its own
     rows in `.partial-run/`: never the two mixed. What the previous run's study wrote after its manifest (its
-    summary.json, figures: the files not older than that manifest) goes at `finish` too: nothing stale is left.
+    summary.json and figures not older than that manifest: DERIVED) goes at `finish` too: nothing stale is left.
     """
 
     FILES = ("result.csv", "result.npz", "manifest.json")  # moved into out_dir in this order at finish
@@ -270,7 +270,7 @@ class ResultWriter:
         self.partial = self.out_dir / ".partial-run"
         shutil.rmtree(self.partial, ignore_errors=True)  # what a killed run left: superseded by this one
         self.partial.mkdir(parents=True)
-        self.previous = _written_after_manifest(self.out_dir, self.FILES)
+        self.previous = _written_after_manifest(self.out_dir)
         self.manifest = dict(manifest, status="running", started=time.strftime("%Y-%m-%dT%H:%M:%S"),
                              versions=package_versions())
         write_json_atomic(self.partial / "manifest.json", self.manifest)
@@ -304,16 +304,20 @@ class ResultWriter:
             stale.unlink(missing_ok=True)
 
 
-def _written_after_manifest(folder: Path, own: Sequence[str]) -> list[Path]:
-    """The regular files of `folder` (not `own`) not older than its manifest.json: what the study of the previous
-    run wrote after it (summary.json, figures). [] without a manifest of a run (one with a "status")."""
+DERIVED = ("summary.json", "*.png", "*.pdf", "*.svg")  # what a study writes beside its run: summary, figures
+
+
+def _written_after_manifest(folder: Path) -> list[Path]:
+    """The files of `folder` named as a study's DERIVED files and not older than its manifest.json: what the study
+    of the previous run wrote after it. [] without a manifest of a run (one with a "status"). Files of other names
+    (a user's) are never judged."""
     manifest = folder / "manifest.json"
     try:
         if not manifest.is_file() or "status" not in json.loads(manifest.read_text(encoding="utf-8")):
             return []
         written = manifest.stat().st_mtime_ns
-        return [p for p in folder.iterdir() if p.name not in own and p.is_file() and not p.is_symlink()
-                and p.stat().st_mtime_ns >= written]
+        return [p for pattern in DERIVED for p in folder.glob(pattern)
+                if p.is_file() and not p.is_symlink() and p.stat().st_mtime_ns >= written]
     except (OSError, ValueError, TypeError):  # unreadable or not JSON: not a run's manifest, nothing to judge
         return []
 

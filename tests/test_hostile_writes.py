@@ -200,8 +200,8 @@ def test_ctrl_c_during_simulate_keeps_every_finished_row(cstr_fmu: Path, tmp_pat
 def test_ctrl_c_during_a_closed_loop_then_a_rerun(tmp_path: Path) -> None:
     """A finished run, then a rerun into the same folder stopped by one Ctrl-C: exit 1, one line, no traceback;
     the folder holds the rerun alone: every finished step in result.csv and result.npz, the manifest "interrupted",
-    the previous run's summary.json and figure gone (they describe another run), a file older than that run
-    kept; nothing beside."""
+    the previous run's summary.json and figure gone (they describe another run), the user's files kept (other
+    names are never judged); nothing beside."""
     folder, tmp = tmp_path / "D", tmp_path / "tmp"
     folder.mkdir()
     (folder / "notes.txt").write_text("the user's, older than any run: kept")
@@ -209,13 +209,15 @@ def test_ctrl_c_during_a_closed_loop_then_a_rerun(tmp_path: Path) -> None:
                   cwd=tmp_path / "cwd")
     assert first.returncode == 0, first.stderr
     assert {"summary.json", "closed_loop.png"} <= {p.name for p in folder.iterdir()}
+    (folder / "analysis.py").write_text("# the user's, written after the first run: never judged, kept")
     partial = folder / ".partial-run" / "result.csv"
     code, stderr, seconds = _interrupt(["--quiet", "run", "cstr_closed_loop", "--steps", "50", "--out", folder],
                                        tmp, tmp_path / "cwd",
                                        lambda: partial.is_file() and partial.read_text().count("\n") >= 4)
     assert code == 1 and seconds < 30
     one_line(stderr, "cosim run: error: interrupted by SIGINT (Ctrl-C); the finished rows are kept")
-    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "notes.txt", "result.csv", "result.npz"]
+    assert sorted(p.name for p in folder.iterdir()) == ["analysis.py", "manifest.json", "notes.txt", "result.csv",
+                                                        "result.npz"]
     manifest = strict_json((folder / "manifest.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["n_steps"] == 50
     done = manifest["steps_done"]
