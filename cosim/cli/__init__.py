@@ -3,8 +3,9 @@ sweeps, plot results.
 
 One module per verb (`build_fmus`, `info`, `simulate`, `run`, `sweep`, `plot`), each with its `add_parser` and
 its `run`; this module assembles them and turns errors into one line and an exit code.
-Exit codes: 0 the job finished; 1 it ran but something failed (a sweep case, an internal error);
-2 bad input (a one-line message naming the culprit; `--debug` shows the traceback).
+Exit codes: 0 the job finished; 1 it ran but something failed (a sweep case, an internal error) or was stopped
+by Ctrl-C (the finished rows kept: cosim.interrupts; 1 as for `cosim sweep` stopped by a signal); 2 bad input
+(a one-line message naming the culprit; `--debug` shows the traceback).
 """
 from __future__ import annotations
 
@@ -59,9 +60,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = [a for a in argv[:end] if a != "--debug"] + argv[end:]
     args = build_parser().parse_args(argv)
     args.debug = args.debug or debug
+    from cosim.interrupts import stop_on_interrupt
     from cosim.progress import quiet_env
     try:
-        with quiet_env(args.quiet), _environment(dict(args.fmu_limit)), warnings.catch_warnings():
+        with stop_on_interrupt(), quiet_env(args.quiet), _environment(dict(args.fmu_limit)), \
+                warnings.catch_warnings():
             warnings.showwarning = _one_line_warning(args.command)  # scenarios and workers see the environment
             code = args.func(args)
             sys.stdout.flush()  # a closed pipe shows here, not at exit
@@ -69,7 +72,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to say to a closed pipe
         return EXIT_FAILED
-    except CosimError as e:  # bad input, or (SimulationError) a run that failed: the FMU, not the user
+    except KeyboardInterrupt:  # Ctrl-C just outside the handler's block (cosim.interrupts): nothing ran to keep
+        print(f"cosim {args.command}: error: interrupted by SIGINT (Ctrl-C)", file=sys.stderr)
+        return EXIT_FAILED
+    except CosimError as e:  # bad input, or (SimulationError) a run that failed (Ctrl-C: Interrupted)
         if args.debug:
             raise
         print(f"cosim {args.command}: error: {_one_line(e)}", file=sys.stderr)
