@@ -302,3 +302,14 @@ def test_closed_loop_manifest_has_the_unit_of_every_column(tmp_path: Path) -> No
     assert (units["cA"], units["cB"], units["u:q"], units["q"]) == ("mol/L", "mol/L", "L/min", "L/min")
     assert (units["online_latency"], units["plant_time"], units["V"]) == ("s", "s", "")
     assert "cA" in header and not any("[" in h or "mol" in h for h in header)
+
+
+def test_simulate_manifest_has_the_unit_of_every_column(cstr_fmu: Path, tmp_path: Path) -> None:
+    """`cosim simulate --manifest`: every CSV column (time, outputs, u:NAME) has its unit; the header is bare."""
+    out = cosim("--quiet", "simulate", cstr_fmu, *STEP, "--input", "q=10", "--out", tmp_path / "r.csv",
+                "--manifest", tmp_path / "r.json", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    header = rows(tmp_path / "r.csv")[0]
+    assert header == ["time", "cA", "cB", "u:q"]
+    units = strict_json((tmp_path / "r.json").read_text())["units"]
+    assert {h: units[h] for h in header} == {"time": "", "cA": "mol/L", "cB": "mol/L", "u:q": "L/min"}
