@@ -1,10 +1,11 @@
 """One Ctrl-C stops a run cleanly: SIGINT becomes `Interrupted` (cosim.errors), raised at once, or at the end
-of the sample in progress while a run folder is being written (a checkpoint, `ResultFiles`). Once raised,
-further presses are ignored, so that writing what was done is never cut short.
+of the sample in progress while a run folder is being written (a checkpoint, `ResultFiles`); a second press
+while the first waits for its checkpoint raises at once, anywhere (a sample that never ends). Once Interrupted
+is raised, further presses are ignored, so that writing what was done is never cut short.
 
 Why the checkpoint: CasADi's solvers catch an exception raised inside a solve and report a failed solve, so
 the run would go on (hence the two or three presses) and the row would hold a fallback input; deferred to the end
-of the sample, the solve finishes and every kept row is a true one. A second press raises at once, anywhere.
+of the sample, the solve finishes and every kept row is a true one.
 """
 from __future__ import annotations
 
