@@ -313,3 +313,24 @@ def test_simulate_manifest_has_the_unit_of_every_column(cstr_fmu: Path, tmp_path
     assert header == ["time", "cA", "cB", "u:q"]
     units = strict_json((tmp_path / "r.json").read_text())["units"]
     assert {h: units[h] for h in header} == {"time": "", "cA": "mol/L", "cB": "mol/L", "u:q": "L/min"}
+
+
+def test_column_units_by_what_the_column_is() -> None:
+    """A diagnostic named like a plant parameter (the MPC's V, the reactor's V) has no unit; prefixed columns take
+    their variable's; timing columns are seconds or model time."""
+    from cosim.results import column_units
+    units = column_units(["time", "cA", "u:q", "w:cA", "V", "online_latency", "applied_delay"],
+                         {"time": "min", "cA": "mol/L", "q": "L/min", "V": "L"}, ["cA"])
+    assert units == {"time": "min", "cA": "mol/L", "q": "L/min", "V": "", "u:q": "L/min", "w:cA": "mol/L",
+                     "online_latency": "s", "applied_delay": "min"}
+
+
+def test_output_file_leaves_nothing_on_an_error(tmp_path: Path) -> None:
+    """A write cut short (here by an error in the block) leaves the previous file whole and no temporary file."""
+    from cosim.paths import output_file
+    path = tmp_path / "r.csv"
+    path.write_text("previous\n")
+    with pytest.raises(RuntimeError), output_file(path) as f:
+        f.write("half")
+        raise RuntimeError("disk full")
+    assert path.read_text() == "previous\n" and [p.name for p in tmp_path.iterdir()] == ["r.csv"]
