@@ -29,8 +29,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ("cosim/master.py", "cosim/plants/fmu.py", "controllers/ocp.py", "controllers/formulations.py",
-           "controllers/mpc.py", "fmus/cstr.py", "fmus/distillation.py")
+MODULES = ("cosim/master.py", "cosim/execution.py", "cosim/algorithms.py", "cosim/timing.py", "cosim/manipulators.py",
+           "cosim/plants/fmu.py", "cosim/plants/steppers.py", "cosim/plants/catalogue.py", "controllers/ocp.py",
+           "controllers/formulations.py", "controllers/mpc.py", "controllers/recursion.py", "fmus/cstr.py",
+           "fmus/distillation.py")
 # the fast subset: the master alone, the CSTR FMU against cvodes, the CSTR golden loops, the settings end to end
 TESTS = ("tests/test_master.py", "tests/test_plant_references.py::test_cstr_fmu_under_piecewise_input_matches_cvodes",
          "tests/test_golden_loops.py::test_cstr_loop_matches_its_golden", "tests/test_settings_end_to_end.py")

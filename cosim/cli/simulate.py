@@ -12,6 +12,7 @@ from cosim.cli.experiment import declared_experiment, is_system, resolve
 from cosim.cli.models import nonfinite_steps, open_model
 from cosim.cli.options import EXIT_OK, count, fraction, name_values, positive
 from cosim.errors import CosimError, OptionError, SimulationError, ValueRangeError
+from cosim.results import run_status
 
 MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-steps raises it
 
@@ -98,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
             raise
         with contextlib.suppress(CosimError):  # a worker that died cannot say any more
             counted = _counted(plant, args)
-        _write(partial, out, manifest, {"status": "failed", "error": f"{type(e).__name__}: {e}", **counted})
+        _write(partial, out, manifest, {**run_status(e), **counted})
         if isinstance(e, SimulationError):  # main prints it (exit 1), with what was kept, on one line
             raise SimulationError(f"{e}; the {len(partial.time)} rows up to t={partial.time[-1]:g} are in "
                                   f"{out}") from e
