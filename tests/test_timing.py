@@ -66,6 +66,13 @@ def test_delayed_with_a_fixed_latency_holds_the_previous_input_for_the_rounded_u
     assert res.output("x")[-1] == pytest.approx(x, rel=1e-12)
 
 
+@pytest.mark.parametrize(("latency", "tick", "ticks"), [(0.5, 0.25, 2), (0.3, 0.1, 3), (0.31, 0.1, 4), (0.0, 0.1, 0)])
+def test_a_latency_on_a_tick_is_that_many_ticks_not_one_more(latency, tick, ticks):
+    # 0.3 / 0.1 is 2.9999999999999996 in floats and 0.5 / 0.25 exactly 2: a latency that lands on a tick (up to
+    # rounding) waits that many ticks; only a latency past it waits one more
+    assert Timing("delayed", latency=latency).delay_ticks(0.0, tick, substeps=10) == ticks
+
+
 def test_delayed_with_measured_latency_converts_wall_seconds_by_the_time_unit(clock):
     plant = FirstOrderPlant()
     ctrl = SlowSequence(clock, [50.0, 10.0, 31.0, 75.0])  # seconds; the model's time unit is a minute
