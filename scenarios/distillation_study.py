@@ -28,6 +28,7 @@ from cosim.results import Result
 from cosim.sweep import Case, SweepStore, run_sweep
 from fmus import distillation
 from scenarios import study
+from scenarios.distillation_system import train_plant
 
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise w_k on (35)'s feed F, zA, zB (Sec. 6.2)
@@ -47,9 +48,11 @@ class Table4Case(Case):
 TRAIN = study.Study(model=distillation.definition(), h=D.H, x0=distillation.initial_state(),
                     disturbances=DisturbanceModel(inputs={n: InputDisturbance(std, nominal=D.NOMINAL[n])
                                                           for n, std in NOISE_STD.items()}),
-                    Lec=D.Lec, Lss=D.LSS, cost_states=(), cost_inputs=distillation.MANIPULATED, K=K)
+                    Lec=D.Lec, Lss=D.LSS, cost_states=(), cost_inputs=distillation.MANIPULATED, K=K,
+                    system=train_plant)
 # The study's names as its scripts, benchmarks and tests use them (the methods of TRAIN, not copies): the train as
-# plant, "fmu" (CVODE: the true process) or "collocation" (the authors' plant, the controller's discretization);
+# plant, "fmu" (CVODE: the true process), "collocation" (the authors' plant, the controller's discretization) or
+# "system" (its two column FMUs from the SSP, strongly coupled: one CVODE, scenarios.distillation_system);
 # F = 1.41 + w_F, zA = 0.4 + w_zA, zB = 0.2 + w_zB held over each step k = 0..K, one draw per seed.
 make_plant, noise, start_values = TRAIN.make_plant, TRAIN.noise, TRAIN.start_values
 
@@ -63,7 +66,7 @@ def accumulated_cost(result: Result, last: int = K) -> tuple[float, list[float]]
 def check_options(names: Sequence[str], conditions: Sequence[str], plant: str, ltr: str, timing: str) -> None:
     """Refuse unknown rows, conditions, plant kinds, Ltr weights and timing modes (OptionError naming the valid)."""
     for what, given, valid in (("case", names, list(study.DISTILLATION_TABLE4)),
-                               ("condition", conditions, study.CONDITIONS), ("plant kind", [plant], study.PLANTS),
+                               ("condition", conditions, study.CONDITIONS), ("plant kind", [plant], TRAIN.plants),
                                ("Ltr weights", [ltr], D.LTR_WEIGHTS), ("timing", [timing], study.TIMINGS)):
         unknown = [g for g in given if g not in valid]
         if unknown:

@@ -11,20 +11,26 @@ coupling (one CVode over both columns' states).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
+from fmpy.util import sha256_checksum
 
+from cosim.errors import VariableError
 from cosim.plants.base import Plant
 from cosim.plants.fmu import FMUPlant
 from cosim.plants.system import ALGORITHMS, System
 from cosim.ssp import load_ssp, structure_of, write_ssp
 from fmus import distillation as dist
 from fmus.build import build_fmu
+from cosim.variables import suggest
 from fmus.train_system import build_column_fmus, connections, train_names
 
 SSP_NAME = "distillation_train"
@@ -45,6 +51,110 @@ def write_train_ssp(path: str | os.PathLike | None = None, out_dir: Path | str |
         structure = structure_of(system, {c: f"resources/{p.name}" for c, p in fmus.items()}, name=SSP_NAME,
                                  start_time=0.0, stop_time=60.0)
     return write_ssp(target, structure, fmus)
+
+
+class RenamedPlant:
+    """A `Plant` whose variables also answer to other names, `names`: outer name -> the plant's name.
+
+    Inputs, parameters and states are listed under their outer name (one name each, as a controller sets them);
+    outputs under the plant's name and, besides it, each outer name of theirs (the train FMU has both
+    col1.xA[41] and xD1_A). A plant name that is an outer name too (n -> n), or that `names` leaves out, is
+    kept. Everything else is the plant's own.
+    """
+
+    def __init__(self, plant: Plant, names: Mapping[str, str], sha256: str | None = None) -> None:
+        self.plant = plant
+        self._sha256 = sha256
+        self._inner = dict(names)
+        outer = {inner: o for o, inner in names.items() if inner not in names}  # n -> n: n keeps its name
+        self.input_names = tuple(outer.get(n, n) for n in plant.input_names)
+        self.parameter_names = tuple(outer.get(n, n) for n in plant.parameter_names)
+        self.state_names = tuple(outer.get(n, n) for n in plant.state_names)
+        known = set(plant.output_names)
+        self.output_names = tuple(plant.output_names) + tuple(
+            o for o, inner in names.items() if o != inner and inner in known and o not in known)
+        self._settable = {*self.input_names, *self.parameter_names, *self.state_names}
+
+    @property
+    def time(self) -> float:
+        """The plant's time."""
+        return self.plant.time
+
+    @property
+    def sha256(self) -> str | None:
+        """The digest given, else the plant's, for manifests."""
+        return self._sha256 if self._sha256 is not None else getattr(self.plant, "sha256", None)
+
+    @property
+    def units(self) -> dict[str, str]:
+        """The plant's units under the names listed here."""
+        units = getattr(self.plant, "units", {})
+        names = (*self.input_names, *self.parameter_names, *self.state_names, *self.output_names)
+        return {n: units[self._inner.get(n, n)] for n in names if self._inner.get(n, n) in units}
+
+    def _to_plant(self, values: Mapping[str, float], valid: Sequence[str], what: str) -> dict[str, float]:
+        """`values` by the plant's names; VariableError naming an unknown `what` and the close valid names."""
+        for n in values:
+            if n not in valid:
+                raise VariableError(f"{what} {n!r} of the renamed {type(self.plant).__name__} does not "
+                                    f"exist{suggest(n, valid)}; valid: {', '.join(valid[:12])}"
+                                    f"{', ...' if len(valid) > 12 else ''}")
+        return {self._inner.get(n, n): v for n, v in values.items()}
+
+    def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
+        """Reset the plant, start values by the names listed here."""
+        self.plant.reset(self._to_plant(start_values or {}, sorted(self._settable), "start value"), start_time)
+
+    def set_inputs(self, values: Mapping[str, float]) -> None:
+        """Set inputs by the names listed here."""
+        self.plant.set_inputs(self._to_plant(values, self.input_names, "input"))
+
+    def set_parameters(self, values: Mapping[str, float]) -> None:
+        """Set parameters by the names listed here."""
+        self.plant.set_parameters(self._to_plant(values, self.parameter_names, "parameter"))
+
+    def advance(self, t_next: float) -> None:
+        """Advance the plant to t_next."""
+        self.plant.advance(t_next)
+
+    def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
+        """Outputs by the names listed here (all `output_names` when None)."""
+        wanted = self.output_names if names is None else names
+        return self.plant.get_outputs([self._inner.get(n, n) for n in wanted])
+
+    def get_state(self) -> np.ndarray:
+        """The plant's continuous states, ordered as `state_names`."""
+        return self.plant.get_state()
+
+    def set_state(self, x: np.ndarray) -> None:
+        """Overwrite the plant's continuous states."""
+        self.plant.set_state(x)
+
+    def close(self) -> None:
+        """Close the plant."""
+        self.plant.close()
+
+    def __enter__(self) -> RenamedPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def train_plant(algorithm: str = "strong", step_size: float | None = None) -> RenamedPlant:
+    """The train as the system of its two column FMUs, loaded from the SSP (`write_train_ssp`, written to a
+    folder of its own), under the train FMU's names (`train_names`): the study's plant kind "system".
+
+    algorithm, step_size: the System's (default: strong coupling, one CVode over both columns, as the FMU's).
+    Its manifest digest is that of the column FMUs, the wires and the algorithm: the System's own needs the
+    component FMU files, which load_ssp extracted into a folder it has removed.
+    """
+    with tempfile.TemporaryDirectory(prefix="empc-train-ssp-") as folder:
+        system = load_ssp(write_train_ssp(Path(folder) / f"{SSP_NAME}.ssp"), algorithm=algorithm,
+                          step_size=step_size)
+    parts = {"fmus": {c: sha256_checksum(p) for c, p in build_column_fmus().items()}, "connections": connections(),
+             "algorithm": algorithm, "step_size": step_size}
+    return RenamedPlant(system, train_names(), hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest())
 
 
 def schedule() -> np.ndarray:

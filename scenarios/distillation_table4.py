@@ -5,9 +5,10 @@ Mode --table4 runs the Table 4 closed loops from the paper's x0 (10 NLP solves, 
 nominal and with additive feed noise) as a sweep under --out (cosim.sweep: one case per row and condition, each
 stored as it finishes and read back on a rerun; --workers N local processes or --dask ADDRESS). Economic and
 eMPC-sc start from one stored first solve, computed before them (scenarios.distillation_study). `--plant
-collocation` closes the loops on the authors' own plant (one Radau element per sample) instead of the FMU;
+collocation` closes the loops on the authors' own plant (one Radau element per sample) instead of the FMU,
+`--plant system` on the train as the system of its two column FMUs (an SSP, strong coupling: one CVODE);
 `--ltr gershgorin` gives Tracking and eMPC-sc the paper's Ltr = x'Qx + u'Ru with the Gershgorin weights instead
-of the authors' code's unit weights. Both print the plant's holdups and purities against their bounds.
+of the authors' code's unit weights. Each prints the plant's holdups and purities against their bounds.
 """
 from __future__ import annotations
 
@@ -156,9 +157,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="index mapping of the 979 regularization weights (docs/models.md)")
     parser.add_argument("--max-cpu-time", type=float, default=1800.0, help="IPOPT budget per solve [s]")
     parser.add_argument("--N", type=int, default=D.N, help="horizon in elements (default 25)")
-    parser.add_argument("--plant", choices=study.PLANTS, default="fmu",
+    parser.add_argument("--plant", choices=S.TRAIN.plants, default="fmu",
                         help="fmu: our FMU (CVODE, the true process); collocation: the authors' plant, one Radau "
-                        "element per sample")
+                        "element per sample; system: the two column FMUs from the SSP, strongly coupled")
     parser.add_argument("--ltr", choices=D.LTR_WEIGHTS, default="unit",
                         help="Ltr of Tracking and eMPC-sc: unit (the authors' code) or gershgorin (the paper's "
                         "x'Qx + u'Ru)")

@@ -28,6 +28,7 @@ from fmus.build import build_fmu
 from fmus.model import ModelDefinition
 
 PLANTS = ("fmu", "collocation")
+SYSTEM = "system"      # a further plant kind: the study's process as a system of FMUs (Study.system), where it has one
 TIMINGS = MODES        # how the loop accounts for computation time (docs/advanced_step.md); the tables: "ideal"
 TICK_S = 1.0           # the master's tick [s] in the delayed modes, so that a delay is counted in whole seconds
 CONDITIONS = ("nominal", "uncertain")  # the two columns of Tables 2 and 4: w/o and w/ uncertainty
@@ -61,21 +62,24 @@ DISTILLATION_AVERAGES = {"eMPC-reg": (-22.668, -21.534), "eMPC-sc": (-28.506, -2
 StageCost = Callable[[np.ndarray, np.ndarray], object]
 
 
-def make_plant(model: ModelDefinition, h: float, kind: str) -> Plant:
-    """The plant of a study: "fmu" (the model's FMU, built on first use; CVODE, the true process) or
-    "collocation" (the paper's own plant: one 3-point Radau element of length h [min] per sample)."""
+def make_plant(model: ModelDefinition, h: float, kind: str, system: Callable[[], Plant] | None = None) -> Plant:
+    """The plant of a study: "fmu" (the model's FMU, built on first use; CVODE, the true process),
+    "collocation" (the paper's own plant: one 3-point Radau element of length h [min] per sample) or, given
+    `system` (a factory of the same process as a system of FMUs under the model's names), SYSTEM."""
     if kind == "fmu":
         return FMUPlant(build_fmu(model))
     if kind == "collocation":
         return CollocationPlant(model, h)
-    raise OptionError(f"plant kind {kind!r}; valid: {', '.join(PLANTS)}")
+    if kind == SYSTEM and system is not None:
+        return system()
+    raise OptionError(f"plant kind {kind!r}; valid: {', '.join(PLANTS + ((SYSTEM,) if system else ()))}")
 
 
 def prediction_of(plant: str) -> str:
     """The advanced-step prediction matching a plant kind: the collocation plant steps one Radau element, which
     the controller then predicts exactly; any other plant is continuous, predicted by CVODES (CollocationOCP.predict)."""
-    if plant not in PLANTS:
-        raise OptionError(f"plant kind {plant!r}; valid: {', '.join(PLANTS)}")
+    if plant not in (*PLANTS, SYSTEM):
+        raise OptionError(f"plant kind {plant!r}; valid: {', '.join((*PLANTS, SYSTEM))}")
     return "element" if plant == "collocation" else "integrator"
 
 
@@ -164,14 +168,21 @@ class Study:
     cost_states: tuple[str, ...]     # the plant states that are Lec's x, by name
     cost_inputs: tuple[str, ...]     # the applied inputs that are Lec's u, by name
     K: int = 9                       # last sampling instant of the tables' sum_{k=0}^{K} (10 terms)
+    system: Callable[[], Plant] | None = None  # the plant as a system of FMUs, under the model's names
+
+    @property
+    def plants(self) -> tuple[str, ...]:
+        """The plant kinds of this study: PLANTS, and SYSTEM where it has a system."""
+        return PLANTS + ((SYSTEM,) if self.system is not None else ())
 
     def start_values(self) -> dict[str, float]:
         """x_0 by state name: the plant's start values."""
         return dict(zip(self.model.state_names, map(float, self.x0)))
 
     def make_plant(self, kind: str) -> Plant:
-        """The study's plant of `kind` (PLANTS): its FMU, or the paper's Radau plant of element length h."""
-        return make_plant(self.model, self.h, kind)
+        """The study's plant of `kind` (`plants`): its FMU, the paper's Radau plant of element length h, or its
+        system of FMUs."""
+        return make_plant(self.model, self.h, kind, self.system)
 
     def noise(self, seed: int, n_steps: int | None = None) -> Realization:
         """The realization of w_k for k < n_steps (default K + 1); steps k = 0..K are always the table's draw."""
