@@ -1,7 +1,7 @@
 """eMPC-sc in closed loop on the train as a system of two column FMUs (strong coupling) against the single train FMU.
 
 Issue 30's goal: every state equal within relative 1e-6 and the accumulated cost to 4 significant digits. The same
-controller object (eMPC-sc 0.9 at N = 3 from its stored-style first solve, as the Table 4 rows start) and the same
+controller object (eMPC-sc 0.9 at N = 3, from the economic first solve at x0 as the Table 4 rows) and the same
 realization (seed 7, Table 4's feed noise) run on the FMU (plant kind "fmu") and on the system loaded from the SSP
 (plant kind "system", scenarios.distillation_system.train_plant). The test can fail: Gauss-Seidel at the sample
 step, column 1's bottoms exchanged once a minute, misses the tolerance (asserted, with the measured gap).

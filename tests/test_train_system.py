@@ -5,7 +5,8 @@ single train FMU run open loop under the same inputs (tests/golden/train_open_lo
 `pytest --update-golden`). Gauss-Seidel exchanges column 1's bottoms once per communication step h, so column 2
 differs from the train by O(h) (first order) while column 1, which nothing feeds back into, is the train's
 column 1 up to the two CVode runs' tolerance (rtol 1e-8). Equality with the train comes with strong coupling (one
-CVode over both columns' states): `test_strong_coupling_equals_the_single_train` waits for it.
+CVode over both columns' states): `test_strong_coupling_equals_the_single_train` here, and in closed loop under
+eMPC-sc tests/test_train_closed_loop.py.
 """
 from __future__ import annotations
 
