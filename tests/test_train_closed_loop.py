@@ -13,7 +13,7 @@ import pytest
 
 from controllers import distillation as D
 from controllers.mpc import MPC
-from cosim.errors import VariableError
+from cosim.errors import OptionError, VariableError
 from cosim.results import Result
 from fmus import distillation as dist
 from scenarios import distillation_study as S
@@ -96,3 +96,12 @@ def test_gauss_seidel_at_the_sample_step_misses_the_tolerance(controller, on_tra
         np.testing.assert_allclose(x_gs, x_train, rtol=RTOL, atol=ATOL)
     # and the cost differs in its third digit (measured -22.2118 against -22.2899)
     assert S.accumulated_cost(on_gs)[0] != pytest.approx(S.accumulated_cost(on_train)[0], rel=COST_RTOL)
+
+
+def test_only_a_study_with_a_system_offers_the_system_plant():
+    from scenarios.cstr_common import CSTR
+    assert S.TRAIN.plants == ("fmu", "collocation", "system") and CSTR.plants == ("fmu", "collocation")
+    with pytest.raises(OptionError, match="plant kind 'system'; valid: fmu, collocation$"):
+        CSTR.make_plant("system")
+    with pytest.raises(OptionError, match="plant kind 'sys'; valid: fmu, collocation, system$"):
+        S.check_options(["Tracking"], ["nominal"], "sys", "unit", "ideal")
