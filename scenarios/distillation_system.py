@@ -11,8 +11,6 @@ coupling (one CVode over both columns' states).
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import os
 import sys
 import tempfile
@@ -21,7 +19,6 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from fmpy.util import sha256_checksum
 
 from cosim.errors import VariableError
 from cosim.plants.base import Plant
@@ -62,9 +59,8 @@ class RenamedPlant:
     kept. Everything else is the plant's own.
     """
 
-    def __init__(self, plant: Plant, names: Mapping[str, str], sha256: str | None = None) -> None:
+    def __init__(self, plant: Plant, names: Mapping[str, str]) -> None:
         self.plant = plant
-        self._sha256 = sha256
         self._inner = dict(names)
         outer = {inner: o for o, inner in names.items() if inner not in names}  # n -> n: n keeps its name
         self.input_names = tuple(outer.get(n, n) for n in plant.input_names)
@@ -82,8 +78,8 @@ class RenamedPlant:
 
     @property
     def sha256(self) -> str | None:
-        """The digest given, else the plant's, for manifests."""
-        return self._sha256 if self._sha256 is not None else getattr(self.plant, "sha256", None)
+        """The plant's digest, for manifests."""
+        return getattr(self.plant, "sha256", None)
 
     @property
     def units(self) -> dict[str, str]:
@@ -146,15 +142,11 @@ def train_plant(algorithm: str = "strong", step_size: float | None = None) -> Re
     folder of its own), under the train FMU's names (`train_names`): the study's plant kind "system".
 
     algorithm, step_size: the System's (default: strong coupling, one CVode over both columns, as the FMU's).
-    Its manifest digest is that of the column FMUs, the wires and the algorithm: the System's own needs the
-    component FMU files, which load_ssp extracted into a folder it has removed.
     """
     with tempfile.TemporaryDirectory(prefix="empc-train-ssp-") as folder:
         system = load_ssp(write_train_ssp(Path(folder) / f"{SSP_NAME}.ssp"), algorithm=algorithm,
                           step_size=step_size)
-    parts = {"fmus": {c: sha256_checksum(p) for c, p in build_column_fmus().items()}, "connections": connections(),
-             "algorithm": algorithm, "step_size": step_size}
-    return RenamedPlant(system, train_names(), hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest())
+    return RenamedPlant(system, train_names())
 
 
 def schedule() -> np.ndarray:

@@ -69,6 +69,8 @@ def test_the_system_answers_to_the_train_fmus_names():
 def test_strongly_coupled_system_loop_equals_the_single_train_loop(controller, on_train):
     on_system = closed_loop(S.make_plant("system"), controller)
     assert on_system.manifest["plant"] == "RenamedPlant" and on_train.manifest["plant"] == "FMUPlant"
+    with S.make_plant("system") as plant:  # the System's digest: the column FMUs', the wires, the algorithm
+        assert on_system.manifest["fmu_sha256"] == plant.plant.sha256 != on_train.manifest["fmu_sha256"]
     assert all(on_system.diagnostics["success"]) and all(on_train.diagnostics["success"])
     # the same realization reached both plants: F, zA, zB off their nominal values, equal
     for name in S.NOISE_STD:
