@@ -102,8 +102,6 @@ class FMUPlant:
             self.close()
             raise
 
-    # -- public API --------------------------------------------------------------------------------------
-
     @property
     def log(self) -> tuple[str, ...]:
         """The last FMU log messages ("[STATUS] category: message"), oldest first."""
@@ -126,8 +124,7 @@ class FMUPlant:
 
     @property
     def stepper(self) -> Stepper:
-        """How the instance is advanced: a ModelExchangeStepper (also the component API a strongly coupled
-        System integrates with others) or a CoSimulationStepper."""
+        """How the instance is advanced: a ModelExchangeStepper (a strong System's component API) or CoSimulation."""
         return self._stepper
 
     @property
@@ -314,8 +311,6 @@ class FMUPlant:
     def __repr__(self) -> str:
         return (f"FMUPlant({str(self.path)!r}, interface={self.interface!r}, fmi_version={self.fmi_version!r}, "
                 f"time={self.time!r})")
-
-    # -- the instance and its values ---------------------------------------------------------------------
 
     def _check_outputs(self) -> None:
         """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
