@@ -9,13 +9,18 @@ the online update corrects it with the next estimate.
 """
 from __future__ import annotations
 
+import math
 import time
-from typing import Any, Protocol, Sequence
+from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from controllers.estimators.model import measurement
+from controllers.estimators.observability import check_observable
 from cosim.errors import OptionError
 from cosim.timing import BackgroundController
+from cosim.variables import check_names
+from fmus.model import ModelDefinition
 
 
 class Estimator(Protocol):
@@ -120,3 +125,42 @@ def output_feedback(estimator: Estimator, controller: Any) -> OutputFeedback:
     """The OutputFeedback for the pair: with background calls when the controller or the estimator has them."""
     background = isinstance(controller, BackgroundController) or callable(getattr(estimator, "background", None))
     return (BackgroundOutputFeedback if background else OutputFeedback)(estimator, controller)
+
+
+def measurement_noise(text: str, sensors: Sequence[str]) -> dict[str, float]:
+    """`--measurement-noise` as {sensor: sigma}: one number for every sensor ("0.005") or NAME=SIGMA pairs
+    ("cB=0.005,cA=0.01"; a sensor left out has none). OptionError naming what is malformed."""
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    try:
+        if len(items) == 1 and "=" not in items[0]:
+            return {name: float(items[0]) for name in sensors}
+        pairs = [item.split("=") for item in items]
+        if not pairs or any(len(p) != 2 for p in pairs):
+            raise ValueError
+        return {name.strip(): float(sigma) for name, sigma in pairs}
+    except ValueError:
+        raise OptionError(f"--measurement-noise {text!r}: give one sigma (e.g. 0.005) or NAME=SIGMA pairs separated "
+                          f"by commas (e.g. {sensors[0] if sensors else 'cB'}=0.005)") from None
+
+
+def check_output_feedback(model: ModelDefinition, sensors: Sequence[str], plant_outputs: Sequence[str],
+                          x_ss: np.ndarray, u_ss: np.ndarray, *, noise: Mapping[str, float] | None = None,
+                          horizon: int | None = None, n_steps: int | None = None) -> None:
+    """Refuse an output-feedback setup before any solve (the CLI's and the Python API's one check), naming the option:
+    `--measure` sensors that are not plant outputs (close names suggested) or not in the controller's model, or from
+    which the model is not observable at its steady state (x_ss, u_ss); a `--measurement-noise` sigma [sensor unit]
+    that is negative or not finite, or on a sensor not measured; an `--estimator-horizon` N_e [samples] longer than
+    the run's n_steps."""
+    check_names(sensors, plant_outputs, "--measure sensor (a plant output)")
+    measurement(model, sensors)  # each a state or an output of the controller's model
+    check_observable(model, sensors, x_ss, u_ss)
+    for name, sigma in (noise or {}).items():
+        if name not in sensors:
+            raise OptionError(f"--measurement-noise {name}={sigma!r}: {name!r} is not measured; valid: "
+                              f"{', '.join(sensors)}")
+        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma >= 0):
+            raise OptionError(f"--measurement-noise {name}={sigma!r}: the standard deviation must be a finite number "
+                              f">= 0 (in {name}'s unit)")
+    if horizon is not None and n_steps is not None and horizon > n_steps:
+        raise OptionError(f"--estimator-horizon {horizon}: longer than the run's {n_steps} steps; give "
+                          f"1..{n_steps} samples")

@@ -39,17 +39,20 @@ class ParameterDisturbance:
 
 @dataclass(frozen=True)
 class DisturbanceModel:
-    """What disturbs the plant: additive state noise w_k (x_{k+1} = f(x_k, u_k) + w_k), inputs, parameters.
+    """What disturbs the plant: additive state noise w_k (x_{k+1} = f(x_k, u_k) + w_k), inputs, parameters, and
+    the measurement noise v_k of the controller's sensors (y_k = h(x_k) + v_k).
 
-    `states` maps state names to the standard deviation of w_k (units of the state).
+    `states` maps state names to the standard deviation of w_k (units of the state); `measurements` maps sensor
+    names (plant outputs the controller reads) to the standard deviation of v_k (units of the sensor).
     """
 
     states: Mapping[str, float] = field(default_factory=dict)
     inputs: Mapping[str, InputDisturbance] = field(default_factory=dict)
     parameters: Mapping[str, ParameterDisturbance] = field(default_factory=dict)
+    measurements: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for kind, items in (("states", self.states),
+        for kind, items in (("states", self.states), ("measurements", self.measurements),
                             ("inputs", {k: v.std for k, v in self.inputs.items()}),
                             ("parameters", {k: v.std for k, v in self.parameters.items()})):
             for name, std in items.items():
@@ -60,7 +63,9 @@ class DisturbanceModel:
     def realize(self, n_steps: int, sample_time: float, seed: int | None) -> "Realization":
         """Draw one realization for k = 0..n_steps-1 with `numpy.random.default_rng(seed)`.
 
-        Draws happen in a fixed order (states, inputs, parameters; names as given), so a seed fixes all.
+        Draws happen in a fixed order (states, inputs, parameters, measurements; names as given), so a seed fixes
+        all, and adding measurement noise leaves the other draws of the seed as they were (common random numbers
+        between a full-state and an output-feedback loop).
         """
         if not isinstance(n_steps, int) or n_steps < 0:
             raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
@@ -76,16 +81,18 @@ class DisturbanceModel:
             for t_step, value in sorted(d.steps):
                 values[times >= t_step - 1e-9 * max(1.0, abs(t_step))] = value
             parameters[n] = values + rng.normal(0.0, d.std, n_steps)
+        measurements = {n: rng.normal(0.0, s, n_steps) for n, s in self.measurements.items()}
         additive = tuple(n for n, d in self.inputs.items() if d.nominal is None)
-        return Realization(seed=seed, n_steps=n_steps, states=states, inputs=inputs,
-                           parameters=parameters, additive_inputs=additive)
+        return Realization(seed=seed, n_steps=n_steps, states=states, inputs=inputs, parameters=parameters,
+                           additive_inputs=additive, measurements=measurements)
 
 
 @dataclass(frozen=True)
 class Realization:
     """The drawn disturbance sequences, arrays of length n_steps by variable name.
 
-    `inputs` hold absolute values, except those named in `additive_inputs`, which add to the controller's.
+    `inputs` hold absolute values, except those named in `additive_inputs`, which add to the controller's;
+    `measurements` the noise v_k added to the named sensors before the controller reads them.
     """
 
     seed: int | None
@@ -94,6 +101,7 @@ class Realization:
     inputs: Mapping[str, np.ndarray] = field(default_factory=dict)
     parameters: Mapping[str, np.ndarray] = field(default_factory=dict)
     additive_inputs: tuple[str, ...] = ()
+    measurements: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
     def none(cls, n_steps: int) -> "Realization":
@@ -103,16 +111,20 @@ class Realization:
     def digest(self) -> str:
         """sha256 over every array, so a manifest identifies the realization a run used."""
         h = hashlib.sha256(repr((self.seed, self.n_steps, self.additive_inputs)).encode())
-        for group in (self.states, self.inputs, self.parameters):
+        for group in self._groups().values():  # an empty group adds nothing: old digests stay valid
             for name in sorted(group):
                 h.update(name.encode())
                 h.update(np.ascontiguousarray(group[name], dtype=float).tobytes())
         return h.hexdigest()
 
+    def _groups(self) -> dict[str, Mapping[str, np.ndarray]]:
+        """The drawn arrays by group, in draw order (the NPZ keys' prefixes)."""
+        return {"states": self.states, "inputs": self.inputs, "parameters": self.parameters,
+                "measurements": self.measurements}
+
     def save(self, path: str | Path) -> None:
         """Write the realization to an NPZ file (reload with `Realization.load`)."""
-        arrays = {f"{g}:{n}": np.asarray(v) for g, d in (("states", self.states), ("inputs", self.inputs),
-                                                         ("parameters", self.parameters)) for n, v in d.items()}
+        arrays = {f"{g}:{n}": np.asarray(v) for g, d in self._groups().items() for n, v in d.items()}
         np.savez(path, _seed=np.array(-1 if self.seed is None else self.seed), _n=np.array(self.n_steps),
                  _additive=np.array(self.additive_inputs, dtype=str), **arrays)
 
@@ -120,7 +132,8 @@ class Realization:
     def load(cls, path: str | Path) -> "Realization":
         """Read a realization written by `save`."""
         with np.load(path) as z:
-            groups: dict[str, dict[str, np.ndarray]] = {"states": {}, "inputs": {}, "parameters": {}}
+            groups: dict[str, dict[str, np.ndarray]] = {"states": {}, "inputs": {}, "parameters": {},
+                                                        "measurements": {}}
             for key in z.files:
                 if not key.startswith("_"):
                     g, n = key.split(":", 1)

@@ -5,7 +5,7 @@ One interface (`Manipulator`), three hooks at the instants the run loop has, in 
 t_k, and anything else set then, e.g. parameters), `advanced` (the plant after the sample's advance, at
 t_{k+1}). `columns` are its recorded per-step values (Result.disturbances, CSV columns), `added_inputs` the
 inputs it sets that the controller does not (recorded as u:NAME). `Manipulation` is a base that does nothing,
-so a part overrides only its hook. The disturbances of a `cosim.disturbances.Realization` are three of them.
+so a part overrides only its hook. The disturbances of a `cosim.disturbances.Realization` are four of them.
 """
 from __future__ import annotations
 
@@ -105,6 +105,24 @@ class ParameterDisturbance(Manipulation):
         plant.set_parameters({n: float(v[k]) for n, v in self._parameters})
 
 
+class MeasurementNoise(Manipulation):
+    """y_k = h(x_k) + v_k: adds v_k to the named sensors of the measurement the controller reads (columns v:NAME).
+
+    The plant's recorded outputs stay the true ones (the master records them apart), so KPIs see the true plant.
+    """
+
+    def __init__(self, sensors: Mapping[str, np.ndarray], measurement_names: Sequence[str]) -> None:
+        self.columns = {f"v:{n}": v for n, v in sensors.items()}
+        self._sensors = [(list(measurement_names).index(n), v) for n, v in sensors.items()]
+
+    def measure(self, k: int, y: np.ndarray) -> np.ndarray:
+        """y_k + v_k on the named sensors (a copy: the plant's value is not changed)."""
+        y = np.array(y, dtype=float)
+        for i, v in self._sensors:
+            y[i] += v[k]
+        return y
+
+
 def hooks(manipulators: Sequence[Manipulator], name: str) -> list[Callable[..., Any]]:
     """The bound `name` hooks of `manipulators`, leaving out those a Manipulation subclass does not override
     (so the run loop calls no empty hook per step)."""
@@ -112,8 +130,9 @@ def hooks(manipulators: Sequence[Manipulator], name: str) -> list[Callable[..., 
     return [getattr(m, name) for m in manipulators if getattr(type(m), name, None) is not default]
 
 
-def disturbance_manipulators(w: Realization, plant: Plant) -> list[Manipulation]:
-    """The manipulators of a realization, in the order of its recorded columns (w:, d:, p:); none if empty."""
+def disturbance_manipulators(w: Realization, plant: Plant, measurement_names: Sequence[str] = ()) -> list[Manipulation]:
+    """The manipulators of a realization, in the order of its recorded columns (w:, d:, p:, v:); none if empty.
+    `measurement_names`: the controller's, the order of the y its measurement noise is added to."""
     parts: list[Manipulation] = []
     if w.states:
         parts.append(StateDisturbance(w.states, tuple(plant.state_names)))
@@ -121,4 +140,6 @@ def disturbance_manipulators(w: Realization, plant: Plant) -> list[Manipulation]
         parts.append(InputDisturbance(w.inputs, w.additive_inputs))
     if w.parameters:
         parts.append(ParameterDisturbance(w.parameters))
+    if w.measurements:
+        parts.append(MeasurementNoise(w.measurements, measurement_names))
     return parts

@@ -243,7 +243,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                           f"(e.g. controllers.advanced_step.AdvancedStepMPC); {type(controller).__name__} has none")
     w = disturbances if disturbances is not None else Realization.none(n_steps)
     _check_wiring(plant, controller, w, n_steps, manipulators)
-    parts = disturbance_manipulators(w, plant) + list(manipulators)
+    parts = disturbance_manipulators(w, plant, controller.measurement_names) + list(manipulators)
     if reset:
         plant.reset(start_values, start_time=timebase.start_time)
     controller.reset()
@@ -320,6 +320,7 @@ def _check_wiring(plant: Plant, controller: Controller, w: Realization, n_steps:
     check_names(list(w.inputs), plant.input_names, "disturbed input")
     check_names(list(w.parameters), plant.parameter_names, "disturbed parameter")
     check_names([n for m in manipulators for n in m.added_inputs], plant.input_names, "manipulated input")
+    check_names(list(w.measurements), controller.measurement_names, "noisy sensor (a controller measurement)")
     for name in w.additive_inputs:
         if name not in controller.input_names:
             raise VariableError(f"input disturbance on '{name}' has no nominal value and '{name}' is not "

@@ -48,7 +48,8 @@ def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str]
     units = dict(units or {})
     inputs = list(result.input_names[:8])
     diag = drawable_diagnostics(result, source)
-    panels = ["outputs", "inputs"] + (["cost"] if stage_cost is not None else [])
+    panels = ["outputs"] + (["estimates"] if any(k.startswith("xhat:") for k in diag) else []) + ["inputs"]
+    panels += ["cost"] if stage_cost is not None else []
     panels += (["lyapunov"] if "V" in diag else [])
     panels += ["time"] if "solve_time" in diag or "online_latency" in diag else []  # a simulate CSV has none
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.3 * len(panels) + 0.6), sharex=True,
@@ -63,6 +64,8 @@ def plot_closed_loop(result: Result, path: str | Path, *, outputs: Sequence[str]
                 line, = ax.plot(t, result.output(name), marker=marker, label=_labelled(name, units))
                 _bounds(ax, bounds.get(name), line.get_color(), f"{name} bounds")
             ax.set_ylabel(_axis_label("outputs", outputs, units))
+        elif panel == "estimates":
+            _estimates(ax, result, diag, units, marker)
         elif panel == "inputs":
             for name in inputs:
                 line, = _hold(ax, t, result.input(name), label=_labelled(name, units))
@@ -192,7 +195,8 @@ def drawable_diagnostics(result: Result, source: str) -> dict[str, np.ndarray]:
     """The per-step diagnostics the figure draws, those that can be: numbers, one per step (K); each other one
     is left out with a PlotWarning naming it and `source`."""
     drawable = {}
-    for key in [k for k in DRAWN_DIAGNOSTICS if k in result.diagnostics]:
+    for key in [k for k in DRAWN_DIAGNOSTICS if k in result.diagnostics] + [k for k in result.diagnostics
+                                                                          if k.startswith("xhat:")]:
         value = np.asarray(result.diagnostics[key])
         problem = _not_numbers(value, "its values") or value.shape != (result.n_steps,) and \
             f"its shape is {value.shape}, not ({result.n_steps},), one value per step"
@@ -225,6 +229,22 @@ def _bounds(ax: plt.Axes, bound: tuple[float, float] | None, color: str, label: 
     for value in [b for b in (bound or ()) if np.isfinite(b)]:
         ax.axhline(value, color=color, ls="--", lw=0.8, label=label)
         label = "_nolegend_"
+
+
+def _estimates(ax: plt.Axes, result: Result, diag: Mapping[str, np.ndarray], units: Mapping[str, str],
+               marker: str | None) -> None:
+    """Each estimate xhat:NAME at t_k against the true NAME (where the plant outputs it) and, for a sensor with
+    measurement noise v:NAME, the measurement the controller read (true value + v_k)."""
+    t, tk = result.time, result.time[:-1]
+    for key in (k for k in diag if k.startswith("xhat:")):
+        name = key[5:]
+        line, = ax.plot(tk, diag[key], ls="--", marker=marker, label=f"{_labelled(name, units)} estimate")
+        if name in result.output_names:
+            ax.plot(t, result.output(name), color=line.get_color(), lw=0.8, alpha=0.6, label=f"{name} true")
+            if f"v:{name}" in result.disturbance_names:
+                v = result.disturbances[:, result.disturbance_names.index(f"v:{name}")]
+                ax.plot(tk, result.output(name)[:-1] + v, "x", color=line.get_color(), ms=4, label=f"{name} measured")
+    ax.set_ylabel("estimates")
 
 
 def _solve_times(ax: plt.Axes, tk: np.ndarray, diag: Mapping[str, np.ndarray]) -> None:

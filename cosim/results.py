@@ -104,7 +104,8 @@ class Result:
         return result
 
 
-PER_STEP_PREFIXES = {"u:": "inputs", "w:": "disturbances", "d:": "disturbances", "p:": "disturbances"}
+PER_STEP_PREFIXES = {"u:": "inputs", "w:": "disturbances", "d:": "disturbances", "p:": "disturbances",
+                     "v:": "disturbances"}
 
 
 def result_from_csv(path: str | Path) -> Result:
@@ -112,7 +113,7 @@ def result_from_csv(path: str | Path) -> Result:
 
     Columns left empty in the last row (the final instant, where no input is applied) are per-step data,
     the others outputs; without such a row (a run that failed mid-step), the outputs are the columns before
-    the first prefixed one (u:, w:, d:, p:). Per-step columns: u: inputs, w:/d:/p: disturbances, the rest
+    the first prefixed one (u:, w:, d:, p:, v:). Per-step columns: u: inputs, w:/d:/p:/v: disturbances, the rest
     diagnostics (floats, or strings where a value is not a number).
     """
     path = Path(path)

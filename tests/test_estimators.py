@@ -20,6 +20,7 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
+from cosim.disturbances import DisturbanceModel, Realization
 from cosim.errors import OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
@@ -341,53 +342,33 @@ def test_bad_sensors_and_covariances_are_named():
         MHE(pb, ["cB"], 0)
 
 
-class NoisySensors:
-    """A tiny stand-in for the master's measurement-noise manipulator: adds seeded N(0, sigma^2) to every sensor."""
-
-    def __init__(self, inner, sigma: float, seed: int) -> None:
-        self.inner, self.sigma, self.seed = inner, sigma, seed
-        self.input_names, self.measurement_names = inner.input_names, inner.measurement_names
-
-    def reset(self) -> None:
-        self.rng = np.random.default_rng(self.seed)
-        self.inner.reset()
-
-    def control(self, k: int, t: float, y: np.ndarray):
-        return self.inner.control(k, t, y + self.sigma * self.rng.standard_normal(len(y)))
-
-
-class NoisyBackgroundSensors(NoisySensors):
-    """NoisySensors around an advanced-step controller: its background calls passed through."""
-
-    def prepare(self, t: float, y: np.ndarray) -> None:
-        self.inner.prepare(t, y)
-
-    def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
-        return self.inner.background(k, t, final, budget)
-
-    def drop_background(self) -> None:
-        self.inner.drop_background()
-
-
 SIGMA_CB = 0.005  # [mol/L] measurement noise on cB
 TUNING = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-4, "cB": 1e-4}, x0=C.X0)
+
+
+def noisy_cb(seed: int) -> Realization:
+    """Table 2's state noise of `seed` (the same w_k as CC.noise(seed): drawn first) and v_k ~ N(0, SIGMA_CB^2) on
+    cB, drawn after it from the same stream (the master's MeasurementNoise adds it to the controller's y)."""
+    model = DisturbanceModel(states={n: CC.NOISE_STD for n in CC.START}, measurements={"cB": SIGMA_CB})
+    return model.realize(CC.K + 1, C.H, seed)
 
 
 @pytest.fixture(scope="module")
 def cstr_output_feedback(cstr_fmu_file):
     """eMPC-sc 0.99 on the CSTR FMU with Table 2's state noise (seed 0): from the full state, and from cB alone
-    (noise sigma 0.005, seed 1) through the EKF and the MHE (N_e = 10), tuned to the noise: Q = 0.01^2, R = 0.005^2,
-    prior at the true x_0 with P0 = 0.01^2."""
+    (noise sigma 0.005 from the master, seed 0) through the EKF and the MHE (N_e = 10), tuned to the noise:
+    Q = 0.01^2, R = 0.005^2, prior at the true x_0 with P0 = 0.01^2."""
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
-    options = dict(sample_time=C.H, n_steps=10, disturbances=CC.noise(0), start_values=CC.START)
-    runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)}
+    options = dict(sample_time=C.H, n_steps=10, start_values=CC.START)
+    runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), disturbances=CC.noise(0),
+                                    **options)}
     for name, est in (("ekf", EKF(C.problem(), ["cB"], **TUNING)), ("mhe", MHE(C.problem(), ["cB"], 10, **TUNING))):
-        ctrl = NoisySensors(OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99))), SIGMA_CB, seed=1)
-        runs[name] = run_closed_loop(plant, ctrl, **options)
+        ctrl = OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99)))
+        runs[name] = run_closed_loop(plant, ctrl, disturbances=noisy_cb(0), **options)
     as_mhe = AdvancedStepMHE(MHE(C.problem(), ["cB"], 5, **TUNING))
     ctrl = output_feedback(as_mhe, MPC(C.problem(), F.stabilizing(0.99)))
-    runs["as-mhe"] = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1), **options)
+    runs["as-mhe"] = run_closed_loop(plant, ctrl, disturbances=noisy_cb(0), **options)
     plant.close()
     return runs
 
@@ -429,14 +410,13 @@ def test_output_feedback_around_the_advanced_step_controller(cstr_fmu_file):
     the cost within 1 % of the ideal output-feedback loop's (measured 0.12 %, 6 steps, N = 40)."""
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
-    options = dict(sample_time=C.H, n_steps=6, disturbances=CC.noise(0), start_values=CC.START, substeps=60)
+    options = dict(sample_time=C.H, n_steps=6, disturbances=noisy_cb(0), start_values=CC.START, substeps=60)
     pb = C.problem(N=40)  # a shorter horizon than the paper's 100 keeps the test fast; the mechanism is the same
     ideal_ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), MPC(pb, F.stabilizing(0.99)))
     ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), AdvancedStepMPC(pb, F.stabilizing(0.99)))
     assert type(ideal_ctrl) is OutputFeedback and isinstance(ctrl, BackgroundOutputFeedback)
-    ideal = run_closed_loop(plant, NoisySensors(ideal_ctrl, SIGMA_CB, seed=1), **options)
-    advanced = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1),
-                               timing=Timing("advanced-step", time_unit=60.0), **options)
+    ideal = run_closed_loop(plant, ideal_ctrl, **options)
+    advanced = run_closed_loop(plant, ctrl, timing=Timing("advanced-step", time_unit=60.0), **options)
     plant.close()
     d = advanced.diagnostics
     assert np.all(d["deadline_met"]) and not np.any(d["fallback"])
