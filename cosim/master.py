@@ -251,6 +251,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
                 timing=asdict(timing), prepare_time=prepare_time,
                 start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
+                measurement_noise=[f"v:{n}" for n in w.measurements],
                 fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
                 controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
                 start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))

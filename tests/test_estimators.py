@@ -374,9 +374,10 @@ def cstr_output_feedback(cstr_fmu_file):
 
 
 def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_feedback):
-    """Table 2's sum within 1 % of the full-state loop's (measured 0.504 % for both estimators, and the lower cost of
-    the two loops; the issue's goal is 0.5 %), cA's RMSE below 0.01 mol/L (measured 0.0066, against the state noise's
-    0.01)."""
+    """Table 2's sum within 1 % of the full-state loop's (measured 0.151 % for every estimator, with v_k from the
+    master's stream of seed 0; 0.504 % with the former test wrapper's separate stream of seed 1; the issue's goal is
+    0.5 %), cA's RMSE below 0.01 mol/L (measured 0.0066, against the state noise's 0.01). The v:cB column is the
+    realization's, the recorded outputs the plant's own."""
     runs = cstr_output_feedback
     full = CC.accumulated_cost(runs["full"])
     for name in ("ekf", "mhe", "as-mhe"):
@@ -389,13 +390,16 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
         assert rmse < 0.01
         assert np.all(d["est_time"] > 0)
         assert np.all(d["online_latency"] >= d["est_time"])  # the estimator runs inside the timed control call
+        np.testing.assert_array_equal(r.disturbances[:, r.disturbance_names.index("v:cB")],
+                                      noisy_cb(0).measurements["cB"][:10])
+        np.testing.assert_array_equal(r.disturbances[:, :2], runs["full"].disturbances)  # the same w_k
     assert np.all(runs["mhe"].diagnostics["est_success"])
 
 
 def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
     """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
     arrival cost the MHE's estimates (N_e = 10, and advanced-step with N_e = 5) are the EKF's (1e-8: IPOPT's tolerance
-    and its barrier on the inactive bounds; measured 1.3e-12)."""
+    and its barrier on the inactive bounds; measured 1.4e-11)."""
     ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
     as_mhe = cstr_output_feedback["as-mhe"].diagnostics
     assert list(as_mhe["est_status"][1:]) == ["sensitivity update"] * 9
@@ -407,7 +411,7 @@ def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
 def test_output_feedback_around_the_advanced_step_controller(cstr_fmu_file):
     """`output_feedback` gives an advanced-step controller its background calls: prepared at the prior mean, each
     input the sensitivity-corrected one, applied one 1 s tick late (the EKF and the update take well under a second),
-    the cost within 1 % of the ideal output-feedback loop's (measured 0.12 %, 6 steps, N = 40)."""
+    the cost within 1 % of the ideal output-feedback loop's (measured 0.034 %, 6 steps, N = 40)."""
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
     options = dict(sample_time=C.H, n_steps=6, disturbances=noisy_cb(0), start_values=CC.START, substeps=60)
