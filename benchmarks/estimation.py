@@ -39,7 +39,8 @@ from cosim.master import run_closed_loop
 from cosim.results import Result
 from scenarios import cstr_common as CC
 
-N_E = 5  # [samples] the MHE window
+N_E = 5     # [samples] the MHE window
+PASSES = 5  # do-mpc comparison: passes over the run's samples, ours and theirs interleaved per sample
 DO_MPC_NOTES = (
     "same NLP: do-mpc's MHE (collocation radau, deg 3, ni 1, n_horizon N_e) on the CSTR model (28), cB measured with "
     "noise weight P_v = R^-1, q measured without noise (do-mpc's inputs are decision variables tied to their "
@@ -51,7 +52,9 @@ DO_MPC_NOTES = (
     "(a time-varying parameter), M = d x_(k+1) / d w of the Radau step, makes the weights the same",
     "compared from k = N_e (do-mpc's own start-up repeats the first measurement, ours holds the states); do-mpc is "
     "driven through its solve() with those parameters, make_step would overwrite the arrival prior",
-    "time: the wall time of our MHE's update (arrival EKF + NLP) against the wall time of do-mpc's solve()",
+    "time: ours re-run offline on the loop's measurements, interleaved with do-mpc per sample (PASSES passes): the "
+    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(); max_abs_diff "
+    "over do-mpc's and the offline run's estimates against the loop's",
 )
 
 
@@ -198,9 +201,9 @@ class DoMPCMHE:
         self.mhe, self.M, self.Qinv = mhe, process_noise_map(pb), np.linalg.inv(ours.arrival.Q)
 
     def estimate(self, x_prev: np.ndarray, P_prev: np.ndarray, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray,
-                                                                                                     float, bool]:
+                                                                                                     float, dict]:
         """x_k from the EKF posterior (x_prev, P_prev) at t_(k-N_e), y = cB_(k-N_e+1..k), u = q_(k-N_e..k-1);
-        with the wall time of solve() [s] and its success."""
+        with the wall time of solve() [s] and IPOPT's stats."""
         mhe, opt_p = self.mhe, self.mhe.opt_p_num
         opt_p["_x_prev"] = x_prev
         opt_p["_p_set"] = _upper(np.linalg.inv(P_prev))
@@ -211,7 +214,7 @@ class DoMPCMHE:
         t0 = time.perf_counter()
         mhe.solve()
         wall = time.perf_counter() - t0
-        return np.asarray(mhe.opt_x_num["_x", -1, -1]).ravel(), wall, bool(mhe.solver_stats["success"])
+        return np.asarray(mhe.opt_x_num["_x", -1, -1]).ravel(), wall, mhe.solver_stats
 
 
 def _symmetric(model: Any, kind: str, name: str, n: int) -> None:
@@ -252,19 +255,32 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None) -> dict:
     for k in range(res.n_steps):
         ekf.update(y[[k]], None if k == 0 else q[[k - 1]])
         posterior.append((ekf.x, ekf.P))
-    names = pb.model.state_names
-    xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in names])
-    diffs, walls, ok = [], [], True
-    for k in range(N_E, res.n_steps):
-        x_prev, P_prev = posterior[k - N_E]
-        x, wall, success = theirs.estimate(x_prev, P_prev, y[k - N_E + 1:k + 1], q[k - N_E:k])
-        diffs.append(np.max(np.abs(x - xhat[k])))
-        walls.append(wall)
-        ok &= success
-    est_time = res.diagnostics["est_time"][N_E:]
-    return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(est_time)),
-            "theirs_median_s": float(np.median(walls)), "samples": len(diffs), "do_mpc_success": bool(ok),
-            "notes": list(DO_MPC_NOTES)}
+    xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in pb.model.state_names])
+    diffs, walls, solves, iterations, ok = [], {"ours": [], "theirs": []}, {"ours": [], "theirs": []}, \
+        {"ours": [], "theirs": []}, True
+    for _ in range(PASSES):
+        ours.reset()
+        for k in range(res.n_steps):
+            t0 = time.perf_counter()
+            x_ours, d = ours.update(y[[k]], None if k == 0 else q[[k - 1]])
+            wall = time.perf_counter() - t0
+            if k < N_E:
+                continue
+            x_prev, P_prev = posterior[k - N_E]
+            x, their_wall, stats = theirs.estimate(x_prev, P_prev, y[k - N_E + 1:k + 1], q[k - N_E:k])
+            diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
+            walls["ours"].append(wall)
+            walls["theirs"].append(their_wall)
+            solves["ours"].append(d["est_solve_time"])
+            solves["theirs"].append(float(stats["t_wall_total"]))
+            iterations["ours"].append(d["est_iterations"])
+            iterations["theirs"].append(int(stats["iter_count"]))
+            ok &= bool(stats["success"]) and d["est_success"]
+    return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(walls["ours"])),
+            "theirs_median_s": float(np.median(walls["theirs"])),
+            "ipopt_wall_median_s": {w: float(np.median(v)) for w, v in solves.items()},
+            "iterations_median": {w: float(np.median(v)) for w, v in iterations.items()},
+            "samples": len(walls["ours"]), "success": bool(ok), "notes": list(DO_MPC_NOTES)}
 
 
 def report(system: System, runs: dict[str, Result], steps: int, horizon: int | None) -> dict:

@@ -33,6 +33,9 @@ from cosim.errors import ControllerError, OptionError, VariableError
 
 Bounds = Mapping[str, float]
 ACTIVE_TOL = 1e-6  # a bound multiplier above this counts as active in `sensitivity` (IPOPT leaves ~mu/distance)
+# The shifted window starts close to its solution and the state bounds are mostly inactive: warm solves start the
+# barrier at mu = 1e-6 (2 IPOPT iterations per CSTR window, against 3 at the controller's 1e-4; docs/estimation.md)
+MHE_SOLVER = SolverOptions(warm_mu_init=1e-6)
 
 
 class MHE:
@@ -40,13 +43,13 @@ class MHE:
 
     Q, R, P0, x0: as `EKF` (variances by name [unit^2], the prior mean), shared with the arrival-cost EKF.
     x_lb, x_ub: hard bounds on the estimated states by name [state unit]; default the model variables' min and max
-    (e.g. concentrations >= 0). solver: IPOPT settings (SolverOptions); the first solve after `reset` is cold, every
-    later one starts from the previous solution shifted by one sample, primal and dual.
+    (e.g. concentrations >= 0). solver: IPOPT settings (SolverOptions, default MHE_SOLVER); the first solve after
+    `reset` is cold, every later one starts from the previous solution shifted by one sample, primal and dual.
     """
 
     def __init__(self, problem: OCPProblem, sensors: Sequence[str], N_e: int = 10, *, Q: Covariance | None = None,
                  R: Covariance | None = None, P0: Covariance | None = None, x0: np.ndarray | None = None,
-                 x_lb: Bounds | None = None, x_ub: Bounds | None = None, solver: SolverOptions = SolverOptions(),
+                 x_lb: Bounds | None = None, x_ub: Bounds | None = None, solver: SolverOptions = MHE_SOLVER,
                  degree: int = 3) -> None:
         if not isinstance(N_e, int) or N_e < 1:
             raise OptionError(f"MHE N_e={N_e!r}: the horizon must be an integer >= 1 samples")
@@ -66,6 +69,7 @@ class MHE:
         shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
         self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
         self._kkt = self._kkt_functions()
+        self._elements = m.radau.map(N_e)  # the window's Radau elements in one call (`_guess`)
         self.reset()
 
     @property
@@ -250,13 +254,12 @@ class MHE:
             nodes[:N] = self._nodes[1:]
             nodes[N] = m.predict(self._nodes[-1], U[:, N])[0]
         nodes[:s] = nodes[s]  # the held elements keep the state at t_0
+        x_next, Zc = (np.asarray(v) for v in self._elements(nodes[:N].T, U[:, 1:], m.p))
+        gap = nodes[1:].T - x_next
+        gap[:, :s] = 0.0
         w = np.empty(self.n_w)
         w[:m.nx] = nodes[0]
-        for i in range(N):
-            x_next, Zc = m.radau(nodes[i], U[:, i + 1], m.p)
-            block = slice(m.nx + i * nb, m.nx + (i + 1) * nb)
-            gap = nodes[i + 1] - np.asarray(x_next).ravel() if i >= s else np.zeros(m.nx)
-            w[block] = np.concatenate([np.asarray(Zc).ravel(), gap, nodes[i + 1]])
+        w[m.nx:].reshape(N, nb)[:] = np.vstack([Zc, gap, nodes[1:].T]).T
         if self._lam is None:
             return w, np.zeros(self.n_w), np.zeros(self.n_g)
         lam_x, lam_g = np.zeros(self.n_w), np.zeros(self.n_g)
