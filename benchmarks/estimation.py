@@ -32,14 +32,17 @@ from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
-from controllers.output_feedback import OutputFeedback, check_output_feedback
+from controllers.advanced_step import AdvancedStepMPC
+from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
+from controllers.output_feedback import OutputFeedback, check_output_feedback, output_feedback
 from controllers.radau import radau_step
 from cosim.disturbances import DisturbanceModel, Realization
 from cosim.master import run_closed_loop
 from cosim.results import Result
+from cosim.timing import Timing
 from scenarios import cstr_common as CC
 
-N_E = 5     # [samples] the MHE window
+N_E = 5     # [samples] the MHE window (default of --estimator-horizon)
 PASSES = 5  # do-mpc comparison: passes over the run's samples, ours and theirs interleaved per sample
 DO_MPC_NOTES = (
     "same NLP: do-mpc's MHE (collocation radau, deg 3, ni 1, n_horizon N_e) on the CSTR model (28), cB measured with "
@@ -73,6 +76,7 @@ class System:
     start_values: dict[str, float]
     cost: Callable[[Result], float]
     table_steps: int
+    advanced: bool = False                        # the MHE loop: advanced-step MHE and MPC, advanced-step timing
 
 
 def cstr_noise(seed: int, n_steps: int, sigma: float) -> Realization:
@@ -89,37 +93,38 @@ def cstr_system() -> System:
 
 
 def distillation_system() -> System:
-    """The train from 15 sensors (purities, drum holdups, xA and xB on trays 10 and 30 of each column; docs/estimation.md),
-    sigma 1e-3 in each sensor's unit, eMPC-sc 0.9 with the descent Ltr (Table 4)."""
+    """The train from 15 sensors (the three purities, the four drum holdups, xA and xB on trays 10 and 30 of each
+    column; docs/estimation.md), sigma 1e-3 in each sensor's unit, eMPC-sc 0.9 with the descent Ltr (Table 4)."""
     from controllers import distillation as D
+    from cosim.disturbances import InputDisturbance
+    from fmus import distillation as dist
     from scenarios import distillation_study as DS
-    sensors = tuple(DISTILLATION_SENSORS)
+    drums = [dist.state_name(c, "M", i) for c in dist.COLUMNS for i in (1, dist.NT)]
+    trays = [dist.state_name(c, q, i) for c in dist.COLUMNS for i in (10, 30) for q in ("xA", "xB")]
+    sensors = ("xD1_A", "xD2_B", "xB2_C", *drums, *trays)
     form = F.stabilizing(0.9, D.descent_cost)
 
     def realization(seed: int, n_steps: int, sigma: float) -> Realization:
-        feed = DS.noise(seed)
-        v = DisturbanceModel(measurements={n: sigma for n in sensors}).realize(n_steps, D.H, seed + 1)
-        return Realization(seed=seed, n_steps=feed.n_steps, states=feed.states, inputs=feed.inputs,
-                           parameters=feed.parameters, additive_inputs=feed.additive_inputs,
-                           measurements={n: np.resize(a, feed.n_steps) for n, a in v.measurements.items()})
+        inputs = {n: InputDisturbance(std, nominal=D.NOMINAL[n]) for n, std in DS.NOISE_STD.items()}
+        model = DisturbanceModel(inputs=inputs, measurements=dict.fromkeys(sensors, sigma))
+        return model.realize(max(n_steps, DS.K + 1), D.H, seed)  # the feed: Table 4's draw (DS.noise), drawn first
 
-    return System("distillation", sensors, 1e-3, 1e-6, lambda: DS.make_plant("fmu"),
-                  lambda N: D.problem(solver=D.solver_options(form)) if N is None else
-                  D.problem(N=N, solver=D.solver_options(form)), form, realization, DS.start_values(),
-                  lambda r: DS.accumulated_cost(r, min(DS.K, r.n_steps - 1))[0], DS.K + 1)
+    def problem(N: int | None) -> OCPProblem:
+        return D.problem(**({} if N is None else {"N": N}), solver=D.solver_options(form))
 
-
-DISTILLATION_SENSORS = ("xD1", "xD2", "xB2")  # replaced below by the documented 15 once the train's names are read
+    return System("distillation", sensors, 1e-3, 1e-6, lambda: DS.make_plant("fmu"), problem, form, realization,
+                  DS.start_values(), lambda r: DS.accumulated_cost(r, min(DS.K, r.n_steps - 1))[0], DS.K + 1,
+                  advanced=True)
 
 
-def loops(system: System, steps: int, seed: int, horizon: int | None) -> dict[str, Result]:
+def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int = N_E) -> dict[str, Result]:
     """The full-state, EKF and MHE loops of `system` on one plant and one realization."""
     plant = system.make_plant()
     pb = system.problem(horizon)
     model = pb.model
     w = system.realization(seed, steps, system.sigma)
     check_output_feedback(model, system.sensors, plant.output_names, pb.x_ss, pb.u_ss,
-                          noise=dict.fromkeys(system.sensors, system.sigma), horizon=N_E, n_steps=steps)
+                          noise=dict.fromkeys(system.sensors, system.sigma), horizon=n_e, n_steps=steps)
     tuning = dict(Q=dict.fromkeys(model.state_names, system.q), R=dict.fromkeys(system.sensors, system.sigma ** 2),
                   P0=dict.fromkeys(model.state_names, system.q),
                   x0=np.array([system.start_values[n] for n in model.state_names]))
@@ -128,11 +133,16 @@ def loops(system: System, steps: int, seed: int, horizon: int | None) -> dict[st
                              parameters=w.parameters, additive_inputs=w.additive_inputs)
     try:
         runs = {"full_state": run_closed_loop(plant, MPC(pb, system.formulation), disturbances=full_state, **options)}
-        for name, est in (("ekf", EKF(pb, system.sensors, **tuning)),
-                          ("mhe", MHE(pb, system.sensors, N_E, **tuning))):
-            runs[name] = run_closed_loop(plant, OutputFeedback(est, MPC(pb, system.formulation)), disturbances=w,
-                                         **options)
-            runs[name].manifest["tuning"] = tuning
+        runs["ekf"] = run_closed_loop(plant, OutputFeedback(EKF(pb, system.sensors, **tuning),
+                                                            MPC(pb, system.formulation)), disturbances=w, **options)
+        mhe = MHE(pb, system.sensors, n_e, **tuning)
+        if system.advanced:
+            ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation))
+            options["timing"] = Timing("advanced-step", time_unit=60.0)  # model minutes, wall seconds
+        else:
+            ctrl = OutputFeedback(mhe, MPC(pb, system.formulation))
+        runs["mhe"] = run_closed_loop(plant, ctrl, disturbances=w, **options)
+        runs["mhe"].manifest["tuning"] = tuning
     finally:
         plant.close()
     return runs
@@ -234,7 +244,7 @@ def _upper(P: np.ndarray) -> ca.DM:
     return ca.DM([P[i, j] for i in range(len(P)) for j in range(i, len(P))])
 
 
-def compare_do_mpc(system: System, res: Result, horizon: int | None) -> dict:
+def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -> dict:
     """do-mpc's MHE on the MHE loop's measurements and inputs, from k = N_e, against our estimates."""
     try:
         with warnings.catch_warnings():
@@ -244,7 +254,7 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None) -> dict:
         return {"unavailable": f"do-mpc cannot be imported ({err}); pip install 'empc-cosim[bench]'"}
     pb = system.problem(horizon)
     tuning = res.manifest["tuning"]
-    ours = MHE(pb, system.sensors, N_E, **tuning)
+    ours = MHE(pb, system.sensors, n_e, **tuning)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         theirs = DoMPCMHE(pb, ours)
@@ -264,10 +274,10 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None) -> dict:
             t0 = time.perf_counter()
             x_ours, d = ours.update(y[[k]], None if k == 0 else q[[k - 1]])
             wall = time.perf_counter() - t0
-            if k < N_E:
+            if k < n_e:
                 continue
-            x_prev, P_prev = posterior[k - N_E]
-            x, their_wall, stats = theirs.estimate(x_prev, P_prev, y[k - N_E + 1:k + 1], q[k - N_E:k])
+            x_prev, P_prev = posterior[k - n_e]
+            x, their_wall, stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
             diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
             walls["ours"].append(wall)
             walls["theirs"].append(their_wall)
@@ -283,7 +293,7 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None) -> dict:
             "samples": len(walls["ours"]), "success": bool(ok), "notes": list(DO_MPC_NOTES)}
 
 
-def report(system: System, runs: dict[str, Result], steps: int, horizon: int | None) -> dict:
+def report(system: System, runs: dict[str, Result], steps: int, horizon: int | None, n_e: int) -> dict:
     """The issue's JSON: cost, rmse, update and online latencies, do_mpc (CSTR)."""
     out: dict[str, Any] = {
         "system": system.name, "sensors": list(system.sensors),
@@ -293,8 +303,8 @@ def report(system: System, runs: dict[str, Result], steps: int, horizon: int | N
         "update_latency_s": {name: spread(runs[name].diagnostics["est_time"]) for name in ("ekf", "mhe")},
         "online_latency_s": spread(runs["mhe"].diagnostics["online_latency"])}
     if system.name == "cstr":
-        out["do_mpc"] = compare_do_mpc(system, runs["mhe"], horizon)
-    out["steps"], out["N_e"], out["horizon"] = steps, N_E, horizon
+        out["do_mpc"] = compare_do_mpc(system, runs["mhe"], horizon, n_e)
+    out["steps"], out["N_e"], out["horizon"] = steps, n_e, horizon
     out["cost_vs_full_state"] = {n: out["cost"][n] / out["cost"]["full_state"] - 1 for n in ("ekf", "mhe")}
     return out
 
@@ -306,13 +316,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=None, help="samples (default: the table's 10)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the realization (default 0)")
     parser.add_argument("--horizon", type=int, default=None, help="controller horizon N (default the paper's)")
+    parser.add_argument("--estimator-horizon", type=int, default=N_E, help=f"MHE window N_e (default {N_E})")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON to FILE")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called", category=FutureWarning)
     system = cstr_system() if args.system == "cstr" else distillation_system()
     steps = args.steps or system.table_steps
     t0 = time.perf_counter()
-    out = report(system, loops(system, steps, args.seed, args.horizon), steps, args.horizon)
+    runs = loops(system, steps, args.seed, args.horizon, args.estimator_horizon)
+    out = report(system, runs, steps, args.horizon, args.estimator_horizon)
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out, indent=2))
     if args.json:
