@@ -49,14 +49,15 @@ DO_MPC_NOTES = (
     "noise weight P_v = R^-1, q measured without noise (do-mpc's inputs are decision variables tied to their "
     "measurement), states >= 0, IPOPT with our MHE's options",
     "arrival: do-mpc's window has no measurement on its first node, ours has; ours is the filtering EKF prior at "
-    "t_(k-N_e) plus y_(k-N_e), so do-mpc is given the EKF's posterior at t_(k-N_e) (mean as _x_prev, inverse covariance "
-    "as P_x, a model parameter): the same objective, the model being affine in x for a given q",
+    "t_(k-N_e) plus y_(k-N_e), so do-mpc is given the EKF's posterior at t_(k-N_e) (mean as _x_prev, inverse "
+    "covariance as P_x, a model parameter): the same objective, the model being affine in x for a given q",
     "process noise: do-mpc's w is added to dx/dt over the element, ours to x_(k+1); P_w = M' Q^-1 M per element "
     "(a time-varying parameter), M = d x_(k+1) / d w of the Radau step, makes the weights the same",
     "compared from k = N_e (do-mpc's own start-up repeats the first measurement, ours holds the states); do-mpc is "
     "driven through its solve() with those parameters, make_step would overwrite the arrival prior",
     "time: ours re-run offline on the loop's measurements, interleaved with do-mpc per sample (PASSES passes): the "
-    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(); max_abs_diff "
+    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(), and their CPU "
+    "(thread) times, which a loaded machine's preemptions do not inflate; max_abs_diff "
     "over do-mpc's and the offline run's estimates against the loop's",
 )
 
@@ -213,7 +214,7 @@ class DoMPCMHE:
     def estimate(self, x_prev: np.ndarray, P_prev: np.ndarray, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray,
                                                                                                      float, dict]:
         """x_k from the EKF posterior (x_prev, P_prev) at t_(k-N_e), y = cB_(k-N_e+1..k), u = q_(k-N_e..k-1);
-        with the wall time of solve() [s] and IPOPT's stats."""
+        with the wall and CPU (thread) time of solve() [s] and IPOPT's stats."""
         mhe, opt_p = self.mhe, self.mhe.opt_p_num
         opt_p["_x_prev"] = x_prev
         opt_p["_p_set"] = _upper(np.linalg.inv(P_prev))
@@ -221,10 +222,10 @@ class DoMPCMHE:
             M = np.asarray(self.M(x_prev, u[j], np.zeros(len(x_prev))))
             opt_p["_tvp", j] = _upper(M.T @ self.Qinv @ M)
             opt_p["_y_meas", j] = ca.vertcat(y[j], u[j])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         mhe.solve()
-        wall = time.perf_counter() - t0
-        return np.asarray(mhe.opt_x_num["_x", -1, -1]).ravel(), wall, mhe.solver_stats
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        return np.asarray(mhe.opt_x_num["_x", -1, -1]).ravel(), (wall, cpu), mhe.solver_stats
 
 
 def _symmetric(model: Any, kind: str, name: str, n: int) -> None:
@@ -266,21 +267,23 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
         ekf.update(y[[k]], None if k == 0 else q[[k - 1]])
         posterior.append((ekf.x, ekf.P))
     xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in pb.model.state_names])
-    diffs, walls, solves, iterations, ok = [], {"ours": [], "theirs": []}, {"ours": [], "theirs": []}, \
-        {"ours": [], "theirs": []}, True
+    diffs, ok = [], True
+    walls, cpus, solves, iterations = ({"ours": [], "theirs": []} for _ in range(4))
     for _ in range(PASSES):
         ours.reset()
         for k in range(res.n_steps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             x_ours, d = ours.update(y[[k]], None if k == 0 else q[[k - 1]])
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
             if k < n_e:
                 continue
             x_prev, P_prev = posterior[k - n_e]
-            x, their_wall, stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
+            x, (their_wall, their_cpu), stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
             diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
             walls["ours"].append(wall)
             walls["theirs"].append(their_wall)
+            cpus["ours"].append(cpu)
+            cpus["theirs"].append(their_cpu)
             solves["ours"].append(d["est_solve_time"])
             solves["theirs"].append(float(stats["t_wall_total"]))
             iterations["ours"].append(d["est_iterations"])
@@ -288,6 +291,7 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
             ok &= bool(stats["success"]) and d["est_success"]
     return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(walls["ours"])),
             "theirs_median_s": float(np.median(walls["theirs"])),
+            "cpu_median_s": {w: float(np.median(v)) for w, v in cpus.items()},
             "ipopt_wall_median_s": {w: float(np.median(v)) for w, v in solves.items()},
             "iterations_median": {w: float(np.median(v)) for w, v in iterations.items()},
             "samples": len(walls["ours"]), "success": bool(ok), "notes": list(DO_MPC_NOTES)}

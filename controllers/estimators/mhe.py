@@ -69,7 +69,6 @@ class MHE:
         shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
         self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
         self._kkt = self._kkt_functions()
-        self._elements = m.radau.map(N_e)  # the window's Radau elements in one call (`_guess`)
         self.reset()
 
     @property
@@ -138,7 +137,7 @@ class MHE:
         self.arrival.reset()
         self._y: deque = deque(maxlen=self.N + 2)
         self._u: deque = deque(maxlen=self.N + 2)  # the input held at each measurement
-        self._nodes: np.ndarray | None = None       # the last solution's z_0..z_N
+        self._w: np.ndarray | None = None           # the last solution (the guess where a solve failed)
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
         self._solved: tuple[dict, dict] | None = None  # the last successful solve's arguments and outputs
 
@@ -205,11 +204,11 @@ class MHE:
             self._solved = (args, out)
         else:  # keep the guess: its last node is the model's prediction from the last estimate
             sol, self._solved = guess, None
-        self._nodes = np.stack([sol[iz:iz + m.nx] for iz in self._iz])
+        self._w = sol
         diag = {f"arrival_weight:{n}": float(v) for n, v in zip(m.state_names, p[m.nx:m.nx + m.nx ** 2:m.nx + 1])}
         diag.update(est_status=status, est_success=ok, est_iterations=int(stats["iter_count"]), est_solve_time=wall,
                     est_cold=cold)
-        return self._nodes[-1].copy(), diag
+        return sol[self._iz[-1]:self._iz[-1] + m.nx].copy(), diag
 
     def sensitivity(self) -> np.ndarray:
         """d z_N / d y_N (nx x ny) at the last successful solve, from its KKT system with the active set fixed.
@@ -245,21 +244,21 @@ class MHE:
         return d[np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))]
 
     def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Primal start: the last solution's nodes shifted by one, the new last node predicted by the model, the held
-        elements' nodes at the state of t_0, each element's collocation states from its node (w_i closes the gap, 0 in
-        a held element); duals shifted alike."""
+        """Primal start: the last solution shifted by one element (its nodes, collocation states and w_i: the held
+        elements' nodes stay at the state of t_0), the new last element solved by the model from the last node
+        (w = 0); after `reset`, every node at xbar, each element's collocation states from it. Duals shifted alike."""
         m, N, nb = self.model, self.N, self._n_block
-        nodes = np.tile(xbar, (N + 1, 1))
-        if self._nodes is not None:
-            nodes[:N] = self._nodes[1:]
-            nodes[N] = m.predict(self._nodes[-1], U[:, N])[0]
-        nodes[:s] = nodes[s]  # the held elements keep the state at t_0
-        x_next, Zc = (np.asarray(v) for v in self._elements(nodes[:N].T, U[:, 1:], m.p))
-        gap = nodes[1:].T - x_next
-        gap[:, :s] = 0.0
-        w = np.empty(self.n_w)
-        w[:m.nx] = nodes[0]
-        w[m.nx:].reshape(N, nb)[:] = np.vstack([Zc, gap, nodes[1:].T]).T
+        if self._w is None:
+            w = np.empty(self.n_w)
+            w[:m.nx] = xbar
+            for i in range(N):
+                x_next, Zc = (np.asarray(v).ravel() for v in m.radau(xbar, U[:, i + 1], m.p))
+                gap = xbar - x_next if i >= s else np.zeros(m.nx)
+                w[m.nx + i * nb:m.nx + (i + 1) * nb] = np.concatenate([Zc, gap, xbar])
+        else:
+            old = self._w
+            x_next, Zc = (np.asarray(v).ravel() for v in m.radau(old[-m.nx:], U[:, N], m.p))
+            w = np.concatenate([old[nb:m.nx + nb], old[m.nx + nb:], Zc, np.zeros(m.nx), x_next])
         if self._lam is None:
             return w, np.zeros(self.n_w), np.zeros(self.n_g)
         lam_x, lam_g = np.zeros(self.n_w), np.zeros(self.n_g)
