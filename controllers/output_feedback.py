@@ -15,7 +15,11 @@ from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
+from controllers.estimators.ekf import EKF, R_DEFAULT
+from controllers.estimators.mhe import MHE
 from controllers.estimators.model import measurement
+from controllers.ocp import OCPProblem
 from controllers.estimators.observability import check_observable
 from cosim.errors import OptionError
 from cosim.timing import BackgroundController
@@ -164,3 +168,21 @@ def check_output_feedback(model: ModelDefinition, sensors: Sequence[str], plant_
     if horizon is not None and n_steps is not None and horizon > n_steps:
         raise OptionError(f"--estimator-horizon {horizon}: longer than the run's {n_steps} steps; give "
                           f"1..{n_steps} samples")
+
+
+ESTIMATORS = ("ekf", "mhe", "as-mhe")  # --estimator: EKF, MHE, advanced-step MHE
+
+
+def make_estimator(kind: str, problem: OCPProblem, sensors: Sequence[str], noise: Mapping[str, float], *,
+                   q: float, x0: np.ndarray, N_e: int = 10) -> Estimator:
+    """The `--estimator` KIND on `problem`'s model, tuned to the run: R = sigma^2 of each sensor's noise [unit^2]
+    (R_DEFAULT where a sensor has none), Q = P0 = q [state unit^2] on every state, prior mean x0; MHE window N_e."""
+    if kind not in ESTIMATORS:
+        raise OptionError(f"--estimator {kind!r}: valid: {', '.join(ESTIMATORS)}")
+    names = problem.model.state_names
+    tuning = dict(Q=dict.fromkeys(names, q), P0=dict.fromkeys(names, q), x0=x0,
+                  R={n: noise[n] ** 2 if noise.get(n, 0.0) > 0 else R_DEFAULT for n in sensors})
+    if kind == "ekf":
+        return EKF(problem, sensors, **tuning)
+    mhe = MHE(problem, sensors, N_e, **tuning)
+    return AdvancedStepMHE(mhe) if kind == "as-mhe" else mhe

@@ -135,3 +135,19 @@ def test_measurement_noise_option():
     for bad in ("cB=", "cB:0.1", "x", "cB=0.1=2", ""):
         with pytest.raises(OptionError, match="--measurement-noise .*give one sigma"):
             measurement_noise(bad, ["cB"])
+
+
+def test_make_estimator_tunes_r_to_the_noise():
+    from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
+    from controllers.estimators.ekf import R_DEFAULT
+    from controllers.estimators.mhe import MHE
+    from controllers.output_feedback import make_estimator
+    pb = C.problem(N=2)
+    ekf = make_estimator("ekf", pb, ["cA", "cB"], {"cB": SIGMA}, q=1e-4, x0=C.X0)
+    np.testing.assert_array_equal(np.diag(ekf.R), [R_DEFAULT, SIGMA ** 2])
+    np.testing.assert_array_equal(np.diag(ekf.Q), [1e-4, 1e-4])
+    mhe = make_estimator("mhe", pb, ["cB"], {"cB": SIGMA}, q=1e-4, x0=C.X0, N_e=3)
+    assert isinstance(mhe, MHE) and mhe.N == 3
+    assert isinstance(make_estimator("as-mhe", pb, ["cB"], {}, q=1e-4, x0=C.X0, N_e=2), AdvancedStepMHE)
+    with pytest.raises(OptionError, match="--estimator 'kf': valid: ekf, mhe, as-mhe"):
+        make_estimator("kf", pb, ["cB"], {}, q=1e-4, x0=C.X0)
