@@ -16,6 +16,7 @@ MHE loop's online call (estimator + controller); do_mpc (CSTR), do-mpc 5.1.2's M
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import warnings
@@ -36,7 +37,7 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.output_feedback import OutputFeedback, check_output_feedback, output_feedback
 from controllers.radau import radau_step
-from cosim.disturbances import DisturbanceModel, Realization
+from cosim.disturbances import Realization
 from cosim.master import run_closed_loop
 from cosim.results import Result
 from cosim.timing import Timing
@@ -81,8 +82,8 @@ class System:
 
 
 def cstr_noise(seed: int, n_steps: int, sigma: float) -> Realization:
-    """Table 2's state noise of `seed` (drawn first: the same w_k as scenarios.cstr_common.noise) and v_k on cB."""
-    model = DisturbanceModel(states={n: CC.NOISE_STD for n in CC.START}, measurements={"cB": sigma})
+    """Table 2's state noise of `seed` (drawn first: the same w_k as CSTR.noise) and v_k on cB."""
+    model = dataclasses.replace(CC.CSTR.disturbances, measurements={"cB": sigma})
     return model.realize(max(n_steps, CC.K + 1), C.H, seed)
 
 
@@ -97,7 +98,6 @@ def distillation_system() -> System:
     """The train from 15 sensors (the three purities, the four drum holdups, xA and xB on trays 10 and 30 of each
     column; docs/estimation.md), sigma 1e-3 in each sensor's unit, eMPC-sc 0.9 with the descent Ltr (Table 4)."""
     from controllers import distillation as D
-    from cosim.disturbances import InputDisturbance
     from fmus import distillation as dist
     from scenarios import distillation_study as DS
     drums = [dist.state_name(c, "M", i) for c in dist.COLUMNS for i in (1, dist.NT)]
@@ -106,9 +106,8 @@ def distillation_system() -> System:
     form = F.stabilizing(0.9, D.descent_cost)
 
     def realization(seed: int, n_steps: int, sigma: float) -> Realization:
-        inputs = {n: InputDisturbance(std, nominal=D.NOMINAL[n]) for n, std in DS.NOISE_STD.items()}
-        model = DisturbanceModel(inputs=inputs, measurements=dict.fromkeys(sensors, sigma))
-        return model.realize(max(n_steps, DS.K + 1), D.H, seed)  # the feed: Table 4's draw (DS.noise), drawn first
+        model = dataclasses.replace(DS.TRAIN.disturbances, measurements=dict.fromkeys(sensors, sigma))
+        return model.realize(max(n_steps, DS.K + 1), D.H, seed)  # the feed: Table 4's draw (TRAIN.noise), first
 
     def problem(N: int | None) -> OCPProblem:
         return D.problem(**({} if N is None else {"N": N}), solver=D.solver_options(form))

@@ -6,6 +6,8 @@ a noise-free nonlinear system; the CSTR's own equations for observability; the f
 """
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
-from cosim.disturbances import DisturbanceModel, Realization
+from cosim.disturbances import Realization
 from cosim.errors import OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
@@ -269,7 +271,6 @@ def test_a_dropped_background_result_is_replaced_by_a_solve():
 def test_an_mx_model_gives_the_sx_estimates(kind):
     """A controller model in MX (as one that calls an FMU is, controllers.fmu_model) builds the same estimators:
     equal estimates over 8 samples to 1e-12 (measured 1e-16)."""
-    import dataclasses
     rng = np.random.default_rng(0)
     Y, U = 0.5 + 0.1 * rng.standard_normal((8, 1)), 12.0 + rng.standard_normal((7, 1))
     make = {"EKF": lambda pb: EKF(pb, ["cB"], x0=C.X0), "MHE": lambda pb: MHE(pb, ["cB"], 3, x0=C.X0),
@@ -349,8 +350,7 @@ TUNING = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-
 def noisy_cb(seed: int) -> Realization:
     """Table 2's state noise of `seed` (the same w_k as CC.noise(seed): drawn first) and v_k ~ N(0, SIGMA_CB^2) on
     cB, drawn after it from the same stream (the master's MeasurementNoise adds it to the controller's y)."""
-    model = DisturbanceModel(states={n: CC.NOISE_STD for n in CC.START}, measurements={"cB": SIGMA_CB})
-    return model.realize(CC.K + 1, C.H, seed)
+    return dataclasses.replace(CC.CSTR.disturbances, measurements={"cB": SIGMA_CB}).realize(CC.K + 1, C.H, seed)
 
 
 @pytest.fixture(scope="module")
