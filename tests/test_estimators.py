@@ -6,6 +6,8 @@ a noise-free nonlinear system; the CSTR's own equations for observability; the f
 """
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -20,6 +22,7 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
+from cosim.disturbances import Realization
 from cosim.errors import OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
@@ -268,7 +271,6 @@ def test_a_dropped_background_result_is_replaced_by_a_solve():
 def test_an_mx_model_gives_the_sx_estimates(kind):
     """A controller model in MX (as one that calls an FMU is, controllers.fmu_model) builds the same estimators:
     equal estimates over 8 samples to 1e-12 (measured 1e-16)."""
-    import dataclasses
     rng = np.random.default_rng(0)
     Y, U = 0.5 + 0.1 * rng.standard_normal((8, 1)), 12.0 + rng.standard_normal((7, 1))
     make = {"EKF": lambda pb: EKF(pb, ["cB"], x0=C.X0), "MHE": lambda pb: MHE(pb, ["cB"], 3, x0=C.X0),
@@ -341,61 +343,41 @@ def test_bad_sensors_and_covariances_are_named():
         MHE(pb, ["cB"], 0)
 
 
-class NoisySensors:
-    """A tiny stand-in for the master's measurement-noise manipulator: adds seeded N(0, sigma^2) to every sensor."""
-
-    def __init__(self, inner, sigma: float, seed: int) -> None:
-        self.inner, self.sigma, self.seed = inner, sigma, seed
-        self.input_names, self.measurement_names = inner.input_names, inner.measurement_names
-
-    def reset(self) -> None:
-        self.rng = np.random.default_rng(self.seed)
-        self.inner.reset()
-
-    def control(self, k: int, t: float, y: np.ndarray):
-        return self.inner.control(k, t, y + self.sigma * self.rng.standard_normal(len(y)))
-
-
-class NoisyBackgroundSensors(NoisySensors):
-    """NoisySensors around an advanced-step controller: its background calls passed through."""
-
-    def prepare(self, t: float, y: np.ndarray) -> None:
-        self.inner.prepare(t, y)
-
-    def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
-        return self.inner.background(k, t, final, budget)
-
-    def drop_background(self) -> None:
-        self.inner.drop_background()
-
-
 SIGMA_CB = 0.005  # [mol/L] measurement noise on cB
 TUNING = dict(Q={"cA": 1e-4, "cB": 1e-4}, R={"cB": SIGMA_CB ** 2}, P0={"cA": 1e-4, "cB": 1e-4}, x0=C.X0)
+
+
+def noisy_cb(seed: int) -> Realization:
+    """Table 2's state noise of `seed` (the same w_k as CC.noise(seed): drawn first) and v_k ~ N(0, SIGMA_CB^2) on
+    cB, drawn after it from the same stream (the master's MeasurementNoise adds it to the controller's y)."""
+    return dataclasses.replace(CC.CSTR.disturbances, measurements={"cB": SIGMA_CB}).realize(CC.K + 1, C.H, seed)
 
 
 @pytest.fixture(scope="module")
 def cstr_output_feedback(cstr_fmu_file):
     """eMPC-sc 0.99 on the CSTR FMU with Table 2's state noise (seed 0): from the full state, and from cB alone
-    (noise sigma 0.005, seed 1) through the EKF and the MHE (N_e = 10), tuned to the noise: Q = 0.01^2, R = 0.005^2,
-    prior at the true x_0 with P0 = 0.01^2."""
+    (noise sigma 0.005 from the master, seed 0) through the EKF and the MHE (N_e = 10), tuned to the noise:
+    Q = 0.01^2, R = 0.005^2, prior at the true x_0 with P0 = 0.01^2."""
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
-    options = dict(sample_time=C.H, n_steps=10, disturbances=CC.noise(0), start_values=CC.START)
-    runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options)}
+    options = dict(sample_time=C.H, n_steps=10, start_values=CC.START)
+    runs = {"full": run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), disturbances=CC.noise(0),
+                                    **options)}
     for name, est in (("ekf", EKF(C.problem(), ["cB"], **TUNING)), ("mhe", MHE(C.problem(), ["cB"], 10, **TUNING))):
-        ctrl = NoisySensors(OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99))), SIGMA_CB, seed=1)
-        runs[name] = run_closed_loop(plant, ctrl, **options)
+        ctrl = OutputFeedback(est, MPC(C.problem(), F.stabilizing(0.99)))
+        runs[name] = run_closed_loop(plant, ctrl, disturbances=noisy_cb(0), **options)
     as_mhe = AdvancedStepMHE(MHE(C.problem(), ["cB"], 5, **TUNING))
     ctrl = output_feedback(as_mhe, MPC(C.problem(), F.stabilizing(0.99)))
-    runs["as-mhe"] = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1), **options)
+    runs["as-mhe"] = run_closed_loop(plant, ctrl, disturbances=noisy_cb(0), **options)
     plant.close()
     return runs
 
 
 def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_feedback):
-    """Table 2's sum within 1 % of the full-state loop's (measured 0.504 % for both estimators, and the lower cost of
-    the two loops; the issue's goal is 0.5 %), cA's RMSE below 0.01 mol/L (measured 0.0066, against the state noise's
-    0.01)."""
+    """Table 2's sum within 1 % of the full-state loop's (measured 0.151 % for every estimator, with v_k from the
+    master's stream of seed 0; 0.504 % with the former test wrapper's separate stream of seed 1; the issue's goal is
+    0.5 %), cA's RMSE below 0.01 mol/L (measured 0.0066, against the state noise's 0.01). The v:cB column is the
+    realization's, the recorded outputs the plant's own."""
     runs = cstr_output_feedback
     full = CC.accumulated_cost(runs["full"])
     for name in ("ekf", "mhe", "as-mhe"):
@@ -408,13 +390,16 @@ def test_output_feedback_from_cb_costs_close_to_the_full_state_loop(cstr_output_
         assert rmse < 0.01
         assert np.all(d["est_time"] > 0)
         assert np.all(d["online_latency"] >= d["est_time"])  # the estimator runs inside the timed control call
+        np.testing.assert_array_equal(r.disturbances[:, r.disturbance_names.index("v:cB")],
+                                      noisy_cb(0).measurements["cB"][:10])
+        np.testing.assert_array_equal(r.disturbances[:, :2], runs["full"].disturbances)  # the same w_k
     assert np.all(runs["mhe"].diagnostics["est_success"])
 
 
 def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
     """The CSTR is linear in the state for a given q and the bounds cA, cB >= 0 stay inactive: with the filtering
     arrival cost the MHE's estimates (N_e = 10, and advanced-step with N_e = 5) are the EKF's (1e-8: IPOPT's tolerance
-    and its barrier on the inactive bounds; measured 1.3e-12)."""
+    and its barrier on the inactive bounds; measured 1.4e-11)."""
     ekf, mhe = cstr_output_feedback["ekf"].diagnostics, cstr_output_feedback["mhe"].diagnostics
     as_mhe = cstr_output_feedback["as-mhe"].diagnostics
     assert list(as_mhe["est_status"][1:]) == ["sensitivity update"] * 9
@@ -426,17 +411,16 @@ def test_on_the_cstr_the_mhe_is_the_ekf(cstr_output_feedback):
 def test_output_feedback_around_the_advanced_step_controller(cstr_fmu_file):
     """`output_feedback` gives an advanced-step controller its background calls: prepared at the prior mean, each
     input the sensitivity-corrected one, applied one 1 s tick late (the EKF and the update take well under a second),
-    the cost within 1 % of the ideal output-feedback loop's (measured 0.12 %, 6 steps, N = 40)."""
+    the cost within 1 % of the ideal output-feedback loop's (measured 0.034 %, 6 steps, N = 40)."""
     from cosim.plants.fmu import FMUPlant
     plant = FMUPlant(cstr_fmu_file)
-    options = dict(sample_time=C.H, n_steps=6, disturbances=CC.noise(0), start_values=CC.START, substeps=60)
+    options = dict(sample_time=C.H, n_steps=6, disturbances=noisy_cb(0), start_values=CC.START, substeps=60)
     pb = C.problem(N=40)  # a shorter horizon than the paper's 100 keeps the test fast; the mechanism is the same
     ideal_ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), MPC(pb, F.stabilizing(0.99)))
     ctrl = output_feedback(EKF(pb, ["cB"], **TUNING), AdvancedStepMPC(pb, F.stabilizing(0.99)))
     assert type(ideal_ctrl) is OutputFeedback and isinstance(ctrl, BackgroundOutputFeedback)
-    ideal = run_closed_loop(plant, NoisySensors(ideal_ctrl, SIGMA_CB, seed=1), **options)
-    advanced = run_closed_loop(plant, NoisyBackgroundSensors(ctrl, SIGMA_CB, seed=1),
-                               timing=Timing("advanced-step", time_unit=60.0), **options)
+    ideal = run_closed_loop(plant, ideal_ctrl, **options)
+    advanced = run_closed_loop(plant, ctrl, timing=Timing("advanced-step", time_unit=60.0), **options)
     plant.close()
     d = advanced.diagnostics
     assert np.all(d["deadline_met"]) and not np.any(d["fallback"])
