@@ -18,6 +18,10 @@ solutions on it without an error (relative residual 3e11).
 """
 from __future__ import annotations
 
+import ctypes
+import glob
+import os
+import sys
 import time
 import weakref
 from typing import Callable
@@ -41,6 +45,21 @@ LINEAR_SOLVER = "pardiso" if pypardiso is not None else "superlu"
 Solve = Callable[[np.ndarray], np.ndarray]
 
 
+def _pardiso_solver() -> "pypardiso.PyPardisoSolver":
+    """A PARDISO solver for real unsymmetric M (pivoting of its own). Without PYPARDISO_MKL_RT, pypardiso searches
+    all of sys.prefix for MKL at every solver (0.55 s CPU, 4.5 s wall at load 8, docs/notes/solver-levers.md):
+    the library next to the interpreter, where pip puts it, is named once instead."""
+    if "PYPARDISO_MKL_RT" not in os.environ:
+        for path in sorted(glob.glob(f"{sys.prefix}/[Ll]ib/*mkl_rt*"), key=len):
+            try:
+                ctypes.CDLL(path)
+            except OSError:
+                continue
+            os.environ["PYPARDISO_MKL_RT"] = path
+            break
+    return pypardiso.PyPardisoSolver(mtype=11)
+
+
 def factorize_sparse(M: sp.csc_matrix, owner: object) -> Solve:
     """The solve b -> M^-1 b of one LU factorization of M by LINEAR_SOLVER; its memory is freed with `owner`.
 
@@ -50,7 +69,7 @@ def factorize_sparse(M: sp.csc_matrix, owner: object) -> Solve:
         if pypardiso is None:
             lu = splu(M)
             return lu.solve
-        solver, A = pypardiso.PyPardisoSolver(mtype=11), M.tocsr()  # real unsymmetric: pivoting of its own
+        solver, A = _pardiso_solver(), M.tocsr()
         solver.factorize(A)
         weakref.finalize(owner, solver.free_memory, True)
         return lambda b: solver.solve(A, b)
