@@ -5,6 +5,10 @@ the accumulated cost sum_{k=0}^{9} (Lec - Lss) beside the paper's Table 2; write
 and manifest.json as the run goes, then summary.json and closed_loop.png (cosim.plots), into --out.
 
     python3 scenarios/cstr_closed_loop.py [--delta 0.99] [--N 100] [--steps 30] [--noise [--seed 0]] [--quiet]
+        [--timing ideal|delayed|advanced-step] [--measure cB --measurement-noise 0.005 --estimator ekf|mhe|as-mhe]
+
+From its sensors (scenarios.sensing, docs/estimation.md): `--measure` the plant outputs the controller reads
+(default the full state cA,cB: the published numbers), their noise v_k drawn after w_k from the same seed.
 """
 from __future__ import annotations
 
@@ -18,12 +22,13 @@ import numpy as np
 
 from controllers import cstr as C
 from controllers import formulations as F
-from controllers.mpc import DESCENT_TOL, MPC
+from controllers.mpc import DESCENT_TOL
 from cosim.paths import check_output_dir
 from cosim.progress import closed_loop_progress
 from cosim.results import Result, write_json_atomic
 from scenarios import study
-from scenarios.cstr_common import K, accumulated_cost, make_plant, noise, plot, run, stage_cost
+from scenarios.cstr_common import CSTR, K, NOISE_STD, accumulated_cost, make_plant, plot, run, stage_cost
+from scenarios.sensing import add_options, sensing
 
 HEADER = (f"{'k':>3} {'t':>5} {'cA':>7} {'cB':>7} {'q':>7} {'Lec-Lss':>8} {'accum':>9} {'V_k':>10} "
           f"{'margin':>10} {'iter':>4} {'ms':>6}  status")
@@ -95,20 +100,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/cstr_closed_loop"),
                         help="output directory (default results/cstr_closed_loop)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--timing", choices=study.TIMINGS, default="ideal",
+                        help="computation time in the loop (docs/advanced_step.md): ideal (the paper's table), delayed "
+                        "(each input after its measured solve time), advanced-step (AdvancedStepMPC)")
+    add_options(parser, tuple(CSTR.model.state_names))
     args = parser.parse_args(argv)
     check_output_dir(args.out)  # before the NLP is built
     form = F.stabilizing(args.delta)
     t0 = time.perf_counter()
-    ctrl = MPC(C.problem(N=args.N), form)
+    problem = C.problem(N=args.N)
     plant = make_plant(args.plant)
-    w = noise(args.seed, args.steps) if args.noise else None
-    case = f"noise seed {args.seed}" if args.noise else "nominal"
-    print(f"CSTR {form.name}, N = {args.N}, {args.steps} steps of 1 min, {args.plant} plant, {case}\n{HEADER}")
     try:
+        sensed = sensing(args, problem, plant.output_names, args.steps)  # refuses bad input before any solve
+        mpc, options = study.timed(problem, form, args.timing, plant=args.plant)
+        ctrl = sensed.controller(problem, mpc, q=NOISE_STD ** 2, x0=C.X0)
+        w = sensed.realization(CSTR, args.seed, args.steps, args.noise)
+        case = (f"noise seed {args.seed}" if args.noise else "nominal") + \
+            ("" if sensed.label == "full state" else f", {sensed.label}") + \
+            ("" if args.timing == "ideal" else f", {args.timing} timing")
+        print(f"CSTR {form.name}, N = {args.N}, {args.steps} steps of 1 min, {args.plant} plant, {case}\n{HEADER}")
         with closed_loop_progress(form.name, args.quiet) as progress:
-            result = run(plant, ctrl, args.steps, w, out_dir=args.out, progress=progress,
+            result = run(plant, ctrl, args.steps, w, out_dir=args.out, progress=progress, **options,
                          manifest={"scenario": "cstr_closed_loop", "formulation": form.name, "N": args.N,
-                                   "plant_kind": args.plant, "noise": args.noise})
+                                   "plant_kind": args.plant, "noise": args.noise, "timing": args.timing,
+                                   "sensors": list(sensed.sensors), "estimator": sensed.estimator})
     finally:
         plant.close()
     print("\n".join(step_rows(result)))

@@ -87,17 +87,21 @@ def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, see
     """One seeded realization of `disturbances` for k < n_steps, sampled every h [min].
 
     Steps k < head are always the table's own draw for this seed (a shorter run gets all of them); a longer run
-    continues it with one stream per state (seeds seed + i 2^32), so a longer run repeats a shorter one's noise.
+    continues it with one stream per state, then one per sensor of the measurement noise v_k (seeds seed + i 2^32,
+    i = 1, 2, ... in that order), so a longer run repeats a shorter one's noise and v_k leaves every w_k as it was.
     """
     first = disturbances.realize(head, h, seed)
     if n_steps <= head:
         return first
     if disturbances.inputs or disturbances.parameters:
-        raise OptionError(f"noise beyond the table's {head} steps is drawn for state noise only")
-    states = {name: np.concatenate([first.states[name], DisturbanceModel(states={name: std}).realize(
-        n_steps - head, h, seed + (i + 1) * 2**32).states[name]])
-        for i, (name, std) in enumerate(disturbances.states.items())}
-    return Realization(seed=seed, n_steps=n_steps, states=states)
+        raise OptionError(f"noise beyond the table's {head} steps is drawn for state and measurement noise only")
+    streams = [("states", name, std) for name, std in disturbances.states.items()] + \
+        [("measurements", name, std) for name, std in disturbances.measurements.items()]
+    groups: dict[str, dict[str, np.ndarray]] = {"states": {}, "measurements": {}}
+    for i, (group, name, std) in enumerate(streams):
+        more = DisturbanceModel(states={name: std}).realize(n_steps - head, h, seed + (i + 1) * 2**32)
+        groups[group][name] = np.concatenate([getattr(first, group)[name], more.states[name]])
+    return Realization(seed=seed, n_steps=n_steps, **groups)
 
 
 def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead: int = 1, plant: str = "fmu",

@@ -1,0 +1,89 @@
+"""What a study's closed loop needs to run from its sensors (docs/estimation.md): the options `--measure`,
+`--measurement-noise`, `--estimator`, `--estimator-horizon`, their one check before any solve, the realization with
+the measurement noise v_k, and the controller wrapped in its estimator.
+
+The default `--measure` is the model's full state and no estimator: the loop every published number comes from.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controllers.ocp import OCPProblem
+from controllers.output_feedback import ESTIMATORS, check_output_feedback, make_estimator, measurement_noise, \
+    output_feedback
+from cosim.disturbances import DisturbanceModel, Realization
+from cosim.errors import OptionError
+from scenarios.study import Study
+from scenarios.study import noise as realize
+
+MHE_WINDOW = 10  # [samples] default --estimator-horizon
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """The sensors a loop reads, their noise sigma [sensor unit] and the estimator (None: the full state read)."""
+
+    sensors: tuple[str, ...]
+    noise: dict[str, float]
+    estimator: str | None
+    window: int
+
+    def controller(self, problem: OCPProblem, controller: Any, q: float, x0: np.ndarray) -> Any:
+        """`controller` itself when the full state is read, else output_feedback(estimator, controller), the
+        estimator tuned to the noise (make_estimator; Q = P0 = q [state unit^2], prior mean x0)."""
+        if self.estimator is None:
+            return controller
+        return output_feedback(make_estimator(self.estimator, problem, self.sensors, self.noise, q=q, x0=x0,
+                                              N_e=self.window), controller)
+
+    def realization(self, study: Study, seed: int, n_steps: int, state_noise: bool) -> Realization | None:
+        """The study's w_k of `seed` (when `state_noise`) and v_k on the sensors, drawn after them (None: neither)."""
+        if not state_noise and not self.noise:
+            return None
+        model = study.disturbances if state_noise else DisturbanceModel()
+        return realize(dataclasses.replace(model, measurements=self.noise), study.K + 1, n_steps, study.h, seed)
+
+
+    @property
+    def label(self) -> str:
+        """How the run is fed, for its title: "full state" or "cB, sigma 0.005, EKF"."""
+        if self.estimator is None and not self.noise:
+            return "full state"
+        noise = ", ".join(f"{n} {s:g}" for n, s in self.noise.items())
+        return f"sensors {','.join(self.sensors)}" + (f", noise {noise}" if noise else "") + \
+            (f", {self.estimator.upper()}" if self.estimator else "")
+
+
+def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...]) -> None:
+    """The sensing options of a study's CLI; the default sensors are `states` (the full state)."""
+    parser.add_argument("--measure", default=",".join(states), metavar="NAMES",
+                        help=f"comma-separated plant outputs the controller reads (default the full state: "
+                             f"{','.join(states) if len(states) <= 4 else f'{len(states)} states'})")
+    parser.add_argument("--measurement-noise", metavar="SIGMA|NAME=SIGMA,...",
+                        help="Gaussian noise on the sensors: one standard deviation for all, or NAME=SIGMA pairs, "
+                             "in each sensor's unit (default none)")
+    parser.add_argument("--estimator", choices=ESTIMATORS,
+                        help="the state estimator on the controller's model (needed unless the full state is read)")
+    parser.add_argument("--estimator-horizon", type=int, default=MHE_WINDOW, metavar="N_e",
+                        help=f"the MHE's window in samples (default {MHE_WINDOW})")
+
+
+def sensing(args: argparse.Namespace, problem: OCPProblem, plant_outputs: tuple[str, ...], n_steps: int) -> Sensing:
+    """The checked sensing of `args` (check_output_feedback): OptionError / VariableError naming the option."""
+    sensors = tuple(s.strip() for s in args.measure.split(",") if s.strip())
+    noise = measurement_noise(args.measurement_noise, sensors) if args.measurement_noise else {}
+    full = list(sensors) == list(problem.model.state_names)
+    if args.estimator is None and not full:
+        raise OptionError(f"--measure {args.measure}: not the full state ({', '.join(problem.model.state_names)}, "
+                          f"in that order); give --estimator {'|'.join(ESTIMATORS)}")
+    horizon = args.estimator_horizon if args.estimator in ("mhe", "as-mhe") else None
+    if horizon is not None and horizon < 1:
+        raise OptionError(f"--estimator-horizon {horizon}: give 1..{n_steps} samples")
+    check_output_feedback(problem.model, sensors, plant_outputs, problem.x_ss, problem.u_ss, noise=noise,
+                          horizon=horizon, n_steps=n_steps)
+    return Sensing(sensors, noise, args.estimator, args.estimator_horizon)
