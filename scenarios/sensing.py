@@ -69,8 +69,8 @@ def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...]) -> Non
                              "in each sensor's unit (default none)")
     parser.add_argument("--estimator", choices=ESTIMATORS,
                         help="the state estimator on the controller's model (needed unless the full state is read)")
-    parser.add_argument("--estimator-horizon", type=int, default=MHE_WINDOW, metavar="N_e",
-                        help=f"the MHE's window in samples (default {MHE_WINDOW})")
+    parser.add_argument("--estimator-horizon", type=int, metavar="N_e",
+                        help=f"the MHE's window in samples (default {MHE_WINDOW}, or the run's steps if fewer)")
 
 
 def sensing(args: argparse.Namespace, problem: OCPProblem, plant_outputs: tuple[str, ...], n_steps: int) -> Sensing:
@@ -81,9 +81,10 @@ def sensing(args: argparse.Namespace, problem: OCPProblem, plant_outputs: tuple[
     if args.estimator is None and not full:
         raise OptionError(f"--measure {args.measure}: not the full state ({', '.join(problem.model.state_names)}, "
                           f"in that order); give --estimator {'|'.join(ESTIMATORS)}")
-    horizon = args.estimator_horizon if args.estimator in ("mhe", "as-mhe") else None
+    window = min(MHE_WINDOW, n_steps) if args.estimator_horizon is None else args.estimator_horizon
+    horizon = window if args.estimator in ("mhe", "as-mhe") else None
     if horizon is not None and horizon < 1:
         raise OptionError(f"--estimator-horizon {horizon}: give 1..{n_steps} samples")
     check_output_feedback(problem.model, sensors, plant_outputs, problem.x_ss, problem.u_ss, noise=noise,
                           horizon=horizon, n_steps=n_steps)
-    return Sensing(sensors, noise, args.estimator, args.estimator_horizon)
+    return Sensing(sensors, noise, args.estimator, window)

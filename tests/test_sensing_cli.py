@@ -83,3 +83,13 @@ def test_measurement_noise_past_the_table_leaves_the_state_noise_as_it_was():
         np.testing.assert_array_equal(wv.measurements["cB"][:10], with_v.realize(10, CSTR.h, seed).measurements["cB"])
         assert 0.002 < np.std(wv.measurements["cB"][10:]) < 0.01
         assert not np.isin(wv.measurements["cB"][10:], np.concatenate(list(w.states.values()))).any()
+
+
+@pytest.mark.parametrize("estimator", ["mhe", "as-mhe"])
+def test_the_mhe_window_defaults_to_the_run_when_it_is_shorter(tmp_path, estimator):
+    summary, result = run(tmp_path, estimator, "--measure", "cB", "--measurement-noise", "0.005",
+                          "--estimator", estimator)
+    assert json.loads((tmp_path / estimator / "manifest.json").read_text())["controller_settings"]["estimator"]["N_e"] == 3
+    ekf, _ = run(tmp_path, "ekf", "--measure", "cB", "--measurement-noise", "0.005", "--estimator", "ekf")
+    # the CSTR is linear in x for a given q, its bounds inactive: the MHE is the EKF (docs/estimation.md)
+    assert summary["accumulated"] == pytest.approx(ekf["accumulated"], abs=1e-6)
