@@ -48,10 +48,9 @@ class Sensing:
         model = study.disturbances if state_noise else DisturbanceModel()
         return realize(dataclasses.replace(model, measurements=self.noise), study.K + 1, n_steps, study.h, seed)
 
-
     @property
     def label(self) -> str:
-        """How the run is fed, for its title: "full state" or "cB, sigma 0.005, EKF"."""
+        """How the run is fed, for its title: "full state" or "sensors cB, noise cB 0.005, EKF"."""
         if self.estimator is None and not self.noise:
             return "full state"
         noise = ", ".join(f"{n} {s:g}" for n, s in self.noise.items())

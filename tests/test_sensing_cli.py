@@ -5,6 +5,7 @@ continued past the table's 10 steps without touching a draw of w_k.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -57,7 +58,8 @@ def test_the_default_is_the_loop_without_sensing(tmp_path):
     (["--measure", "cX", "--estimator", "ekf"], ["--measure", "'cX'", "valid: cA, cB"]),
     (["--measure", "cb", "--estimator", "ekf"], ["--measure", "did you mean 'cB'?"]),
     (["--measure", "cB", "--estimator", "ekf", "--measurement-noise", "-1"], ["--measurement-noise", ">= 0"]),
-    (["--measure", "cB", "--estimator", "ekf", "--measurement-noise", "cA=0.01"], ["--measurement-noise", "not measured"]),
+    (["--measure", "cB", "--estimator", "ekf", "--measurement-noise", "cA=0.01"],
+     ["--measurement-noise", "not measured"]),
     (["--measure", "cB", "--measurement-noise", "0.005"], ["--measure cB", "--estimator"]),
     (["--measure", "cB", "--estimator", "mhe", "--estimator-horizon", "5"], ["--estimator-horizon 5", "1..3"]),
 ])
@@ -72,7 +74,7 @@ def test_bad_sensing_exits_2_with_one_line_before_any_solve(tmp_path, capsys, op
 
 
 def test_measurement_noise_past_the_table_leaves_the_state_noise_as_it_was():
-    with_v = CSTR.disturbances.__class__(states=CSTR.disturbances.states, measurements={"cB": 0.005})
+    with_v = dataclasses.replace(CSTR.disturbances, measurements={"cB": 0.005})
     for seed in (0, 3):
         w, wv = CSTR.noise(seed, 25), noise(with_v, CSTR.K + 1, 25, CSTR.h, seed)
         for name in w.states:
@@ -89,7 +91,8 @@ def test_measurement_noise_past_the_table_leaves_the_state_noise_as_it_was():
 def test_the_mhe_window_defaults_to_the_run_when_it_is_shorter(tmp_path, estimator):
     summary, result = run(tmp_path, estimator, "--measure", "cB", "--measurement-noise", "0.005",
                           "--estimator", estimator)
-    assert json.loads((tmp_path / estimator / "manifest.json").read_text())["controller_settings"]["estimator"]["N_e"] == 3
+    manifest = json.loads((tmp_path / estimator / "manifest.json").read_text())
+    assert manifest["controller_settings"]["estimator"]["N_e"] == 3
     ekf, _ = run(tmp_path, "ekf", "--measure", "cB", "--measurement-noise", "0.005", "--estimator", "ekf")
     # the CSTR is linear in x for a given q, its bounds inactive: the MHE is the EKF (docs/estimation.md)
     assert summary["accumulated"] == pytest.approx(ekf["accumulated"], abs=1e-6)
