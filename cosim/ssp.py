@@ -175,6 +175,17 @@ def structure_of(system: System, sources: Mapping[str, str], *, name: str = "sys
                            start_time=start_time, stop_time=stop_time)
 
 
+def write_fmus_ssp(path: str | os.PathLike, fmus: Mapping[str, str | os.PathLike],
+                   connections: Sequence[tuple[str, str]], *, name: str = "system", start_time: float | None = None,
+                   stop_time: float | None = None) -> Path:
+    """Write the system of the component FMUs `fmus` (name -> .fmu) wired by `connections` (start, end) as an .ssp,
+    each FMU stored as resources/FILE: how `cosim build-fmus` ships the distillation train; load_ssp reads it."""
+    with System.from_fmus(fmus, connections) as system:
+        structure = structure_of(system, {c: f"resources/{Path(f).name}" for c, f in fmus.items()}, name=name,
+                                 start_time=start_time, stop_time=stop_time)
+    return write_ssp(path, structure, fmus)
+
+
 def write_ssp(path: str | os.PathLike, structure: SystemStructure, files: Mapping[str, str | os.PathLike]) -> Path:
     """Write `structure` as an .ssp: SystemStructure.ssd and, for each component, its FMU file from `files`
     stored as the entry `structure.sources[component]`."""

@@ -4,7 +4,8 @@ Components col1 and col2 are `fmus.distillation.column_definition(1)` and `(2)` 
 Column 1's bottoms stream (outputs bottoms.F, bottoms.xA, bottoms.xB) is column 2's feed (inputs F, zA, zB),
 as `fmus.distillation.SERIES_FEED` says; column 2's qF is SERIES_QF (saturated liquid), fixed in its model.
 A system's variables are COMPONENT.VARIABLE; `train_names` maps the single train FMU's names onto them.
-This is model data only (fmus/ imports nothing above it): the SSP is written by scenarios.distillation_system.
+This is model data only (fmus/ imports nothing above it): the SSP is written by `cosim build-fmus` and
+scenarios.distillation_system, both with cosim.ssp.write_fmus_ssp.
 """
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from pathlib import Path
 from fmus.build import build_fmu
 from fmus.distillation import (COLUMNS, DISTURBANCES, MANIPULATED, NT, SERIES_FEED, column_definition,
                                definition)
+
+SSP_NAME = "distillation_train"   # the system's name, and its .ssp file's stem next to the column FMUs
+EXPERIMENT = (0.0, 60.0)          # the SSP's default experiment [min]: an hour, 60 samples of Table 4
 
 
 def connections() -> list[tuple[str, str]]:

@@ -24,13 +24,12 @@ from cosim.errors import VariableError
 from cosim.plants.base import Plant
 from cosim.plants.fmu import FMUPlant
 from cosim.plants.system import ALGORITHMS, System
-from cosim.ssp import load_ssp, structure_of, write_ssp
+from cosim.ssp import load_ssp, write_fmus_ssp
 from fmus import distillation as dist
 from fmus.build import build_fmu
 from cosim.variables import suggest
-from fmus.train_system import build_column_fmus, connections, train_names
+from fmus.train_system import EXPERIMENT, SSP_NAME, build_column_fmus, connections, train_names
 
-SSP_NAME = "distillation_train"
 T_END, SAMPLE = 10.0, 1.0   # min: states compared at t = 0, 1, ..., 10
 STEP_TIME = 5.0             # min: the inputs change once, here
 N_COL = dist.N_STATES // 2  # 123 states per column
@@ -44,10 +43,8 @@ def write_train_ssp(path: str | os.PathLike | None = None, out_dir: Path | str |
     """
     fmus = build_column_fmus(out_dir)
     target = Path(path) if path is not None else next(iter(fmus.values())).parent / f"{SSP_NAME}.ssp"
-    with System.from_fmus(fmus, connections()) as system:
-        structure = structure_of(system, {c: f"resources/{p.name}" for c, p in fmus.items()}, name=SSP_NAME,
-                                 start_time=0.0, stop_time=60.0)
-    return write_ssp(target, structure, fmus)
+    return write_fmus_ssp(target, fmus, connections(), name=SSP_NAME, start_time=EXPERIMENT[0],
+                          stop_time=EXPERIMENT[1])
 
 
 class RenamedPlant:

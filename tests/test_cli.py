@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cosim.cli import main
+from cosim.ssp import read_structure
 
 
 def cosim(*args: str) -> subprocess.CompletedProcess:
@@ -19,7 +20,10 @@ def test_build_fmus_prints_one_path_per_line(tmp_path):
     out = cosim("build-fmus", "--out", str(tmp_path))
     assert out.returncode == 0, out.stderr
     paths = out.stdout.split()
-    assert paths == [str(tmp_path / "cstr.fmu"), str(tmp_path / "distillation.fmu")]
+    assert paths == [str(tmp_path / n) for n in ("cstr.fmu", "distillation.fmu", "distillation_col1.fmu",
+                                                 "distillation_col2.fmu", "distillation_train.ssp")]
+    structure = read_structure(tmp_path / "distillation_train.ssp")   # the train as a system of its columns
+    assert sorted(structure.sources) == ["col1", "col2"] and structure.stop_time == 60.0
 
 
 def test_info_lists_variables(cstr_fmu, capsys):
