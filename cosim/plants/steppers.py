@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import math
-from typing import TYPE_CHECKING, Callable, ClassVar, Iterator
+from typing import Callable, ClassVar, Iterator, Protocol
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
@@ -22,10 +22,17 @@ from cosim.plants.catalogue import Catalogue, interface_of, state_names
 from cosim.plants.cvode import ContinuousModel, guarded, new_solver
 from cosim.plants.instance import FMULog, FMUStateHandle, Resources, ValueBatch, Values
 
-if TYPE_CHECKING:
-    from cosim.plants.strong import StrongCoupling
-
 Outputs = Callable[[], np.ndarray]
+
+
+class Coupling(Protocol):
+    """What a Model Exchange stepper asks of the system that integrates its states with others' (StrongCoupling)."""
+
+    def invalidate(self) -> None:
+        """The stepper's inputs, parameters, states or instance changed: re-initialize before the next step."""
+
+    def advance(self, t_next: float, caller: "ModelExchangeStepper") -> None:
+        """Integrate every coupled component to t_next (`caller`: the stepper whose advance asked)."""
 
 
 class Stepper:
@@ -104,7 +111,7 @@ class ModelExchangeStepper(Stepper):
         self._x = np.zeros(self._nx)
         self.next_event_time: float | None = None  # the FMU's nextEventTime after its last event iteration
         self._needs_reinit = False
-        self._coupling: StrongCoupling | None = None  # the system that integrates these states, if any
+        self._coupling: Coupling | None = None  # the system that integrates these states, if any
 
     def restart(self, start_time: float) -> None:
         """As Stepper.restart, and no time event pending."""
@@ -257,7 +264,7 @@ class ModelExchangeStepper(Stepper):
         step_event, terminate = self._res.fmu.completedIntegratorStep()
         return bool(step_event), bool(terminate)
 
-    def couple(self, coupling: StrongCoupling | None) -> None:
+    def couple(self, coupling: Coupling | None) -> None:
         """Let `coupling` integrate these states (a strongly coupled system): `advance` then advances it, and
         every change of inputs, parameters or states re-initializes its CVODE. None: this stepper's own again."""
         self._coupling = coupling
