@@ -19,6 +19,8 @@ runs only some of the three (e.g. `advanced_step` again with another M beside an
 `--load N` starts N CPU-bound processes beside the benchmark (benchmarks/cpu_load.py), stopped when it ends; the
 JSON's "load" records them and the load averages at the start and the end. Per loop the JSON counts every solve
 stopped short (`stopped`, feasible or not, by status), the fallbacks, and the inputs from finished solves.
+`--early-stop`: the advanced-step loop's warm solves end at IPOPT's acceptable level once feasible and stalled
+(controllers.ocp.EarlyStop), counted as `early_stops` (finished, not stopped short).
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -36,7 +38,7 @@ from controllers import cstr as C
 from controllers import distillation as D
 from controllers.advanced_step import STOPPED_FEASIBLE, AdvancedStepMPC
 from controllers.formulations import Formulation
-from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem
+from controllers.ocp import ACCEPTABLE, PREDICTIONS, STOPPED, EarlyStop, Iterate, OCPProblem
 from cosim.disturbances import Realization
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
@@ -142,7 +144,8 @@ def solve_counts(d: dict) -> dict:
     stop = stopped(d["status"])
     by_status = {str(s): int(np.sum(d["status"][stop] == s)) for s in np.unique(d["status"][stop])}
     return {"stopped": int(np.sum(stop)), "stopped_by_status": by_status, "fallbacks": int(np.sum(d["fallback"])),
-            "finished_inputs": int(np.sum(~stop & ~d["fallback"])), "inputs": int(len(d["status"]))}
+            "finished_inputs": int(np.sum(~stop & ~d["fallback"])), "inputs": int(len(d["status"])),
+            "early_stops": int(np.sum([str(s).startswith(ACCEPTABLE) for s in d["status"]]))}
 
 
 def loop_summary(res: Result, cost: float) -> dict:
@@ -164,10 +167,11 @@ LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
         loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator",
-        load: dict | None = None) -> dict:
+        load: dict | None = None, early_stop: EarlyStop | None = None) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed"). `load`: the record of
-    the --load processes (cpu_load), written into the partial and the final JSON."""
+    the --load processes (cpu_load), written into the partial and the final JSON. `early_stop`: the
+    advanced-step loop's warm solves stop early (controllers.ocp.EarlyStop); the ideal loop's converge."""
     plant = system.plant()
     w = system.noise() if uncertain else None
     names = list(system.problem.model.state_names)
@@ -176,7 +180,10 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
     for label in loops:
         mode = LOOPS[label]
         extra = {"prediction": prediction} if mode == "advanced-step" else {}
-        ctrl, loop = study.timed(system.problem, system.formulation, mode,
+        problem = system.problem
+        if mode == "advanced-step" and early_stop is not None:
+            problem = replace(problem, solver=replace(problem.solver, early_stop=early_stop))
+        ctrl, loop = study.timed(problem, system.formulation, mode,
                                  lookahead if mode == "advanced-step" else 1, **system.controller_options, **extra)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
@@ -199,7 +206,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
            "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
-           "wall_s": wall, "load": load}
+           "wall_s": wall, "load": load, "early_stop": None if early_stop is None else vars(early_stop)}
     if "advanced_step" not in results:
         return out
     ctrl, res = results["advanced_step"]
@@ -238,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="the finite-difference steps move u_0 by about DU (default 1e-2)")
     parser.add_argument("--load", type=int, default=0, metavar="N",
                         help="CPU-bound processes to run beside the benchmark, stopped at its end (default 0)")
+    parser.add_argument("--early-stop", action="store_true",
+                        help="the advanced-step loop's warm solves stop once feasible and stalled "
+                             "(controllers.ocp.EarlyStop defaults; docs/notes/solver-levers.md)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
@@ -259,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
         out = run(system, args.steps, args.conditions == "uncertain",
                   args.json.with_name(args.json.stem + ".partial.json"), runs, args.lookahead, loops, args.fd_move,
-                  args.prediction, load)
+                  args.prediction, load, EarlyStop() if args.early_stop else None)
         load["loadavg_end"] = loadavg()
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))

@@ -36,6 +36,34 @@ ACCEPTABLE = "Solved_To_Acceptable_Level"
 
 
 @dataclass(frozen=True)
+class EarlyStop:
+    """An honest early stop of a warm solve (docs/notes/solver-levers.md): IPOPT's acceptable termination once
+    `iterations` consecutive iterates are feasible to `constr_viol` and change the objective by less than `rtol`.
+
+    rtol: relative objective change per iteration (IPOPT's acceptable_obj_change_tol, scaled by max(1, |f|)).
+    constr_viol: the largest constraint violation [model units] (acceptable_constr_viol_tol); the complementarity
+    keeps IPOPT's acceptable default (1e-2), the dual infeasibility is not a criterion (the optimum is flat).
+    The stopped iterate is a feasible plan, not an optimal one: its status stays Solved_To_Acceptable_Level.
+    """
+
+    rtol: float = 1e-4
+    constr_viol: float = 1e-3
+    iterations: int = 2
+
+    def __post_init__(self) -> None:
+        if not (self.rtol > 0 and self.constr_viol > 0) or isinstance(self.iterations, bool) \
+                or not isinstance(self.iterations, int) or self.iterations < 1:
+            raise OptionError(f"EarlyStop(rtol={self.rtol!r}, constr_viol={self.constr_viol!r}, "
+                              f"iterations={self.iterations!r}): need rtol > 0, constr_viol > 0 and an integer "
+                              f"iterations >= 1")
+
+    def ipopt(self) -> dict:
+        """The IPOPT options of this stop (added to the warm solve's)."""
+        return {"acceptable_iter": self.iterations, "acceptable_obj_change_tol": self.rtol,
+                "acceptable_constr_viol_tol": self.constr_viol, "acceptable_tol": 1e20}
+
+
+@dataclass(frozen=True)
 class SolverOptions:
     """IPOPT settings; the defaults are the measured ones (docs/models.md, CSTR settings).
 
@@ -43,6 +71,8 @@ class SolverOptions:
     (mu_init 0.1); warm solves start from the shifted primal-dual solution with `warm_mu_init` and
     bound pushes `warm_start_push`. `accept_acceptable`: count Solved_To_Acceptable_Level as success
     (default False, because (11g) and the descent certificate are claimed for converged solves only).
+    `early_stop`: an EarlyStop for the warm solves (None: every warm solve converges to `tol`); its acceptable
+    iterates count as success.
     `extra`: further IPOPT options, passed verbatim to both solves (names without "ipopt.").
     """
 
@@ -53,6 +83,7 @@ class SolverOptions:
     warm_mu_init: float = 1e-4
     warm_start_push: float = 1e-6
     accept_acceptable: bool = False
+    early_stop: EarlyStop | None = None
     print_level: int = 0
     extra: Mapping[str, object] = field(default_factory=dict)
 
@@ -68,7 +99,15 @@ class SolverOptions:
             opts.update({"warm_start_init_point": "yes", "mu_init": self.warm_mu_init,
                          **{f"warm_start_{k}": push for k in ("bound_push", "bound_frac", "slack_bound_push",
                                                               "slack_bound_frac", "mult_bound_push")}})
+            if self.early_stop is not None:
+                opts.update(self.early_stop.ipopt())
         return {**opts, **self.extra}
+
+    def accepts(self, status: str, warm: bool) -> bool:
+        """Whether a solve that ended with IPOPT's `status` succeeded by this policy (acceptable iterates: with
+        accept_acceptable, or a warm solve's early stop)."""
+        return status == SUCCESS or (status == ACCEPTABLE and (self.accept_acceptable
+                                                               or (warm and self.early_stop is not None)))
 
     def check(self) -> None:
         """Refuse option names and values IPOPT does not accept (OptionError naming them), by a one-variable solve.
@@ -552,7 +591,7 @@ class CollocationOCP:
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = str(stats["return_status"])
-        ok = status == SUCCESS or (self.problem.solver.accept_acceptable and status == ACCEPTABLE)
+        ok = self.problem.solver.accepts(status, warm=not cold)
         it = Iterate(*(np.asarray(out[k]).ravel() for k in ("x", "lam_x", "lam_g")))
         g = np.asarray(out["g"]).ravel()
         infeasibility = max(float(np.max(np.maximum(self._lbg - g, g - ubg), initial=0.0)),

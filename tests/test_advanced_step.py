@@ -1,6 +1,8 @@
 """The advanced-step controller: its KKT sensitivity against re-solves, and its loop against the ideal one."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from controllers import distillation as D
 from controllers import formulations as F
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
-from controllers.ocp import CollocationOCP
+from controllers.ocp import ACCEPTABLE, CollocationOCP, EarlyStop
 from controllers.sensitivity import BarrierKKT
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
@@ -311,3 +313,24 @@ def test_a_solve_stopped_at_a_feasible_iterate_gives_the_input_with_that_iterate
     du = diag["step_fraction"] * early.K @ (x1 - early.x_hat)
     np.testing.assert_allclose(u_early, np.clip(early.plan.u[0] + du, 10.0, 20.0), atol=1e-12)
     assert np.max(np.abs(u_early - u_full)) > 1e-6  # not the optimum: a different input
+
+
+def test_an_early_stopped_background_solve_is_a_finished_input_with_its_gain():
+    """With SolverOptions.early_stop the background solve ends at IPOPT's acceptable level (fewer iterations than
+    the converged one); that is a success, not a fallback: its KKT factorization and gain give the input."""
+    pb = C.problem(N=40)
+    loose = replace(pb, solver=replace(pb.solver, early_stop=EarlyStop(rtol=1e-2, constr_viol=1e-2, iterations=1)))
+    results = []
+    for problem in (pb, loose):
+        ctrl = AdvancedStepMPC(problem, F.stabilizing(0.5))
+        ctrl.prepare(0.0, C.X0)
+        ctrl.control(0, 0.0, C.X0)
+        applied = ctrl.background(0, 0.0, final=False)
+        x1 = applied["pred_x"][1] + [0.002, -0.001]
+        results.append((ctrl.prepared, ctrl.control(1, 1.0, x1)))
+    (done, _), (early, (u_early, diag)) = results
+    assert done.outcome.status == "Solve_Succeeded"
+    assert early.outcome.status == ACCEPTABLE and early.outcome.success and not diag["fallback"]
+    assert early.outcome.iterations < done.outcome.iterations and early.factorization is not None
+    assert abs(early.plan.objective - done.plan.objective) <= 1e-2 * abs(done.plan.objective)
+    assert 10.0 <= u_early[0] <= 20.0

@@ -26,7 +26,7 @@ from scipy.sparse.linalg import splu
 
 from controllers.estimators.ekf import EKF
 from controllers.estimators.model import Covariance
-from controllers.ocp import ACCEPTABLE, SUCCESS, OCPProblem, SolverOptions
+from controllers.ocp import OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
 from controllers.sensitivity import RESIDUAL_TOL
 from cosim.errors import ControllerError, OptionError, VariableError
@@ -197,7 +197,7 @@ class MHE:
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = str(stats["return_status"])
-        ok = status == SUCCESS or (self.options.accept_acceptable and status == ACCEPTABLE)
+        ok = self.options.accepts(status, warm=not cold)
         sol = np.asarray(out["x"]).ravel()
         if ok:
             self._lam = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
