@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -144,6 +144,54 @@ class AdvancedStepMPC:
         self._applied: tuple[np.ndarray, np.ndarray, np.ndarray, Plan] | None = None  # x_k, u_k, dx, base plan
         self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
         self._late: Prepared | None = None  # a background result dropped at its deadline: the next solve's guess
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The state between two samples (cosim.checkpoint.Resumable): the MPC's (`mpc.*`: its recursion of (10)),
+        the background results due (`due.K.*`), the one the last input came from (`last.*`), a late one (`late.*`),
+        the applied plan (`applied.*`), the last sampling time and the longest gain time [s] (the budget's reserve).
+        A result is stored as its state, iterate and IPOPT outcome; its factorization and gain are made again on
+        `restore` (deterministic, the same numbers)."""
+        state: dict[str, Any] = {f"mpc.{k}": v for k, v in self.mpc.checkpoint().items()}
+        state["gain_time"] = self._gain_time
+        if self._t_prev is not None:
+            state["t_prev"] = self._t_prev
+        if self._newest is not None:
+            state["newest"] = self._newest
+        named = {**{f"due.{due}": prep for due, prep in self._due.items()}, "last": self._last, "late": self._late}
+        for name, prep in named.items():
+            if prep is not None:
+                state.update(_prepared_state(name, prep))
+        if self._applied_last is not None:
+            it = self._applied_last.iterate
+            state.update({"applied.x": self._applied_last.x[0], "applied.w": it.w, "applied.lam_x": it.lam_x,
+                          "applied.lam_g": it.lam_g})
+        return state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back a `checkpoint()` after `reset()`, each stored background result factorized again."""
+        self.mpc.restore({k[4:]: v for k, v in state.items() if k.startswith("mpc.")})
+        self._gain_time = float(state.get("gain_time", 0.0))
+        self._t_prev = float(state["t_prev"]) if "t_prev" in state else None
+        self._newest = int(state["newest"]) if "newest" in state else None
+        dues = sorted({int(k.split(".")[1]) for k in state if k.startswith("due.")})
+        self._due = {due: self._restored(state, f"due.{due}") for due in dues}
+        self._last = self._restored(state, "last") if "last.x_hat" in state else None
+        self._late = self._restored(state, "late") if "late.x_hat" in state else None
+        self._applied_last = (self.ocp.decode(_iterate(state, "applied"), np.array(state["applied.x"], dtype=float))
+                              if "applied.w" in state else None)
+
+    def _restored(self, state: Mapping[str, Any], name: str) -> Prepared:
+        """The background result `name` of a checkpoint: its plan decoded, factorized again when it had been."""
+        x_hat, it = np.array(state[f"{name}.x_hat"], dtype=float), _iterate(state, name)
+        outcome = Outcome(str(state[f"{name}.status"]), bool(state[f"{name}.success"]),
+                          int(state[f"{name}.iterations"]), float(state[f"{name}.solve_time"]),
+                          float(state[f"{name}.primal_infeasibility"]))
+        sc = (float(state[f"{name}.sc_V"]), float(state[f"{name}.sc_Ltr"])) if f"{name}.sc_V" in state else None
+        fac, K = None, np.zeros((self.ocp.nu, self.ocp.nx))
+        if bool(state[f"{name}.factorized"]):
+            fac = self.kkt.factorize(it, self.ocp.params(x_hat, sc), self.ocp.upper_g(sc))
+            K = fac.gain(self._u_rows)
+        return Prepared(x_hat, self.ocp.decode(it, x_hat), fac, K, outcome, sc)
 
     def prepare(self, t: float, y: np.ndarray) -> None:
         """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
@@ -313,3 +361,21 @@ class AdvancedStepMPC:
                 fac, outcome = None, replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
             self._gain_time = max(self._gain_time, time.perf_counter() - t0)
         return Prepared(x_hat, plan, fac, K, outcome, sc)
+
+
+def _prepared_state(name: str, prep: Prepared) -> dict[str, Any]:
+    """A background result as checkpoint entries under `name`: x_hat, the plan's iterate, IPOPT's outcome, the (11g)
+    data and whether it was factorized (its plan starts at x_hat: the solve's, or the applied plan a failed
+    prediction left at the measured state)."""
+    it, o = prep.plan.iterate, prep.outcome
+    state = {"x_hat": prep.x_hat, "w": it.w, "lam_x": it.lam_x, "lam_g": it.lam_g, "status": o.status,
+             "success": o.success, "iterations": o.iterations, "solve_time": o.solve_time,
+             "primal_infeasibility": o.primal_infeasibility, "factorized": prep.factorization is not None}
+    if prep.sc is not None:
+        state.update(sc_V=prep.sc[0], sc_Ltr=prep.sc[1])
+    return {f"{name}.{key}": value for key, value in state.items()}
+
+
+def _iterate(state: Mapping[str, Any], name: str) -> Iterate:
+    """The iterate stored under `name` in a checkpoint."""
+    return Iterate(*(np.array(state[f"{name}.{k}"], dtype=float) for k in ("w", "lam_x", "lam_g")))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -82,6 +82,28 @@ class MPC:
         self._guess_x: np.ndarray | None = None  # state the shifted plan starts from (its prediction)
         self.recursion.reset()
         self._t_prev: float | None = None
+
+    def checkpoint(self) -> dict[str, np.ndarray | float]:
+        """What the next solve starts from (cosim.checkpoint.Resumable): the warm start (the shifted plan, `guess.*`)
+        and the state it starts from (`guess_x`), the recursion of (10) (`V`, `Ltr_prev`) and the last sampling
+        time (`t_prev`); an entry is left out where there is none yet."""
+        state: dict[str, np.ndarray | float] = {f"recursion.{k}": v for k, v in self.recursion.checkpoint().items()}
+        if self._guess is not None:
+            state.update({"guess.w": self._guess.w, "guess.lam_x": self._guess.lam_x,
+                          "guess.lam_g": self._guess.lam_g})
+        if self._guess_x is not None:
+            state["guess_x"] = self._guess_x
+        if self._t_prev is not None:
+            state["t_prev"] = self._t_prev
+        return state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back a `checkpoint()` after `reset()`: the next `control` solves as the stopped run's would have."""
+        self.recursion.restore({k[10:]: v for k, v in state.items() if k.startswith("recursion.")})
+        self._guess = (Iterate(*(np.array(state[f"guess.{k}"], dtype=float) for k in ("w", "lam_x", "lam_g")))
+                       if "guess.w" in state else None)
+        self._guess_x = np.array(state["guess_x"], dtype=float) if "guess_x" in state else None
+        self._t_prev = float(state["t_prev"]) if "t_prev" in state else None
 
     def guess(self, x: np.ndarray) -> tuple[Iterate, bool]:
         """The next solve's initial guess at the measured x, and whether it is the OCP's cold guess: the shifted plan

@@ -77,6 +77,28 @@ class OutputFeedback:
         self.controller.reset()
         self._u = None
 
+    def checkpoint(self) -> dict[str, Any]:
+        """The estimator's state (`estimator.*`), the controller's (`controller.*`) and the input held since the last
+        sample (`u`), for cosim.checkpoint; OptionError naming the part without `checkpoint()` (e.g. MHE: its window
+        and arrival cost are not saved)."""
+        for role, part in (("estimator", self.estimator), ("controller", self.controller)):
+            if not callable(getattr(part, "checkpoint", None)):
+                raise OptionError(f"resume=True: OutputFeedback's {role} {type(part).__name__} has no checkpoint(), "
+                                  f"so its state at a sample cannot be saved; resume an EKF with MPC or "
+                                  f"AdvancedStepMPC, or run without resume")
+        state = {**{f"estimator.{k}": v for k, v in self.estimator.checkpoint().items()},  # type: ignore[attr-defined]
+                 **{f"controller.{k}": v for k, v in self.controller.checkpoint().items()}}
+        if self._u is not None:
+            state["u"] = self._u
+        return state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back a `checkpoint()` after `reset()`."""
+        for role, part in (("estimator", self.estimator), ("controller", self.controller)):
+            head = role + "."
+            part.restore({k[len(head):]: v for k, v in state.items() if k.startswith(head)})
+        self._u = np.array(state["u"], dtype=float) if "u" in state else None
+
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """Estimate x_k from the sensors' y_k and the input held since t_{k-1}, then u_k = controller(x_k)."""
         t0 = time.perf_counter()

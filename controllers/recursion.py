@@ -6,6 +6,8 @@ advances it with its own solution, an advanced-step one with the applied plan (c
 """
 from __future__ import annotations
 
+from typing import Mapping
+
 import casadi as ca
 import numpy as np
 
@@ -43,3 +45,14 @@ class VRecursion:
         if V is not None:
             self._V = V
         self._Ltr_prev = float(self._Ltr(x, u))
+
+    def checkpoint(self) -> dict[str, float]:
+        """V_{k-1} and Ltr(x_{k-1}, u_{k-1}) by name, those that are known (cosim.checkpoint.Resumable)."""
+        state = {"V": self._V, "Ltr_prev": self._Ltr_prev}
+        return {key: value for key, value in state.items() if value is not None}
+
+    def restore(self, state: Mapping[str, float]) -> None:
+        """Bring back a `checkpoint()` (an entry left out: not known yet)."""
+        V, Ltr_prev = state.get("V"), state.get("Ltr_prev")
+        self._V = None if V is None else float(V)
+        self._Ltr_prev = None if Ltr_prev is None else float(Ltr_prev)

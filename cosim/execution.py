@@ -28,15 +28,16 @@ class Execution:
 
     def __init__(self, plant: Plant, controller: Any, tables: RunTables, *, start: float, tick: float,
                  substeps: int, timing: IdealTiming, background: bool, manipulators: Sequence[Manipulator],
-                 observers: Sequence[Observer]) -> None:
+                 observers: Sequence[Observer], first: int = 0) -> None:
         self.plant, self.controller, self.tables, self.timing = plant, controller, tables, timing
+        self.first = first  # the first sample to run: > 0 for a resumed run (cosim.checkpoint), its rows restored
         self.start, self.tick, self.substeps, self.background = start, tick, substeps, background
         self.manipulators, self.observers = list(manipulators), list(observers)
         self.u_names = tuple(controller.input_names)
         self.y_names = tuple(getattr(controller, "measurement_names", ()))
 
     def run_samples(self) -> None:
-        """The per-sample loop (`PerSample` algorithm): every controller and timing mode."""
+        """The per-sample loop (`PerSample` algorithm): every controller and timing mode, from sample `first`."""
         plant, tables, timing, n_steps, tick = self.plant, self.tables, self.timing, self.tables.n_steps, self.tick
         times, outs, applied, deadline_met = tables.time, tables.outputs, tables.inputs, tables.deadline_met
         latencies, delays, plant_times = (tables.timing[c] for c in ("online_latency", "applied_delay", "plant_time"))
@@ -48,7 +49,7 @@ class Execution:
         background = self._background if self.background else None
         no_measurement, start, substeps = np.zeros(0), self.start, self.substeps
         perf_counter = wallclock.perf_counter  # looked up per run: a test's fake clock replaces it
-        for k in range(n_steps + 1):
+        for k in range(self.first, n_steps + 1):
             t_k = start + k * substeps * tick
             times[k], outs[k] = t_k, get_outputs()
             tables.measured = k + 1

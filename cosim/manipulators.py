@@ -34,6 +34,10 @@ class Manipulator(Protocol):
     def advanced(self, k: int, plant: Plant) -> None:
         """Change the plant after its advance to t_{k+1}."""
 
+    def resume(self, k: int, plant: Plant) -> None:
+        """A run resumed at t_k (cosim.checkpoint): set on the freshly restored `plant` what this part set at
+        t_{k-1} and still holds at t_k (a parameter), so that y_k is measured as in the unbroken run."""
+
 
 class Manipulation:
     """A manipulator that changes nothing: subclass it and override the hooks you need."""
@@ -50,6 +54,9 @@ class Manipulation:
 
     def advanced(self, k: int, plant: Plant) -> None:
         """Nothing changed."""
+
+    def resume(self, k: int, plant: Plant) -> None:
+        """Nothing held: a part indexed by k alone needs nothing to resume at t_k."""
 
 
 class StateDisturbance(Manipulation):
@@ -103,6 +110,11 @@ class ParameterDisturbance(Manipulation):
     def apply(self, k: int, inputs: dict[str, float], plant: Plant) -> None:
         """Set each parameter to its value at t_k (before the plant advances)."""
         plant.set_parameters({n: float(v[k]) for n, v in self._parameters})
+
+    def resume(self, k: int, plant: Plant) -> None:
+        """The parameters as set at t_{k-1}, held until step k sets its own."""
+        if k:
+            self.apply(k - 1, {}, plant)
 
 
 class MeasurementNoise(Manipulation):

@@ -16,6 +16,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from cosim.checkpoint import CHECKPOINT, Checkpoint, RunCheckpoints, check_resumable, identity, is_finished, \
+    open_checkpoint, restore_plant
 from cosim.disturbances import Realization
 from cosim.errors import OptionError, TerminationRequested, VariableError
 from cosim.execution import Execution
@@ -73,6 +75,13 @@ class ConstantInput:
     def reset(self) -> None:
         """Nothing to reset."""
 
+    def checkpoint(self) -> dict[str, float]:
+        """Nothing carries from one sample to the next (cosim.checkpoint.Resumable)."""
+        return {}
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Nothing to bring back."""
+
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
         """The same input at every step."""
         return np.fromiter(self.values.values(), dtype=float, count=len(self.values))
@@ -119,6 +128,13 @@ class InputSequence:
     def reset(self) -> None:
         """Nothing to reset."""
 
+    def checkpoint(self) -> dict[str, float]:
+        """Nothing carries from one sample to the next (cosim.checkpoint.Resumable)."""
+        return {}
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Nothing to bring back."""
+
     def control(self, k: int, t: float, y: np.ndarray) -> np.ndarray:
         """The row in force at t (the first row before its time, the last row after the table ends)."""
         return self.schedule(np.array([t]))[0]
@@ -144,6 +160,16 @@ class PerStep:
     def control(self, k: int, t: float, y: np.ndarray) -> Any:
         """The wrapped controller's answer at step k."""
         return self.inner.control(k, t, y)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The wrapped controller's (cosim.checkpoint.Resumable; OptionError when it has none)."""
+        if not callable(getattr(self.inner, "checkpoint", None)):
+            raise OptionError(f"resume=True: {type(self.inner).__name__} has no checkpoint()/restore()")
+        return self.inner.checkpoint()  # type: ignore[attr-defined]
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back the wrapped controller's."""
+        self.inner.restore(state)  # type: ignore[attr-defined]
 
 
 @dataclass
@@ -176,6 +202,14 @@ class PIController:
     def reset(self) -> None:
         """Back to u0 and zero error history."""
         self._u, self._e = self.u0, None
+
+    def checkpoint(self) -> dict[str, float]:
+        """The last input and error (left out before the first step)."""
+        return {"u": self._u, **({"e": self._e} if self._e is not None else {})}
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back a `checkpoint()`."""
+        self._u, self._e = float(state["u"]), (float(state["e"]) if "e" in state else None)
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """u_k by the velocity-form PI law on e_k = setpoint - y_k, clipped to [u_min, u_max]; diagnostics: the error."""
@@ -219,7 +253,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     start_values: Mapping[str, float] | None = None, reset: bool = True,
                     out_dir: str | Path | None = None, manifest: Mapping[str, Any] | None = None,
                     progress: ProgressCallback | None = None, timing: Timing | str | None = None,
-                    observers: Sequence[Observer] = (), manipulators: Sequence[Manipulator] = ()) -> Result:
+                    observers: Sequence[Observer] = (), manipulators: Sequence[Manipulator] = (),
+                    resume: bool = False) -> Result:
     """Run K = n_steps sampling intervals of `plant` under `controller` and return the Result.
 
     At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) from t_k + its delay (`timing`,
@@ -229,12 +264,17 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     given [wall s], applied_delay [model time] and, unless ideal, deadline_met. With `out_dir`, rows are written
     as the run goes (see ResultWriter). `manipulators` (cosim.manipulators) act after the disturbances' own,
     `observers` (cosim.observers) see every sample after the files and the progress callback (docs/master.md).
+    `resume` (with `out_dir`): a checkpoint after every sample (cosim.checkpoint); a run of the same options
+    stopped there continues from its last finished sample, one that ended is read back from its files (docs/master.md
+    "Resuming a run"); a checkpoint of other options is an OptionError naming what differs.
     When the plant raises TerminationRequested the run ends there: the Result holds the completed steps and
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
     """
     if not isinstance(n_steps, int) or n_steps < 0:
         raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    if resume and out_dir is None:
+        raise OptionError("resume=True needs out_dir: the run folder its checkpoints are written to and read from")
     timebase = TimeBase(float(sample_time), substeps)
     timing = Timing.of(timing)
     background = isinstance(controller, BackgroundController)
@@ -244,12 +284,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     w = disturbances if disturbances is not None else Realization.none(n_steps)
     _check_wiring(plant, controller, w, n_steps, manipulators)
     parts = disturbance_manipulators(w, plant, controller.measurement_names) + list(manipulators)
-    if reset:
-        plant.reset(start_values, start_time=timebase.start_time)
-    controller.reset()
-    prepare_time = _prepare(plant, controller, timebase.start_time) if background else None
     meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
-                timing=asdict(timing), prepare_time=prepare_time,
+                timing=asdict(timing), prepare_time=None,
                 start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
                 measurement_noise=[f"v:{n}" for n in w.measurements],
                 fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
@@ -257,14 +293,81 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                 start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
     part = timing.part(timebase.tick, substeps, timebase.sample_time, getattr(controller, "lookahead", 1))
     tables = _tables(plant, controller, n_steps, parts, background, part.real_time, meta)
-    watchers = ([ResultFiles(out_dir, meta)] if out_dir is not None else []) \
-        + ([ProgressReport(progress, n_steps)] if progress else []) + list(observers)
+    stored = open_checkpoint(Path(out_dir), identity(meta), tables) if resume else None
+    if stored is not None and is_finished(Path(out_dir), stored, n_steps):
+        return Result.from_npz(Path(out_dir) / "result.npz")  # the run ended: read back, not run again
+    if resume:
+        check_resumable(plant, controller)
+    if stored is not None:
+        _restore(plant, controller, part, tables, stored, start_values, parts)
+    else:
+        _start(plant, controller, timebase.start_time, start_values, reset, background, meta)
+    watchers = _watchers(out_dir, meta, tables, stored, progress, observers, n_steps)
+    if resume:
+        watchers.insert(0, RunCheckpoints(watchers[0].writer.partial, plant, controller, part, _run_record(
+            meta, tables, stored)))
     execution = Execution(plant, controller, tables, start=timebase.start_time, tick=timebase.tick,
                           substeps=substeps, timing=part, background=background, manipulators=parts,
-                          observers=watchers)
+                          observers=watchers, first=tables.done)
     blocks = (isinstance(controller, OpenLoop) and isinstance(plant, SampledPlant) and timing.mode == "ideal"
-              and not background and substeps == 1 and all(hasattr(m, "schedule") for m in parts))
+              and not background and substeps == 1 and all(hasattr(m, "schedule") for m in parts) and not resume)
     return _execute(execution.run_blocks if blocks else execution.run_samples, tables, watchers)
+
+
+def _start(plant: Plant, controller: Controller, t_0: float, start_values: Mapping[str, float] | None,
+           reset: bool, background: bool, meta: dict[str, Any]) -> None:
+    """A fresh run's start: the plant reset (unless `reset` is False), the controller reset, a background
+    controller's first solve (its wall time as the manifest's prepare_time)."""
+    if reset:
+        plant.reset(start_values, start_time=t_0)
+    controller.reset()
+    if background:
+        meta["prepare_time"] = _prepare(plant, controller, t_0)  # type: ignore[arg-type]
+
+
+def _restore(plant: Plant, controller: Controller, part: Any, tables: RunTables, stored: Checkpoint,
+             start_values: Mapping[str, float] | None, manipulators: Sequence[Manipulator]) -> None:
+    """A resumed run's start at t_K: the plant, what the manipulators hold, the controller, the timing part and the
+    tables as the checkpoint has them; the manifest's prepare_time is the stopped run's, resumed_at gains K."""
+    restore_plant(plant, stored, start_values, tables.input_names)
+    for m in manipulators:
+        resume_hook = getattr(m, "resume", None)
+        if resume_hook is not None:
+            resume_hook(stored.samples, plant)
+    controller.reset()
+    controller.restore(stored.part("controller"))  # type: ignore[attr-defined]
+    part.restore(stored.part("timing"))
+    stored.fill(tables)
+    previous = stored.meta["manifest"]
+    tables.manifest.update(prepare_time=previous.get("prepare_time"),
+                           resumed_at=[*(previous.get("resumed_at") or []), stored.samples])
+
+
+def _watchers(out_dir: str | Path | None, meta: dict[str, Any], tables: RunTables, stored: Checkpoint | None,
+              progress: ProgressCallback | None, observers: Sequence[Observer], n_steps: int) -> list[Observer]:
+    """The run folder's writer (a resumed run's finished rows written again, its checkpoint kept in the new
+    partial folder), the progress report, then the user's observers."""
+    watchers: list[Observer] = []
+    if out_dir is not None:
+        files = ResultFiles(out_dir, meta)
+        if stored is not None:
+            stored.save(files.writer.partial / CHECKPOINT)
+            files.replay(stored.samples, tables, stored.meta["csv_keys"] or ())
+        watchers.append(files)
+    if progress:
+        watchers.append(ProgressReport(progress, n_steps))
+        if stored is not None:
+            progress(stored.samples, n_steps)
+    return watchers + list(observers)
+
+
+def _run_record(meta: Mapping[str, Any], tables: RunTables, stored: Checkpoint | None) -> dict[str, Any]:
+    """What a checkpoint keeps of the run besides its state: the identity, the manifest entries a resumed run
+    takes over, the tables' names and the CSV header's diagnostics (cosim.checkpoint.RunCheckpoints)."""
+    return {"identity": identity(meta), "manifest": {k: meta.get(k) for k in ("prepare_time", "resumed_at")},
+            "output_names": list(tables.output_names), "input_names": list(tables.input_names),
+            "disturbance_names": list(tables.disturbance_names),
+            "csv_keys": stored.meta["csv_keys"] if stored is not None else None}
 
 
 def _tables(plant: Plant, controller: Controller, n_steps: int, manipulators: Sequence[Manipulator],

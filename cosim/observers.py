@@ -8,7 +8,7 @@ manifest) and `ProgressReport` (the progress callback or bar); a user passes the
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, runtime_checkable
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 from cosim.errors import TerminationRequested
 from cosim.interrupts import Checkpoints
@@ -39,16 +39,24 @@ class ResultFiles:
 
     def observe(self, k0: int, k1: int, tables: RunTables) -> None:
         """A CSV row per sample: time, outputs, u:NAME inputs, disturbance columns, diagnostics, timing."""
-        time, outputs, inputs, columns = tables.time, tables.outputs, tables.inputs, tables.disturbance_columns
-        output_names = tables.output_names
-        input_names = [f"u:{n}" for n in tables.input_names]
         write_row = self.writer.write_row
         for k in range(k0, k1):
-            write_row({"time": time[k], **dict(zip(output_names, outputs[k].tolist())),
-                       **dict(zip(input_names, inputs[k].tolist())),
-                       **{n: c[k] for n, c in zip(tables.disturbance_names, columns)},
-                       **tables.diagnostics_at(k)})
+            write_row(self.row(k, tables))
         self.interrupt.check()
+
+    @staticmethod
+    def row(k: int, tables: RunTables, diagnostics: Sequence[str] | None = None) -> dict[str, Any]:
+        """Sample k's CSV row by column; `diagnostics`: only these diagnostics (None: all there are)."""
+        return {"time": tables.time[k], **dict(zip(tables.output_names, tables.outputs[k].tolist())),
+                **{f"u:{n}": v for n, v in zip(tables.input_names, tables.inputs[k].tolist())},
+                **{n: c[k] for n, c in zip(tables.disturbance_names, tables.disturbance_columns)},
+                **tables.diagnostics_at(k, diagnostics)}
+
+    def replay(self, k1: int, tables: RunTables, first_keys: Sequence[str]) -> None:
+        """The rows of samples 0..k1-1 a resumed run restored into `tables` (cosim.checkpoint), the header as the
+        stopped run's: the diagnostics `first_keys` there were after its first sample (then the timing columns)."""
+        for k in range(k1):
+            self.writer.write_row(self.row(k, tables, first_keys if k == 0 else None))
 
     def finish(self, result: Result, error: BaseException | None) -> None:
         """The last instant's row, then NPZ and manifest moved into the run folder (ResultWriter.finish)."""

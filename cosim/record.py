@@ -46,9 +46,11 @@ class RunTables:
         """The per-step columns after inputs and disturbances: diagnostics (no predictions), then timing."""
         return (*self.diagnostics, *self.timing, *(("deadline_met",) if self.deadline_met is not None else ()))
 
-    def diagnostics_at(self, k: int) -> dict[str, Any]:
-        """Step k's scalar diagnostics and timing values by name ('' where a diagnostic is missing)."""
-        row = {key: ("" if k >= len(v) or v[k] is None else v[k]) for key, v in self.diagnostics.items()}
+    def diagnostics_at(self, k: int, keys: Sequence[str] | None = None) -> dict[str, Any]:
+        """Step k's scalar diagnostics (only `keys`, in the tables' order, when given) and timing values by name
+        ('' where a diagnostic is missing)."""
+        row = {key: ("" if k >= len(v) or v[k] is None else v[k]) for key, v in self.diagnostics.items()
+               if keys is None or key in keys}
         row.update({key: v[k] for key, v in self.timing.items()})
         if self.deadline_met is not None:
             row["deadline_met"] = bool(self.deadline_met[k])

@@ -264,6 +264,7 @@ class ResultWriter:
     """
 
     FILES = ("result.csv", "result.npz", "manifest.json")  # moved into out_dir in this order at finish
+    OPTIONAL = ("checkpoint.npz",)  # moved before them when the run wrote one, else removed from out_dir
 
     def __init__(self, out_dir: str | Path, manifest: Mapping[str, Any]):
         from cosim.paths import check_output_dir
@@ -298,6 +299,11 @@ class ResultWriter:
         result.manifest = self.manifest
         result.to_npz(self.partial / "result.npz")
         write_json_atomic(self.partial / "manifest.json", self.manifest)
+        for name in self.OPTIONAL:  # a resumable run's checkpoint (cosim.checkpoint), else none left of a previous
+            if (self.partial / name).is_file():
+                os.replace(self.partial / name, self.out_dir / name)
+            else:
+                (self.out_dir / name).unlink(missing_ok=True)
         for name in self.FILES:
             os.replace(self.partial / name, self.out_dir / name)
         self.partial.rmdir()

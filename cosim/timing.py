@@ -14,6 +14,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
 
+import numpy as np
+
 from cosim.errors import OptionError
 
 TimingMode = Literal["ideal", "delayed", "advanced-step"]
@@ -109,6 +111,13 @@ class IdealTiming:
         """Whether step k met its deadline (None: no clock, not recorded)."""
         return None
 
+    def checkpoint(self) -> dict[str, Any]:
+        """What this part carries from one sample to the next, for a resumable run (cosim.checkpoint): nothing."""
+        return {}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Bring back a `checkpoint()` (nothing to bring back)."""
+
 
 class DelayedTiming(IdealTiming):
     """u_k applied at t_k + tau_k (u_0 at t_0); the online call, and the background call of a controller with
@@ -150,3 +159,12 @@ class AdvancedStepTiming(DelayedTiming):
             return super().deadline(k, latency, background_time, budget, final)
         self.overrun[k % self.lookahead] = max(0.0, background_time - budget)
         return background_time <= budget
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The overrun [s] of each processor's last background call: it shortens the next one's budget."""
+        return {"overrun": np.array(self.overrun, dtype=float)}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Bring back the processors' overruns."""
+        if "overrun" in state:
+            self.overrun = [float(v) for v in np.atleast_1d(state["overrun"])]

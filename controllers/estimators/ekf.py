@@ -8,7 +8,7 @@ Measurement update with C = dh/dx at x^-_k, in Joseph form (symmetric and positi
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -71,6 +71,14 @@ class EKF:
     def reset(self) -> None:
         """Back to the prior (x0, P0) at k = 0."""
         self._x, self._P, self._u = self.x0.copy(), self.P0.copy(), self.u0.copy()
+
+    def checkpoint(self) -> dict[str, np.ndarray]:
+        """The mean, covariance and held input after the last update (cosim.checkpoint, through OutputFeedback)."""
+        return {"x": self._x.copy(), "P": self._P.copy(), "u": self._u.copy()}
+
+    def restore(self, state: Mapping[str, np.ndarray]) -> None:
+        """Bring back a `checkpoint()`."""
+        self._x, self._P, self._u = (np.array(state[k], dtype=float) for k in ("x", "P", "u"))
 
     def predict(self, u: np.ndarray) -> None:
         """Time update over one sample with u held: x <- F(x, u), P <- A P A' + Q."""

@@ -143,6 +143,26 @@ class FMUPlant:
         """sha256 of the .fmu file, for result manifests."""
         return sha256_checksum(self.path)
 
+    @cached_property
+    def resume_refusal(self) -> str | None:
+        """Why a run on this plant cannot be resumed from a file (cosim.checkpoint), None when it can. A resumed run
+        resets the FMU at t_K and writes the continuous states (get_state/set_state) over the initialized ones, so
+        it needs Model Exchange (a Co-Simulation FMU's state is an FMU state handle living in this process only) and
+        no discrete variables (local or output: a when-equation's memory, a counter, a sample-and-hold), which would
+        restart from their initial values."""
+        name = self.path.name
+        if self.interface == "CoSimulation":
+            return (f"{name} runs as Co-Simulation: its state is internal to the FMU, saved only as an FMU state "
+                    f"handle (canGetAndSetFMUstate) that lives in this process, so it cannot be written to a file and "
+                    f"brought back; open it with interface='ModelExchange' if it has that interface")
+        discrete = [n for n, v in self.variables.items() if v.variability == "discrete"
+                    and v.causality in ("local", "output")]
+        if discrete:
+            return (f"{name} has discrete variables ({', '.join(discrete[:5])}{', ...' if len(discrete) > 5 else ''}) "
+                    f"that get_state/set_state do not cover (the continuous states only): a resumed run would "
+                    f"restart them from their initial values")
+        return None
+
     def reset(self, start_values: Mapping[str, float] | None = None, start_time: float = 0.0) -> None:
         """Return to the initial state at `start_time` with the constructor's start values updated by these.
 
