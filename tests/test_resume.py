@@ -1,0 +1,229 @@
+"""Resumable closed loops (cosim.checkpoint): a run stopped at a sample, by SIGKILL or an error, continued with
+resume=True from its checkpoint gives the unbroken run's numbers bit for bit, on the CSTR FMU (eMPC-sc 0.99, the
+Table 2 state noise), for the ideal MPC and the advanced-step loop; what cannot be resumed is refused by name."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers import cstr as C
+from controllers import formulations as F
+from controllers.advanced_step import AdvancedStepMPC
+from controllers.estimators.ekf import EKF
+from controllers.mpc import MPC
+from controllers.output_feedback import OutputFeedback
+from cosim.checkpoint import CHECKPOINT, Checkpoint
+from cosim.disturbances import Realization
+from cosim.errors import OptionError
+from cosim.master import run_closed_loop
+from cosim.plants.fmu import FMUPlant
+from cosim.timing import Timing
+from scenarios import cstr_common as CC
+
+STEPS, STOP = 8, 4
+# wall-clock columns: measured anew in every run, so a resumed run's differ from an unbroken one's (and so do the
+# k >= STOP ones of the stopped run it holds); everything else is a function of the run's data alone
+WALL_CLOCK = {"solve_time", "factor_time", "online_latency", "plant_time", "background_time", "background_budget"}
+ADVANCED = dict(substeps=60, timing=Timing("advanced-step", time_unit=60.0))
+
+
+class Stop(Exception):
+    """Raised by StopAt: the run ends with an error after sample STOP - 1."""
+
+
+class StopAt:
+    """An observer that ends the run by an error once `k` samples are done (after their checkpoint is written)."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def observe(self, k0: int, k1: int, tables) -> None:
+        if k1 == self.k:
+            raise Stop(f"stopped after {k1} samples")
+
+    def finish(self, result, error) -> None:
+        pass
+
+
+def options(n_steps: int = STEPS, seed: int = 0) -> dict:
+    return dict(sample_time=C.H, n_steps=n_steps, disturbances=CC.noise(seed), start_values=CC.START)
+
+
+@pytest.fixture(scope="module")
+def plant(cstr_fmu_file):
+    p = FMUPlant(cstr_fmu_file)
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def unbroken(plant, tmp_path_factory):
+    """The reference: the ideal eMPC-sc 0.99 loop run without a break, written to its run folder."""
+    out = tmp_path_factory.mktemp("unbroken")
+    return run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=out), out
+
+
+def assert_same_run(a, b) -> None:
+    """States, inputs, predictions and every diagnostic but the wall-clock ones equal bit for bit (NaN as NaN)."""
+    np.testing.assert_array_equal(a.time, b.time)
+    np.testing.assert_array_equal(a.outputs, b.outputs)
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    np.testing.assert_array_equal(a.disturbances, b.disturbances)
+    assert a.diagnostics.keys() == b.diagnostics.keys() and a.predictions.keys() == b.predictions.keys()
+    for key in a.diagnostics.keys() - WALL_CLOCK:
+        np.testing.assert_array_equal(a.diagnostics[key], b.diagnostics[key], err_msg=key)
+    for key in a.predictions:
+        np.testing.assert_array_equal(a.predictions[key], b.predictions[key], err_msg=key)
+    assert CC.accumulated_cost(a) == CC.accumulated_cost(b)
+
+
+def csv_rows(folder: Path) -> list[dict[str, str]]:
+    with open(folder / "result.csv", newline="") as f:
+        return [{k: v for k, v in row.items() if k not in WALL_CLOCK} for row in csv.DictReader(f)]
+
+
+CHILD = textwrap.dedent("""
+    import os, signal, sys
+    from controllers import cstr as C, formulations as F
+    from controllers.mpc import MPC
+    from cosim.master import run_closed_loop
+    from cosim.plants.fmu import FMUPlant
+    from scenarios import cstr_common as CC
+
+    class KillAt:
+        def observe(self, k0, k1, tables):
+            if k1 == {stop}:
+                os.kill(os.getpid(), signal.SIGKILL)
+        def finish(self, result, error):
+            pass
+
+    run_closed_loop(FMUPlant(sys.argv[1]), MPC(C.problem(), F.stabilizing(0.99)), sample_time=C.H, n_steps={steps},
+                    disturbances=CC.noise(0), start_values=CC.START, out_dir=sys.argv[2], resume=True,
+                    observers=[KillAt()])
+""")
+
+
+def test_a_run_killed_at_a_sample_resumes_to_the_unbroken_runs_numbers(plant, unbroken, cstr_fmu_file, tmp_path):
+    """SIGKILL in a child process after sample 3: its partial folder holds the checkpoint of 4 samples and no result;
+    resumed here, the run's Result, CSV (but its wall-clock columns) and cost are the unbroken run's, bit for bit."""
+    ref, ref_dir = unbroken
+    out = tmp_path / "run"
+    child = subprocess.run([sys.executable, "-c", CHILD.format(stop=STOP, steps=STEPS), str(cstr_fmu_file), str(out)],
+                           env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}, capture_output=True, timeout=300)
+    assert child.returncode == -signal.SIGKILL, child.stderr.decode()[-2000:]
+    assert not (out / "result.npz").exists()
+    assert Checkpoint.load(out / ".partial-run" / CHECKPOINT).samples == STOP
+    res = run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=out, resume=True)
+    assert_same_run(ref, res)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "completed" and manifest["resumed_at"] == [STOP] and manifest["steps_done"] == STEPS
+    assert csv_rows(out) == csv_rows(ref_dir)
+    assert (out / CHECKPOINT).is_file() and not (out / ".partial-run").exists()
+    assert Checkpoint.load(out / CHECKPOINT).samples == STEPS
+
+
+def test_the_advanced_step_loop_resumed_after_an_error_is_the_unbroken_one(plant, tmp_path):
+    """Advanced-step timing on 1 s ticks: stopped by an error after sample 3 and resumed, the background results due
+    are factorized again from their stored iterates (the same gain K): inputs, states, V, margins and the statuses
+    equal the unbroken loop's bit for bit. What may differ is wall-clock only (WALL_CLOCK); the applied delay is a
+    whole tick in both (an online update well under 1 s), the deadlines met in both (solves well under 60 s)."""
+    def controller() -> AdvancedStepMPC:
+        return AdvancedStepMPC(C.problem(), F.stabilizing(0.99))
+    ref = run_closed_loop(plant, controller(), **options(), **ADVANCED)
+    with pytest.raises(Stop):
+        run_closed_loop(plant, controller(), **options(), **ADVANCED, out_dir=tmp_path, resume=True,
+                        observers=[StopAt(STOP)])
+    assert json.loads((tmp_path / "manifest.json").read_text())["status"] == "failed"
+    res = run_closed_loop(plant, controller(), **options(), **ADVANCED, out_dir=tmp_path, resume=True)
+    assert_same_run(ref, res)
+    assert np.all(res.diagnostics["deadline_met"]) and not np.any(res.diagnostics["fallback"])
+    assert res.manifest["resumed_at"] == [STOP] and res.manifest["prepare_time"] > 0
+
+
+def test_a_finished_run_is_read_back_and_a_longer_one_continues_it(plant, unbroken, tmp_path):
+    """A completed run of 4 steps, resumed with n_steps = 8, continues from its last sample to the unbroken 8-step
+    run's numbers (the noise of k < 10 is the same draw); resumed again, the finished run is read back from its files
+    without a call to the controller."""
+    ref, _ = unbroken
+    run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(STOP), out_dir=tmp_path, resume=True)
+    res = run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=tmp_path, resume=True)
+    assert_same_run(ref, res)
+    assert res.manifest["resumed_at"] == [STOP]
+    never = MPC(C.problem(), F.stabilizing(0.99))
+    never.control = None  # a call would fail: the finished run must be read back
+    again = run_closed_loop(plant, never, **options(), out_dir=tmp_path, resume=True)
+    assert_same_run(ref, again)
+
+
+def test_a_checkpoint_of_other_options_is_refused_naming_what_differs(plant, tmp_path):
+    with pytest.raises(Stop):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=tmp_path, resume=True,
+                        observers=[StopAt(2)])
+    with pytest.raises(OptionError, match="controller_settings"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.5)), **options(), out_dir=tmp_path, resume=True)
+    with pytest.raises(OptionError, match="start_values"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **{**options(), "start_values": {"cA": 0.2}},
+                        out_dir=tmp_path, resume=True)
+    with pytest.raises(OptionError, match="seed is 0 there, 1 here"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(seed=1), out_dir=tmp_path,
+                        resume=True)
+    w = CC.noise(0)
+    other = Realization(seed=0, n_steps=w.n_steps, states={n: 2 * v for n, v in w.states.items()})
+    with pytest.raises(OptionError, match="disturbance values of its 2 finished steps"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **{**options(), "disturbances": other},
+                        out_dir=tmp_path, resume=True)
+    with pytest.raises(OptionError, match="more than n_steps=1"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(1), out_dir=tmp_path, resume=True)
+    assert Checkpoint.load(tmp_path / CHECKPOINT).samples == 2  # the refusals left it as it was
+
+
+def test_output_feedback_with_an_ekf_resumes_to_the_unbroken_run(plant, tmp_path):
+    """OutputFeedback(EKF on cB alone, MPC): the estimator's mean, covariance and held input are part of the state."""
+    def controller() -> OutputFeedback:
+        return OutputFeedback(EKF(C.problem(), ["cB"], x0=C.X0), MPC(C.problem(), F.stabilizing(0.99)))
+    ref = run_closed_loop(plant, controller(), **options(6))
+    with pytest.raises(Stop):
+        run_closed_loop(plant, controller(), **options(6), out_dir=tmp_path, resume=True, observers=[StopAt(3)])
+    res = run_closed_loop(plant, controller(), **options(6), out_dir=tmp_path, resume=True)
+    np.testing.assert_array_equal(ref.outputs, res.outputs)
+    np.testing.assert_array_equal(ref.inputs, res.inputs)
+    np.testing.assert_array_equal(ref.diagnostics["xhat:cA"], res.diagnostics["xhat:cA"])
+
+
+class Stateless:
+    """A controller without checkpoint()/restore()."""
+
+    input_names, measurement_names = ("q",), ()
+
+    def reset(self) -> None:
+        pass
+
+    def control(self, k, t, y):
+        return np.array([15.0])
+
+
+def test_what_cannot_be_resumed_is_refused_before_the_first_sample(plant, c_fmus, crash_fmu, tmp_path):
+    """No checkpoint()/restore() on the controller; an FMU with discrete variables (the timer's output a), which
+    get_state/set_state do not cover; a Co-Simulation FMU, whose state lives in its process; no out_dir."""
+    with pytest.raises(OptionError, match="Stateless has no checkpoint"):
+        run_closed_loop(plant, Stateless(), sample_time=1.0, n_steps=2, out_dir=tmp_path / "a", resume=True)
+    from cosim.master import ConstantInput
+    with FMUPlant(c_fmus["timer"]) as timer:
+        with pytest.raises(OptionError, match="discrete variables \\(a\\)"):
+            run_closed_loop(timer, ConstantInput({"u": 1.0}), sample_time=0.1, n_steps=2, out_dir=tmp_path / "b",
+                            resume=True)
+    with FMUPlant(crash_fmu) as cs:
+        with pytest.raises(OptionError, match="runs as Co-Simulation"):
+            run_closed_loop(cs, ConstantInput({}), sample_time=0.1, n_steps=2, out_dir=tmp_path / "c", resume=True)
+    with pytest.raises(OptionError, match="resume=True needs out_dir"):
+        run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), resume=True)
+    assert not (tmp_path / "a" / "result.npz").exists()
