@@ -87,21 +87,24 @@ def noise(disturbances: DisturbanceModel, head: int, n_steps: int, h: float, see
     """One seeded realization of `disturbances` for k < n_steps, sampled every h [min].
 
     Steps k < head are always the table's own draw for this seed (a shorter run gets all of them); a longer run
-    continues it with one stream per state, then one per sensor of the measurement noise v_k (seeds seed + i 2^32,
-    i = 1, 2, ... in that order), so a longer run repeats a shorter one's noise and v_k leaves every w_k as it was.
+    continues it with one stream per state, then one per sensor of the measurement noise v_k, then one per input
+    (its nominal value plus noise, or additive), seeds seed + i 2^32, i = 1, 2, ... in that order, so a longer run
+    repeats a shorter one's noise and v_k leaves every w_k as it was. Parameter trajectories are not continued.
     """
     first = disturbances.realize(head, h, seed)
     if n_steps <= head:
         return first
-    if disturbances.inputs or disturbances.parameters:
-        raise OptionError(f"noise beyond the table's {head} steps is drawn for state and measurement noise only")
-    streams = [("states", name, std) for name, std in disturbances.states.items()] + \
-        [("measurements", name, std) for name, std in disturbances.measurements.items()]
-    groups: dict[str, dict[str, np.ndarray]] = {"states": {}, "measurements": {}}
-    for i, (group, name, std) in enumerate(streams):
+    if disturbances.parameters:
+        raise OptionError(f"noise beyond the table's {head} steps is drawn for state, measurement and input noise "
+                          f"only, not for parameters ({', '.join(disturbances.parameters)})")
+    streams = [("states", name, std, 0.0) for name, std in disturbances.states.items()] + \
+        [("measurements", name, std, 0.0) for name, std in disturbances.measurements.items()] + \
+        [("inputs", name, d.std, d.nominal or 0.0) for name, d in disturbances.inputs.items()]
+    groups: dict[str, dict[str, np.ndarray]] = {"states": {}, "measurements": {}, "inputs": {}}
+    for i, (group, name, std, nominal) in enumerate(streams):
         more = DisturbanceModel(states={name: std}).realize(n_steps - head, h, seed + (i + 1) * 2**32)
-        groups[group][name] = np.concatenate([getattr(first, group)[name], more.states[name]])
-    return Realization(seed=seed, n_steps=n_steps, **groups)
+        groups[group][name] = np.concatenate([getattr(first, group)[name], nominal + more.states[name]])
+    return Realization(seed=seed, n_steps=n_steps, additive_inputs=first.additive_inputs, **groups)
 
 
 def timed(problem: OCPProblem, formulation: Formulation, timing: str, lookahead: int = 1, plant: str = "fmu",

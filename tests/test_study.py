@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from controllers import cstr as C
-from cosim.disturbances import DisturbanceModel, InputDisturbance
+from cosim.disturbances import DisturbanceModel, InputDisturbance, ParameterDisturbance
 from cosim.errors import OptionError
 from cosim.results import Result
 from fmus import cstr
@@ -66,14 +66,23 @@ def test_stage_costs_are_lec_of_the_plants_states_and_applied_inputs_minus_lss()
     assert study.accumulated_cost(costs, 9) == pytest.approx(sum(expected), abs=1e-12)  # over the steps there are
 
 
-def test_noise_keeps_the_tables_draw_and_refuses_to_extend_input_noise():
+def test_noise_keeps_the_tables_draw_and_extends_input_noise_but_not_parameters():
     model = DisturbanceModel(states={"cA": 0.01, "cB": 0.01})
     table = model.realize(10, 1.0, 5)
     short = study.noise(model, 10, 4, 1.0, 5)
     assert short.n_steps == 10 and all(np.array_equal(short.states[n], table.states[n]) for n in table.states)
-    feed = DisturbanceModel(inputs={"F": InputDisturbance(0.1, nominal=1.41)})
-    with pytest.raises(OptionError, match="beyond the table's 10 steps"):
-        study.noise(feed, 10, 11, 1.0, 5)
+    feed = DisturbanceModel(inputs={"F": InputDisturbance(0.1, nominal=1.41), "q": InputDisturbance(0.5)})
+    long = study.noise(feed, 10, 2000, 1.0, 5)
+    np.testing.assert_array_equal(long.inputs["F"][:10], feed.realize(10, 1.0, 5).inputs["F"])
+    assert long.additive_inputs == ("q",) and long.n_steps == 2000
+    # beyond the table: nominal + N(0, std^2), each input its own stream (3 standard errors of 1990 draws)
+    for name, nominal, std in (("F", 1.41, 0.1), ("q", 0.0, 0.5)):
+        tail = long.inputs[name][10:]
+        assert abs(tail.mean() - nominal) < 3 * std / np.sqrt(tail.size) and abs(tail.std() / std - 1) < 0.05
+    assert not np.array_equal(long.inputs["F"][10:] - 1.41, long.inputs["q"][10:] / 5)
+    ramp = DisturbanceModel(parameters={"k1": ParameterDisturbance(1.0, steps=((5.0, 2.0),))})
+    with pytest.raises(OptionError, match="not for parameters \\(k1\\)"):
+        study.noise(ramp, 10, 11, 1.0, 5)
 
 
 def test_an_unknown_plant_kind_names_the_valid_ones():
