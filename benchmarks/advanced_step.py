@@ -2,7 +2,7 @@
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
                                        [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...]
-                                       [--prediction integrator|element] [--load N] --json F
+                                       [--prediction integrator|element] [--load N] [--resume] --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -19,6 +19,19 @@ runs only some of the three (e.g. `advanced_step` again with another M beside an
 `--load N` starts N CPU-bound processes beside the benchmark (benchmarks/cpu_load.py), stopped when it ends; the
 JSON's "load" records them and the load averages at the start and the end. Per loop the JSON counts every solve
 stopped short (`stopped`, feasible or not, by status), the fallbacks, and the inputs from finished solves.
+The cost sums every step run (--steps 60: k = 0..59); the noise of k < 10 is the tables' draw, continued beyond.
+
+`--resume` makes a long run (`--system distillation --steps 60`: an hour of plant time, 40-60 s of solve per train
+sample in each loop) survive the end of the session running it: every loop is run with
+`run_closed_loop(..., resume=True)`, so it writes a checkpoint after every sample under `--out` (docs/master.md,
+"Resuming a run"); run the same command again with `--resume` and a loop whose run is finished is read back from its
+files (its summary from the stored result), an unfinished one continues from its last finished sample, with the
+numbers of an unbroken run. The exact re-solves behind u_error_vs_ideal are stored per step in
+`--out`/exact_inputs.npz and continued from there; sensitivity_check in `--out`/sensitivity_check.json; each goes
+into F's stem + '.partial.json' as it finishes, with the loops. A run started without `--resume` writes no
+checkpoints (a later `--resume` starts it afresh). The delayed loop's inputs depend on measured solve times, so
+its resumed half is not the one an unbroken run would have had (nor is any rerun of it); the ideal and the
+advanced-step loops' are (wall-clock figures aside: latency, solve and background times).
 """
 from __future__ import annotations
 
@@ -41,6 +54,7 @@ from cosim.disturbances import Realization
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.plants.base import Plant
+from cosim.paths import output_file
 from cosim.results import Result, write_json_atomic
 from cpu_load import cpu_load, loadavg  # the sibling module (benchmarks/)
 from scenarios import study
@@ -61,8 +75,8 @@ class System:
     problem: OCPProblem
     formulation: Formulation
     start_values: dict
-    noise: Callable[[], Realization]
-    cost: Callable[[Result], float]
+    noise: Callable[[int], Realization]   # the realization of k < n_steps (the tables' draw first)
+    cost: Callable[[Result, int], float]  # sum_{k=0}^{last} (Lec - Lss) of a result
     controller_options: dict
 
 
@@ -70,7 +84,7 @@ def cstr_system() -> System:
     from scenarios import cstr_common as CC
     form = next(f for f in C.table2_formulations() if f.name == "eMPC-sc 0.99")
     return System("cstr", lambda: CC.make_plant("fmu"), C.problem(), form, dict(CC.START),
-                  lambda: CC.noise(0), CC.accumulated_cost, {})
+                  lambda n: CC.noise(0, n), CC.accumulated_cost, {})
 
 
 def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
@@ -81,24 +95,55 @@ def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
         raise SystemExit(f"the first solve (continuation) in {start_dir} did not converge")
     return System("distillation", lambda: S.make_plant("fmu"),
                   D.problem(solver=D.solver_options(form, max_cpu_time)), form, S.start_values(),
-                  lambda: S.noise(7), S.TRAIN.accumulated_cost,
+                  lambda n: S.noise(7, n), S.TRAIN.accumulated_cost,
                   {"start": start, "safe_input": D.U_SS})
 
 
-def exact_inputs(ctrl: AdvancedStepMPC, res: Result, start: Iterate | None) -> np.ndarray:
+class ExactStore:
+    """The exact re-solves of `exact_inputs` as they finish, in one NPZ (written atomically after each): u_0 per step,
+    the measured states they were solved at and the warm start of the next, so a resumed benchmark continues them."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+
+    def load(self, X: np.ndarray) -> tuple[list[np.ndarray], Iterate | None]:
+        """The stored inputs and next warm start, if they were solved at the first rows of X (else none)."""
+        if self.path is None or not self.path.is_file():
+            return [], None
+        with np.load(self.path) as z:
+            u, solved_at, guess = z["u"], z["x"], Iterate(z["w"], z["lam_x"], z["lam_g"])
+        if len(solved_at) > len(X) or not np.array_equal(solved_at, X[:len(solved_at)]):
+            return [], None  # another run's: solved afresh
+        return list(u), guess
+
+    def save(self, u: list[np.ndarray], X: np.ndarray, guess: Iterate) -> None:
+        """The first len(u) re-solves and the warm start of the next."""
+        if self.path is not None:
+            with output_file(self.path, "wb") as f:
+                np.savez(f, u=np.array(u), x=X[:len(u)], w=guess.w, lam_x=guess.lam_x, lam_g=guess.lam_g)
+
+
+def exact_inputs(ctrl: AdvancedStepMPC, res: Result, start: Iterate | None, store: ExactStore | None = None,
+                 resume: bool = False) -> np.ndarray:
     """The NLP's u_0 at each measured state of the advanced-step run, with the (11g) data of the step before in
-    that run (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), as the ideal controller would have them."""
+    that run (V_{k-1}, Ltr(x_{k-1}, u_{k-1})), as the ideal controller would have them. Each is saved in `store` as
+    it finishes; with `resume` those stored for the same states are taken from it and the others solved (the same
+    warm starts: the same numbers)."""
     ocp, names = ctrl.ocp, ctrl.measurement_names
     X = np.column_stack([res.output(n) for n in names])
     U = np.column_stack([res.input(n) for n in ctrl.input_names])
     V = res.diagnostics["V"]
-    guess, out = (None if start is None else ocp.adopt(start)), []
-    for k in range(res.n_steps):
+    store = store or ExactStore(None)
+    out, guess = store.load(X) if resume else ([], None)
+    if not out:
+        guess = None if start is None else ocp.adopt(start)
+    for k in range(len(out), res.n_steps):
         sc = (float(V[k - 1]), ctrl.Ltr(X[k - 1], U[k - 1])) if k and ctrl.formulation.stabilizing else None
         outcome, plan = ocp.solve(X[k], guess if guess is not None else ocp.cold_guess(X[k]), sc,
                                   cold=guess is None)
         out.append(plan.u[0] if outcome.success else np.full(ocp.nu, np.nan))
         guess = ocp.shift(plan.iterate)
+        store.save(out, X, guess)
     return np.array(out)
 
 
@@ -162,16 +207,50 @@ def loop_summary(res: Result, cost: float) -> dict:
 LOOPS = {"ideal": "ideal", "advanced_step": "advanced-step", "delayed": "delayed"}  # label -> timing mode
 
 
+class Partial:
+    """The partial JSON, rewritten as each loop and each check finishes: what is done survives a stop."""
+
+    def __init__(self, path: Path, system: str, steps: int, load: dict | None) -> None:
+        self.path, self.record, self.load = path, {"system": system, "steps": steps, "loops": {}, "checks": {}}, load
+
+    def write(self, **entries: object) -> None:
+        """Update the record (`checks` entries are added to the record's) and write it, with the load now."""
+        checks = entries.pop("checks", {})
+        self.record.update(entries, load={**(self.load or {}), "loadavg_now": loadavg()})
+        self.record["checks"].update(checks)
+        write_json_atomic(self.path, self.record)
+
+
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
         loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator",
-        load: dict | None = None) -> dict:
+        load: dict | None = None, resume: bool = False) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed"). `load`: the record of
-    the --load processes (cpu_load), written into the partial and the final JSON."""
+    the --load processes (cpu_load), written into the partial and the final JSON. `resume`: each loop continues
+    from its checkpoint under `out_dir` (a finished one is read back), the exact re-solves from those stored there."""
+    record = Partial(partial, system.name, steps, load)
+    results, costs, wall, failures = run_loops(system, steps, uncertain, out_dir, lookahead, loops, prediction,
+                                               resume, record)
+    out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
+           "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
+           "lookahead": lookahead, "prediction": prediction, "cost": costs, "failed": failures,
+           "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
+           "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
+           "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
+           "wall_s": wall, "load": load}
+    if "advanced_step" in results:
+        out.update(advanced_step_checks(system, *results["advanced_step"], steps, fd_move, out_dir, resume, record))
+    return out
+
+
+def run_loops(system: System, steps: int, uncertain: bool, out_dir: Path, lookahead: int, loops: tuple[str, ...],
+              prediction: str, resume: bool, record: Partial) -> tuple[dict, dict, dict, dict]:
+    """Each loop's run under out_dir/LABEL (resumed with `resume`): (controller, result), cost over the steps run,
+    wall time and the plant's error by label; the partial record rewritten after each."""
     plant = system.plant()
-    w = system.noise() if uncertain else None
-    names = list(system.problem.model.state_names)
-    options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values)
+    w = system.noise(steps) if uncertain else None
+    options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values,
+                   resume=resume)
     results, costs, wall, failures = {}, {}, {}, {}
     for label in loops:
         mode = LOOPS[label]
@@ -182,43 +261,56 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
         try:
             res = run_closed_loop(plant, ctrl, **options, **loop, out_dir=out_dir / label)
-            costs[label] = system.cost(res)
+            costs[label] = system.cost(res, steps - 1)
         except SimulationError as e:  # the plant failed under this loop's inputs
             failures[label], res, costs[label] = str(e), getattr(e, "partial_result", None), None
             print(f"{system.name}: {label} loop failed: {e}", file=sys.stderr, flush=True)
         if res is not None and res.n_steps:
             results[label] = (ctrl, res)
         wall[label] = time.perf_counter() - t0
-        done = {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()}
-        write_json_atomic(partial, {"system": system.name, "steps": steps, "loops": done, "failed": failures,
-                                    "wall_s": wall, "load": {**(load or {}), "loadavg_now": loadavg()}})  # finished loops survive a stop before the last one
+        record.write(loops={k: loop_summary(r, costs[k]) for k, (_, r) in results.items()}, failed=failures,
+                     wall_s=wall)
     plant.close()
-    out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
-           "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
-           "lookahead": lookahead, "prediction": prediction, "cost": costs, "failed": failures,
-           "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
-           "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
-           "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
-           "wall_s": wall, "load": load}
-    if "advanced_step" not in results:
-        return out
-    ctrl, res = results["advanced_step"]
+    return results, costs, wall, failures
+
+
+def advanced_step_checks(system: System, ctrl: AdvancedStepMPC, res: Result, steps: int, fd_move: float,
+                         out_dir: Path, resume: bool, record: Partial) -> dict:
+    """The advanced-step loop's figures and checks: latency, background time, stopped solves, u_error_vs_ideal (the
+    exact re-solves, stored per step in out_dir/exact_inputs.npz) and sensitivity_check (stored in
+    out_dir/sensitivity_check.json; with `resume` either is taken from there), each in the partial record when done."""
     d = res.diagnostics
     print(f"{system.name}: re-solves at the measured states and finite differences ...", file=sys.stderr, flush=True)
-    exact = exact_inputs(ctrl, res, system.controller_options.get("start"))
-    ctrl.reset()
-    rel = sensitivity_check(ctrl, np.array([system.start_values[n] for n in names]), move=fd_move)
+    exact = exact_inputs(ctrl, res, system.controller_options.get("start"), ExactStore(out_dir / "exact_inputs.npz"),
+                         resume)
     applied = np.column_stack([res.input(n) for n in ctrl.input_names])
+    u_error = {"max": float(np.nanmax(np.abs(applied - exact)))}
+    record.write(checks={"u_error_vs_ideal": u_error})
+    ctrl.reset()
+    x0 = np.array([system.start_values[n] for n in system.problem.model.state_names])
+    sensitivity = stored_check(out_dir / "sensitivity_check.json", resume, {"fd_move": fd_move},
+                               lambda: {"max_rel_error": sensitivity_check(ctrl, x0, move=fd_move), "fd_move": fd_move})
+    record.write(checks={"sensitivity_check": sensitivity})
     background = d["background_time"][:-1] if res.n_steps == steps else d["background_time"]  # the last has none
-    out.update({"steps_completed": res.n_steps,
-                "online_latency_s": {"median": float(np.median(d["online_latency"])),
-                                     "max": float(d["online_latency"].max())},
-                "background_s": _spread(background),
-                "deadline_misses": int(np.sum(~d["deadline_met"])),
-                "stopped_feasible": int(np.sum(d["status"] == STOPPED_FEASIBLE)), **solve_counts(d),
-                "u_error_vs_ideal": {"max": float(np.nanmax(np.abs(applied - exact)))},
-                "sensitivity_check": {"max_rel_error": rel, "fd_move": fd_move}})
-    return out
+    return {"steps_completed": res.n_steps,
+            "online_latency_s": {"median": float(np.median(d["online_latency"])),
+                                 "max": float(d["online_latency"].max())},
+            "background_s": _spread(background),
+            "deadline_misses": int(np.sum(~d["deadline_met"])),
+            "stopped_feasible": int(np.sum(d["status"] == STOPPED_FEASIBLE)), **solve_counts(d),
+            "u_error_vs_ideal": u_error, "sensitivity_check": sensitivity}
+
+
+def stored_check(path: Path, resume: bool, key: dict, compute: Callable[[], dict]) -> dict:
+    """A check's record: read from `path` with `resume` when it holds one made with the same `key` entries, else
+    computed and written there."""
+    if resume and path.is_file():
+        stored = json.loads(path.read_text(encoding="utf-8"))
+        if all(stored.get(k) == v for k, v in key.items()):
+            return stored
+    value = compute()
+    write_json_atomic(path, value)
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="the finite-difference steps move u_0 by about DU (default 1e-2)")
     parser.add_argument("--load", type=int, default=0, metavar="N",
                         help="CPU-bound processes to run beside the benchmark, stopped at its end (default 0)")
+    parser.add_argument("--resume", action="store_true",
+                        help="make every loop resumable and continue what a stopped run under --out finished "
+                             "(module docstring)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
@@ -259,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
         out = run(system, args.steps, args.conditions == "uncertain",
                   args.json.with_name(args.json.stem + ".partial.json"), runs, args.lookahead, loops, args.fd_move,
-                  args.prediction, load)
+                  args.prediction, load, args.resume)
         load["loadavg_end"] = loadavg()
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))

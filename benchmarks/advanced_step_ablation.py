@@ -41,7 +41,7 @@ def run_config(config: str, uncertain: bool, start_dir: Path, tol: float = SAFEG
     t0, failed = time.perf_counter(), None
     try:
         res = run_closed_loop(plant, ctrl, sample_time=system.problem.h, n_steps=K + 1,
-                              start_values=system.start_values, disturbances=system.noise() if uncertain else None)
+                              start_values=system.start_values, disturbances=system.noise(K + 1) if uncertain else None)
     except SimulationError as e:
         failed, res = str(e), e.partial_result
     finally:

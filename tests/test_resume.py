@@ -227,3 +227,72 @@ def test_what_cannot_be_resumed_is_refused_before_the_first_sample(plant, c_fmus
     with pytest.raises(OptionError, match="resume=True needs out_dir"):
         run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), resume=True)
     assert not (tmp_path / "a" / "result.npz").exists()
+
+
+BENCHMARK_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    sys.path.insert(0, {bench!r})
+    import advanced_step as bench
+
+    def kill():
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    class KillAt:
+        def observe(self, k0, k1, tables):
+            if k1 == 2:
+                kill()
+        def finish(self, result, error):
+            pass
+
+    if sys.argv[1] == "loop":  # SIGKILL in the advanced-step loop after its sample 1
+        real_loop = bench.run_closed_loop
+        def run_closed_loop(plant, ctrl, **options):
+            advanced = getattr(options.get("timing"), "mode", options.get("timing")) == "advanced-step"
+            return real_loop(plant, ctrl, **options, observers=[KillAt()] if advanced else [])
+        bench.run_closed_loop = run_closed_loop
+    elif sys.argv[1] == "exact":  # SIGKILL once two exact re-solves are stored
+        real_save = bench.ExactStore.save
+        def save(self, u, X, guess):
+            real_save(self, u, X, guess)
+            if len(u) == 2:
+                kill()
+        bench.ExactStore.save = save
+    sys.exit(bench.main(sys.argv[2:]))
+""")
+
+
+def run_benchmark(mode: str, json_file: Path, *extra: str) -> subprocess.CompletedProcess:
+    """benchmarks/advanced_step.py --system cstr --steps 4 (ideal and advanced-step loops) in a child process, killed
+    by SIGKILL where `mode` says ("loop", "exact"; "none": not killed)."""
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    args = ["--system", "cstr", "--steps", "4", "--loops", "ideal,advanced_step", "--json", str(json_file), *extra]
+    return subprocess.run([sys.executable, "-c", BENCHMARK_CHILD.format(bench=bench), mode, *args],
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}, capture_output=True,
+                          timeout=600)
+
+
+def test_the_benchmark_killed_in_a_loop_and_in_its_re_solves_resumes_to_the_unbroken_figures(tmp_path):
+    """Killed in the advanced-step loop, then in the exact re-solves, each time run again with --resume: the ideal
+    loop is read back, the advanced-step loop continues from its sample 2, the re-solves from the two stored; the
+    costs, u_error_vs_ideal and sensitivity_check are an unbroken run's, bit for bit."""
+    unbroken = run_benchmark("none", tmp_path / "unbroken.json")
+    assert unbroken.returncode == 0, unbroken.stderr.decode()[-2000:]
+    json_file, runs = tmp_path / "b.json", tmp_path / "b-runs"
+    killed = run_benchmark("loop", json_file, "--resume")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()[-2000:]
+    assert list(json.loads((tmp_path / "b.partial.json").read_text())["loops"]) == ["ideal"]
+    assert Checkpoint.load(runs / "advanced_step" / ".partial-run" / CHECKPOINT).samples == 2
+    ideal_manifest = (runs / "ideal" / "manifest.json").read_text()
+    killed = run_benchmark("exact", json_file, "--resume")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()[-2000:]
+    assert len(np.load(runs / "exact_inputs.npz")["u"]) == 2
+    assert (runs / "ideal" / "manifest.json").read_text() == ideal_manifest  # read back, not run again
+    assert json.loads((runs / "advanced_step" / "manifest.json").read_text())["resumed_at"] == [2]
+    done = run_benchmark("none", json_file, "--resume")
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    a, b = (json.loads(p.read_text()) for p in (tmp_path / "unbroken.json", json_file))
+    assert b["cost"] == a["cost"] and b["u_error_vs_ideal"] == a["u_error_vs_ideal"]
+    assert b["sensitivity_check"] == a["sensitivity_check"] and b["descent_margin_max"] == a["descent_margin_max"]
+    for key in ("stopped", "fallbacks", "finished_inputs", "deadline_misses"):
+        assert b[key] == a[key], key
+    assert json.loads((tmp_path / "b.partial.json").read_text())["checks"]["u_error_vs_ideal"] == a["u_error_vs_ideal"]
