@@ -271,26 +271,13 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
     """
-    if not isinstance(n_steps, int) or n_steps < 0:
-        raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
-    if resume and out_dir is None:
-        raise OptionError("resume=True needs out_dir: the run folder its checkpoints are written to and read from")
-    timebase = TimeBase(float(sample_time), substeps)
-    timing = Timing.of(timing)
+    timebase, timing = TimeBase(float(sample_time), substeps), Timing.of(timing)
     background = isinstance(controller, BackgroundController)
-    if timing.mode == "advanced-step" and not background:
-        raise OptionError(f"timing 'advanced-step' needs a controller with prepare/background/drop_background "
-                          f"(e.g. controllers.advanced_step.AdvancedStepMPC); {type(controller).__name__} has none")
+    _check_options(n_steps, timing, controller, resume, out_dir)
     w = disturbances if disturbances is not None else Realization.none(n_steps)
     _check_wiring(plant, controller, w, n_steps, manipulators)
     parts = disturbance_manipulators(w, plant, controller.measurement_names) + list(manipulators)
-    meta = dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=substeps,
-                timing=asdict(timing), prepare_time=None,
-                start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
-                measurement_noise=[f"v:{n}" for n in w.measurements],
-                fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
-                controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
-                start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
+    meta = _manifest(manifest, timebase, n_steps, timing, w, plant, controller, start_values)
     part = timing.part(timebase.tick, substeps, timebase.sample_time, getattr(controller, "lookahead", 1))
     tables = _tables(plant, controller, n_steps, parts, background, part.real_time, meta)
     stored = open_checkpoint(Path(out_dir), identity(meta), tables) if resume else None
@@ -303,15 +290,40 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     else:
         _start(plant, controller, timebase.start_time, start_values, reset, background, meta)
     watchers = _watchers(out_dir, meta, tables, stored, progress, observers, n_steps)
-    if resume:
-        watchers.insert(0, RunCheckpoints(watchers[0].writer.partial, plant, controller, part, _run_record(
-            meta, tables, stored)))
+    if resume:  # first: a sample's checkpoint is written before an observer after it can end the run
+        watchers.insert(0, RunCheckpoints(watchers[0].writer.partial, plant, controller, part,
+                                          _run_record(meta, tables, stored)))
     execution = Execution(plant, controller, tables, start=timebase.start_time, tick=timebase.tick,
                           substeps=substeps, timing=part, background=background, manipulators=parts,
                           observers=watchers, first=tables.done)
     blocks = (isinstance(controller, OpenLoop) and isinstance(plant, SampledPlant) and timing.mode == "ideal"
               and not background and substeps == 1 and all(hasattr(m, "schedule") for m in parts) and not resume)
     return _execute(execution.run_blocks if blocks else execution.run_samples, tables, watchers)
+
+
+def _check_options(n_steps: int, timing: Timing, controller: Controller, resume: bool,
+                   out_dir: str | Path | None) -> None:
+    """OptionError naming an n_steps that is no count, advanced-step timing without a BackgroundController, or
+    resume without out_dir."""
+    if not isinstance(n_steps, int) or n_steps < 0:
+        raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    if timing.mode == "advanced-step" and not isinstance(controller, BackgroundController):
+        raise OptionError(f"timing 'advanced-step' needs a controller with prepare/background/drop_background "
+                          f"(e.g. controllers.advanced_step.AdvancedStepMPC); {type(controller).__name__} has none")
+    if resume and out_dir is None:
+        raise OptionError("resume=True needs out_dir: the run folder its checkpoints are written to and read from")
+
+
+def _manifest(manifest: Mapping[str, Any] | None, timebase: TimeBase, n_steps: int, timing: Timing, w: Realization,
+              plant: Plant, controller: Controller, start_values: Mapping[str, float] | None) -> dict[str, Any]:
+    """The run's manifest: the caller's entries, then what decides the numbers (prepare_time set at the start)."""
+    return dict(manifest or {}, sample_time=timebase.sample_time, n_steps=n_steps, substeps=timebase.substeps,
+                timing=asdict(timing), prepare_time=None,
+                start_time=timebase.start_time, seed=w.seed, disturbance_digest=w.digest(),
+                measurement_noise=[f"v:{n}" for n in w.measurements],
+                fmu_sha256=getattr(plant, "sha256", None), plant=type(plant).__name__,
+                controller=type(controller).__name__, controller_settings=getattr(controller, "manifest", None),
+                start_values=dict(start_values or {}), units=dict(getattr(plant, "units", {})))
 
 
 def _start(plant: Plant, controller: Controller, t_0: float, start_values: Mapping[str, float] | None,
