@@ -68,11 +68,14 @@ def check_resumable(plant: Plant, controller: Any) -> None:
 
 def plant_state(plant: Plant) -> np.ndarray:
     """The plant's state at its time as float64, what `restore_plant` needs; OptionError for a plant that cannot be
-    brought back to it: one that says why (`resume_refusal`, e.g. FMUPlant's Co-Simulation or discrete states) or
-    whose `get_state` gives no array of its `state_names`."""
-    refusal = getattr(plant, "resume_refusal", None)
-    if refusal:
-        raise OptionError(f"resume=True: {refusal}")
+    brought back to it: one that does not say it can (`resume_refusal` None), says why not (FMUPlant's Co-Simulation
+    or discrete states) or whose `get_state` gives no array of its `state_names`."""
+    if not hasattr(plant, "resume_refusal"):
+        raise OptionError(f"resume=True: {type(plant).__name__} does not say whether get_state() holds all of its "
+                          f"state (an attribute resume_refusal: None when a reset at t_K and set_state continue it "
+                          f"exactly, else why not); FMUPlant, IsolatedPlant and CollocationPlant say it")
+    if plant.resume_refusal:  # type: ignore[attr-defined]
+        raise OptionError(f"resume=True: {plant.resume_refusal}")  # type: ignore[attr-defined]
     try:
         x = plant.get_state()
     except CosimError as e:

@@ -22,12 +22,13 @@ from controllers.estimators.ekf import EKF
 from controllers.mpc import MPC
 from controllers.output_feedback import OutputFeedback
 from cosim.checkpoint import CHECKPOINT, Checkpoint
-from cosim.disturbances import Realization
+from cosim.disturbances import DisturbanceModel, InputDisturbance, ParameterDisturbance, Realization
 from cosim.errors import OptionError
-from cosim.master import run_closed_loop
+from cosim.master import PIController, run_closed_loop
 from cosim.plants.fmu import FMUPlant
 from cosim.timing import Timing
 from scenarios import cstr_common as CC
+from tests.doubles import FirstOrderPlant
 
 STEPS, STOP = 8, 4
 # wall-clock columns: measured anew in every run, so a resumed run's differ from an unbroken one's (and so do the
@@ -95,9 +96,10 @@ CHILD = textwrap.dedent("""
     import os, signal, sys
     from controllers import cstr as C, formulations as F
     from controllers.mpc import MPC
-    from cosim.master import run_closed_loop
+    from cosim.master import PIController, run_closed_loop
     from cosim.plants.fmu import FMUPlant
     from scenarios import cstr_common as CC
+from tests.doubles import FirstOrderPlant
 
     class KillAt:
         def observe(self, k0, k1, tables):
@@ -296,3 +298,35 @@ def test_the_benchmark_killed_in_a_loop_and_in_its_re_solves_resumes_to_the_unbr
     for key in ("stopped", "fallbacks", "finished_inputs", "deadline_misses"):
         assert b[key] == a[key], key
     assert json.loads((tmp_path / "b.partial.json").read_text())["checks"]["u_error_vs_ideal"] == a["u_error_vs_ideal"]
+
+
+class ResumableFirstOrder(FirstOrderPlant):
+    """The exact first-order plant, saying that its state x is all of it."""
+
+    resume_refusal = None
+
+
+def test_a_delayed_loop_with_input_and_parameter_noise_resumes_with_the_input_held_over_the_delay(tmp_path):
+    """Any plant, controller and timing: a PI loop on the exact first-order plant, u_k applied 0.3 after t_k (u_{k-1}
+    held until then: restored from the last applied row), the feed c and the parameter a drawn per step. Stopped
+    after 5 of 12 samples and resumed, it is the unbroken loop, bit for bit; a plant that does not say its state is
+    complete (no resume_refusal) is refused."""
+    w = DisturbanceModel(inputs={"c": InputDisturbance(0.2, nominal=0.5)},
+                         parameters={"a": ParameterDisturbance(0.5, std=0.05)}).realize(12, 1.0, 3)
+
+    def run(**extra):
+        pi = PIController("u", "x", setpoint=2.0, Kp=0.8, Ti=3.0, sample_time=1.0, u0=0.0)
+        return run_closed_loop(ResumableFirstOrder(), pi, sample_time=1.0, n_steps=12, substeps=10, disturbances=w,
+                               timing=Timing("delayed", latency=0.3), **extra)
+    ref = run()
+    with pytest.raises(Stop):
+        run(out_dir=tmp_path, resume=True, observers=[StopAt(5)])
+    res = run(out_dir=tmp_path, resume=True)
+    assert res.manifest["resumed_at"] == [5]
+    for name in ("time", "outputs", "inputs", "disturbances"):
+        np.testing.assert_array_equal(getattr(ref, name), getattr(res, name), err_msg=name)
+    np.testing.assert_array_equal(ref.diagnostics["error"], res.diagnostics["error"])
+    np.testing.assert_allclose(res.diagnostics["applied_delay"], [0.0] + [0.3] * 11, rtol=1e-15)  # 3 ticks
+    pi = PIController("u", "x", setpoint=2.0, Kp=0.8, Ti=3.0, sample_time=1.0, u0=0.0)
+    with pytest.raises(OptionError, match="FirstOrderPlant does not say whether get_state\\(\\) holds all"):
+        run_closed_loop(FirstOrderPlant(), pi, sample_time=1.0, n_steps=2, out_dir=tmp_path / "x", resume=True)

@@ -1,7 +1,9 @@
 """The `Plant` protocol the master steps: any FMU adapter or model-based plant satisfies it.
 
 Variables are addressed by name; time is in the model's unit. A plant owns its integration between
-communication points; the master only sets inputs, advances and reads outputs.
+communication points; the master only sets inputs, advances and reads outputs. A plant a run may be resumed on
+(cosim.checkpoint) also has `resume_refusal`: None when `reset(start_values, t)` followed by `set_state(x)` continues
+it exactly from a `get_state()` array x taken at t, else the reason it cannot.
 """
 from __future__ import annotations
 

@@ -22,6 +22,8 @@ class CollocationPlant:
     States are the outputs; inputs and parameters are the model's.
     """
 
+    resume_refusal: str | None = None  # its state is x alone: a resumed run (cosim.checkpoint) continues it exactly
+
     def __init__(self, model: ModelDefinition, h: float) -> None:
         if not h > 0:
             raise OptionError(f"CollocationPlant: element length h={h} must be > 0")

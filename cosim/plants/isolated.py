@@ -139,6 +139,11 @@ class IsolatedPlant:
         return self._call("reading nonfinite_steps", "getattr", "nonfinite_steps")
 
     @property
+    def resume_refusal(self) -> str | None:
+        """Why a run on this plant cannot be resumed from a file (FMUPlant.resume_refusal, read by the worker)."""
+        return self._call("reading resume_refusal", "getattr", "resume_refusal")
+
+    @property
     def model_description(self) -> Any:
         """The FMU's model description (fmpy's ModelDescription), read by the worker."""
         return self._call("reading the model description", "getattr", "model_description")
