@@ -96,10 +96,9 @@ CHILD = textwrap.dedent("""
     import os, signal, sys
     from controllers import cstr as C, formulations as F
     from controllers.mpc import MPC
-    from cosim.master import PIController, run_closed_loop
+    from cosim.master import run_closed_loop
     from cosim.plants.fmu import FMUPlant
     from scenarios import cstr_common as CC
-from tests.doubles import FirstOrderPlant
 
     class KillAt:
         def observe(self, k0, k1, tables):
