@@ -28,7 +28,9 @@ sample in each loop) survive the end of the session running it: every loop is ru
 files (its summary from the stored result), an unfinished one continues from its last finished sample, with the
 numbers of an unbroken run. The exact re-solves behind u_error_vs_ideal are stored per step in
 `--out`/exact_inputs.npz and continued from there; sensitivity_check in `--out`/sensitivity_check.json; each goes
-into F's stem + '.partial.json' as it finishes, with the loops. A run started without `--resume` writes no
+into F's stem + '.partial.json' as it finishes, with the loops. `--steps` may grow between the runs of a resumed
+benchmark for the ideal and delayed loops, not for a finished advanced-step loop (its final step prepared nothing
+for a next one: refused, naming it). A run started without `--resume` writes no
 checkpoints (a later `--resume` starts it afresh). The delayed loop's inputs depend on measured solve times, so
 its resumed half is not the one an unbroken run would have had (nor is any rerun of it); the ideal and the
 advanced-step loops' are (wall-clock figures aside: latency, solve and background times).

@@ -145,9 +145,10 @@ class Checkpoint:
                 "diagnostics": {key: [_scalar(v) for v in column[:done]] for key, column in tables.diagnostics.items()}}
         return cls(meta, arrays)
 
-    def check_matches(self, run_identity: Mapping[str, Any], tables: RunTables, where: Path) -> None:
+    def check_matches(self, run_identity: Mapping[str, Any], tables: RunTables, where: Path, background: bool) -> None:
         """OptionError naming what differs between this checkpoint's run and the one asked for: an IDENTITY entry,
-        the tables' names, the disturbance values of the finished steps, or fewer steps than are finished."""
+        the tables' names, the disturbance values of the finished steps, fewer steps than are finished, or more steps
+        than a finished run of a `background` controller had (its final step prepared nothing for the next)."""
         stored = self.meta["identity"]
         for key in IDENTITY:
             if stored.get(key) != run_identity.get(key):
@@ -164,6 +165,11 @@ class Checkpoint:
         if K > tables.n_steps:
             raise OptionError(f"resume=True: {where} holds {K} finished samples, more than n_steps={tables.n_steps}; "
                               f"give n_steps >= {K}")
+        if background and K == self.meta["manifest"].get("n_steps") and K < tables.n_steps:
+            raise OptionError(f"resume=True: {where} holds a run of a background controller that ended at its "
+                              f"n_steps={K}: the background call of its final step prepared no input for step {K}, so "
+                              f"it cannot be extended to n_steps={tables.n_steps}; run those from the start (another "
+                              f"out_dir, or resume=False)")
         if not np.array_equal(self.arrays["disturbances"], _disturbances(tables, K)):
             raise OptionError(f"resume=True: {where} holds a checkpoint of another run: the disturbance values of "
                               f"its {K} finished steps differ from this run's (another seed or realization)")
@@ -258,15 +264,17 @@ def is_finished(out_dir: Path, checkpoint: Checkpoint, n_steps: int) -> bool:
     return steps == checkpoint.samples and (status == "terminated" or (status == "completed" and steps == n_steps))
 
 
-def open_checkpoint(out_dir: Path, run_identity: Mapping[str, Any], tables: RunTables) -> Checkpoint | None:
+def open_checkpoint(out_dir: Path, run_identity: Mapping[str, Any], tables: RunTables,
+                    background: bool = False) -> Checkpoint | None:
     """The newest checkpoint of `out_dir` (find), checked against this run (Checkpoint.check_matches); one of a run
     stopped while running is moved beside the run folder's files first, where it is safe while the resumed run
-    makes its own partial folder (cosim.results.ResultWriter). None when there is none: a fresh run."""
+    makes its own partial folder (cosim.results.ResultWriter). None when there is none: a fresh run. `background`: the
+    controller is a BackgroundController (Checkpoint.check_matches)."""
     path = find(out_dir)
     if path is None:
         return None
     checkpoint = Checkpoint.load(path)
-    checkpoint.check_matches(run_identity, tables, out_dir)
+    checkpoint.check_matches(run_identity, tables, out_dir, background)
     if path != out_dir / CHECKPOINT:
         os.replace(path, out_dir / CHECKPOINT)
     return checkpoint

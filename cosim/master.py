@@ -280,7 +280,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     meta = _manifest(manifest, timebase, n_steps, timing, w, plant, controller, start_values)
     part = timing.part(timebase.tick, substeps, timebase.sample_time, getattr(controller, "lookahead", 1))
     tables = _tables(plant, controller, n_steps, parts, background, part.real_time, meta)
-    stored = open_checkpoint(Path(out_dir), identity(meta), tables) if resume else None
+    stored = open_checkpoint(Path(out_dir), identity(meta), tables, background) if resume else None
     if stored is not None and is_finished(Path(out_dir), stored, n_steps):
         return Result.from_npz(Path(out_dir) / "result.npz")  # the run ended: read back, not run again
     if resume:
@@ -376,7 +376,8 @@ def _watchers(out_dir: str | Path | None, meta: dict[str, Any], tables: RunTable
 def _run_record(meta: Mapping[str, Any], tables: RunTables, stored: Checkpoint | None) -> dict[str, Any]:
     """What a checkpoint keeps of the run besides its state: the identity, the manifest entries a resumed run
     takes over, the tables' names and the CSV header's diagnostics (cosim.checkpoint.RunCheckpoints)."""
-    return {"identity": identity(meta), "manifest": {k: meta.get(k) for k in ("prepare_time", "resumed_at")},
+    return {"identity": identity(meta),
+            "manifest": {k: meta.get(k) for k in ("prepare_time", "resumed_at", "n_steps")},
             "output_names": list(tables.output_names), "input_names": list(tables.input_names),
             "disturbance_names": list(tables.disturbance_names),
             "csv_keys": stored.meta["csv_keys"] if stored is not None else None}

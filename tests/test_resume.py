@@ -150,6 +150,15 @@ def test_the_advanced_step_loop_resumed_after_an_error_is_the_unbroken_one(plant
     assert res.manifest["resumed_at"] == [STOP] and res.manifest["prepare_time"] > 0
 
 
+def test_a_finished_advanced_step_run_is_not_extended(plant, tmp_path):
+    """Its final step's background call prepared no input for the next: a longer run must start from k = 0."""
+    run_closed_loop(plant, AdvancedStepMPC(C.problem(), F.stabilizing(0.99)), **options(3), **ADVANCED,
+                    out_dir=tmp_path, resume=True)
+    with pytest.raises(OptionError, match="ended at its n_steps=3.*cannot be extended to n_steps=5"):
+        run_closed_loop(plant, AdvancedStepMPC(C.problem(), F.stabilizing(0.99)), **options(5), **ADVANCED,
+                        out_dir=tmp_path, resume=True)
+
+
 def test_a_finished_run_is_read_back_and_a_longer_one_continues_it(plant, unbroken, tmp_path):
     """A completed run of 4 steps, resumed with n_steps = 8, continues from its last sample to the unbroken 8-step
     run's numbers (the noise of k < 10 is the same draw); resumed again, the finished run is read back from its files
