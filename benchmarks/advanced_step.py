@@ -19,6 +19,8 @@ runs only some of the three (e.g. `advanced_step` again with another M beside an
 `--load N` starts N CPU-bound processes beside the benchmark (benchmarks/cpu_load.py), stopped when it ends; the
 JSON's "load" records them and the load averages at the start and the end. Per loop the JSON counts every solve
 stopped short (`stopped`, feasible or not, by status), the fallbacks, and the inputs from finished solves.
+`--early-stop`: the advanced-step loop's warm solves end at IPOPT's acceptable level once feasible and stalled
+(controllers.ocp.EarlyStop), counted as `early_stops` (finished, not stopped short).
 The cost sums every step run (--steps 60: k = 0..59); the noise of k < 10 is the tables' draw, continued beyond.
 
 `--resume` makes a long run (`--system distillation --steps 60`: an hour of plant time, 40-60 s of solve per train
@@ -41,7 +43,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -51,7 +53,7 @@ from controllers import cstr as C
 from controllers import distillation as D
 from controllers.advanced_step import STOPPED_FEASIBLE, AdvancedStepMPC
 from controllers.formulations import Formulation
-from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem
+from controllers.ocp import ACCEPTABLE, PREDICTIONS, STOPPED, EarlyStop, Iterate, OCPProblem
 from cosim.disturbances import Realization
 from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
@@ -189,7 +191,8 @@ def solve_counts(d: dict) -> dict:
     stop = stopped(d["status"])
     by_status = {str(s): int(np.sum(d["status"][stop] == s)) for s in np.unique(d["status"][stop])}
     return {"stopped": int(np.sum(stop)), "stopped_by_status": by_status, "fallbacks": int(np.sum(d["fallback"])),
-            "finished_inputs": int(np.sum(~stop & ~d["fallback"])), "inputs": int(len(d["status"]))}
+            "finished_inputs": int(np.sum(~stop & ~d["fallback"])), "inputs": int(len(d["status"])),
+            "early_stops": int(np.sum([str(s).startswith(ACCEPTABLE) for s in d["status"]]))}
 
 
 def loop_summary(res: Result, cost: float) -> dict:
@@ -225,30 +228,34 @@ class Partial:
 
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
         loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator",
-        load: dict | None = None, resume: bool = False) -> dict:
+        load: dict | None = None, resume: bool = False, early_stop: EarlyStop | None = None) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed"). `load`: the record of
     the --load processes (cpu_load), written into the partial and the final JSON. `resume`: each loop continues
-    from its checkpoint under `out_dir` (a finished one is read back), the exact re-solves from those stored there."""
+    from its checkpoint under `out_dir` (a finished one is read back), the exact re-solves from those stored there.
+    `early_stop`: the advanced-step loop's warm solves stop early (controllers.ocp.EarlyStop); the ideal loop's
+    converge."""
     record = Partial(partial, system.name, steps, load)
     results, costs, wall, failures = run_loops(system, steps, uncertain, out_dir, lookahead, loops, prediction,
-                                               resume, record)
+                                               resume, record, early_stop)
     out = {"system": system.name, "formulation": system.formulation.name, "sample_time_s": system.problem.h * 60.0,
            "steps": steps, "conditions": "uncertain" if uncertain else "nominal", "tick_s": study.TICK_S,
            "lookahead": lookahead, "prediction": prediction, "cost": costs, "failed": failures,
            "loops": {k: loop_summary(r, costs[k]) for k, (_, r) in results.items()},
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
-           "wall_s": wall, "load": load}
+           "wall_s": wall, "load": load, "early_stop": None if early_stop is None else vars(early_stop)}
     if "advanced_step" in results:
         out.update(advanced_step_checks(system, *results["advanced_step"], steps, fd_move, out_dir, resume, record))
     return out
 
 
 def run_loops(system: System, steps: int, uncertain: bool, out_dir: Path, lookahead: int, loops: tuple[str, ...],
-              prediction: str, resume: bool, record: Partial) -> tuple[dict, dict, dict, dict]:
-    """Each loop's run under out_dir/LABEL (resumed with `resume`): (controller, result), cost over the steps run,
-    wall time and the plant's error by label; the partial record rewritten after each."""
+              prediction: str, resume: bool, record: Partial,
+              early_stop: EarlyStop | None = None) -> tuple[dict, dict, dict, dict]:
+    """Each loop's run under out_dir/LABEL (resumed with `resume`; the advanced-step loop's warm solves with
+    `early_stop`): (controller, result), cost over the steps run, wall time and the plant's error by label; the
+    partial record rewritten after each."""
     plant = system.plant()
     w = system.noise(steps) if uncertain else None
     options = dict(sample_time=system.problem.h, n_steps=steps, disturbances=w, start_values=system.start_values,
@@ -257,7 +264,10 @@ def run_loops(system: System, steps: int, uncertain: bool, out_dir: Path, lookah
     for label in loops:
         mode = LOOPS[label]
         extra = {"prediction": prediction} if mode == "advanced-step" else {}
-        ctrl, loop = study.timed(system.problem, system.formulation, mode,
+        problem = system.problem
+        if mode == "advanced-step" and early_stop is not None:
+            problem = replace(problem, solver=replace(problem.solver, early_stop=early_stop))
+        ctrl, loop = study.timed(problem, system.formulation, mode,
                                  lookahead if mode == "advanced-step" else 1, **system.controller_options, **extra)
         t0 = time.perf_counter()
         print(f"{system.name}: {label} loop ...", file=sys.stderr, flush=True)
@@ -335,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true",
                         help="make every loop resumable and continue what a stopped run under --out finished "
                              "(module docstring)")
+    parser.add_argument("--early-stop", action="store_true",
+                        help="the advanced-step loop's warm solves stop once feasible and stalled "
+                             "(controllers.ocp.EarlyStop defaults; docs/notes/solver-levers.md)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")
@@ -356,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         system = cstr_system() if args.system == "cstr" else distillation_system(args.start_dir, args.max_cpu_time)
         out = run(system, args.steps, args.conditions == "uncertain",
                   args.json.with_name(args.json.stem + ".partial.json"), runs, args.lookahead, loops, args.fd_move,
-                  args.prediction, load, args.resume)
+                  args.prediction, load, args.resume, EarlyStop() if args.early_stop else None)
         load["loadavg_end"] = loadavg()
     write_json_atomic(args.json, out)
     print(json.dumps(out, indent=1))
