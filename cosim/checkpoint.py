@@ -152,9 +152,10 @@ class Checkpoint:
         stored = self.meta["identity"]
         for key in IDENTITY:
             if stored.get(key) != run_identity.get(key):
-                raise OptionError(f"resume=True: {where} holds a checkpoint of another run: {key} is "
-                                  f"{stored.get(key)!r} there, {run_identity.get(key)!r} here; give another "
-                                  f"out_dir, or resume=False to start this run afresh there")
+                path, there, here = _difference(stored.get(key), run_identity.get(key), key)
+                raise OptionError(f"resume=True: {where} holds a checkpoint of another run: {path} is {there!r} "
+                                  f"there, {here!r} here; give another out_dir, or resume=False to start this run "
+                                  f"afresh there")
         names = {"output_names": tables.output_names, "input_names": tables.input_names,
                  "disturbance_names": tables.disturbance_names}
         for key, value in names.items():
@@ -227,6 +228,15 @@ class RunCheckpoints:
 
     def finish(self, result: Any, error: BaseException | None) -> None:
         """Nothing to close: the run folder's writer moves the file."""
+
+
+def _difference(there: Any, here: Any, path: str) -> tuple[str, Any, Any]:
+    """The first entry in which two JSON values differ, as (its dotted path, its value there, its value here)."""
+    if isinstance(there, dict) and isinstance(here, dict):
+        for key in (*there, *(k for k in here if k not in there)):
+            if there.get(key) != here.get(key):
+                return _difference(there.get(key), here.get(key), f"{path}.{key}")
+    return path, there, here
 
 
 def _arrays(state: Mapping[str, Any], prefix: str) -> dict[str, np.ndarray]:

@@ -178,9 +178,9 @@ def test_a_checkpoint_of_other_options_is_refused_naming_what_differs(plant, tmp
     with pytest.raises(Stop):
         run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=tmp_path, resume=True,
                         observers=[StopAt(2)])
-    with pytest.raises(OptionError, match="controller_settings"):
+    with pytest.raises(OptionError, match="controller_settings.formulation is 'eMPC-sc 0.99' there, 'eMPC-sc 0.5'"):
         run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.5)), **options(), out_dir=tmp_path, resume=True)
-    with pytest.raises(OptionError, match="start_values"):
+    with pytest.raises(OptionError, match="start_values.cA is 0.1 there, 0.2 here"):
         run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **{**options(), "start_values": {"cA": 0.2}},
                         out_dir=tmp_path, resume=True)
     with pytest.raises(OptionError, match="seed is 0 there, 1 here"):
