@@ -2,7 +2,8 @@
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
                                        [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...]
-                                       [--prediction integrator|element] [--load N] [--resume] --json F
+                                       [--prediction integrator|element] [--load N] [--early-stop] [--resume]
+                                       --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
 `ideal` (MPC, u_k at t_k), `advanced_step` (AdvancedStepMPC: the NLP in the background at the predicted state, a
@@ -32,10 +33,12 @@ numbers of an unbroken run. The exact re-solves behind u_error_vs_ideal are stor
 `--out`/exact_inputs.npz and continued from there; sensitivity_check in `--out`/sensitivity_check.json; each goes
 into F's stem + '.partial.json' as it finishes, with the loops. `--steps` may grow between the runs of a resumed
 benchmark for the ideal and delayed loops, not for a finished advanced-step loop (its final step prepared nothing
-for a next one: refused, naming it). A run started without `--resume` writes no
+for a next one: refused, naming it); the other options must be the first run's (`--early-stop` among them: a
+checkpoint of other settings is refused, naming the setting). A run started without `--resume` writes no
 checkpoints (a later `--resume` starts it afresh). The delayed loop's inputs depend on measured solve times, so
-its resumed half is not the one an unbroken run would have had (nor is any rerun of it); the ideal and the
-advanced-step loops' are (wall-clock figures aside: latency, solve and background times).
+its resumed half is not the one an unbroken run would have had (nor is any rerun of it); the ideal loop's is
+(wall-clock figures aside: latency, solve and background times), and so is the advanced-step loop's while no background
+solve is stopped by its wall-clock budget (where one is, the stop falls where that run's clock says, as in a rerun).
 """
 from __future__ import annotations
 

@@ -119,7 +119,8 @@ def test_a_run_killed_at_a_sample_resumes_to_the_unbroken_runs_numbers(plant, un
     ref, ref_dir = unbroken
     out = tmp_path / "run"
     child = subprocess.run([sys.executable, "-c", CHILD.format(stop=STOP, steps=STEPS), str(cstr_fmu_file), str(out)],
-                           env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}, capture_output=True, timeout=300)
+                           env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}, capture_output=True,
+                           timeout=300)
     assert child.returncode == -signal.SIGKILL, child.stderr.decode()[-2000:]
     assert not (out / "result.npz").exists()
     assert Checkpoint.load(out / ".partial-run" / CHECKPOINT).samples == STOP
