@@ -19,6 +19,7 @@ from controllers import cstr as C
 from controllers import formulations as F
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.estimators.ekf import EKF
+from controllers.estimators.mhe import MHE
 from controllers.mpc import MPC
 from controllers.output_feedback import OutputFeedback
 from cosim.checkpoint import CHECKPOINT, Checkpoint
@@ -223,10 +224,13 @@ class Stateless:
 
 
 def test_what_cannot_be_resumed_is_refused_before_the_first_sample(plant, c_fmus, crash_fmu, tmp_path):
-    """No checkpoint()/restore() on the controller; an FMU with discrete variables (the timer's output a), which
+    """No checkpoint()/restore() on the controller, or on its estimator (MHE: its window); an FMU with discrete variables (the timer's output a), which
     get_state/set_state do not cover; a Co-Simulation FMU, whose state lives in its process; no out_dir."""
     with pytest.raises(OptionError, match="Stateless has no checkpoint"):
         run_closed_loop(plant, Stateless(), sample_time=1.0, n_steps=2, out_dir=tmp_path / "a", resume=True)
+    mhe = OutputFeedback(MHE(C.problem(), ["cB"], 3, x0=C.X0), MPC(C.problem(), F.stabilizing(0.99)))
+    with pytest.raises(OptionError, match="OutputFeedback's estimator MHE has no checkpoint"):
+        run_closed_loop(plant, mhe, **options(), out_dir=tmp_path / "a", resume=True)
     from cosim.master import ConstantInput
     with FMUPlant(c_fmus["timer"]) as timer:
         with pytest.raises(OptionError, match="discrete variables \\(a\\)"):
