@@ -213,8 +213,8 @@ def ssd_xml(structure: SystemStructure) -> bytes:
         connectors = etree.SubElement(component, E["ssd"] + "Connectors")
         for cname, c in structure.connectors.get(name, {}).items():
             xml = etree.SubElement(connectors, E["ssd"] + "Connector", name=cname, kind=c.kind)
-            etree.SubElement(xml, E["ssc"] + TYPE_GROUPS.get(c.type, c.type), **({"unit": c.unit} if c.unit and
-                                                                                 c.type == "Real" else {}))
+            group = TYPE_GROUPS.get(c.type, c.type)  # FMI 3 Float64/Float32 are SSP's Real, units and all
+            etree.SubElement(xml, E["ssc"] + group, **({"unit": c.unit} if c.unit and group == "Real" else {}))
         own = {k.split(".", 1)[1]: v for k, v in structure.parameters.items() if k.split(".", 1)[0] == name}
         if own:
             bindings = etree.SubElement(component, E["ssd"] + "ParameterBindings")

@@ -160,3 +160,14 @@ def test_describe_lists_components_connectors_and_connections(ssp: Path) -> None
                  "    output    osc.v  Real [m/s]", "    input     fb.hold  Boolean",
                  "  connection osc.x -> fb.u  (factor 2, offset 0.25)", "  parameter fb.k = -0.5"):
         assert line in text.splitlines()
+
+
+def test_fmi3_float64_connector_keeps_its_unit(c3_fmus: dict[str, Path], tmp_path: Path) -> None:
+    """An FMI 3 component's Float64 connectors are written as ssc:Real with their unit, and read back so."""
+    fmus = {"ft": c3_fmus["feedthrough"]}
+    with System.from_fmus(fmus, plant_options={"interface": "CoSimulation"}) as s:
+        assert s.interfaces["ft"].types["u"] == "Float64"
+        structure = structure_of(s, {"ft": "resources/ft.fmu"}, name="fmi3")
+    back = read_structure(write_ssp(tmp_path / "fmi3.ssp", structure, fmus))
+    assert {n: (c.kind, c.type, c.unit) for n, c in back.connectors["ft"].items()} == {
+        "u": ("input", "Real", "m"), "x": ("output", "Real", ""), "y": ("output", "Real", "m")}
