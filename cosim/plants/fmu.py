@@ -14,7 +14,7 @@ import os
 import weakref
 from functools import cached_property, partial
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
@@ -23,15 +23,26 @@ from fmpy.util import sha256_checksum
 from cosim.errors import OptionError, SimulationError, TerminationRequested, ValueRangeError
 from cosim.plants.archive import ArchiveLimits, check_archive, ensure_binary, extract_entries, needed_at_run_time, \
     read_description
-from cosim.plants.catalogue import (CAUSALITIES, Catalogue, Interface, VariableInfo, choose_interface, describe,
-                                    element_values, interface_of, variable_units)
+from cosim.plants.catalogue import (CAUSALITIES, FLOAT_TYPES, Catalogue, Interface, VariableInfo, choose_interface,
+                                    describe, element_values, interface_of, variable_units)
 from cosim.plants.instance import (LOG_LENGTH, FMULog, FMUStateHandle, Logger, Resources, Values,
                                    instance_class)
 from cosim.plants.steppers import STEPPERS, Stepper
 from cosim.tempdirs import WorkDir
 
-__all__ = ["CAUSALITIES", "FMUPlant", "Interface", "LOG_LENGTH", "Logger", "VariableInfo", "describe",
-           "element_values", "variable_units"]
+__all__ = ["CAUSALITIES", "FMUPlant", "InputPort", "Interface", "LOG_LENGTH", "Logger", "VariableInfo",
+           "describe", "element_values", "variable_units"]
+
+
+class InputPort(NamedTuple):
+    """Inputs of one FMUPlant prepared once for `FMUPlant.set_port` (a system's connected inputs of one
+    component): the checked names, (min, max, integral) of each, and whether they take the general path of
+    `set_inputs` (discrete inputs change in Event Mode; FMI 3.0 array elements are set as whole arrays)."""
+
+    names: tuple[str, ...]
+    bounds: tuple[tuple[float, float, bool], ...]
+    general: bool
+
 
 class FMUPlant:
     """A `Plant` backed by an FMU file: variables by name, inputs held between `advance` calls (ZOH).
@@ -201,6 +212,38 @@ class FMUPlant:
                 self._y = self._pristine = None
         self._inputs_set = dict(values)
 
+    def input_port(self, names: Sequence[str]) -> InputPort:
+        """These inputs prepared for `set_port`: each name checked (an input of this FMU) once, here."""
+        names = tuple(names)
+        batch = self._values.batch(names, "input")
+        infos = [self.variables[n] for n in names]
+        return InputPort(names, tuple((float(i.min), float(i.max), i.type not in FLOAT_TYPES) for i in infos),
+                         batch.discrete or any(n in self._catalogue.element for n in names))
+
+    def set_port(self, port: InputPort, values: Sequence[float]) -> None:
+        """Set the inputs of `port` (from `input_port`) to `values`, in its order: `set_inputs` without the name
+        lookups, the values still checked (finite, declared min/max, integral) whenever one of them changed."""
+        stepper = self._stepper
+        if stepper.terminated is not None:
+            raise stepper.terminated
+        names, held = port.names, self._held
+        if port.general:  # discrete inputs (Event Mode) or FMI 3.0 array elements: the general path
+            self.set_inputs(dict(zip(names, values)))
+            return
+        if [held.get(n) for n in names] == values:
+            return
+        for n, v, (low, high, integral) in zip(names, values, port.bounds):
+            if not (low <= v <= high and math.isfinite(v)) or (integral and v != round(v)):
+                self._catalogue.check_value(n, v)  # raises, naming the variable and what would be valid
+        batch = self._values.batch(names, "input")
+        try:
+            stepper.apply(partial(batch.write, values), event=False)
+        except FMICallException as e:
+            changed = [n for n, v in zip(names, values) if held.get(n) != v]
+            raise stepper.fmi_error(e, "setting inputs " + ", ".join(changed)) from e
+        held.update(zip(names, values))
+        self._y = self._pristine = self._inputs_set = None
+
     def set_parameters(self, values: Mapping[str, float]) -> None:
         """Change tunable parameters by name between communication points (ME: through Event Mode)."""
         stepper = self._stepper
@@ -237,6 +280,13 @@ class FMUPlant:
         self._y = self._pristine = None
         self._y = stepper.advance(t_next, self._all_outputs)
         self._check_outputs()
+
+    def advance_outputs(self, t_next: float) -> list[float]:
+        """`advance` to t_next, then every output (as `get_outputs()` gives them) as a list: one communication
+        step of a system's component."""
+        self.advance(t_next)
+        y = self._y
+        return (y if y is not None else self.get_outputs()).tolist()
 
     def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
         """`advance` to each of `times` in turn, writing all outputs after each into the rows of `outputs`.

@@ -279,7 +279,7 @@ class ValueBatch:
     instance is freed.
     """
 
-    __slots__ = ("names", "n", "discrete", "_calls", "_lo", "_hi", "_integral", "_has_integral")
+    __slots__ = ("names", "n", "discrete", "_calls", "_split", "_lo", "_hi", "_integral", "_has_integral")
 
     def __init__(self, instance: Instance, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
                  elements: Sequence[int | None]) -> None:
@@ -312,6 +312,7 @@ class ValueBatch:
             at = slice(None) if index == list(range(n_values)) else np.array(index, dtype=np.intp)
             self._calls.append((getattr(fmu, f"{prefix}Get{suffix}"), getattr(fmu, f"{prefix}Set{suffix}"), args,
                                 np.ctypeslib.as_array(buffer) if n_values else np.empty(0), where, at))
+        self._split = any(type(where) is not slice for *_, where, _ in self._calls)  # types interleaved
         self._lo = np.array([i.min for i in infos], dtype=float)
         self._hi = np.array([i.max for i in infos], dtype=float)
         self._integral = np.array([i.type not in FLOAT_TYPES for i in infos], dtype=bool)
@@ -325,8 +326,10 @@ class ValueBatch:
             out[where] = view[at]
         return out
 
-    def write(self, x: np.ndarray) -> None:
+    def write(self, x: np.ndarray | list[float]) -> None:
         """Set checked values given in `names` order (converted to each type's C representation)."""
+        if self._split and type(x) is list:
+            x = np.array(x, dtype=float)
         for _, set_, args, view, where, at in self._calls:
             view[at] = x[where]
             set_(*args)

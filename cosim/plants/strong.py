@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import ctypes
 import math
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
 
-from cosim.errors import SimulationError, TerminationRequested
+from cosim.errors import OptionError, SimulationError, TerminationRequested
+from cosim.plants.base import Plant
+from cosim.plants.connections import Interface, Wire
 from cosim.plants.cvode import ContinuousModel, free_solver, guarded, new_solver
+from cosim.plants.graph import gauss_seidel_order
 from cosim.plants.instance import ValueBatch
 from cosim.plants.steppers import ModelExchangeStepper
 
@@ -303,6 +306,39 @@ class StrongCoupling:
 
 
 _ERRORS = (FMICallException, SimulationError, TerminationRequested)
+
+
+def strong_coupling(components: Mapping[str, Plant], interfaces: Mapping[str, Interface],
+                    wires: Sequence[Sequence[Wire]], solve_loops: Callable[[Exchange], None],
+                    tolerance: float) -> StrongCoupling:
+    """The one CVODE over the states of a system's components (all in-process Model Exchange FMUPlants, wired
+    into continuous inputs; OptionError naming one that is not), exchanging in the order of the connections
+    whose source output feeds through from a connected input of its component; CVODE at the smallest rtol,
+    atol and max_step of theirs. wires[i]: the wires into the i-th component."""
+    names, plants = tuple(components), list(components.values())
+    steppers = []
+    for n, plant in components.items():
+        stepper = getattr(plant, "stepper", None)
+        if not isinstance(stepper, ModelExchangeStepper):
+            kind = f"{type(plant).__name__}, {getattr(plant, 'interface', 'no FMU interface')}"
+            raise OptionError(f"algorithm='strong' integrates in-process Model Exchange FMUPlants together; "
+                              f"component {n!r} ({kind}) is not one: open it with interface='ModelExchange' "
+                              f"and isolated=False, or use algorithm='jacobi' or 'gauss-seidel'")
+        steppers.append(stepper)
+    for n, into in zip(names, wires):
+        for w in into:
+            if components[n].variables[w.end].variability != "continuous":
+                raise OptionError(f"connection {w.start} -> {n}.{w.end}: a discrete input changes in Event Mode "
+                                  f"only, and algorithm='strong' sets connected inputs at every right-hand side;"
+                                  f" connect continuous inputs, or use algorithm='jacobi' or 'gauss-seidel'")
+
+    def feeds(w: Wire) -> bool:
+        driven = [x.end for x in wires[w.source]]
+        return bool(interfaces[names[w.source]].depends(w.start.split(".", 1)[1], driven) & set(driven))
+    order = gauss_seidel_order([[w for w in ws if feeds(w)] for ws in wires])
+    steps = [p.max_step for p in plants if p.max_step is not None]
+    return StrongCoupling(names, steppers, [p.output_names for p in plants], wires, order, solve_loops, tolerance,
+                          min(p.rtol for p in plants), min(p.atol for p in plants), min(steps, default=None))
 
 
 def _at(p: ctypes.POINTER(ctypes.c_double), k: int) -> ctypes.POINTER(ctypes.c_double):
