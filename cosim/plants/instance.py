@@ -37,6 +37,7 @@ FMU = FMU2Model | FMU2Slave | FMU3Model | FMU3Slave
 LOG_LENGTH = 20               # FMU log messages kept for error reports
 MAX_CACHED_BATCHES = 256      # name tuples whose value references and buffers are kept (see ValueBatch)
 _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+WARNING = 1                   # fmi2Warning = fmi3Warning: a status above it is a failed call
 
 
 class FMULog:
@@ -113,6 +114,9 @@ class StepOutcome(NamedTuple):
     note: str = ""  # how the FMU said it, for the termination message
 
 
+COMPLETED = StepOutcome(False, False, None)   # a doStep that completed, with no request: the common outcome
+
+
 class Instance:
     """One instantiated FMU: `fmu` is FMPy's object; subclasses hold what FMI 2.0 and 3.0 do differently."""
 
@@ -182,6 +186,10 @@ class FMI2Instance(Instance):
     module, prefix = fmpy.fmi2, "fmi2"
     classes = {"ModelExchange": FMU2Model, "CoSimulation": FMU2Slave}
 
+    def __init__(self, fmu: FMU) -> None:
+        super().__init__(fmu)
+        self._do_step = raw_function(fmu, "fmi2DoStep") if isinstance(fmu, FMU2Slave) else None
+
     @staticmethod
     def _instantiate(fmu: FMU, log: FMULog) -> None:
         callbacks = fmi2CallbackFunctions()
@@ -211,17 +219,22 @@ class FMI2Instance(Instance):
     def do_step(self, t: float, h: float) -> StepOutcome:
         """An fmi2Discard with fmi2Terminated set is a termination at fmi2LastSuccessfulTime."""
         fmu = self.fmu
-        try:
-            fmu.doStep(t, h)
-        except FMICallException as e:
-            last_time = None
-            with contextlib.suppress(FMICallException):  # the status query itself may be refused
-                if e.status == fmpy.fmi2.fmi2Discard and fmu.getBooleanStatus(fmi2Terminated):
-                    last_time = fmu.getRealStatus(fmi2LastSuccessfulTime)
-            if last_time is None:
-                raise
-            return StepOutcome(True, False, last_time, " returned fmi2Discard with fmi2Terminated")
-        return StepOutcome(False, False, None)
+        if fmu.fmiCallLogger is None:  # else through fmpy's wrapper, which logs the call
+            status = self._do_step(fmu.component, t, h, fmpy.fmi2.fmi2True)
+        else:
+            try:
+                status = fmu.fmi2DoStep(fmu.component, t, h, fmpy.fmi2.fmi2True)
+            except FMICallException as e:
+                status = e.status
+        if status <= WARNING:
+            return COMPLETED
+        last_time = None
+        with contextlib.suppress(FMICallException):  # the status query itself may be refused
+            if status == fmpy.fmi2.fmi2Discard and fmu.getBooleanStatus(fmi2Terminated):
+                last_time = fmu.getRealStatus(fmi2LastSuccessfulTime)
+        if last_time is None:
+            raise FMICallException(function="fmi2DoStep", status=status)
+        return StepOutcome(True, False, last_time, " returned fmi2Discard with fmi2Terminated")
 
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
         """The refused doStep as FMI 2 plants have always said it: 'WHERE failed: ERROR'."""
@@ -258,11 +271,23 @@ class FMI3Instance(Instance):
     def do_step(self, t: float, h: float) -> StepOutcome:
         """fmi3DoStep; an early return or a termination request comes back in the StepOutcome."""
         _, terminate, early_return, last_time = self.fmu.doStep(t, h)
+        if not (terminate or early_return):
+            return COMPLETED
         return StepOutcome(bool(terminate), bool(early_return), last_time if early_return else None)
 
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
         """The refused doStep as FMI 3 plants have always said it: 'ERROR during WHERE at t=T'."""
         return f"{e} during {where} at t={t!r}"
+
+
+def raw_function(fmu: FMU, name: str) -> Callable[..., int]:
+    """The C function `name` of the FMU's library as FMPy loaded it (its ctypes argtypes and restype declared by
+    FMPy), for the calls made at every communication step: the caller checks the returned status as FMPy's own
+    wrapper does (above WARNING: FMICallException), without the wrapper's per-call lookups."""
+    function = getattr(fmu.dll, name)
+    if function.restype is not ctypes.c_int or function.argtypes is None:
+        raise CosimError(f"{name}: FMPy did not declare this FMI function's C signature; cannot call it")
+    return function
 
 
 def instance_class(fmi_version: str) -> type[Instance]:
@@ -279,7 +304,10 @@ class ValueBatch:
     instance is freed.
     """
 
-    __slots__ = ("names", "n", "discrete", "_calls", "_split", "_lo", "_hi", "_integral", "_has_integral")
+    __slots__ = ("names", "n", "discrete", "_calls", "_split", "_whole", "_lo", "_hi", "_integral", "_has_integral")
+    # _whole: (raw get, raw set, args, ctypes buffer, its numpy view, get's name, set's name, fmpy's object) when
+    # the batch is one Float64/Real call whose buffer holds exactly `names` in order (the common case), called
+    # raw unless an fmiCallLogger listens (fmpy's wrapper logs the call then)
 
     def __init__(self, instance: Instance, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
                  elements: Sequence[int | None]) -> None:
@@ -313,6 +341,12 @@ class ValueBatch:
             self._calls.append((getattr(fmu, f"{prefix}Get{suffix}"), getattr(fmu, f"{prefix}Set{suffix}"), args,
                                 np.ctypeslib.as_array(buffer) if n_values else np.empty(0), where, at))
         self._split = any(type(where) is not slice for *_, where, _ in self._calls)  # types interleaved
+        self._whole = None
+        if len(self._calls) == 1 and not self._split and type(self._calls[0][5]) is slice and \
+                self._calls[0][3].dtype == np.float64:
+            _, _, args, view, _, _ = self._calls[0]
+            get, set_ = f"{prefix}Get{suffix}", f"{prefix}Set{suffix}"
+            self._whole = (raw_function(fmu, get), raw_function(fmu, set_), args, args[3], view, get, set_, fmu)
         self._lo = np.array([i.min for i in infos], dtype=float)
         self._hi = np.array([i.max for i in infos], dtype=float)
         self._integral = np.array([i.type not in FLOAT_TYPES for i in infos], dtype=bool)
@@ -320,6 +354,12 @@ class ValueBatch:
 
     def read(self) -> np.ndarray:
         """The current values as floats, in `names` order (FMICallException when the FMU refuses)."""
+        whole = self._whole
+        if whole is not None and whole[7].fmiCallLogger is None:
+            status = whole[0](*whole[2])
+            if status > WARNING:
+                raise FMICallException(function=whole[5], status=status)
+            return whole[4].copy()
         out = np.empty(self.n)
         for get, _, args, view, where, at in self._calls:
             get(*args)
@@ -328,6 +368,16 @@ class ValueBatch:
 
     def write(self, x: np.ndarray | list[float]) -> None:
         """Set checked values given in `names` order (converted to each type's C representation)."""
+        whole = self._whole
+        if whole is not None and whole[7].fmiCallLogger is None:
+            if type(x) is list:
+                whole[3][:] = x
+            else:
+                whole[4][:] = x
+            status = whole[1](*whole[2])
+            if status > WARNING:
+                raise FMICallException(function=whole[6], status=status)
+            return
         if self._split and type(x) is list:
             x = np.array(x, dtype=float)
         for _, set_, args, view, where, at in self._calls:

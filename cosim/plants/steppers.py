@@ -20,7 +20,7 @@ from fmpy.model_description import ModelDescription
 from cosim.errors import CosimError, SimulationError, TerminationRequested, ValueRangeError
 from cosim.plants.catalogue import Catalogue, interface_of, state_names
 from cosim.plants.cvode import ContinuousModel, guarded, new_solver
-from cosim.plants.instance import FMULog, FMUStateHandle, Resources, ValueBatch, Values
+from cosim.plants.instance import COMPLETED, FMULog, FMUStateHandle, Resources, ValueBatch, Values
 
 Outputs = Callable[[], np.ndarray]
 
@@ -338,11 +338,14 @@ class CoSimulationStepper(Stepper):
         request is kept for `advance`."""
         instance, t = self._res.instance, self.time
         h = self.step_size(t_next)
-        where = f"doStep(t={t!r}, h={h!r})"
         try:
             outcome = instance.do_step(t, h)
         except FMICallException as e:
+            where = f"doStep(t={t!r}, h={h!r})"
             raise SimulationError(f"{self.name}: {instance.step_error(e, where, t)}{self._log.report()}") from e
+        if outcome is COMPLETED:
+            return
+        where = f"doStep(t={t!r}, h={h!r})"
         if outcome.early_return:
             raise SimulationError(f"{self.name}: {where} returned early (not allowed: earlyReturnAllowed=false) "
                                   f"at t={outcome.last_time!r}{self._log.report()}")
