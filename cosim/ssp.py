@@ -20,20 +20,20 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
 from fmpy import read_model_description
-from fmpy.model_description import BaseUnit
+from fmpy.model_description import BaseUnit, ModelDescription
 from fmpy.ssp.ssd import Component, ParameterSet, System as SSDSystem, ns, read_ssd
 from lxml import etree
 
 from cosim.errors import SSPFileError, VariableError
 from cosim.paths import check_output_file
 from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries
-from cosim.plants.system import Connection, System, TYPE_GROUPS
+from cosim.plants.connections import EXPONENTS, TYPE_GROUPS, Connection, Interface
+from cosim.plants.system import System
 from cosim.tempdirs import WorkDir
 from cosim.variables import suggest
 
 SSD_ENTRY = "SystemStructure.ssd"
 FMU_TYPE = "application/x-fmu-sharedlibrary"
-_EXPONENTS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
 _CONNECTOR_TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration", "Binary")
 
 
@@ -84,7 +84,7 @@ def read_structure(path: str | os.PathLike, archive_limits: ArchiveLimits | None
     components = [e for e in system.elements if isinstance(e, Component)]
     xml_system = root.find("ssd:System", ns)
     structure = SystemStructure(name=system.name or path.stem, sources={},
-                                units={u.name: BaseUnit(**{e: getattr(u, e) for e in (*_EXPONENTS, "factor",
+                                units={u.name: BaseUnit(**{e: getattr(u, e) for e in (*EXPONENTS, "factor",
                                                                                        "offset")})
                                        for u in ssd.units})
     for component, xml in zip(components, xml_system.findall("ssd:Elements/ssd:Component", ns)):
@@ -123,10 +123,10 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
             if not fmu.is_file():
                 raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
                                    f"{' from the archive' if folder is work.path else f' (no file {fmu})'}")
-        _check_connectors(path, structure, fmus, archive_limits)
+        interfaces = _check_connectors(path, structure, fmus, archive_limits)
         system = System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
                                   plant_options={"archive_limits": archive_limits, **(plant_options or {})},
-                                  **system_options)
+                                  interfaces=interfaces, **system_options)
         try:
             system.sha256  # each component digests its file now (and keeps it), before the file goes with `work`
         except BaseException:
@@ -238,7 +238,7 @@ def ssd_xml(structure: SystemStructure) -> bytes:
     if structure.units:
         units = etree.SubElement(root, E["ssd"] + "Units")
         for uname, d in structure.units.items():
-            base = {e: str(getattr(d, e)) for e in _EXPONENTS if getattr(d, e)}
+            base = {e: str(getattr(d, e)) for e in EXPONENTS if getattr(d, e)}
             base.update({k: repr(getattr(d, k)) for k, default in (("factor", 1.0), ("offset", 0.0))
                          if getattr(d, k) != default})
             etree.SubElement(etree.SubElement(units, E["ssc"] + "Unit", name=uname), E["ssc"] + "BaseUnit", **base)
@@ -358,10 +358,15 @@ def _connection(path: Path, structure: SystemStructure, c: Any, xml: etree._Elem
 
 
 def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str, Path],
-                      limits: ArchiveLimits | None) -> None:
-    """Every declared connector is a variable of its FMU, of the same kind and type group."""
-    for name, connectors in structure.connectors.items():
-        variables = {v.name: v for v in _component_description(path, structure, name, fmus[name], limits)}
+                      limits: ArchiveLimits | None) -> dict[str, Interface]:
+    """Every declared connector is a variable of its FMU, of the same kind and type group; the interface of
+    each component FMU so read."""
+    interfaces = {}
+    for name in structure.sources:
+        md = _component_description(path, structure, name, fmus[name], limits)
+        interfaces[name] = Interface.of_description(md)
+        variables = {v.name: v for v in md.modelVariables}
+        connectors = structure.connectors.get(name, {})
         for cname, c in connectors.items():
             v = variables.get(cname)
             if v is None:
@@ -373,16 +378,17 @@ def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str,
             if TYPE_GROUPS.get(v.type, v.type) != TYPE_GROUPS.get(c.type, c.type):
                 raise VariableError(f"{path}: component {name!r} connector {cname!r} is declared {c.type} but the "
                                     f"FMU's variable is {v.type}")
+    return interfaces
 
 
 def _component_description(path: Path, structure: SystemStructure, name: str, fmu: Path,
-                           limits: ArchiveLimits | None) -> list[Any]:
-    """The model variables of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError names
-    the SSP, the component and its source (not the extraction folder)."""
+                           limits: ArchiveLimits | None) -> ModelDescription:
+    """The model description of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError
+    names the SSP, the component and its source (not the extraction folder)."""
     source = structure.sources[name]
     try:
         check_archive(fmu, limits)
-        return read_model_description(fmu, validate=False).modelVariables
+        return read_model_description(fmu, validate=False)
     except Exception as e:  # our FMUFileError, or lxml's and fmpy's errors on a damaged model description
         detail = " ".join(str(e).replace(str(fmu), source).split()) or type(e).__name__
         raise SSPFileError(f"{path}: component {name!r} source {source!r} is not a usable FMU: {detail}") from e

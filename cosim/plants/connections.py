@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 from fmpy import read_model_description
-from fmpy.model_description import BaseUnit
+from fmpy.model_description import BaseUnit, ModelDescription
 
 from cosim.errors import FMUFileError, ValueRangeError, VariableError
 from cosim.plants.base import Plant
@@ -62,6 +62,11 @@ class Interface:
             md = read_model_description(path, validate=False)
         except Exception as e:  # lxml and zipfile errors: the file is named, the cause kept
             raise FMUFileError(f"{path}: cannot read modelDescription.xml: {' '.join(str(e).split())}") from e
+        return cls.of_description(md)
+
+    @classmethod
+    def of_description(cls, md: ModelDescription) -> Interface:
+        """Types, units, unit definitions and direct feedthrough from a model description fmpy has read."""
         inputs = frozenset(v.name for v in md.modelVariables if v.causality == "input")
         feedthrough = {u.variable.name: inputs if u.dependencies is None
                        else frozenset(d.name for d in u.dependencies if d.name in inputs) for u in md.outputs}

@@ -111,12 +111,15 @@ class System:
     @classmethod
     def from_fmus(cls, fmus: Mapping[str, str | os.PathLike], connections: Sequence[Connection | tuple[str, str]]
                   = (), *, start_values: Mapping[str, float] | None = None, isolated: bool = False,
-                  plant_options: Mapping[str, Any] | None = None, **options: Any) -> System:
+                  plant_options: Mapping[str, Any] | None = None, interfaces: Mapping[str, Interface] | None = None,
+                  **options: Any) -> System:
         """A system of FMUPlants (instance names = component names), interfaces read from each FMU with fmpy.
 
         start_values: COMPONENT.VARIABLE -> value, each FMUPlant's own start values (applied at every reset).
         isolated: each FMU in a worker process of its own (IsolatedPlant), so a native crash ends only the run.
         plant_options: further FMUPlant (or IsolatedPlant) keyword arguments, the same for every component.
+        interfaces: name -> Interface where the caller has read it already (else from the plant's model
+            description, or the file).
         """
         kind = IsolatedPlant if isolated else FMUPlant
         per_component: dict[str, dict[str, float]] = {}
@@ -132,7 +135,12 @@ class System:
                 with named(name, "instantiating its FMU", 0.0):
                     plants[name] = kind(path, instance_name=name, start_values=per_component.get(name),
                                         **(plant_options or {}))
-            return cls(plants, connections, interfaces={n: Interface.of_fmu(p) for n, p in fmus.items()}, **options)
+            known = dict(interfaces or {})
+            for n, plant in plants.items():
+                if n not in known:
+                    known[n] = Interface.of_description(plant.model_description) if isinstance(plant, FMUPlant) \
+                        else Interface.of_fmu(fmus[n])
+            return cls(plants, connections, interfaces=known, **options)
         except BaseException:
             for plant in plants.values():
                 plant.close()
