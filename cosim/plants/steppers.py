@@ -109,6 +109,7 @@ class ModelExchangeStepper(Stepper):
         self._cvode = (rtol, atol, max_step)
         self._needs_step = bool(self._interface.needsCompletedIntegratorStep)
         self._x = np.zeros(self._nx)
+        self._x_ptr = _ptr(self._x)   # _x is only ever written in place
         self.next_event_time: float | None = None  # the FMU's nextEventTime after its last event iteration
         self._needs_reinit = False
         self._coupling: Coupling | None = None  # the system that integrates these states, if any
@@ -278,8 +279,10 @@ class ModelExchangeStepper(Stepper):
 
     def get_state(self) -> np.ndarray:
         """The continuous states ordered as `state_names`."""
-        with self.failure("getContinuousStates"):
-            self._res.fmu.getContinuousStates(_ptr(self._x), self._nx)
+        try:  # not self.failure(...): a system reads its components' states at every step
+            self._res.fmu.getContinuousStates(self._x_ptr, self._nx)
+        except FMICallException as e:
+            raise self.fmi_error(e, "getContinuousStates") from e
         return self._x.copy()
 
     def set_state(self, x: np.ndarray) -> None:
@@ -292,7 +295,7 @@ class ModelExchangeStepper(Stepper):
             self._catalogue.check_value(name, value)
         self._x[:] = x
         with self.failure("setContinuousStates"):
-            self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
+            self._res.fmu.setContinuousStates(self._x_ptr, self._nx)
         self._changed()
 
     def add_to_state(self, w: np.ndarray) -> None:

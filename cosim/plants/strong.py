@@ -49,6 +49,7 @@ class StrongCoupling:
         self.names, self._steppers = tuple(names), tuple(steppers)
         self._tolerance = tolerance
         self._wires, self._order, self._solve_loops = [tuple(w) for w in wires], list(order), solve_loops
+        self._terms = [tuple((w.source, w.output, w.gain, w.bias) for w in ws) for ws in self._wires]
         self._tolerances = (rtol, atol, max_step)
         used = [sorted({w.output for ws in self._wires for w in ws if w.source == i}) for i in range(len(names))]
         self._read_at = [np.array(u, dtype=np.intp) for u in used]   # the outputs wires read, per component
@@ -240,12 +241,12 @@ class StrongCoupling:
             return 0.0
         self._where = self.names[i]
         outputs = self.outputs
-        u = [w.value(outputs) for w in self._wires[i]]
+        u = [g * outputs[s][k] + b for s, k, g, b in self._terms[i]]   # as Wire.value
         held = self._held[i]
         if u == held:   # e.g. CVODE's difference quotients perturbing states that feed nothing
             return 0.0
         change = math.inf if held is None else max(abs(a - b) / max(1.0, abs(a)) for a, b in zip(u, held))
-        batch.write(np.array(u))
+        batch.write(u)
         self._held[i] = u
         if self._is_source[i]:
             outputs[i][self._read_at[i]] = self._outputs_batch[i].read()
