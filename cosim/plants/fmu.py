@@ -36,11 +36,12 @@ __all__ = ["CAUSALITIES", "FMUPlant", "InputPort", "Interface", "LOG_LENGTH", "L
 
 class InputPort(NamedTuple):
     """Inputs of one FMUPlant prepared once for `FMUPlant.set_port` (a system's connected inputs of one
-    component): the checked names, (min, max, integral) of each, and whether they take the general path of
-    `set_inputs` (discrete inputs change in Event Mode; FMI 3.0 array elements are set as whole arrays)."""
+    component): the checked names, (min, max, integral) of each (None: all unbounded floats), and whether they
+    take the general path of `set_inputs` (discrete inputs change in Event Mode; FMI 3.0 array elements are set
+    as whole arrays)."""
 
     names: tuple[str, ...]
-    bounds: tuple[tuple[float, float, bool], ...]
+    bounds: tuple[tuple[float, float, bool], ...] | None
     general: bool
 
 
@@ -216,8 +217,8 @@ class FMUPlant:
         """These inputs prepared for `set_port`: each name checked (an input of this FMU) once, here."""
         names = tuple(names)
         batch = self._values.batch(names, "input")
-        infos = [self.variables[n] for n in names]
-        return InputPort(names, tuple((float(i.min), float(i.max), i.type not in FLOAT_TYPES) for i in infos),
+        bounds = tuple((float(i.min), float(i.max), i.type not in FLOAT_TYPES) for i in map(self.variables.get, names))
+        return InputPort(names, None if all(b == (-math.inf, math.inf, False) for b in bounds) else bounds,
                          batch.discrete or any(n in self._catalogue.element for n in names))
 
     def set_port(self, port: InputPort, values: Sequence[float]) -> None:
@@ -230,11 +231,16 @@ class FMUPlant:
         if port.general:  # discrete inputs (Event Mode) or FMI 3.0 array elements: the general path
             self.set_inputs(dict(zip(names, values)))
             return
-        if [held.get(n) for n in names] == values:
+        if list(map(held.get, names)) == values:
             return
-        for n, v, (low, high, integral) in zip(names, values, port.bounds):
-            if not (low <= v <= high and math.isfinite(v)) or (integral and v != round(v)):
-                self._catalogue.check_value(n, v)  # raises, naming the variable and what would be valid
+        if port.bounds is None:  # no declared range, no integral type: finite is all there is to check
+            if not math.isfinite(sum(values)):
+                for n, v in zip(names, values):
+                    self._catalogue.check_value(n, v)  # raises at a non-finite value, naming it
+        else:
+            for n, v, (low, high, integral) in zip(names, values, port.bounds):
+                if not (low <= v <= high and math.isfinite(v)) or (integral and v != round(v)):
+                    self._catalogue.check_value(n, v)  # raises, naming the variable and what would be valid
         batch = self._values.batch(names, "input")
         try:
             stepper.apply(partial(batch.write, values), event=False)
@@ -278,8 +284,10 @@ class FMUPlant:
         if t_next == stepper.time:
             return
         self._y = self._pristine = None
-        self._y = stepper.advance(t_next, self._all_outputs)
-        self._check_outputs()
+        y = stepper.advance(t_next, self._all_outputs)
+        if y is None:
+            y = self._read(self.output_names)
+        self._y = y if math.isfinite(sum(y.tolist())) else self._nonfinite(y)  # all outputs, read and checked
 
     def advance_outputs(self, t_next: float) -> list[float]:
         """`advance` to t_next, then every output (as `get_outputs()` gives them) as a list: one communication
@@ -362,16 +370,17 @@ class FMUPlant:
         return (f"FMUPlant({str(self.path)!r}, interface={self.interface!r}, fmi_version={self.fmi_version!r}, "
                 f"time={self.time!r})")
 
-    def _check_outputs(self) -> None:
-        """Read all outputs after a step (kept for `get_outputs`); NaN/inf in any is a SimulationError naming them."""
-        y = self._y if self._y is not None else self._all_outputs()
-        bad = _nonfinite(self.output_names, y)
-        if bad and self.allow_nonfinite:  # recorded as missing values
-            y, self.nonfinite_steps = np.where(np.isfinite(y), y, np.nan), self.nonfinite_steps + 1
-        elif bad:
-            raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
-                                  f"{self._log.report()}")
-        self._y = y
+    def _nonfinite(self, y: np.ndarray) -> np.ndarray:
+        """The outputs `y` after a step whose sum is not finite: NaN/inf in any is a SimulationError naming them,
+        or (allow_nonfinite) recorded as NaN; `y` itself when only the sum overflowed."""
+        bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
+        if not bad:
+            return y
+        if self.allow_nonfinite:  # recorded as missing values
+            self.nonfinite_steps += 1
+            return np.where(np.isfinite(y), y, np.nan)
+        raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
+                              f"{self._log.report()}")
 
     def _all_outputs(self) -> np.ndarray:
         return self._read(self.output_names)
@@ -393,10 +402,3 @@ def _check_options(interface: str, rtol: float, atol: float, max_step: float | N
             raise OptionError(f"{name}={value!r}; it must be a positive finite float")
     if max_step is not None and not max_step > 0:
         raise OptionError(f"max_step={max_step!r}; it must be positive or None")
-
-
-def _nonfinite(names: Sequence[str], y: np.ndarray) -> list[str]:
-    """'name=value' of each non-finite value of `y` (empty when all are finite; a finite sum is the fast case)."""
-    if math.isfinite(sum(y.tolist())) or np.isfinite(y).all():
-        return []
-    return [f"{n}={v}" for n, v in zip(names, y.tolist()) if not math.isfinite(v)]

@@ -97,7 +97,8 @@ class Master:
 
     def y(self, time: float) -> np.ndarray:
         """Every component's outputs, concatenated (read again first if they may have changed); do not modify."""
-        self.read_outputs(time)
+        if self._stale:
+            self.read_outputs(time)
         y = self._y
         if y is None:
             y = self._y = np.array([v for values in self.outputs for v in values], dtype=float)
