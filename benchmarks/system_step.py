@@ -13,7 +13,9 @@ connection's source (the SSP lists only connected inputs).
 
 us_per_step: wall time of one whole run from the .ssp file (load, initialize, all steps recording every
 output, free) / steps, median of `--repeat` interleaved runs. stepping_us_per_step: the steps alone where a
-peer allows it (ours, libcosim, and a bare Python loop of fmpy's setReal / doStep / getReal for reference).
+peer allows it (ours, libcosim, and for reference: a bare Python loop of fmpy's setReal / doStep / getReal; the
+same loop on arrays made once, fmpy_arrays, the FMI calls alone as our instance layer makes them; the two
+FMUPlants' prepared path without a System, fmuplants).
 max_abs_diff: largest difference from our Jacobi run over every output at every step.
 
 `--case strong`: two Model Exchange FMUs strongly coupled (System(algorithm="strong"): tests/fmu_factory.py's
@@ -36,7 +38,7 @@ from typing import Callable
 
 import numpy as np
 from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 from fmpy.ssp.simulation import simulate_ssp
 from fmpy.ssp.ssd import Parameter, ParameterSet
 
@@ -108,16 +110,7 @@ def run_fmpy(ssp: Path, steps: int) -> tuple[np.ndarray, float]:
 
 def run_bare(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
     """The Jacobi loop written directly on fmpy's FMU2Slave: the floor of a Python master."""
-    slaves = {}
-    for name, path in fmus.items():
-        md = read_model_description(path)
-        slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier,
-                          instanceName=name)
-        slave.instantiate()
-        slave.setupExperiment(startTime=0.0)
-        slave.enterInitializationMode()
-        slave.exitInitializationMode()
-        slaves[name] = slave
+    slaves = _slaves(fmus)
     osc, fb = slaves["osc"], slaves["fb"]
     fb.setReal([2], [K])
     x, y, rows = [0.0], [0.0], np.empty((steps, 3))
@@ -131,9 +124,71 @@ def run_bare(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
         x = xv[:1]
         rows[k] = (*xv, *y)
     stepping = time.perf_counter() - t0
+    _free(slaves)
+    return rows, stepping
+
+
+def _slaves(fmus: dict[str, Path]) -> dict[str, FMU2Slave]:
+    """Each FMU as an initialized fmpy FMU2Slave at t = 0."""
+    slaves = {}
+    for name, path in fmus.items():
+        md = read_model_description(path)
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier,
+                          instanceName=name)
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        slaves[name] = slave
+    return slaves
+
+
+def _free(slaves: dict[str, FMU2Slave]) -> None:
     for slave in slaves.values():
         slave.terminate()
         slave.freeInstance()
+
+
+def run_plants(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
+    """The Jacobi loop on the two FMUPlants' prepared path (input_port, set_port, advance_outputs), no System."""
+    osc = FMUPlant(fmus["osc"], instance_name="osc")
+    fb = FMUPlant(fmus["fb"], instance_name="fb", start_values={"k": K})
+    to_osc, to_fb = osc.input_port(["u"]), fb.input_port(["u"])
+    x, y, rows = osc.get_outputs().tolist(), fb.get_outputs().tolist(), np.empty((steps, 3))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        t = (k + 1) * H
+        osc.set_port(to_osc, y[:1])
+        fb.set_port(to_fb, x[:1])
+        x, y = osc.advance_outputs(t), fb.advance_outputs(t)
+        rows[k] = (*x, *y)
+    stepping = time.perf_counter() - t0
+    osc.close()
+    fb.close()
+    return rows, stepping
+
+
+def run_arrays(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
+    """The bare loop with value-reference arrays and value buffers made once (fmpy's fmi2SetReal / fmi2DoStep /
+    fmi2GetReal on them, statuses checked by fmpy): the FMI calls alone, as our instance layer makes them."""
+    slaves = _slaves(fmus)
+    osc, fb = slaves["osc"], slaves["fb"]
+    fb.setReal([2], [K])
+    vr = {n: (fmi2ValueReference * len(r))(*r) for n, r in (("u", [2]), ("x", [0, 1]), ("fb_u", [1]), ("y", [0]))}
+    u, xv, fu, yv = (fmi2Real * 1)(), (fmi2Real * 2)(), (fmi2Real * 1)(), (fmi2Real * 1)()
+    rows = np.empty((steps, 3))
+    t0 = time.perf_counter()
+    for k in range(steps):
+        u[0], fu[0] = yv[0], xv[0]
+        osc.fmi2SetReal(osc.component, vr["u"], 1, u)
+        fb.fmi2SetReal(fb.component, vr["fb_u"], 1, fu)
+        osc.fmi2DoStep(osc.component, k * H, H, 1)
+        fb.fmi2DoStep(fb.component, k * H, H, 1)
+        osc.fmi2GetReal(osc.component, vr["x"], 2, xv)
+        fb.fmi2GetReal(fb.component, vr["y"], 1, yv)
+        rows[k] = (*xv, *yv)
+    stepping = time.perf_counter() - t0
+    _free(slaves)
     return rows, stepping
 
 
@@ -208,7 +263,9 @@ def cs_case(args: argparse.Namespace) -> dict:
             "ours": lambda: run_ours(ssp, args.steps, "jacobi"),
             "ours_gauss_seidel": lambda: run_ours(ssp, args.steps, "gauss-seidel"),
             "fmpy_ssp": lambda: run_fmpy(ssp, args.steps),
-            "bare_fmpy": lambda: run_bare(fmus, args.steps)}
+            "bare_fmpy": lambda: run_bare(fmus, args.steps),
+            "fmuplants": lambda: run_plants(fmus, args.steps),
+            "fmpy_arrays": lambda: run_arrays(fmus, args.steps)}
         if have_libcosim:
             runners["libcosim"] = lambda: run_libcosim(ssp, args.steps)
         whole: dict[str, list[float]] = {n: [] for n in runners}
@@ -224,8 +281,8 @@ def cs_case(args: argparse.Namespace) -> dict:
     per_step_stepping = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in stepping.items()
                          if not np.isnan(v[0])}
     ours = results["ours"]
-    diff = {n: float(np.max(np.abs(results[n] - ours))) for n in ("libcosim", "fmpy_ssp", "bare_fmpy",
-                                                                     "ours_gauss_seidel") if n in results}
+    compared = ("libcosim", "fmpy_ssp", "bare_fmpy", "fmuplants", "fmpy_arrays", "ours_gauss_seidel")
+    diff = {n: float(np.max(np.abs(results[n] - ours))) for n in compared if n in results}
     out = {"steps": args.steps, "components": 2, "step_size": H, "max_abs_diff": {"libcosim": diff.get("libcosim"),
                                                                                   "fmpy_ssp": diff["fmpy_ssp"]},
            "us_per_step": {"ours": per_step["ours"], "libcosim": per_step.get("libcosim"),
