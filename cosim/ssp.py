@@ -29,7 +29,7 @@ from cosim.paths import check_output_file
 from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries
 from cosim.plants.connections import EXPONENTS, TYPE_GROUPS, Connection, Interface
 from cosim.plants.system import System
-from cosim.tempdirs import WorkDir
+from cosim.tempdirs import WorkDir, one_orphan_scan
 from cosim.variables import suggest
 
 SSD_ENTRY = "SystemStructure.ssd"
@@ -110,6 +110,14 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
     declared; `system_options` go to System.from_fmus (isolated, algorithm, step_size, algebraic_loops, ...)."""
     path = Path(path)
     structure = read_structure(path, archive_limits)
+    with one_orphan_scan():  # the archive's folder and each component's: one scan of the temp root
+        return _load(path, structure, archive_limits, plant_options, system_options)
+
+
+def _load(path: Path, structure: SystemStructure, archive_limits: ArchiveLimits | None,
+          plant_options: Mapping[str, Any] | None, system_options: Mapping[str, Any]) -> System:
+    """load_ssp's System from the read `structure`: the component FMUs extracted from the archive (or next to a
+    bare .ssd), their connectors checked, their FMUPlants opened."""
     work = WorkDir(prefix=f"ssp-{path.stem}-")
     try:
         if zipfile.is_zipfile(path):

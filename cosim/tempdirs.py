@@ -5,10 +5,13 @@ owner dies however it dies, and the next folder made here removes every folder w
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
+from typing import Iterator
 
 try:
     import fcntl
@@ -16,13 +19,32 @@ except ImportError:  # not POSIX: folders are still removed on a normal exit, or
     fcntl = None  # type: ignore[assignment]
 
 LOCK = ".empc-cosim.lock"   # the name only a locked lock file carries (it is renamed to this once locked)
+_ONCE = threading.local()   # .scanned: False or True inside `one_orphan_scan` (not yet, done), absent outside
+
+
+@contextlib.contextmanager
+def one_orphan_scan() -> Iterator[None]:
+    """The folders this thread makes inside the block remove orphans once (the first one does), not each: for
+    one load that makes several folders at once (an SSP and its component FMUs). Blocks nest."""
+    outer = hasattr(_ONCE, "scanned")
+    if not outer:
+        _ONCE.scanned = False
+    try:
+        yield
+    finally:
+        if not outer:
+            del _ONCE.scanned
 
 
 class WorkDir:
     """A fresh folder under the temp root, locked while this object lives; `remove()` deletes it."""
 
     def __init__(self, prefix: str) -> None:
-        remove_orphans()
+        scanned = getattr(_ONCE, "scanned", None)
+        if not scanned:
+            remove_orphans()
+            if scanned is not None:
+                _ONCE.scanned = True
         self.path = Path(tempfile.mkdtemp(prefix=prefix))
         self._fd: int | None = None
         if fcntl is not None:

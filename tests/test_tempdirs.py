@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from cosim.plants import FMUPlant
-from cosim.tempdirs import LOCK, WorkDir, remove_orphans
+from cosim.tempdirs import LOCK, WorkDir, one_orphan_scan, remove_orphans
 
 pytestmark = pytest.mark.skipif(os.name != "posix", reason="orphans are detected with flock (POSIX)")
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,4 +65,23 @@ def test_fmu_plant_of_a_killed_process_is_cleaned_up_by_the_next(tmp_path: Path,
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     with FMUPlant(cstr_fmu_file) as plant:
         assert not dead.exists() and plant._res.unzipdir.is_dir()
+    assert not any(tmp_path.iterdir())
+
+
+def test_folders_made_in_one_orphan_scan_block_scan_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Inside one_orphan_scan the first folder removes the orphans and the next do not scan again; outside, each
+    folder does (an orphan that appears in between is removed by the next folder made outside the block)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead = _killed_owner(tmp_path, "from cosim.tempdirs import WorkDir; w = WorkDir('fmu-x-'); print(w.path)")
+    with one_orphan_scan():
+        first = WorkDir("fmu-a-")
+        assert not dead.exists()
+        late = _killed_owner(tmp_path, "from cosim.tempdirs import WorkDir; w = WorkDir('fmu-y-'); print(w.path)")
+        with one_orphan_scan():  # nested: still the outer block's one scan
+            second = WorkDir("fmu-b-")
+        assert late.exists()
+    third = WorkDir("fmu-c-")
+    assert not late.exists()
+    for w in (first, second, third):
+        w.remove()
     assert not any(tmp_path.iterdir())

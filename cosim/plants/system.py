@@ -39,6 +39,7 @@ from cosim.plants.graph import cycles, feedthrough_graph, gauss_seidel_order, re
 from cosim.plants.isolated import IsolatedPlant
 from cosim.plants.masters import Link, Master, component_error, named
 from cosim.plants.strong import StrongCoupling, strong_coupling
+from cosim.tempdirs import one_orphan_scan
 from cosim.variables import suggest
 
 __all__ = ["ALGORITHMS", "Algorithm", "Connection", "Interface", "LOOP_POLICIES", "LoopPolicy", "System",
@@ -131,10 +132,11 @@ class System:
             per_component.setdefault(component, {})[variable] = value
         plants: dict[str, Plant] = {}
         try:
-            for name, path in fmus.items():
-                with named(name, "instantiating its FMU", 0.0):
-                    plants[name] = kind(path, instance_name=name, start_values=per_component.get(name),
-                                        **(plant_options or {}))
+            with one_orphan_scan():  # each component's extraction folder: one scan of the temp root for all
+                for name, path in fmus.items():
+                    with named(name, "instantiating its FMU", 0.0):
+                        plants[name] = kind(path, instance_name=name, start_values=per_component.get(name),
+                                            **(plant_options or {}))
             known = dict(interfaces or {})
             for n, plant in plants.items():
                 if n not in known:
