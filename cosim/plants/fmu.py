@@ -241,12 +241,12 @@ class FMUPlant:
             for n, v, (low, high, integral) in zip(names, values, port.bounds):
                 if not (low <= v <= high and math.isfinite(v)) or (integral and v != round(v)):
                     self._catalogue.check_value(n, v)  # raises, naming the variable and what would be valid
-        batch = self._values.batch(names, "input")
         try:
-            stepper.apply(partial(batch.write, values), event=False)
+            self._values.batch(names, "input").write(values)
         except FMICallException as e:
             changed = [n for n, v in zip(names, values) if held.get(n) != v]
             raise stepper.fmi_error(e, "setting inputs " + ", ".join(changed)) from e
+        stepper.inputs_written()
         held.update(zip(names, values))
         self._y = self._pristine = self._inputs_set = None
 

@@ -64,6 +64,9 @@ class Stepper:
         """Run `action` (setting inputs or parameters); `event`: it changes discrete variables."""
         action()
 
+    def inputs_written(self) -> None:
+        """Continuous inputs were just written outside Event Mode (FMUPlant.set_port): `apply` without the call."""
+
     def advance(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
         """Step to t_next (time then t_next); raise the FMU's termination request if it came before t_next.
 
@@ -145,6 +148,10 @@ class ModelExchangeStepper(Stepper):
             self.event_update(action)
         else:
             action()
+        self._changed()
+
+    def inputs_written(self) -> None:
+        """Continuous inputs were just written: CVODE is re-initialized at the next step."""
         self._changed()
 
     def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:

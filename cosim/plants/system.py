@@ -77,6 +77,7 @@ class System:
         self.components: dict[str, Plant] = dict(components)
         _check_component_names(self.names)
         self.algorithm, self.step_size, self.algebraic_loops = algorithm, step_size, algebraic_loops
+        self._jacobi = algorithm == "jacobi"
         self.loop_tolerance, self.loop_max_iterations = float(loop_tolerance), int(loop_max_iterations)
         given = interfaces or {}
         self.interfaces = {n: given.get(n) or Interface.of_plant(p) for n, p in self.components.items()}
@@ -274,12 +275,13 @@ class System:
             master.read_outputs(self.time)
             if self._coupling is not None:
                 self._strong_step(t)
-            elif self.algorithm == "jacobi":
-                master.solve_loops(self.time)
-                master.jacobi(t, self.time, starting, ending)
             else:
-                master.solve_loops(self.time)
-                master.gauss_seidel(t, self.time, ending)
+                if self.loops:
+                    master.solve_loops(self.time)
+                if self._jacobi:
+                    master.jacobi(t, self.time, starting, ending)
+                else:
+                    master.gauss_seidel(t, self.time, ending)
             self.time = t
 
     def _due(self, k: int, t: float, t_next: float) -> tuple[list[int], list[int]]:
