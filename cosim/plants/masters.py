@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from itertools import chain
 from typing import Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -101,7 +102,7 @@ class Master:
             self.read_outputs(time)
         y = self._y
         if y is None:
-            y = self._y = np.array([v for values in self.outputs for v in values], dtype=float)
+            y = self._y = np.array(list(chain.from_iterable(self.outputs)), dtype=float)
         return y
 
     def read_outputs(self, time: float) -> None:
