@@ -20,7 +20,7 @@ from fmpy.model_description import ModelDescription
 from cosim.errors import CosimError, SimulationError, TerminationRequested, ValueRangeError
 from cosim.plants.catalogue import Catalogue, interface_of, state_names
 from cosim.plants.cvode import ContinuousModel, guarded, new_solver
-from cosim.plants.instance import FMULog, FMUStateHandle, Resources, ValueBatch, Values
+from cosim.plants.instance import COMPLETED, FMULog, FMUStateHandle, Resources, ValueBatch, Values
 
 Outputs = Callable[[], np.ndarray]
 
@@ -63,6 +63,9 @@ class Stepper:
     def apply(self, action: Callable[[], None], event: bool) -> None:
         """Run `action` (setting inputs or parameters); `event`: it changes discrete variables."""
         action()
+
+    def inputs_written(self) -> None:
+        """Continuous inputs were just written outside Event Mode (FMUPlant.set_port): `apply` without the call."""
 
     def advance(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
         """Step to t_next (time then t_next); raise the FMU's termination request if it came before t_next.
@@ -109,6 +112,7 @@ class ModelExchangeStepper(Stepper):
         self._cvode = (rtol, atol, max_step)
         self._needs_step = bool(self._interface.needsCompletedIntegratorStep)
         self._x = np.zeros(self._nx)
+        self._x_ptr = _ptr(self._x)   # _x is only ever written in place
         self.next_event_time: float | None = None  # the FMU's nextEventTime after its last event iteration
         self._needs_reinit = False
         self._coupling: Coupling | None = None  # the system that integrates these states, if any
@@ -144,6 +148,10 @@ class ModelExchangeStepper(Stepper):
             self.event_update(action)
         else:
             action()
+        self._changed()
+
+    def inputs_written(self) -> None:
+        """Continuous inputs were just written: CVODE is re-initialized at the next step."""
         self._changed()
 
     def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
@@ -278,8 +286,10 @@ class ModelExchangeStepper(Stepper):
 
     def get_state(self) -> np.ndarray:
         """The continuous states ordered as `state_names`."""
-        with self.failure("getContinuousStates"):
-            self._res.fmu.getContinuousStates(_ptr(self._x), self._nx)
+        try:  # not self.failure(...): a system reads its components' states at every step
+            self._res.fmu.getContinuousStates(self._x_ptr, self._nx)
+        except FMICallException as e:
+            raise self.fmi_error(e, "getContinuousStates") from e
         return self._x.copy()
 
     def set_state(self, x: np.ndarray) -> None:
@@ -292,7 +302,7 @@ class ModelExchangeStepper(Stepper):
             self._catalogue.check_value(name, value)
         self._x[:] = x
         with self.failure("setContinuousStates"):
-            self._res.fmu.setContinuousStates(_ptr(self._x), self._nx)
+            self._res.fmu.setContinuousStates(self._x_ptr, self._nx)
         self._changed()
 
     def add_to_state(self, w: np.ndarray) -> None:
@@ -338,11 +348,14 @@ class CoSimulationStepper(Stepper):
         request is kept for `advance`."""
         instance, t = self._res.instance, self.time
         h = self.step_size(t_next)
-        where = f"doStep(t={t!r}, h={h!r})"
         try:
             outcome = instance.do_step(t, h)
         except FMICallException as e:
+            where = f"doStep(t={t!r}, h={h!r})"
             raise SimulationError(f"{self.name}: {instance.step_error(e, where, t)}{self._log.report()}") from e
+        if outcome is COMPLETED:
+            return
+        where = f"doStep(t={t!r}, h={h!r})"
         if outcome.early_return:
             raise SimulationError(f"{self.name}: {where} returned early (not allowed: earlyReturnAllowed=false) "
                                   f"at t={outcome.last_time!r}{self._log.report()}")
