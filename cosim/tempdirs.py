@@ -1,7 +1,9 @@
 """Working folders that do not outlive their process, even one killed by SIGKILL or SIGTERM.
 
 Each folder holds a lock file locked (flock) for its owner's lifetime; the kernel drops the lock when the
-owner dies however it dies, and the next folder made here removes every folder whose lock is free.
+owner dies however it dies, and the next folder made here removes every folder whose lock is free. Every folder's
+name ends in SUFFIX, so the scan for orphans opens the lock files of our folders only, not one per entry of a
+shared temp root (hundreds on a busy machine: 10-15 ms a scan).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ except ImportError:  # not POSIX: folders are still removed on a normal exit, or
     fcntl = None  # type: ignore[assignment]
 
 LOCK = ".empc-cosim.lock"   # the name only a locked lock file carries (it is renamed to this once locked)
+SUFFIX = ".empc-cosim"      # the end of every WorkDir's name: the scan looks inside these folders only
 _ONCE = threading.local()   # .scanned: False or True inside `one_orphan_scan` (not yet, done), absent outside
 
 
@@ -37,7 +40,8 @@ def one_orphan_scan() -> Iterator[None]:
 
 
 class WorkDir:
-    """A fresh folder under the temp root, locked while this object lives; `remove()` deletes it."""
+    """A fresh folder under the temp root (named prefix + random + SUFFIX), locked while this object lives;
+    `remove()` deletes it."""
 
     def __init__(self, prefix: str) -> None:
         scanned = getattr(_ONCE, "scanned", None)
@@ -45,7 +49,7 @@ class WorkDir:
             remove_orphans()
             if scanned is not None:
                 _ONCE.scanned = True
-        self.path = Path(tempfile.mkdtemp(prefix=prefix))
+        self.path = Path(tempfile.mkdtemp(suffix=SUFFIX, prefix=prefix))
         self._fd: int | None = None
         if fcntl is not None:
             pending = self.path / (LOCK + ".new")
@@ -64,7 +68,8 @@ class WorkDir:
 def remove_orphans(root: str | Path | None = None) -> list[Path]:
     """Remove the folders directly under `root` (default: the temp root) whose owner process is gone.
 
-    A folder is ours only if it holds LOCK; it is an orphan if that lock can be taken. Returns those removed.
+    A folder is ours only if its name ends in SUFFIX and it holds LOCK; it is an orphan if that lock can be
+    taken. Returns those removed.
     """
     if fcntl is None:
         return []
@@ -75,6 +80,8 @@ def remove_orphans(root: str | Path | None = None) -> list[Path]:
     except OSError:
         return []
     for entry in entries:
+        if not entry.name.endswith(SUFFIX):  # not ours: no system call spent on it
+            continue
         try:
             if not entry.is_dir(follow_symlinks=False):
                 continue

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from cosim.plants import FMUPlant
-from cosim.tempdirs import LOCK, WorkDir, one_orphan_scan, remove_orphans
+from cosim.tempdirs import LOCK, SUFFIX, WorkDir, one_orphan_scan, remove_orphans
 
 pytestmark = pytest.mark.skipif(os.name != "posix", reason="orphans are detected with flock (POSIX)")
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +46,18 @@ def test_only_folders_of_dead_owners_are_removed(tmp_path: Path) -> None:
         live.communicate("", timeout=60)  # exits without remove(): its folder becomes an orphan
     assert remove_orphans(tmp_path) == [live_path]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fmu-foreign"]
+
+
+def test_the_scan_opens_only_folders_named_as_ours(tmp_path: Path) -> None:
+    """A folder is judged only if its name ends in SUFFIX: one named otherwise is never opened, even with a free
+    lock file in it (the scan skips the other entries of a shared temp root without a system call)."""
+    dead = _killed_owner(tmp_path, "from cosim.tempdirs import WorkDir; w = WorkDir('fmu-x-'); print(w.path)")
+    assert dead.name.startswith("fmu-x-") and dead.name.endswith(SUFFIX)
+    other = tmp_path / "fmu-other"  # a lock file nobody holds, in a folder not named as ours
+    other.mkdir()
+    (other / LOCK).touch()
+    assert remove_orphans(tmp_path) == [dead]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fmu-other"]
 
 
 def test_workdir_remove_is_idempotent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
