@@ -92,7 +92,7 @@ class FMUPlant:
         self._log = FMULog(logger)
         self._default_start = catalogue.checked(start_values or {}, "start")
         self._output_index: dict[tuple[str, ...], np.ndarray] = {}  # names -> positions in output_names
-        self._y: np.ndarray | None = None      # all outputs as last read; None once anything may have changed
+        self._y: list[float] | None = None     # all outputs as last read; None once anything may have changed
         self._held: dict[str, float] = {}      # last values set of inputs and parameters, to skip repeats
         self._inputs_set: dict[str, float] | None = None  # the last values set_inputs accepted (all held)
         self._pristine: tuple | None = None  # (start values, start time) while the instance is as initialized
@@ -306,15 +306,17 @@ class FMUPlant:
         self._y = self._pristine = None
         y = stepper.advance(t_next, self._all_outputs)
         if y is None:
-            y = self._read(self.output_names)
-        self._y = y if math.isfinite(sum(y.tolist())) else self._nonfinite(y)  # all outputs, read and checked
+            y = self._all_outputs()
+        self._y = y if math.isfinite(sum(y)) else self._nonfinite(y)  # all outputs, read and checked
 
     def advance_outputs(self, t_next: float) -> list[float]:
         """`advance` to t_next, then every output (as `get_outputs()` gives them) as a list: one communication
-        step of a system's component."""
+        step of a system's component. The list is the plant's own (a new one after each step): do not modify."""
         self.advance(t_next)
         y = self._y
-        return (y if y is not None else self.get_outputs()).tolist()
+        if y is None:  # no step was made (t_next is the plant time) and an input changed since the last read
+            y = self._y = self._all_outputs()
+        return y
 
     def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
         """`advance` to each of `times` in turn, writing all outputs after each into the rows of `outputs`.
@@ -341,7 +343,7 @@ class FMUPlant:
             y = self._y
             if y is None:
                 y = self._y = self._all_outputs()
-            return y.copy()
+            return np.array(y)
         key = names if type(names) is tuple else tuple(names)
         index = self._output_index.get(key)
         if index is None:
@@ -349,7 +351,7 @@ class FMUPlant:
                 self._catalogue.role(name, "output")
             index = self._output_index[key] = np.array([self.output_names.index(n) for n in key], dtype=np.intp)
         if self._y is not None:
-            return self._y[index]
+            return np.array(self._y)[index]
         return self._read(key)
 
     def get_state(self) -> np.ndarray | FMUStateHandle:
@@ -390,20 +392,24 @@ class FMUPlant:
         return (f"FMUPlant({str(self.path)!r}, interface={self.interface!r}, fmi_version={self.fmi_version!r}, "
                 f"time={self.time!r})")
 
-    def _nonfinite(self, y: np.ndarray) -> np.ndarray:
+    def _nonfinite(self, y: list[float]) -> list[float]:
         """The outputs `y` after a step whose sum is not finite: NaN/inf in any is a SimulationError naming them,
         or (allow_nonfinite) recorded as NaN; `y` itself when only the sum overflowed."""
-        bad = [f"{n}={v}" for n, v in zip(self.output_names, y.tolist()) if not math.isfinite(v)]
+        bad = [f"{n}={v}" for n, v in zip(self.output_names, y) if not math.isfinite(v)]
         if not bad:
             return y
         if self.allow_nonfinite:  # recorded as missing values
             self.nonfinite_steps += 1
-            return np.where(np.isfinite(y), y, np.nan)
+            return [v if math.isfinite(v) else math.nan for v in y]
         raise SimulationError(f"{self.path.name}: non-finite output(s) {', '.join(bad)} at t={self.time!r}"
                               f"{self._log.report()}")
 
-    def _all_outputs(self) -> np.ndarray:
-        return self._read(self.output_names)
+    def _all_outputs(self) -> list[float]:
+        batch = self._values.batch(self.output_names, None)
+        try:
+            return batch.read_list()
+        except FMICallException as e:
+            raise self._stepper.fmi_error(e, "reading outputs") from e
 
     def _read(self, names: tuple[str, ...]) -> np.ndarray:
         batch = self._values.batch(names, None)

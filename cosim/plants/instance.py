@@ -10,6 +10,7 @@ import contextlib
 import ctypes
 import weakref
 from collections import deque
+from functools import partial
 from pathlib import Path
 from typing import Callable, ClassVar, Mapping, NamedTuple, Sequence
 
@@ -28,6 +29,7 @@ from fmpy.sundials import CVodeSolver
 from cosim.errors import CosimError, FMUPlatformError, SimulationError
 from cosim.plants.catalogue import FLOAT_TYPES, Catalogue, VariableInfo
 from cosim.plants.cvode import free_solver
+from cosim.plants.declared import Declared2Model, Declared2Slave, Declared3Model, Declared3Slave
 from cosim.tempdirs import WorkDir
 
 Logger = Callable[[str], None]
@@ -123,7 +125,7 @@ class Instance:
     accessors: ClassVar[Mapping[str, tuple[str, str]]]   # variable type -> (getter, setter) of fmpy's classes
     module: ClassVar[object]                              # fmpy.fmi2 or fmpy.fmi3 (ctypes types)
     prefix: ClassVar[str]                                 # "fmi2" or "fmi3"
-    classes: ClassVar[dict[str, type]]                    # interface -> fmpy's class
+    classes: ClassVar[dict[str, type]]                    # interface -> fmpy's class (cosim.plants.declared)
 
     def __init__(self, fmu: FMU) -> None:
         self.fmu = fmu
@@ -184,11 +186,13 @@ class FMI2Instance(Instance):
     accessors = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
                  "Enumeration": ("getInteger", "setInteger"), "Boolean": ("getBoolean", "setBoolean")}
     module, prefix = fmpy.fmi2, "fmi2"
-    classes = {"ModelExchange": FMU2Model, "CoSimulation": FMU2Slave}
+    classes = {"ModelExchange": Declared2Model, "CoSimulation": Declared2Slave}
 
     def __init__(self, fmu: FMU) -> None:
         super().__init__(fmu)
-        self._do_step = raw_function(fmu, "fmi2DoStep") if isinstance(fmu, FMU2Slave) else None
+        self._t, self._h = ctypes.c_double(), ctypes.c_double()   # doStep's arguments, set before each call
+        self._do_step = prepared_call(raw_function(fmu, "fmi2DoStep"), fmu.component, self._t, self._h,
+                                      fmpy.fmi2.fmi2True) if isinstance(fmu, FMU2Slave) else None
 
     @staticmethod
     def _instantiate(fmu: FMU, log: FMULog) -> None:
@@ -220,7 +224,8 @@ class FMI2Instance(Instance):
         """An fmi2Discard with fmi2Terminated set is a termination at fmi2LastSuccessfulTime."""
         fmu = self.fmu
         if fmu.fmiCallLogger is None:  # else through fmpy's wrapper, which logs the call
-            status = self._do_step(fmu.component, t, h, fmpy.fmi2.fmi2True)
+            self._t.value, self._h.value = t, h
+            status = self._do_step()
         else:
             try:
                 status = fmu.fmi2DoStep(fmu.component, t, h, fmpy.fmi2.fmi2True)
@@ -248,7 +253,7 @@ class FMI3Instance(Instance):
                                                          "Int32", "UInt32", "Int64", "UInt64", "Boolean")},
                  "Enumeration": ("getInt64", "setInt64")}
     module, prefix = fmpy.fmi3, "fmi3"
-    classes = {"ModelExchange": FMU3Model, "CoSimulation": FMU3Slave}
+    classes = {"ModelExchange": Declared3Model, "CoSimulation": Declared3Slave}
 
     @staticmethod
     def _instantiate(fmu: FMU, log: FMULog) -> None:
@@ -290,6 +295,24 @@ def raw_function(fmu: FMU, name: str) -> Callable[..., int]:
     return function
 
 
+def prepared_call(function: Callable[..., int], *args: object) -> Callable[[], int]:
+    """`function(*args)` as a call without arguments, for the FMI calls of every communication step: the arguments
+    converted once to the C types FMPy declared for `function` (`raw_function`), and the C function called through
+    a prototype of the same address that declares none, so ctypes converts nothing per call (0.35 against 0.8 us
+    a call here). A pointer argument must be a ctypes array or pointer of its type; the caller keeps the objects
+    passed alive and may change their contents (value buffers, a c_double time) between calls."""
+    converted = []
+    for declared, arg in zip(function.argtypes, args, strict=True):
+        if issubclass(declared, ctypes._Pointer):
+            if not (isinstance(arg, declared) or isinstance(arg, ctypes.Array) and arg._type_ is declared._type_):
+                raise CosimError(f"prepared_call: argument {arg!r} does not match the declared {declared.__name__}")
+            converted.append(arg)
+        else:
+            converted.append(arg if type(arg) is declared else declared(arg))
+    address = ctypes.cast(function, ctypes.c_void_p).value
+    return partial(ctypes.CFUNCTYPE(function.restype)(address), *converted)
+
+
 def instance_class(fmi_version: str) -> type[Instance]:
     """The instance layer of this FMI version (the model description was refused unless 2.0 or 3.x)."""
     return FMI2Instance if fmi_version.startswith("2.") else FMI3Instance
@@ -305,9 +328,9 @@ class ValueBatch:
     """
 
     __slots__ = ("names", "n", "discrete", "_calls", "_split", "_whole", "_lo", "_hi", "_integral", "_has_integral")
-    # _whole: (raw get, raw set, args, ctypes buffer, its numpy view, get's name, set's name, fmpy's object) when
-    # the batch is one Float64/Real call whose buffer holds exactly `names` in order (the common case), called
-    # raw unless an fmiCallLogger listens (fmpy's wrapper logs the call then)
+    # _whole: (prepared get, prepared set, ctypes buffer, its numpy view, get's name, set's name, fmpy's object)
+    # when the batch is one Float64/Real call whose buffer holds exactly `names` in order (the common case), called
+    # raw (prepared_call) unless an fmiCallLogger listens (fmpy's wrapper logs the call then)
 
     def __init__(self, instance: Instance, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
                  elements: Sequence[int | None]) -> None:
@@ -346,7 +369,8 @@ class ValueBatch:
                 self._calls[0][3].dtype == np.float64:
             _, _, args, view, _, _ = self._calls[0]
             get, set_ = f"{prefix}Get{suffix}", f"{prefix}Set{suffix}"
-            self._whole = (raw_function(fmu, get), raw_function(fmu, set_), args, args[3], view, get, set_, fmu)
+            self._whole = (prepared_call(raw_function(fmu, get), *args), prepared_call(raw_function(fmu, set_), *args),
+                           args[3], view, get, set_, fmu)
         self._lo = np.array([i.min for i in infos], dtype=float)
         self._hi = np.array([i.max for i in infos], dtype=float)
         self._integral = np.array([i.type not in FLOAT_TYPES for i in infos], dtype=bool)
@@ -355,28 +379,39 @@ class ValueBatch:
     def read(self) -> np.ndarray:
         """The current values as floats, in `names` order (FMICallException when the FMU refuses)."""
         whole = self._whole
-        if whole is not None and whole[7].fmiCallLogger is None:
-            status = whole[0](*whole[2])
+        if whole is not None and whole[6].fmiCallLogger is None:
+            status = whole[0]()
             if status > WARNING:
-                raise FMICallException(function=whole[5], status=status)
-            return whole[4].copy()
+                raise FMICallException(function=whole[4], status=status)
+            return whole[3].copy()
         out = np.empty(self.n)
         for get, _, args, view, where, at in self._calls:
             get(*args)
             out[where] = view[at]
         return out
 
+    def read_list(self) -> list[float]:
+        """`read` as a list of floats: in the common case (one Float64/Real call) straight from the C buffer,
+        without an array in between (the outputs a system's component returns at every step)."""
+        whole = self._whole
+        if whole is not None and whole[6].fmiCallLogger is None:
+            status = whole[0]()
+            if status > WARNING:
+                raise FMICallException(function=whole[4], status=status)
+            return whole[2][:]
+        return self.read().tolist()
+
     def write(self, x: np.ndarray | list[float]) -> None:
         """Set checked values given in `names` order (converted to each type's C representation)."""
         whole = self._whole
-        if whole is not None and whole[7].fmiCallLogger is None:
+        if whole is not None and whole[6].fmiCallLogger is None:
             if type(x) is list:
-                whole[3][:] = x
+                whole[2][:] = x
             else:
-                whole[4][:] = x
-            status = whole[1](*whole[2])
+                whole[3][:] = x
+            status = whole[1]()
             if status > WARNING:
-                raise FMICallException(function=whole[6], status=status)
+                raise FMICallException(function=whole[5], status=status)
             return
         if self._split and type(x) is list:
             x = np.array(x, dtype=float)

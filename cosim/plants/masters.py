@@ -85,6 +85,9 @@ class Master:
         self.loops, self.loop_components = [list(c) for c in loops], list(loop_components)
         self.tolerance, self.max_iterations = tolerance, max_iterations
         self.outputs: list[list[float]] = [[0.0] * len(link.plant.output_names) for link in self.links]
+        self._moves = [(link.terms, link.set_inputs, link.step) for link in self.links]   # per step, prepared
+        self._all = range(len(self.links))
+        self._n = sum(map(len, self.outputs))
         self._held: dict[int, list[float]] = {}   # per component: the connected inputs `exchange` last set
         self._stale = True                        # outputs may have changed since they were read
         self._y: np.ndarray | None = None         # all outputs as one array, built on demand
@@ -102,8 +105,16 @@ class Master:
             self.read_outputs(time)
         y = self._y
         if y is None:
-            y = self._y = np.array(list(chain.from_iterable(self.outputs)), dtype=float)
+            y = self._y = self.new_y(time)
         return y
+
+    def new_y(self, time: float) -> np.ndarray:
+        """Every component's outputs, concatenated, as a new array (read again first if they may have changed)."""
+        if self._stale:
+            self.read_outputs(time)
+        if self._y is not None:
+            return self._y.copy()
+        return np.fromiter(chain.from_iterable(self.outputs), dtype=float, count=self._n)
 
     def read_outputs(self, time: float) -> None:
         """Re-read every component's outputs if an input, parameter or state changed since the last read."""
@@ -118,33 +129,33 @@ class Master:
                ending: Sequence[int] | None = None) -> None:
         """Components from the outputs of the last communication point: the inputs of those whose own step
         starts now set, then those whose step ends at t stepped there and their outputs read (None: all)."""
-        links, outputs, link, what = self.links, self.outputs, None, "set_inputs"
+        moves, outputs, i, what = self._moves, self.outputs, 0, "set_inputs"
         try:
-            for link in links if starting is None else (links[i] for i in starting):
-                if link.terms:
-                    link.set_inputs(link.inputs(outputs))
+            for i in self._all if starting is None else starting:
+                terms, set_inputs, _ = moves[i]
+                if terms:  # end = gain * source + bias (Link.inputs)
+                    set_inputs([g * outputs[s][k] + b for s, k, g, b in terms])
             what = "advance"
-            for i in range(len(links)) if ending is None else ending:
-                link = links[i]
-                outputs[i] = link.step(t)
+            for i in self._all if ending is None else ending:
+                outputs[i] = moves[i][2](t)
         except Exception as e:
-            raise component_error(link.name, what, time, e) from e
+            raise component_error(self.links[i].name, what, time, e) from e
         self._y = None
 
     def gauss_seidel(self, t: float, time: float, ending: Sequence[int] | None = None) -> None:
         """Components in the Gauss-Seidel order, each from the newest outputs of those stepped before it (only
         those whose own step ends at t; None: all)."""
-        links, outputs, link = self.links, self.outputs, None
+        moves, outputs, i = self._moves, self.outputs, 0
         try:
             for i in self.order:
                 if ending is not None and i not in ending:
                     continue
-                link = links[i]
-                if link.terms:
-                    link.set_inputs(link.inputs(outputs))
-                outputs[i] = link.step(t)
+                terms, set_inputs, step = moves[i]
+                if terms:
+                    set_inputs([g * outputs[s][k] + b for s, k, g, b in terms])
+                outputs[i] = step(t)
         except Exception as e:
-            raise component_error(link.name, "step", time, e) from e
+            raise component_error(self.links[i].name, "step", time, e) from e
         self._y = None
 
     def step_all(self, t: float, time: float) -> None:

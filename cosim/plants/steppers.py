@@ -22,7 +22,7 @@ from cosim.plants.catalogue import Catalogue, interface_of, state_names
 from cosim.plants.cvode import ContinuousModel, guarded, new_solver
 from cosim.plants.instance import COMPLETED, FMULog, FMUStateHandle, Resources, ValueBatch, Values
 
-Outputs = Callable[[], np.ndarray]
+Outputs = Callable[[], list[float]]   # every output of the instance, read now
 
 
 class Coupling(Protocol):
@@ -67,7 +67,7 @@ class Stepper:
     def inputs_written(self) -> None:
         """Continuous inputs were just written outside Event Mode (FMUPlant.set_port): `apply` without the call."""
 
-    def advance(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+    def advance(self, t_next: float, outputs: Outputs) -> list[float] | None:
         """Step to t_next (time then t_next); raise the FMU's termination request if it came before t_next.
 
         Returns the outputs to keep at t_next when they must be read before a final event (else None)."""
@@ -78,7 +78,7 @@ class Stepper:
         self.time = t_next
         return kept
 
-    def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+    def _step(self, t_next: float, outputs: Outputs) -> list[float] | None:
         raise NotImplementedError
 
     def terminate(self, t: float, where: str) -> None:
@@ -154,7 +154,7 @@ class ModelExchangeStepper(Stepper):
         """Continuous inputs were just written: CVODE is re-initialized at the next step."""
         self._changed()
 
-    def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
+    def _step(self, t_next: float, outputs: Outputs) -> list[float] | None:
         """CVODE to t_next, stopping at time events and handling state and step events on the way (the
         system's CVODE when strongly coupled)."""
         if self._coupling is not None:

@@ -294,9 +294,9 @@ class System:
 
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """System outputs by name (all `output_names` when None), as read right after the last step."""
-        y = self._master.y(self.time)
         if names is None:
-            return y.copy()
+            return self._master.new_y(self.time)
+        y = self._master.y(self.time)
         try:
             return y[[self._output_position[n] for n in names]]
         except KeyError:
