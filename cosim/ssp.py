@@ -26,7 +26,7 @@ from lxml import etree
 
 from cosim.errors import SSPFileError, VariableError
 from cosim.paths import check_output_file
-from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries
+from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries, extract_flat
 from cosim.plants.connections import EXPONENTS, TYPE_GROUPS, Connection, Interface
 from cosim.plants.system import System
 from cosim.tempdirs import WorkDir, one_orphan_scan
@@ -121,12 +121,11 @@ def _load(path: Path, structure: SystemStructure, archive_limits: ArchiveLimits 
     work = WorkDir(prefix=f"ssp-{path.stem}-")
     try:
         if zipfile.is_zipfile(path):
-            wanted = set(structure.sources.values())
-            extract_entries(path, work.path, lambda n: n in wanted, "SSP")
             folder = work.path
+            fmus = _extracted_sources(path, structure, folder)
         else:
             folder = path.parent
-        fmus = {name: folder / source for name, source in structure.sources.items()}
+            fmus = {name: folder / source for name, source in structure.sources.items()}
         for name, fmu in fmus.items():
             if not fmu.is_file():
                 raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
@@ -143,6 +142,19 @@ def _load(path: Path, structure: SystemStructure, archive_limits: ArchiveLimits 
         return system
     finally:
         work.remove()  # each FMUPlant has extracted what it needs into a folder of its own
+
+
+def _extracted_sources(path: Path, structure: SystemStructure, folder: Path) -> dict[str, Path]:
+    """Each component's FMU extracted from the archive into `folder`, by component: flat (under its file name,
+    no resources/ folder to make and remove) unless two sources share a file name or one starts with '.' (the
+    lock file's kind); then in the archive's own layout. A source the archive lacks is a path that is no file."""
+    wanted = sorted(set(structure.sources.values()))
+    names = {PurePosixPath(s).name for s in wanted}
+    if len(names) == len(wanted) and not any(n.startswith(".") for n in names):
+        files = extract_flat(path, folder, wanted)
+        return {name: files.get(s, folder / s) for name, s in structure.sources.items()}
+    extract_entries(path, folder, lambda n: n in wanted, "SSP")
+    return {name: folder / source for name, source in structure.sources.items()}
 
 
 def describe(path: str | os.PathLike, archive_limits: ArchiveLimits | None = None) -> str:

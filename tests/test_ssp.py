@@ -70,6 +70,17 @@ def test_round_trip_keeps_structure_and_results(ssp: Path, fmus: dict[str, Path]
     assert np.max(np.abs(plain - direct)) > 1e-3   # the bindings did change the run
 
 
+def test_sources_of_one_file_name_in_two_folders(ssp: Path, fmus: dict[str, Path], tmp_path: Path) -> None:
+    """The component FMUs are extracted flat (under their file names) unless two share a file name: then in the
+    archive's own layout, and each component still gets its own FMU."""
+    structure = read_structure(ssp)
+    structure.sources = {"osc": "resources/a/model.fmu", "fb": "resources/b/model.fmu"}
+    same_name = write_ssp(tmp_path / "same_name.ssp", structure, fmus)
+    with load_ssp(same_name, step_size=1e-3) as s:
+        assert s.components["osc"].output_names == ("x", "v") and s.components["fb"].output_names == ("y",)
+    np.testing.assert_array_equal(run(load_ssp(same_name, step_size=1e-3)), run(load_ssp(ssp, step_size=1e-3)))
+
+
 def test_bare_ssd_with_an_ssv_file(ssp: Path, fmus: dict[str, Path], tmp_path: Path) -> None:
     structure = read_structure(ssp)
     structure.parameters = {}

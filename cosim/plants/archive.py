@@ -175,6 +175,28 @@ def extract_entries(path: Path, unzipdir: Path, include: Callable[[str], bool], 
         raise error(f"{path}: extracting to {unzipdir} failed: {e}") from e
 
 
+def extract_flat(path: Path, folder: Path, entries: Sequence[str], kind: ArchiveKind = "SSP") -> dict[str, Path]:
+    """These entries of the archive written straight into `folder` under their file names, as entry -> file:
+    no subfolder made (on some file systems each folder's removal costs milliseconds). The file names must be
+    distinct; an entry the archive lacks is left out; a corrupt one is an FMUFileError (SSPFileError) naming it."""
+    error, files = ARCHIVE_ERRORS[kind], {}
+    with zipfile.ZipFile(path) as zf:
+        present = set(zf.namelist())
+        for entry in entries:
+            if entry not in present:
+                continue
+            files[entry] = target = folder / PurePosixPath(entry).name
+            try:
+                with zf.open(entry) as source, open(target, "xb") as copy:
+                    shutil.copyfileobj(source, copy)
+            except (zipfile.BadZipFile, zlib.error, EOFError) as e:
+                raise error(f"{path}: the archive is corrupt, extracting entry {entry!r} failed: {e}; copy or "
+                            f"build the {kind} again") from e
+            except OSError as e:
+                raise error(f"{path}: extracting to {folder} failed: {e}") from e
+    return files
+
+
 def bad_entry(path: Path, include: Callable[[str], bool]) -> str | None:
     """The first entry (of those `include` selects) that cannot be read back intact, as 'entry NAME'."""
     with zipfile.ZipFile(path) as zf:
