@@ -162,9 +162,44 @@ class Instance:
         """One step of the event iteration: (needed, terminate, _, _, nextEventTimeDefined, nextEventTime)."""
         raise NotImplementedError
 
+    derivatives_name: ClassVar[str]                        # the FMI function of the state derivatives
+
     def derivatives(self) -> Callable[..., None]:
-        """fmpy's raw (status-checked) getter of the state derivatives, called as f(component, dx, nx)."""
-        raise NotImplementedError
+        """The status-checked getter of the state derivatives, called as f(dx, nx) (`vector_call`)."""
+        return self.vector(self.derivatives_name)
+
+    def vector(self, function: str) -> Callable[..., None]:
+        """fmi*`function`(instance, values, n) as f(values, n): get or set the continuous states, their
+        nominals, the event indicators (`vector_call`)."""
+        return vector_call(self.fmu, self.prefix + function)
+
+    def set_time(self) -> Callable[[float], None]:
+        """fmi*SetTime as f(time), prepared (`prepared_call`); FMPy's method when an fmiCallLogger listens."""
+        fmu, name = self.fmu, self.prefix + "SetTime"
+        if fmu.fmiCallLogger is not None:
+            return fmu.setTime
+        t = ctypes.c_double()
+        call = prepared_call(raw_function(fmu, name), fmu.component, t)
+
+        def set_time(time: float) -> None:
+            t.value = time
+            _check(call(), name)
+        return set_time
+
+    def completed_integrator_step(self) -> Callable[[], tuple[bool, bool]]:
+        """fmi*CompletedIntegratorStep (noSetFMUStatePriorToCurrentPoint true) as f() -> (enterEventMode,
+        terminateSimulation), prepared; FMPy's method when an fmiCallLogger listens."""
+        fmu, name = self.fmu, self.prefix + "CompletedIntegratorStep"
+        if fmu.fmiCallLogger is not None:
+            return lambda: tuple(map(bool, fmu.completedIntegratorStep()))
+        boolean = getattr(self.module, self.prefix + "Boolean")
+        enter, terminate = (boolean * 1)(), (boolean * 1)()
+        call = prepared_call(raw_function(fmu, name), fmu.component, True, enter, terminate)
+
+        def completed() -> tuple[bool, bool]:
+            _check(call(), name)
+            return bool(enter[0]), bool(terminate[0])
+        return completed
 
     def do_step(self, t: float, h: float) -> StepOutcome:
         """doStep from t over h; FMICallException when the FMU refuses the step."""
@@ -185,7 +220,7 @@ class FMI2Instance(Instance):
 
     accessors = {"Real": ("getReal", "setReal"), "Integer": ("getInteger", "setInteger"),
                  "Enumeration": ("getInteger", "setInteger"), "Boolean": ("getBoolean", "setBoolean")}
-    module, prefix = fmpy.fmi2, "fmi2"
+    module, prefix, derivatives_name = fmpy.fmi2, "fmi2", "GetDerivatives"
     classes = {"ModelExchange": Declared2Model, "CoSimulation": Declared2Slave}
 
     def __init__(self, fmu: FMU) -> None:
@@ -216,9 +251,6 @@ class FMI2Instance(Instance):
         """fmi2NewDiscreteStates: one step of the event iteration."""
         return self.fmu.newDiscreteStates()
 
-    def derivatives(self) -> Callable[..., None]:
-        """fmi2GetDerivatives, the raw getter of the state derivatives."""
-        return self.fmu.fmi2GetDerivatives
 
     def do_step(self, t: float, h: float) -> StepOutcome:
         """An fmi2Discard with fmi2Terminated set is a termination at fmi2LastSuccessfulTime."""
@@ -252,7 +284,7 @@ class FMI3Instance(Instance):
     accessors = {**{t: (f"get{t}", f"set{t}") for t in ("Float64", "Float32", "Int8", "UInt8", "Int16", "UInt16",
                                                          "Int32", "UInt32", "Int64", "UInt64", "Boolean")},
                  "Enumeration": ("getInt64", "setInt64")}
-    module, prefix = fmpy.fmi3, "fmi3"
+    module, prefix, derivatives_name = fmpy.fmi3, "fmi3", "GetContinuousStateDerivatives"
     classes = {"ModelExchange": Declared3Model, "CoSimulation": Declared3Slave}
 
     @staticmethod
@@ -269,9 +301,6 @@ class FMI3Instance(Instance):
         """fmi3UpdateDiscreteStates: one step of the event iteration."""
         return self.fmu.updateDiscreteStates()
 
-    def derivatives(self) -> Callable[..., None]:
-        """fmi3GetContinuousStateDerivatives, the raw getter of the state derivatives."""
-        return self.fmu.fmi3GetContinuousStateDerivatives
 
     def do_step(self, t: float, h: float) -> StepOutcome:
         """fmi3DoStep; an early return or a termination request comes back in the StepOutcome."""
@@ -311,6 +340,32 @@ def prepared_call(function: Callable[..., int], *args: object) -> Callable[[], i
             converted.append(arg if type(arg) is declared else declared(arg))
     address = ctypes.cast(function, ctypes.c_void_p).value
     return partial(ctypes.CFUNCTYPE(function.restype)(address), *converted)
+
+
+def vector_call(fmu: FMU, name: str) -> Callable[..., None]:
+    """The FMI function `name`(instance, values, n) as f(values, n) for the calls of every CVODE step and right-hand
+    side: values a ctypes double pointer, n a count (passed as size_t), the instance converted once and no ctypes
+    conversion of the rest (`prepared_call`); a status above WARNING raises FMICallException as FMPy's wrapper does.
+    FMPy's method when an fmiCallLogger listens."""
+    if fmu.fmiCallLogger is not None:
+        method = getattr(fmu, name)
+        return lambda values, n: method(fmu.component, values, n)
+    function = raw_function(fmu, name)
+    if not issubclass(function.argtypes[1], ctypes._Pointer) or function.argtypes[2] is not ctypes.c_size_t:
+        raise CosimError(f"{name}: FMPy declares {function.argtypes}; expected (instance, double*, size_t)")
+    call = partial(ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(function, ctypes.c_void_p).value),
+                   ctypes.c_void_p(fmu.component))
+    size_t = ctypes.c_size_t
+
+    def vector(values: ctypes.POINTER(ctypes.c_double), n: int) -> None:
+        _check(call(values, size_t(n)), name)
+    return vector
+
+
+def _check(status: int, name: str) -> None:
+    """FMPy's status check of an FMI call: above WARNING, FMICallException."""
+    if status > WARNING:
+        raise FMICallException(function=name, status=status)
 
 
 def instance_class(fmi_version: str) -> type[Instance]:

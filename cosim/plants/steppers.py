@@ -111,6 +111,7 @@ class ModelExchangeStepper(Stepper):
         self._nx, self._nz = md.numberOfContinuousStates, md.numberOfEventIndicators
         self._cvode = (rtol, atol, max_step)
         self._needs_step = bool(self._interface.needsCompletedIntegratorStep)
+        self._calls: tuple | None = None  # (instance, its set_time, completed step, get_x, set_x), prepared
         self._x = np.zeros(self._nx)
         self._x_ptr = _ptr(self._x)   # _x is only ever written in place
         self.next_event_time: float | None = None  # the FMU's nextEventTime after its last event iteration
@@ -161,7 +162,7 @@ class ModelExchangeStepper(Stepper):
             self._coupling.advance(t_next, self)
             return None
         res = self._res
-        fmu, solver = res.fmu, res.solver
+        solver, set_time = res.solver, self._prepared()[1]
         t = self.time
         if self._needs_reinit:
             solver.reset(t)
@@ -178,7 +179,7 @@ class ModelExchangeStepper(Stepper):
                 raise self._cvode_error(e, solver, t_next) from e
             time_event = time_event and t == t_stop
             try:  # not self.failure(...): this runs at every communication step
-                fmu.setTime(t)
+                set_time(t)
                 step_event, terminate = self.completed_integrator_step()
                 if terminate:
                     self.terminate(t, "completedIntegratorStep")
@@ -239,11 +240,19 @@ class ModelExchangeStepper(Stepper):
     def continuous_model(self) -> ContinuousModel:
         """The instance's continuous-time callbacks for CVODE (fmpy's methods; the raw, status-checked
         derivatives getter, as it runs per right-hand side); valid until the instance is opened anew."""
-        fmu = self._res.fmu
-        raw_dx, component = self._res.instance.derivatives(), fmu.component
-        return ContinuousModel(fmu.getContinuousStates, fmu.setContinuousStates,
-                               lambda dx, n: raw_dx(component, dx, n), fmu.getEventIndicators,
-                               fmu.getNominalsOfContinuousStates, fmu.setTime)
+        instance = self._res.instance
+        _, set_time, _, get_x, set_x = self._prepared()
+        return ContinuousModel(get_x, set_x, instance.derivatives(), instance.vector("GetEventIndicators"),
+                               instance.vector("GetNominalsOfContinuousStates"), set_time)
+
+    def _prepared(self) -> tuple:
+        """The per-step calls of the current instance (cosim.plants.instance: prepared once per instance)."""
+        instance = self._res.instance
+        calls = self._calls
+        if calls is None or calls[0] is not instance:
+            calls = self._calls = (instance, instance.set_time(), instance.completed_integrator_step(),
+                                   instance.vector("GetContinuousStates"), instance.vector("SetContinuousStates"))
+        return calls
 
     def values(self, names: tuple[str, ...]) -> ValueBatch:
         """The batch that reads or writes these variables with one raw fmi*Get/Set call per type."""
@@ -269,8 +278,7 @@ class ModelExchangeStepper(Stepper):
         not need the call (needsCompletedIntegratorStep=false)."""
         if not self._needs_step:
             return False, False
-        step_event, terminate = self._res.fmu.completedIntegratorStep()
-        return bool(step_event), bool(terminate)
+        return self._prepared()[2]()
 
     def couple(self, coupling: Coupling | None) -> None:
         """Let `coupling` integrate these states (a strongly coupled system): `advance` then advances it, and
@@ -287,7 +295,7 @@ class ModelExchangeStepper(Stepper):
     def get_state(self) -> np.ndarray:
         """The continuous states ordered as `state_names`."""
         try:  # not self.failure(...): a system reads its components' states at every step
-            self._res.fmu.getContinuousStates(self._x_ptr, self._nx)
+            self._prepared()[3](self._x_ptr, self._nx)
         except FMICallException as e:
             raise self.fmi_error(e, "getContinuousStates") from e
         return self._x.copy()
@@ -302,7 +310,7 @@ class ModelExchangeStepper(Stepper):
             self._catalogue.check_value(name, value)
         self._x[:] = x
         with self.failure("setContinuousStates"):
-            self._res.fmu.setContinuousStates(self._x_ptr, self._nx)
+            self._prepared()[4](self._x_ptr, self._nx)
         self._changed()
 
     def add_to_state(self, w: np.ndarray) -> None:

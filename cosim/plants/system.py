@@ -263,26 +263,26 @@ class System:
         if not t_next >= self.time:
             raise ValueRangeError(f"advance(t_next={t_next!r}) of a system: t_next must not be before the system "
                                   f"time {self.time!r}")
-        h, master = self.step_size, self._master
-        while self.time < t_next:
+        h, t0, master, time = self.step_size, self._t0, self._master, self.time
+        while time < t_next:
             t, starting, ending = t_next, None, None
             if h is not None:
-                k = math.floor((self.time - self._t0) / h + 1e-9)   # the last grid point at or before time
-                grid = self._t0 + (k + 1) * h
+                k = math.floor((time - t0) / h + 1e-9)   # the last grid point at or before time
+                grid = t0 + (k + 1) * h
                 t = t_next if grid >= t_next - 1e-9 * h else grid
                 if self._multirate:
                     starting, ending = self._due(k, t, t_next)
-            master.read_outputs(self.time)
+            master.read_outputs(time)
             if self._coupling is not None:
                 self._strong_step(t)
             else:
                 if self.loops:
-                    master.solve_loops(self.time)
+                    master.solve_loops(time)
                 if self._jacobi:
-                    master.jacobi(t, self.time, starting, ending)
+                    master.jacobi(t, time, starting, ending)
                 else:
-                    master.gauss_seidel(t, self.time, ending)
-            self.time = t
+                    master.gauss_seidel(t, time, ending)
+            self.time = time = t
 
     def _due(self, k: int, t: float, t_next: float) -> tuple[list[int], list[int]]:
         """The components whose own step starts at grid point k, and those whose step ends at t (point k+1)."""
