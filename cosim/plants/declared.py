@@ -37,7 +37,8 @@ class DeclaredOnce:
 
 def declared_once(fmpy_class: type) -> type:
     """A subclass of `fmpy_class` with DeclaredOnce, under the same name (FMPy picks the FMI prefix by it)."""
-    return type(fmpy_class.__name__, (DeclaredOnce, fmpy_class), {"__module__": __name__})
+    doc = f"FMPy's {fmpy_class.__name__}, its FMI functions declared once per process (DeclaredOnce)."
+    return type(fmpy_class.__name__, (DeclaredOnce, fmpy_class), {"__module__": __name__, "__doc__": doc})
 
 
 Declared2Model, Declared2Slave = declared_once(FMU2Model), declared_once(FMU2Slave)
