@@ -19,14 +19,14 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
-from fmpy import read_model_description
 from fmpy.model_description import BaseUnit, ModelDescription
 from fmpy.ssp.ssd import Component, ParameterSet, System as SSDSystem, ns, read_ssd
 from lxml import etree
 
 from cosim.errors import SSPFileError, VariableError
 from cosim.paths import check_output_file
-from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries, extract_flat
+from cosim.plants.archive import (ArchiveLimits, check_archive, check_zip, extract_entries, extract_flat,
+                                  read_description)
 from cosim.plants.connections import EXPONENTS, TYPE_GROUPS, Connection, Interface
 from cosim.plants.system import System
 from cosim.tempdirs import WorkDir, one_orphan_scan
@@ -130,10 +130,13 @@ def _load(path: Path, structure: SystemStructure, archive_limits: ArchiveLimits 
             if not fmu.is_file():
                 raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
                                    f"{' from the archive' if folder is work.path else f' (no file {fmu})'}")
-        interfaces = _check_connectors(path, structure, fmus, archive_limits)
+        validate = (plant_options or {}).get("validate", True)
+        descriptions = {name: _component_description(path, structure, name, fmu, archive_limits, validate)
+                        for name, fmu in fmus.items()}   # read once: the connectors checked, each FMUPlant opened
+        interfaces = _check_connectors(path, structure, descriptions)
         system = System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
                                   plant_options={"archive_limits": archive_limits, **(plant_options or {})},
-                                  interfaces=interfaces, **system_options)
+                                  interfaces=interfaces, descriptions=descriptions, **system_options)
         try:
             system.sha256  # each component digests its file now (and keeps it), before the file goes with `work`
         except BaseException:
@@ -377,13 +380,13 @@ def _connection(path: Path, structure: SystemStructure, c: Any, xml: etree._Elem
                       xml.get("suppressUnitConversion") == "true")
 
 
-def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str, Path],
-                      limits: ArchiveLimits | None) -> dict[str, Interface]:
-    """Every declared connector is a variable of its FMU, of the same kind and type group; the interface of
-    each component FMU so read."""
+def _check_connectors(path: Path, structure: SystemStructure,
+                      descriptions: Mapping[str, ModelDescription]) -> dict[str, Interface]:
+    """Every declared connector is a variable of its FMU (model description given by component), of the same
+    kind and type group; the interface of each component FMU."""
     interfaces = {}
     for name in structure.sources:
-        md = _component_description(path, structure, name, fmus[name], limits)
+        md = descriptions[name]
         interfaces[name] = Interface.of_description(md)
         variables = {v.name: v for v in md.modelVariables}
         connectors = structure.connectors.get(name, {})
@@ -402,13 +405,14 @@ def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str,
 
 
 def _component_description(path: Path, structure: SystemStructure, name: str, fmu: Path,
-                           limits: ArchiveLimits | None) -> ModelDescription:
-    """The model description of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError
-    names the SSP, the component and its source (not the extraction folder)."""
+                           limits: ArchiveLimits | None, validate: bool) -> ModelDescription:
+    """The model description of component `name`'s FMU after the archive checks of an .fmu, read and checked as
+    FMUPlant reads it (cosim.plants.archive.read_description); an SSPFileError names the SSP, the component and
+    its source (not the extraction folder)."""
     source = structure.sources[name]
     try:
         check_archive(fmu, limits)
-        return read_model_description(fmu, validate=False)
+        return read_description(fmu, validate)
     except Exception as e:  # our FMUFileError, or lxml's and fmpy's errors on a damaged model description
         detail = " ".join(str(e).replace(str(fmu), source).split()) or type(e).__name__
         raise SSPFileError(f"{path}: component {name!r} source {source!r} is not a usable FMU: {detail}") from e

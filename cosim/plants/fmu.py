@@ -18,6 +18,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 from fmpy.fmi1 import FMICallException
+from fmpy.model_description import ModelDescription
 from fmpy.util import sha256_checksum
 
 from cosim.errors import OptionError, SimulationError, TerminationRequested, ValueRangeError
@@ -62,7 +63,7 @@ class FMUPlant:
                  atol: float = 1e-10, start_values: Mapping[str, float] | None = None,
                  instance_name: str = "plant", max_step: float | None = None,
                  logger: Logger | None = None, archive_limits: ArchiveLimits | None = None, validate: bool = True,
-                 allow_nonfinite: bool = False) -> None:
+                 allow_nonfinite: bool = False, model_description: ModelDescription | None = None) -> None:
         """Open, check, extract and initialize the FMU at `path` (time 0, `start_values` applied).
 
         interface: "auto" takes ModelExchange when the FMU offers it (integrated here with CVODE at
@@ -75,11 +76,13 @@ class FMUPlant:
         validate: False skips fmpy's schema and model description validation (as FMPy's validate=False); the
             checks the numbers depend on still run. allow_nonfinite: non-finite outputs are recorded as NaN
             (counted in `nonfinite_steps`) instead of ending the run with a SimulationError.
+        model_description: what `cosim.plants.archive.read_description(path, validate)` returned for this file,
+            when the caller has read it already (load_ssp checks the connectors against it); None: read here.
         """
         _check_options(interface, rtol, atol, max_step)
         self.path = Path(path)
         names = check_archive(self.path, archive_limits)
-        md = self.model_description = read_description(self.path, validate)
+        md = self.model_description = model_description or read_description(self.path, validate)
         self.fmi_version: str = md.fmiVersion
         self.interface: str = choose_interface(self.path, md, interface)
         self.rtol, self.atol, self.max_step = float(rtol), float(atol), max_step

@@ -29,7 +29,7 @@ import os
 from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
-from fmpy.model_description import BaseUnit
+from fmpy.model_description import BaseUnit, ModelDescription
 
 from cosim.errors import OptionError, TerminationRequested, ValueRangeError, VariableError
 from cosim.plants.base import Plant
@@ -114,14 +114,15 @@ class System:
     def from_fmus(cls, fmus: Mapping[str, str | os.PathLike], connections: Sequence[Connection | tuple[str, str]]
                   = (), *, start_values: Mapping[str, float] | None = None, isolated: bool = False,
                   plant_options: Mapping[str, Any] | None = None, interfaces: Mapping[str, Interface] | None = None,
-                  **options: Any) -> System:
+                  descriptions: Mapping[str, ModelDescription] | None = None, **options: Any) -> System:
         """A system of FMUPlants (instance names = component names), interfaces read from each FMU with fmpy.
 
         start_values: COMPONENT.VARIABLE -> value, each FMUPlant's own start values (applied at every reset).
         isolated: each FMU in a worker process of its own (IsolatedPlant), so a native crash ends only the run.
         plant_options: further FMUPlant (or IsolatedPlant) keyword arguments, the same for every component.
         interfaces: name -> Interface where the caller has read it already (else from the plant's model
-            description, or the file).
+            description, or the file). descriptions: name -> its FMU's model description where the caller has
+            read it already with cosim.plants.archive.read_description (FMUPlant's model_description).
         """
         kind = IsolatedPlant if isolated else FMUPlant
         per_component: dict[str, dict[str, float]] = {}
@@ -135,9 +136,10 @@ class System:
         try:
             with one_orphan_scan():  # each component's extraction folder: one scan of the temp root for all
                 for name, path in fmus.items():
+                    read = {"model_description": descriptions[name]} if descriptions and not isolated else {}
                     with named(name, "instantiating its FMU", 0.0):
                         plants[name] = kind(path, instance_name=name, start_values=per_component.get(name),
-                                            **(plant_options or {}))
+                                            **(plant_options or {}), **read)
             known = dict(interfaces or {})
             for n, plant in plants.items():
                 if n not in known:
