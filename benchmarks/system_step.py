@@ -18,12 +18,17 @@ same loop on arrays made once, fmpy_arrays, the FMI calls alone as our instance 
 FMUPlants' prepared path without a System, fmuplants).
 max_abs_diff: largest difference from our Jacobi run over every output at every step.
 
+`--parallel`: ours once more with System(parallel=True) (`ours_parallel`: the components' doSteps on a thread pool).
+`--case slow`: the same Jacobi loop on two Van der Pol FMUs whose doStep makes 20000 RK4 steps (tests/fmu_factory.py's
+`vdp_slow`, about 0.3 ms a doStep here), serial against parallel=True: the case where parallel stepping can pay;
+us_per_step of the steps alone and max_abs_diff between the two.
+
 `--case strong`: two Model Exchange FMUs strongly coupled (System(algorithm="strong"): tests/fmu_factory.py's
 `lag` twice, b.x -> a.u and 0.5 a.y + 0.1 -> b.u, a.y feeding through from a.u) against the same linear system as
 ONE FMU (`pair`), CVODE at rtol 1e-8, atol 1e-10 for both, 10 ms communication steps: max_abs_diff of the states
 and us_per_step of each (the steps alone, median of interleaved runs).
 
-    python benchmarks/system_step.py [--case cs|strong] [--steps 2000] [--repeat 7] [--json FILE]
+    python benchmarks/system_step.py [--case cs|strong|slow] [--steps 2000] [--repeat 7] [--parallel] [--json FILE]
 """
 from __future__ import annotations
 
@@ -65,9 +70,9 @@ def build_ssp(folder: Path) -> tuple[Path, dict[str, Path]]:
     return write_ssp(folder / "vdp_feedback.ssp", structure, fmus), fmus
 
 
-def run_ours(ssp: Path, steps: int, algorithm: str) -> tuple[np.ndarray, float]:
+def run_ours(ssp: Path, steps: int, algorithm: str, parallel: bool = False) -> tuple[np.ndarray, float]:
     """(outputs after each step, seconds of the steps alone) of a whole run from the file."""
-    system = load_ssp(ssp, algorithm=algorithm, step_size=H)
+    system = load_ssp(ssp, algorithm=algorithm, step_size=H, parallel=parallel)
     columns = [system.output_names.index(n) for n in OUTPUTS]
     rows = np.empty((steps, len(system.output_names)))
     advance, get_outputs = system.advance, system.get_outputs
@@ -234,15 +239,45 @@ def strong_case(args: argparse.Namespace) -> dict:
             "repeat": args.repeat, "load_average": os.getloadavg()}
 
 
+def slow_case(args: argparse.Namespace) -> dict:
+    """Jacobi on two components with a slow doStep, serial against parallel=True (module docstring)."""
+    connections = [Connection("a.x", "b.u", factor=-0.5), Connection("b.x", "a.u", factor=0.5)]
+
+    def run(fmu: Path, parallel: bool) -> tuple[np.ndarray, float]:
+        with System.from_fmus({"a": fmu, "b": fmu}, connections, start_values={"b.v0": -1.0}, step_size=H,
+                              parallel=parallel) as system:
+            rows = np.empty((args.steps, len(system.output_names)))
+            t0 = time.perf_counter()
+            for k in range(args.steps):
+                system.advance((k + 1) * H)
+                rows[k] = system.get_outputs()
+            return rows, time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="system-slow-") as folder:
+        fmu = cs_system_fmu("vdp_slow", Path(folder))
+        stepping: dict[str, list[float]] = {"serial": [], "parallel": []}
+        results: dict[str, np.ndarray] = {}
+        for _ in range(args.repeat):
+            for name in stepping:
+                results[name], seconds = run(fmu, name == "parallel")
+                stepping[name].append(seconds)
+    per_step = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in stepping.items()}
+    return {"case": "slow", "steps": args.steps, "components": 2, "step_size": H,
+            "max_abs_diff": {"parallel": float(np.max(np.abs(results["parallel"] - results["serial"])))},
+            "us_per_step": per_step, "ratio": round(per_step["parallel"] / per_step["serial"], 2),
+            "repeat": args.repeat, "cpus": os.cpu_count(), "load_average": os.getloadavg()}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", choices=("cs", "strong"), default="cs",
-                    help="cs: the Co-Simulation system against libcosim and fmpy.ssp; strong: strong coupling")
+    ap.add_argument("--case", choices=("cs", "strong", "slow"), default="cs",
+                    help="cs: the Co-Simulation system against libcosim and fmpy.ssp; strong: strong coupling; "
+                         "slow: serial against parallel Jacobi on components with a slow doStep")
+    ap.add_argument("--parallel", action="store_true", help="cs: also run ours with System(parallel=True)")
     ap.add_argument("--steps", type=int, default=2000, help="communication steps (1 ms; strong: 10 ms)")
     ap.add_argument("--repeat", type=int, default=7, help="interleaved timed runs of each (median reported)")
     ap.add_argument("--json", type=Path, help="write the numbers to this JSON file")
     args = ap.parse_args(argv)
-    out = strong_case(args) if args.case == "strong" else cs_case(args)
+    out = {"strong": strong_case, "slow": slow_case, "cs": cs_case}[args.case](args)
     print(json.dumps(out, indent=2))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
@@ -268,6 +303,8 @@ def cs_case(args: argparse.Namespace) -> dict:
             "fmpy_arrays": lambda: run_arrays(fmus, args.steps)}
         if have_libcosim:
             runners["libcosim"] = lambda: run_libcosim(ssp, args.steps)
+        if args.parallel:
+            runners["ours_parallel"] = lambda: run_ours(ssp, args.steps, "jacobi", parallel=True)
         whole: dict[str, list[float]] = {n: [] for n in runners}
         stepping: dict[str, list[float]] = {n: [] for n in runners}
         results: dict[str, np.ndarray] = {}
@@ -281,7 +318,7 @@ def cs_case(args: argparse.Namespace) -> dict:
     per_step_stepping = {n: round(statistics.median(v) / args.steps * 1e6, 2) for n, v in stepping.items()
                          if not np.isnan(v[0])}
     ours = results["ours"]
-    compared = ("libcosim", "fmpy_ssp", "bare_fmpy", "fmuplants", "fmpy_arrays", "ours_gauss_seidel")
+    compared = ("libcosim", "fmpy_ssp", "bare_fmpy", "fmuplants", "fmpy_arrays", "ours_gauss_seidel", "ours_parallel")
     diff = {n: float(np.max(np.abs(results[n] - ours))) for n in compared if n in results}
     out = {"steps": args.steps, "components": 2, "step_size": H, "max_abs_diff": {"libcosim": diff.get("libcosim"),
                                                                                   "fmpy_ssp": diff["fmpy_ssp"]},

@@ -405,6 +405,8 @@ CS_SYSTEM_MODELS: dict[str, dict] = {
         ("x0", "Real", 4, "parameter", "fixed", "exact", 0.0, "m"),
         ("v0", "Real", 5, "parameter", "fixed", "exact", 2.0, "m/s")],
         "feedthrough": {"x": (), "v": ()}},
+    "vdp_slow": {"macro": "MODEL_VDP", "defines": ["-DSUBSTEPS=20000"], "vars": [],   # vdp's variables (below)
+        "feedthrough": {"x": (), "v": ()}},
     "gain": {"macro": "MODEL_GAIN", "vars": [
         ("y", "Real", 0, "output", "continuous", "calculated", None, "m"),
         ("u", "Real", 1, "input", "continuous", None, 0.0, "m"),
@@ -413,6 +415,7 @@ CS_SYSTEM_MODELS: dict[str, dict] = {
         ("hold", "Boolean", 0, "input", "discrete", None, "false", "")],
         "feedthrough": {"y": ("u", "hold")}},
 }
+CS_SYSTEM_MODELS["vdp_slow"]["vars"] = CS_SYSTEM_MODELS["vdp"]["vars"]   # 20000 RK4 steps of h/20000 per doStep
 # SI base-unit exponents, factor and offset of the units the system tests use (FMI <UnitDefinitions>).
 SYSTEM_UNITS = {"m": 'm="1"', "cm": 'm="1" factor="0.01"', "m/s": 'm="1" s="-1"', "K": 'K="1"',
                 "degC": 'K="1" offset="273.15"', "kg": 'kg="1"'}
@@ -442,7 +445,7 @@ def _cs_system_description(name: str, spec: dict, units: dict[str, str]) -> str:
 
 
 def cs_system_fmu(name: str, out_dir: Path, units: dict[str, str] | None = None, file_name: str | None = None) -> Path:
-    """Pack the FMI 2.0 CS system test model `name` ("vdp", "gain") as `<out_dir>/<file_name or name>.fmu` with a
+    """Pack the FMI 2.0 CS system test model `name` ("vdp", "vdp_slow", "gain") as `<out_dir>/<file_name or name>.fmu` with a
     gcc-built binary; `units` overrides the declared unit of some variables (to test unit conversion)."""
     spec = CS_SYSTEM_MODELS[name]
     gcc = shutil.which("gcc")
@@ -453,8 +456,8 @@ def cs_system_fmu(name: str, out_dir: Path, units: dict[str, str] | None = None,
     lib.parent.mkdir(parents=True, exist_ok=True)
     (work / "modelDescription.xml").write_text(_cs_system_description(name, spec, units or {}))
     headers = Path(fmpy.__file__).parent / "c-code"
-    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", "-I", str(headers),
-                    str(SOURCES / "fmi2_cs_system.c"), "-o", str(lib)], check=True)
+    subprocess.run([gcc, "-O2", "-shared", "-fPIC", "-Wall", "-Werror", f"-D{spec['macro']}", *spec.get("defines", ()),
+                    "-I", str(headers), str(SOURCES / "fmi2_cs_system.c"), "-o", str(lib)], check=True)
     return _pack(work, out_dir / f"{file_name or name}.fmu")
 
 

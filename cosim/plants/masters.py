@@ -10,6 +10,7 @@ fixed-point iteration of algebraic loops. A component's failure is re-raised nam
 from __future__ import annotations
 
 import math
+from concurrent.futures import Executor, wait
 from functools import partial
 from itertools import chain
 from typing import Callable, Protocol, Sequence, runtime_checkable
@@ -75,11 +76,13 @@ class Master:
 
     links: the components. order: the Gauss-Seidel order (cosim.plants.graph). loops: the algebraic loops (as
     cycles of COMPONENT.VARIABLE) and loop_components the components on them; tolerance and max_iterations: the
-    fixed-point iteration's stopping rule (cosim.plants.system's module docstring).
+    fixed-point iteration's stopping rule (cosim.plants.system's module docstring). pool: where Jacobi steps
+    the components at once (the caller's, shut down by it); None: one after another.
     """
 
     def __init__(self, links: Sequence[Link], order: Sequence[int], loops: Sequence[Sequence[str]],
-                 loop_components: Sequence[int], tolerance: float, max_iterations: int) -> None:
+                 loop_components: Sequence[int], tolerance: float, max_iterations: int,
+                 pool: Executor | None = None) -> None:
         self.links = tuple(links)
         self.order = list(order)
         self.loops, self.loop_components = [list(c) for c in loops], list(loop_components)
@@ -87,6 +90,7 @@ class Master:
         self.outputs: list[list[float]] = [[0.0] * len(link.plant.output_names) for link in self.links]
         self._moves = [(link.terms, link.set_inputs, link.step) for link in self.links]   # per step, prepared
         self._all = range(len(self.links))
+        self._pool = pool
         self._n = sum(map(len, self.outputs))
         self._held: dict[int, list[float]] = {}   # per component: the connected inputs `exchange` last set
         self._stale = True                        # outputs may have changed since they were read
@@ -135,9 +139,15 @@ class Master:
                 terms, set_inputs, _ = moves[i]
                 if terms:  # end = gain * source + bias (Link.inputs)
                     set_inputs([g * outputs[s][k] + b for s, k, g, b in terms])
-            what = "advance"
-            for i in self._all if ending is None else ending:
-                outputs[i] = moves[i][2](t)
+            what, due, pool = "advance", self._all if ending is None else ending, self._pool
+            if pool is not None and len(due) > 1:  # at once: each FMI call releases the GIL (ctypes)
+                steps = [(i, pool.submit(moves[i][2], t)) for i in due]
+                wait([step for _, step in steps])  # every step done before a failure is raised
+                for i, step in steps:
+                    outputs[i] = step.result()
+            else:
+                for i in due:
+                    outputs[i] = moves[i][2](t)
         except Exception as e:
             raise component_error(self.links[i].name, what, time, e) from e
         self._y = None

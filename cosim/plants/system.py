@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
@@ -65,14 +66,21 @@ class System:
         outputs held in between, as libcosim's decimation factors; `advance` targets must then be grid points.
     algebraic_loops: "refuse" (VariableError at construction, naming the loop) or "iterate" (fixed point).
     loop_tolerance, loop_max_iterations: the fixed-point iteration's stopping rule (module docstring).
+    parallel: Jacobi only: the components step at once, on a thread pool of one thread per component (ctypes
+        releases the GIL in each FMI call, so components whose doStep takes long step side by side; the same
+        numbers). It pays when a doStep takes much longer than the hand-over (tens of microseconds); the
+        components' FMUs must allow instances of theirs to be called from other threads.
     """
 
     def __init__(self, components: Mapping[str, Plant], connections: Sequence[Connection | tuple[str, str]] = (),
                  *, interfaces: Mapping[str, Interface] | None = None, algorithm: Algorithm = "jacobi",
                  step_size: float | None = None, step_sizes: Mapping[str, float] | None = None,
                  algebraic_loops: LoopPolicy = "refuse",
-                 loop_tolerance: float = 1e-10, loop_max_iterations: int = 100) -> None:
+                 loop_tolerance: float = 1e-10, loop_max_iterations: int = 100, parallel: bool = False) -> None:
         _check_options(algorithm, step_size, algebraic_loops, loop_tolerance, loop_max_iterations)
+        if parallel and algorithm != "jacobi":
+            raise OptionError(f"parallel=True steps the components at once, which only algorithm='jacobi' does "
+                              f"(got algorithm={algorithm!r})")
         self.names: tuple[str, ...] = tuple(components)
         self.components: dict[str, Plant] = dict(components)
         _check_component_names(self.names)
@@ -92,8 +100,10 @@ class System:
         self._multirate = any(m > 1 for m in self._every)
         self._check_loops(loop_components)
         links = [Link(n, self.components[n], self._wires[i]) for i, n in enumerate(self.names)]
+        self.parallel = bool(parallel)
+        self._pool = ThreadPoolExecutor(len(links), "cosim-system") if parallel and len(links) > 1 else None
         self._master = Master(links, gauss_seidel_order(self._wires), self.loops, loop_components,
-                              self.loop_tolerance, self.loop_max_iterations)
+                              self.loop_tolerance, self.loop_max_iterations, self._pool)
         self._coupling: StrongCoupling | None = None
         if algorithm == "strong":
             if self._multirate:
@@ -108,6 +118,8 @@ class System:
         except BaseException:
             if self._coupling is not None:  # the components step alone again
                 self._coupling.close()
+            if self._pool is not None:
+                self._pool.shutdown()
             raise
 
     @classmethod
@@ -329,6 +341,8 @@ class System:
 
     def close(self) -> None:
         """Close every component (idempotent as the components are)."""
+        if self._pool is not None:
+            self._pool.shutdown()
         if self._coupling is not None:
             self._coupling.close()
         for plant in self.components.values():

@@ -3,6 +3,7 @@
  *   vdp:  Van der Pol oscillator x' = v, v' = mu (1 - x^2) v - x + u, one classical RK4 step per doStep (inputs
  *         held), outputs x, v (no direct feedthrough). Value references: Real 0 x, 1 v, 2 u (input),
  *         3 mu (tunable), 4 x0, 5 v0 (fixed parameters, the state at initialization).
+ *         Built with -DSUBSTEPS=n, each doStep makes n RK4 steps of h/n (a slow doStep, for parallel stepping).
  *   gain: y = k u + b, or y = b while the Boolean input `hold` is true: direct feedthrough from u and hold.
  *         Value references: Real 0 y, 1 u (input), 2 k, 3 b (tunable); Boolean 0 hold (input).
  * canGetAndSetFMUstate="false"; every function an FMI 2.0 CS FMU must export is here.
@@ -34,7 +35,10 @@ static void rhs(const Model *m, double x, double v, double *dx, double *dv) {
     *dx = v;
     *dv = m->r[MU] * (1 - x * x) * v - x + m->r[U];
 }
-static void step(Model *m, double h) {
+#ifndef SUBSTEPS
+#define SUBSTEPS 1
+#endif
+static void rk4(Model *m, double h) {
     double x = m->r[X], v = m->r[V], k1x, k1v, k2x, k2v, k3x, k3v, k4x, k4v;
     rhs(m, x, v, &k1x, &k1v);
     rhs(m, x + h / 2 * k1x, v + h / 2 * k1v, &k2x, &k2v);
@@ -42,6 +46,10 @@ static void step(Model *m, double h) {
     rhs(m, x + h * k3x, v + h * k3v, &k4x, &k4v);
     m->r[X] = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x);
     m->r[V] = v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v);
+}
+static void step(Model *m, double h) {
+    if (SUBSTEPS == 1) { rk4(m, h); return; }
+    for (int i = 0; i < SUBSTEPS; i++) rk4(m, h / SUBSTEPS);
 }
 #elif defined(MODEL_GAIN)
 enum { Y = 0, U, K, B };
