@@ -46,6 +46,8 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
     fixed = [n for n in fmu_inputs if n not in inputs]
     check_names(list(held), fixed, f"held input of {path.name}")
     f = dae.create("f", ["x", "u", "p"], ["ode"])
+    outputs = [n for n in dae.y() if n not in dae.x()]  # the FMU's outputs beyond its states: sensors
+    g = dae.create("g", ["x", "u", "p"], ["y"]) if outputs else None
     if f.class_name() == "FmuFunction":
         # MX keeps the FMU call one node with the FmuFunction's own Jacobian; expanding it into an SX call
         # node was measured to turn the exact collocation Newton (3 iterations) into a linear one (33)
@@ -53,6 +55,7 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
     else:
         derivatives, symbolic = "exact (symbolic, from the serialized CasADi model)", ca.SX
         f = f.expand()
+        g = g.expand() if g is not None else None
     n_par = len(dae.p())
 
     def start(name: str) -> float:
@@ -64,11 +67,19 @@ def import_definition(path: str | Path, inputs: Sequence[str], *, held: Mapping[
         states=tuple(Variable(n, start(n)) for n in dae.x()),
         inputs=tuple(Variable(n, start(n)) for n in fmu_inputs),
         parameters=tuple(Variable(n, start(n)) for n in dae.p()[:n_par]),
-        rhs=f, time_unit=time_unit, symbolic=symbolic,
+        rhs=f, time_unit=time_unit, symbolic=symbolic, extra_outputs=None if g is None else _named(g, dae.y(), outputs),
     ).with_parameters({n: held.get(n, start(n)) for n in fixed})
     definition.hold(dae)  # the FmuFunction loads the binary from unzipdir: keep both alive
     weakref.finalize(definition, workdir.remove)
     return definition
+
+
+def _named(g: ca.Function, names: Sequence[str], keep: Sequence[str]):
+    """extra_outputs of a model: (x, u, p) -> {name: g's output of that name} for the `keep` of g's `names`."""
+    def outputs(x, u, p):
+        y = ca.vertsplit(g(x, u, p))
+        return {n: y[names.index(n)] for n in keep}
+    return outputs
 
 
 def state_measurements(model: ModelDefinition, plant: Plant) -> tuple[str, ...]:

@@ -29,10 +29,19 @@ from cosim.sweep import Case, SweepStore, run_sweep
 from fmus import distillation
 from scenarios import study
 from scenarios.distillation_system import train_plant
+from scenarios.sensing import Sensing
 
 K = 9                # last sampling instant of the Table 4 sum (10 NLP solves)
 NOISE_STD = {"F": 0.1, "zA": 0.01, "zB": 0.01}  # additive feed noise w_k on (35)'s feed F, zA, zB (Sec. 6.2)
 MODULE = "scenarios.distillation_study"
+# The sensors an engineer installs on the train (`--measure installed`; docs/estimation.md, Observability): the three
+# product purities, the level of each reflux drum and reboiler (the holdups that integrate: D and B are manipulated),
+# xA and xB on trays 10 and 30 of each column (one analyzer per section). The steady-state Kalman filter's std of
+# every state is within 1.5 times the process noise's per-sample std from these; from the 7 without trays, 7.8 times.
+SENSORS = ("xD1_A", "xD2_B", "xB2_C", *(distillation.state_name(c, "M", i) for c in distillation.COLUMNS
+                                          for i in (1, distillation.NT)),
+           *(distillation.state_name(c, q, i) for c in distillation.COLUMNS for i in (10, 30) for q in ("xA", "xB")))
+ESTIMATOR_Q = 1e-6   # [state unit^2] the estimators' Q and P0 per state: the feed noise acting through the model
 
 
 @dataclass(frozen=True)
@@ -125,13 +134,14 @@ def stored_first_solve(out: str | Path, N: int = D.N, mapping: str = "literal", 
 def case(case: str, condition: str = "nominal", seed: int | None = None, N: int = D.N, mapping: str = "literal",
          max_cpu_time: float = 1800.0, plant: str = "fmu", ltr: str = "unit", timing: str = "ideal",
          first_solve_id: str | None = None, first_solve_file: str | None = None, lookahead: int = 1,
-         prediction: str | None = None) -> dict[str, Any]:
+         prediction: str | None = None, sensing: dict[str, Any] | None = None) -> dict[str, Any]:
     """Sweep case: one Table 4 row under one condition from x0 (K + 1 solves), with per-step solver data.
 
     seed: the feed noise realization (the "uncertain" condition only); max_cpu_time: IPOPT budget per solve [s];
     plant: make_plant; ltr: the Ltr weights of Tracking and eMPC-sc (D.ltr_costs); timing: study.TIMINGS, with
     `lookahead` and `prediction` for advanced-step (AdvancedStepMPC: the samples a background solve may take, how
-    it predicts x_hat; None: study.prediction_of(plant)). Economic and
+    it predicts x_hat; None: study.prediction_of(plant)); sensing: Sensing.config (the sensors, their noise and its
+    seed, the estimator, fed from the prior x0 with Q = P0 = ESTIMATOR_Q), None the full state. Economic and
     eMPC-sc rows read the stored record of `first_solve` (its case id, part of the row's identity, and its file).
     A failed first solve of the loop applies u_ss (flagged in `status`); later failures apply the shifted plan.
     """
@@ -152,13 +162,19 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
             raise OptionError(f"case {case!r}: its first solve in {first_solve_file} did not converge")
     solver = D.solver_options(form, max_cpu_time)
     t0 = time.perf_counter()
-    ctrl, loop = study.timed(D.problem(N=N, solver=solver), form, timing, lookahead, plant, safe_input=D.U_SS,
-                             start=start, **({"prediction": prediction} if prediction is not None else {}))
+    pb = D.problem(N=N, solver=solver)
+    ctrl, loop = study.timed(pb, form, timing, lookahead, plant, safe_input=D.U_SS, start=start,
+                             **({"prediction": prediction} if prediction is not None else {}))
+    w = noise(seed) if seed is not None else None
+    if sensing is not None:
+        sensed = Sensing.from_config(sensing)
+        ctrl = sensed.controller(pb, ctrl, q=ESTIMATOR_Q, x0=TRAIN.x0)
+        w = sensed.realization(TRAIN, sensing["seed"] if seed is None else seed, K + 1, seed is not None)
     build = time.perf_counter() - t0
     p = make_plant(plant)
     try:
         with closed_loop_progress(f"{case} ({condition})") as progress:
-            res = TRAIN.run(p, ctrl, K + 1, noise(seed) if seed is not None else None, progress=progress, **loop)
+            res = TRAIN.run(p, ctrl, K + 1, w, progress=progress, **loop)
     except SimulationError as e:  # the plant failed: the record keeps the steps it completed (cosim.sweep)
         done = getattr(e, "partial_result", None)
         if done is not None and done.n_steps:
@@ -170,7 +186,22 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
     return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
             "stage_costs": terms, "build_time": build, **steps_record(res), "plant_bounds": plant_bounds(res),
             "prediction_error": prediction_error(res), "controller": ctrl.manifest,
-            "first_solve_continuation": start_record}
+            "first_solve_continuation": start_record, **({"estimation": estimation(res)} if sensing and sensing["estimator"] else {})}
+
+
+def estimation(res: Result) -> dict[str, Any]:
+    """Of an output-feedback run: the largest RMSE over the run of xhat against the plant's state [state unit] (per
+    kind: compositions, holdups) and its state, and the estimator's wall time per update [s] (median, max)."""
+    names = [k[5:] for k in res.diagnostics if k.startswith("xhat:")]
+    err = {n: float(np.sqrt(np.mean((res.diagnostics[f"xhat:{n}"] - res.output(n)[:res.n_steps]) ** 2)))
+           for n in names}
+    out: dict[str, Any] = {}
+    for kind, members in (("composition", [n for n in names if ".x" in n]), ("holdup", [n for n in names if ".M" in n])):
+        worst = max(members, key=err.get)
+        out[f"rmse_max_{kind}"], out[f"rmse_max_{kind}_state"] = err[worst], worst
+    t = res.diagnostics["est_time"]
+    out["est_time"] = {"median": float(np.median(t)), "max": float(np.max(t))}
+    return out
 
 
 def steps_record(res: Result) -> dict[str, Any]:
@@ -180,7 +211,7 @@ def steps_record(res: Result) -> dict[str, Any]:
                                                             "slack_state_max", "slack_end_max", "S", "descent_margin",
                                                             "online_latency", "background_time", "background_budget",
                                                             "applied_delay", "deadline_met", "fallback",
-                                                            "primal_infeasibility")
+                                                            "primal_infeasibility", "est_time")
                 if key in d}
     return {"status": [str(s) for s in d["status"]], "all_success": bool(np.all(d["success"])), **per_step,
             "u": {n: res.input(n).tolist() for n in distillation.MANIPULATED}}
@@ -223,12 +254,13 @@ def prediction_error(res: Result) -> dict[str, list]:
 def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: int = D.N, mapping: str = "literal",
            max_cpu_time: float = 1800.0, conditions: Sequence[str] = study.CONDITIONS, plant: str = "fmu",
            ltr: str = "unit", timing: str = "ideal", lookahead: int = 1, workers: int = 1, dask: Any = None,
-           report_only: bool = False, progress: Any = None) -> dict[str, Any]:
+           report_only: bool = False, progress: Any = None, sensing: dict[str, Any] | None = None) -> dict[str, Any]:
     """The chosen Table 4 rows (default all, in the order given) under `conditions`, as one sweep folder `out`.
 
     First the rows that need no economic start and the first solve (if a chosen row needs it), then, once it is
     stored, Economic and eMPC-sc; finished cases are read back, not rerun (cosim.sweep). `report_only` runs
-    nothing. Returns {"cases": {condition: {row: result}}, "failed": {condition: {row: why}}, "wall_time":
+    nothing. `sensing` (Sensing.config) closes every row from those sensors (a case of its own; the full-state
+    rows' identities stay as they were). Returns {"cases": {condition: {row: result}}, "failed": {condition: {row: why}}, "wall_time":
     {condition: {row: s}}, "first_solve": its record or None}; rows neither finished nor failed are missing.
     """
     names = list(names or study.DISTILLATION_TABLE4)
@@ -240,7 +272,7 @@ def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: in
     economic = {f.name for f in D.table4_formulations(mapping, ltr) if f.omega_tr == 0}
     common = {"N": N, "mapping": mapping, "max_cpu_time": max_cpu_time, "plant": plant, "ltr": ltr, "timing": timing,
               **({"lookahead": lookahead, "prediction": study.prediction_of(plant)}  # the ideal cases' ids stay
-                 if timing == "advanced-step" else {})}
+                 if timing == "advanced-step" else {}), **({"sensing": sensing} if sensing is not None else {})}
     start_case = first_solve_case(N, mapping, max_cpu_time)
     start_file = str(Path(out).resolve() / "cases" / f"{start_case.case_id}.json")
 

@@ -9,6 +9,8 @@ collocation` closes the loops on the authors' own plant (one Radau element per s
 `--plant system` on the train as the system of its two column FMUs (an SSP, strong coupling: one CVODE);
 `--ltr gershgorin` gives Tracking and eMPC-sc the paper's Ltr = x'Qx + u'Ru with the Gershgorin weights instead
 of the authors' code's unit weights. Each prints the plant's holdups and purities against their bounds.
+From the plant's sensors (scenarios.sensing, docs/estimation.md): `--measure installed` (or a list of outputs)
+`--measurement-noise SIGMA --estimator ekf|mhe|as-mhe`; every row is then a case of its own, resumable as the others.
 """
 from __future__ import annotations
 
@@ -20,12 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from controllers import distillation as D
-from cosim.errors import OptionError
+from cosim.errors import OptionError, VariableError
 from cosim.progress import quiet_env
 from cosim.results import write_json_atomic
 from fmus import distillation
 from scenarios import distillation_study as S
 from scenarios import study
+from scenarios.sensing import add_options, requested, sensing
 
 
 def _run_steady_state(args: argparse.Namespace) -> int:
@@ -100,17 +103,31 @@ def first_solve_summary(record: dict | None) -> dict | None:
     return {"status": record["status"], "wall_time": record.get("wall_time"), **result}
 
 
+def checked_sensing(args: argparse.Namespace) -> dict | None:
+    """The rows' Sensing.config (v_k of --seed), checked on the plant and the controller's model before any solve;
+    None for the full state without noise (the published rows)."""
+    if not requested(args, S.TRAIN.model.state_names):
+        return None
+    plant = S.make_plant(args.plant)
+    try:
+        return sensing(args, D.problem(N=args.N), plant.output_names, S.K + 1).config(args.seed)
+    finally:
+        plant.close()
+
+
 def _run_table4(args: argparse.Namespace) -> int:
     conditions = args.conditions.split(",")
+    sensed = checked_sensing(args)
     with quiet_env(args.quiet):  # no per-step bars in this process or the workers it starts
         out = S.table4(args.cases.split(",") if args.cases else None, args.out, seed=args.seed, N=args.N,
                        mapping=args.mapping, max_cpu_time=args.max_cpu_time, conditions=conditions,
                        plant=args.plant, ltr=args.ltr, timing=args.timing, lookahead=args.lookahead,
                        workers=args.workers, dask=args.dask,
-                       report_only=args.report, progress=print_finished)
+                       report_only=args.report, progress=print_finished, sensing=sensed)
     costs = {c: {n: r["cost"] for n, r in rows.items()} for c, rows in out["cases"].items()}
+    fed = "full state" if sensed is None else f"{len(sensed['sensors'])} sensors, {sensed['estimator']}"
     print(f"plant: {args.plant}; Ltr of Tracking and eMPC-sc: {args.ltr} weights; timing: {args.timing}; "
-          f"sweep folder {args.out}")
+          f"fed from: {fed}; sweep folder {args.out}")
     print_table4(costs)
     bounds = worst_plant_bounds(out["cases"])
     print_plant_bounds(bounds)
@@ -129,8 +146,8 @@ def _run_table4(args: argparse.Namespace) -> int:
             "table4": costs, "paper": study.DISTILLATION_TABLE4, "plant_bounds": bounds,
             "wall_time": out["wall_time"], "failed": out["failed"],
             "missing": {c: [n for n in names if n not in costs[c] and n not in out["failed"][c]] for c in conditions},
-            "settings": {k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr",
-                                                       "timing", "lookahead")},
+            "settings": {**{k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr",
+                                                          "timing", "lookahead")}, "sensing": sensed},
             "first_solve": first_solve_summary(out["first_solve"])})
         print(f"wrote {args.json}")
     return 1 if any(out["failed"].values()) else 0
@@ -173,12 +190,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quiet", action="store_true", help="no per-step progress bars on stderr")
     parser.add_argument("--report", action="store_true", help="with --table4: run nothing, print the cases "
                         "stored under --out")
+    add_options(parser, S.TRAIN.model.state_names, S.SENSORS)
     args = parser.parse_args(argv)
     if args.report and args.run is not _run_table4:
         parser.error("--report goes with --table4")
     try:
         return args.run(args)
-    except OptionError as e:
+    except (OptionError, VariableError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -2,7 +2,8 @@
 `--measurement-noise`, `--estimator`, `--estimator-horizon`, their one check before any solve, the realization with
 the measurement noise v_k, and the controller wrapped in its estimator.
 
-The default `--measure` is the model's full state and no estimator: the loop every published number comes from.
+The default `--measure` is the model's full state and no estimator: the loop every published number comes from;
+`--measure installed` names the study's own sensor set (the train's: `scenarios.distillation_study.SENSORS`).
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from scenarios.study import Study
 from scenarios.study import noise as realize
 
 MHE_WINDOW = 10  # [samples] default --estimator-horizon
+INSTALLED = "installed"  # --measure INSTALLED: the sensors the study names as installed (add_options)
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,16 @@ class Sensing:
         model = study.disturbances if state_noise else DisturbanceModel()
         return realize(dataclasses.replace(model, measurements=self.noise), study.K + 1, n_steps, study.h, seed)
 
+    def config(self, seed: int) -> dict[str, Any]:
+        """As JSON for a sweep case (its identity), with the `seed` of v_k (from_config reads it back)."""
+        return {"sensors": list(self.sensors), "noise": dict(self.noise), "estimator": self.estimator,
+                "window": self.window, "seed": seed}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> "Sensing":
+        """The Sensing of a sweep case's `config` (its "seed" is the caller's)."""
+        return cls(tuple(config["sensors"]), dict(config["noise"]), config["estimator"], int(config["window"]))
+
     @property
     def label(self) -> str:
         """How the run is fed, for its title: "full state" or "sensors cB, noise cB 0.005, EKF"."""
@@ -58,11 +70,15 @@ class Sensing:
             (f", {self.estimator.upper()}" if self.estimator else "")
 
 
-def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...]) -> None:
-    """The sensing options of a study's CLI; the default sensors are `states` (the full state)."""
+def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...], installed: tuple[str, ...] = ()) -> None:
+    """The sensing options of a study's CLI; the default sensors are `states` (the full state), `--measure
+    installed` the study's `installed` sensors (when it names some)."""
+    preset = f"; {INSTALLED}: the {len(installed)} installed sensors ({','.join(installed)})" if installed else ""
+    full = "" if not states else f": {','.join(states)}" if len(states) <= 4 else f": {len(states)} states"
     parser.add_argument("--measure", default=",".join(states), metavar="NAMES",
-                        help=f"comma-separated plant outputs the controller reads (default the full state: "
-                             f"{','.join(states) if len(states) <= 4 else f'{len(states)} states'})")
+                        help=f"comma-separated plant outputs the controller reads (default the full state{full}"
+                             f"{preset})")
+    parser.set_defaults(installed_sensors=tuple(installed))
     parser.add_argument("--measurement-noise", metavar="SIGMA|NAME=SIGMA,...",
                         help="Gaussian noise on the sensors: one standard deviation for all, or NAME=SIGMA pairs, "
                              "in each sensor's unit (default none)")
@@ -72,14 +88,25 @@ def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...]) -> Non
                         help=f"the MHE's window in samples (default {MHE_WINDOW}, or the run's steps if fewer)")
 
 
+def requested(args: argparse.Namespace, states: tuple[str, ...]) -> bool:
+    """Whether `args` ask for anything but the full state without noise (the default loop)."""
+    return args.measure != ",".join(states) or bool(args.measurement_noise) or args.estimator is not None
+
+
 def sensing(args: argparse.Namespace, problem: OCPProblem, plant_outputs: tuple[str, ...], n_steps: int) -> Sensing:
     """The checked sensing of `args` (check_output_feedback): OptionError / VariableError naming the option."""
-    sensors = tuple(s.strip() for s in args.measure.split(",") if s.strip())
+    installed = getattr(args, "installed_sensors", ())
+    sensors = installed if args.measure.strip() == INSTALLED and installed else \
+        tuple(s.strip() for s in args.measure.split(",") if s.strip())
+    if not sensors:
+        raise OptionError(f"--measure {args.measure!r}: no sensor named; give plant outputs, e.g. "
+                          f"{', '.join(plant_outputs[:3])}")
     noise = measurement_noise(args.measurement_noise, sensors) if args.measurement_noise else {}
-    full = list(sensors) == list(problem.model.state_names)
-    if args.estimator is None and not full:
-        raise OptionError(f"--measure {args.measure}: not the full state ({', '.join(problem.model.state_names)}, "
-                          f"in that order); give --estimator {'|'.join(ESTIMATORS)}")
+    states = problem.model.state_names
+    if args.estimator is None and list(sensors) != list(states):
+        full = ", ".join(states) if len(states) <= 4 else f"the {len(states)} states of {problem.model.name}"
+        raise OptionError(f"--measure {args.measure}: not the full state ({full}, in that order); give "
+                          f"--estimator {'|'.join(ESTIMATORS)}")
     window = min(MHE_WINDOW, n_steps) if args.estimator_horizon is None else args.estimator_horizon
     horizon = window if args.estimator in ("mhe", "as-mhe") else None
     if horizon is not None and horizon < 1:

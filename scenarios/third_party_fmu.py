@@ -6,6 +6,10 @@ imported from the FMU itself with CasADi (--model fmu, checked against the FMU f
 user in CasADi (--model user).
 
     python scenarios/third_party_fmu.py [--fmu PATH] [--model fmu|user] [--steps 40] [--out DIR]
+        [--measure x1 --measurement-noise 0.001 --estimator ekf|mhe|as-mhe [--seed S]]
+
+From the FMU's outputs only (scenarios.sensing, docs/estimation.md): `--measure` names FMU outputs (x1, v1; the
+imported model has the FMU's outputs as its own), an estimator on the imported model turns them into its state.
 """
 from __future__ import annotations
 
@@ -23,12 +27,14 @@ from controllers import formulations
 from controllers.fmu_model import check_against_plant, import_definition, state_measurements
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem, SolverOptions
-from cosim.errors import OptionError
+from cosim.disturbances import DisturbanceModel
+from cosim.errors import OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.paths import check_output_dir
 from cosim.plants.fmu import FMUPlant
 from cosim.results import Result
 from fmus.model import ModelDefinition, Variable
+from scenarios.sensing import add_options, requested, sensing
 
 GEMSEO_FMU = "gemseo-fmu==3.1.1"
 FMU_IN_WHEEL = "gemseo_fmu/problems/fmu_files/linux/MassSpringSubSystem1.fmu"
@@ -38,6 +44,7 @@ SETPOINT = 0.5            # x1 target [m]
 X2_BOUNDS = (-1.0, 2.0)   # hard bounds on the manipulated end position [m]
 V1_MAX = 0.3              # soft speed limit |v1| <= 0.3 [m/s]
 H, N = 0.25, 20           # sample time / element length [s], horizon
+ESTIMATOR_Q = 1e-4        # [m^2, (m/s)^2] the estimator's Q and P0 per state
 
 
 def gemseo_fmus(cache: Path = CACHE) -> dict[str, Path]:
@@ -105,8 +112,12 @@ def _states_for(model: ModelDefinition) -> tuple[str, str]:
     return speed, position
 
 
-def run(fmu: Path, model_kind: str = "fmu", steps: int = 40, out_dir: Path | None = None) -> tuple[Result, str]:
-    """Close the loop; returns the result and the model check's summary (empty for the user's model)."""
+def run(fmu: Path, model_kind: str = "fmu", steps: int = 40, out_dir: Path | None = None,
+        sensors: argparse.Namespace | None = None, seed: int = 0) -> tuple[Result, str]:
+    """Close the loop; returns the result and the model check's summary (empty for the user's model).
+
+    sensors: the sensing options (scenarios.sensing.add_options) when the loop runs from the FMU's outputs through
+    an estimator on the controller's model (prior: the model's start values), v_k drawn with `seed`."""
     plant = FMUPlant(fmu, rtol=1e-8, atol=1e-10)
     try:
         if model_kind == "fmu":
@@ -119,9 +130,15 @@ def run(fmu: Path, model_kind: str = "fmu", steps: int = 40, out_dir: Path | Non
             model, measurements, summary = user_model(), MEASURED, ""
         else:
             raise OptionError(f"--model must be 'fmu' or 'user', got {model_kind!r}")
-        controller = MPC(tracking_problem(model), formulations.tracking(), measurements=measurements)
-        result = run_closed_loop(plant, controller, sample_time=H, n_steps=steps, out_dir=out_dir,
-                                 manifest={"scenario": "third_party_fmu", "model": model_kind})
+        problem = tracking_problem(model)
+        controller, w, fed = MPC(problem, formulations.tracking(), measurements=measurements), None, {}
+        if sensors is not None and requested(sensors, ()):
+            sensed = sensing(sensors, problem, plant.output_names, steps)  # refuses bad input before any solve
+            controller = sensed.controller(problem, controller, q=ESTIMATOR_Q, x0=model.x0)
+            w = DisturbanceModel(measurements=sensed.noise).realize(steps, H, seed) if sensed.noise else None
+            fed = {"sensors": list(sensed.sensors), "estimator": sensed.estimator}
+        result = run_closed_loop(plant, controller, sample_time=H, n_steps=steps, out_dir=out_dir, disturbances=w,
+                                 manifest={"scenario": "third_party_fmu", "model": model_kind, **fed})
     finally:
         plant.close()
     return result, summary
@@ -133,9 +150,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", choices=("fmu", "user"), default="fmu", help="controller model source")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", type=Path, default=Path("results") / "third_party_fmu")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (default 0)")
+    add_options(ap, ())  # default: the full state, each state read from the FMU output that is it
     args = ap.parse_args(argv)
     check_output_dir(args.out)
-    result, summary = run(args.fmu or gemseo_fmus()[Path(FMU_IN_WHEEL).stem], args.model, args.steps, args.out)
+    try:
+        result, summary = run(args.fmu or gemseo_fmus()[Path(FMU_IN_WHEEL).stem], args.model, args.steps, args.out,
+                              args, args.seed)
+    except (OptionError, VariableError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if summary:
         print(summary)
     x1, v1, x2 = result.output("x1"), result.output("v1"), result.input("x2")

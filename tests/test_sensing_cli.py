@@ -96,3 +96,62 @@ def test_the_mhe_window_defaults_to_the_run_when_it_is_shorter(tmp_path, estimat
     ekf, _ = run(tmp_path, "ekf", "--measure", "cB", "--measurement-noise", "0.005", "--estimator", "ekf")
     # the CSTR is linear in x for a given q, its bounds inactive: the MHE is the EKF (docs/estimation.md)
     assert summary["accumulated"] == pytest.approx(ekf["accumulated"], abs=1e-6)
+
+
+TRACKING_N2_FULL_STATE = -22.4547  # Table 4's Tracking row (nominal) at N = 2 from the full state, measured
+TRAIN_FAST = ["--table4", "--cases", "Tracking", "--conditions", "nominal", "--N", "2", "--workers", "0", "--quiet"]
+
+
+def test_a_table4_row_runs_from_the_installed_sensors_and_is_read_back_on_a_rerun(tmp_path, distillation_fmu,
+                                                                                   monkeypatch):
+    """Tracking at N = 2 from the train's 15 installed sensors through the EKF, against the full-state row."""
+    from scenarios import distillation_study as S
+    from scenarios import distillation_table4 as T4
+    sensing = ["--measure", "installed", "--measurement-noise", "0.001", "--estimator", "ekf"]
+    assert T4.main([*TRAIN_FAST, "--out", str(tmp_path / "of"), "--json", str(tmp_path / "of.json"), *sensing]) == 0
+    of = json.loads((tmp_path / "of.json").read_text())
+    assert of["settings"]["sensing"]["sensors"] == list(S.SENSORS)
+    record = json.loads(next((tmp_path / "of" / "cases").glob("*.json")).read_text())
+    assert record["config"]["sensing"] == {"sensors": list(S.SENSORS), "noise": dict.fromkeys(S.SENSORS, 0.001),
+                                           "estimator": "ekf", "window": 10, "seed": 7}
+    est = record["result"]["estimation"]
+    # the prior is the true x_0 (P0 = Q = 1e-6): measured 0.0034 (compositions), 0.0086 kmol (holdups) over 10 steps
+    assert est["rmse_max_composition"] < 0.01 and est["rmse_max_holdup"] < 0.02
+    assert len(record["result"]["est_time"]) == S.K + 1
+    # the full-state row at N = 2 (the same command without the sensing options) costs -22.4547; from the sensors
+    # measured -22.4580 (0.015 %)
+    assert of["table4"]["nominal"]["Tracking"] == pytest.approx(TRACKING_N2_FULL_STATE, rel=0.005)
+    monkeypatch.setattr(S, "case", lambda *a, **k: pytest.fail("a finished row ran again"))
+    assert T4.main([*TRAIN_FAST, "--out", str(tmp_path / "of"), *sensing]) == 0
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--measure", "xD1_A,xD2_B,xB2_C", "--estimator", "ekf"], ["not observable", "cannot see col1.M[1]"]),
+    (["--measure", "xd1_a", "--estimator", "ekf"], ["--measure", "did you mean 'xD1_A'?"]),
+    (["--measure", "installed"], ["--measure installed", "not the full state", "--estimator"]),
+    (["--measure", "installed", "--estimator", "mhe", "--estimator-horizon", "11"], ["--estimator-horizon 11"]),
+])
+def test_bad_sensing_of_the_train_exits_2_with_one_line_before_any_solve(tmp_path, capsys, distillation_fmu,
+                                                                         options, words):
+    out = tmp_path / "bad"
+    assert cosim(["run", "distillation_table4", *TRAIN_FAST, "--out", str(out), *options]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and all(w in lines[0] for w in words), lines
+    assert not (out / "cases").exists()  # nothing ran
+
+
+def test_the_third_party_fmu_runs_from_one_output_through_its_imported_model(gemseo_fmus, tmp_path):
+    """MassSpringSubSystem1 from x1 alone (sigma 1 mm), the EKF on the model imported from the FMU."""
+    from scenarios import third_party_fmu as scenario
+    fmu = gemseo_fmus["MassSpringSubSystem1"]
+    parser = __import__("argparse").ArgumentParser()
+    scenario.add_options(parser, ())
+    args = parser.parse_args(["--measure", "x1", "--measurement-noise", "0.001", "--estimator", "ekf"])
+    result, _ = scenario.run(fmu, "fmu", steps=30, out_dir=tmp_path, sensors=args)
+    assert result.manifest["sensors"] == ["x1"] and "v:x1" in result.disturbance_names
+    v1 = result.output("v1")
+    xhat_v1 = next(v for k, v in result.diagnostics.items() if k.startswith("xhat:") and k.endswith("v1"))
+    assert np.abs(xhat_v1 - v1[:30])[5:].max() < 0.05  # the speed, never measured, estimated from x1
+    assert result.output("x1")[-1] == pytest.approx(scenario.SETPOINT, abs=5e-3)  # measured 0.50008
+    assert cosim(["run", "third_party_fmu", "--fmu", str(fmu), "--steps", "2", "--out", str(tmp_path / "bad"),
+                  "--measure", "x", "--estimator", "ekf"]) == 2
