@@ -100,8 +100,10 @@ class BackgroundOutputFeedback(OutputFeedback):
         self.lookahead = getattr(controller, "lookahead", 1)
 
     def prepare(self, t: float, y: np.ndarray) -> None:
-        """The controller's first solve before the plant starts, at the estimator's prior mean (y_0 is used by
-        control(0))."""
+        """Before the plant starts: the estimator's first window (from its prior, when it has `prepare`) and the
+        controller's first solve at the estimator's prior mean (y_0 is used by control(0))."""
+        if callable(getattr(self.estimator, "prepare", None)):
+            self.estimator.prepare()
         if self._controller_bg:
             self.controller.prepare(t, self.estimator.x0)
 

@@ -17,6 +17,7 @@ from controllers import formulations as F
 from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
+from controllers.estimators.model import SampledModel
 from controllers.estimators.observability import check_observable, observable_basis, unobservable_states
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
@@ -114,6 +115,25 @@ def test_the_radau_reference_is_the_controllers_step():
     x_next, A = ekf.model.predict(x, u)
     np.testing.assert_allclose(x_next, Ad @ x + Bd @ u, rtol=0, atol=1e-12)
     np.testing.assert_allclose(A, Ad, rtol=0, atol=1e-12)
+
+
+def test_the_step_jacobian_by_the_implicit_function_theorem_is_casadis_through_the_newton_solve():
+    """On the train (246 states, away from and at its steady state): A from the collocation equations' sparse QR
+    equals casadi's jacobian of the rootfinder's output to 1e-12 (measured 4e-15), and F is the OCP's step."""
+    from controllers import distillation as D
+    from scenarios import distillation_study as S
+    pb = D.problem(N=2)
+    m = SampledModel(pb, S.SENSORS)
+    x, u = ca.MX.sym("x", m.nx), ca.MX.sym("u", m.nu)
+    x_next = m.radau(x, u, m.p)[0]
+    through_newton = ca.Function("A", [x, u], [x_next, ca.jacobian(x_next, x)])
+    for x0 in (S.TRAIN.x0, pb.x_ss):
+        F, A = m.predict(x0, pb.u_ss)
+        F_ref, A_ref = (np.asarray(v) for v in through_newton(x0, pb.u_ss))
+        np.testing.assert_array_equal(F, F_ref.ravel())
+        np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12)
+        assert np.abs(A_ref).max() > 1.0  # a real Jacobian (its diagonal ~ 1, couplings between the trays)
+        np.testing.assert_array_equal(m.advance(x0, pb.u_ss), F)
 
 
 def test_ekf_on_a_linear_model_is_the_kalman_filter():
@@ -231,15 +251,19 @@ def test_mhe_sensitivity_is_first_order_against_a_resolve(samples):
     np.testing.assert_allclose(K, (resolved(1e-4) - resolved(-1e-4)) / 2e-4, rtol=0, atol=1e-8)
 
 
-def test_advanced_step_mhe_on_a_linear_model_is_the_mhe():
+@pytest.mark.parametrize("prepared", [False, True], ids=["k = 0 solved", "k = 0 prepared"])
+def test_advanced_step_mhe_on_a_linear_model_is_the_mhe(prepared):
     """On the linear Gaussian data the window's NLP is a QP, so the sensitivity update is exact: the advanced-step
-    estimates are the MHE's (and the KF's) to 1e-9 (measured 6e-15); every update after k = 0 is a sensitivity one."""
+    estimates are the MHE's (and the KF's) to 1e-9 (measured 6e-15); every update after k = 0 is a sensitivity one,
+    and k = 0's too after `prepare` (the first window solved with y_0 predicted from the prior)."""
     U, _, Y = linear_data(12, seed=5)
     make = lambda: MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, 4, Q=Q_LIN,  # noqa: E731
                        R=R_LIN, P0=P0_LIN, x0=X0_PRIOR)
     reference, _ = run_estimator(make(), U, Y)
     est = AdvancedStepMHE(make())
     est.reset()
+    if prepared:
+        assert est.prepare()["est_bg_status"] == "Solve_Succeeded"
     xs, statuses = [], []
     for k, y in enumerate(Y):
         xhat, d = est.update(y, None if k == 0 else U[k - 1])
@@ -247,7 +271,8 @@ def test_advanced_step_mhe_on_a_linear_model_is_the_mhe():
         statuses.append(d["est_status"])
         if k < len(U):
             assert est.background(U[k])["est_bg_status"] == "Solve_Succeeded"
-    assert statuses[0] == "Solve_Succeeded" and set(statuses[1:]) == {"sensitivity update"}
+    assert statuses[0] == ("sensitivity update" if prepared else "Solve_Succeeded")
+    assert set(statuses[1:]) == {"sensitivity update"}
     np.testing.assert_allclose(xs, reference, rtol=0, atol=1e-9)
     np.testing.assert_allclose(xs, numpy_kalman(U, Y)[0], rtol=0, atol=1e-9)
 

@@ -15,20 +15,21 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers.estimators.mhe import MHE
+from controllers.estimators.model import OnModel, SampledModel
 from cosim.errors import ControllerError
 
 
 class Prepared(NamedTuple):
     """A background result: the input it assumed, the predicted measurement, the solution's z_N, K, diagnostics."""
 
-    u: np.ndarray
+    u: np.ndarray | None
     y_pred: np.ndarray
     z_N: np.ndarray
     K: np.ndarray
     diag: dict
 
 
-class AdvancedStepMHE:
+class AdvancedStepMHE(OnModel):
     """`mhe` split into a background call (`background(u_k)`, after u_k is applied) and an online update.
 
     Without a background result (k = 0, after `drop_background`, or a failed background solve) `update` solves the
@@ -41,14 +42,9 @@ class AdvancedStepMHE:
         self.reset()
 
     @property
-    def state_names(self) -> tuple[str, ...]:
-        """The estimated states, in the model's order (the order of every estimate)."""
-        return self.mhe.state_names
-
-    @property
-    def sensor_names(self) -> tuple[str, ...]:
-        """The sensors, in the order `update` reads y."""
-        return self.mhe.sensor_names
+    def model(self) -> SampledModel:
+        """The MHE's model of the sample and the sensors."""
+        return self.mhe.model
 
     @property
     def x0(self) -> np.ndarray:
@@ -64,42 +60,57 @@ class AdvancedStepMHE:
         """The MHE back to its prior; any background result forgotten."""
         self.mhe.reset()
         self._xhat: np.ndarray | None = None
-        self._pushed: np.ndarray | None = None   # the input of the predicted measurement in the window
+        self._pending = False                    # the window's newest measurement is a predicted one
+        self._pushed: np.ndarray | None = None   # the input it assumed (None: k = 0, the prior's)
         self._prepared: Prepared | None = None
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """x_hat_k from y_k: the sensitivity update of the background result, else a full solve."""
-        if self._pushed is None:
+        if not self._pending:
             xhat, diag = self.mhe.update(y, u_prev)
         else:
-            if u_prev is None or not np.array_equal(np.asarray(u_prev, dtype=float).ravel(), self._pushed):
-                raise ControllerError(f"AdvancedStepMHE: the background call assumed u={self._pushed.tolist()}, "
+            given = None if u_prev is None else np.asarray(u_prev, dtype=float).ravel()
+            if (given is None) != (self._pushed is None) or (given is not None and
+                                                             not np.array_equal(given, self._pushed)):
+                raise ControllerError(f"AdvancedStepMHE: the background call assumed u_prev={self._pushed}, "
                                       f"the update was given u_prev={u_prev}")
             self.mhe.replace_newest(y)
             pr = self._prepared
             if pr is None:
                 xhat, diag = self.mhe.solve()
             else:
-                dy = self.mhe.model.checked(y, "AdvancedStepMHE") - pr.y_pred
+                dy = self.model.checked(y, "AdvancedStepMHE") - pr.y_pred
                 xhat = pr.z_N + pr.K @ dy
                 diag = {**pr.diag, "est_status": "sensitivity update", "est_iterations": 0,
                         "est_dy_max": float(np.max(np.abs(dy)))}
-        self._xhat, self._pushed, self._prepared = xhat, None, None
+        self._xhat, self._pending, self._pushed, self._prepared = xhat, False, None, None
         return xhat.copy(), diag
+
+    def prepare(self) -> dict:
+        """Before the plant starts (k = 0): the first window solved with y_0 predicted from the prior, h(x0, u0), so
+        that update(y_0) is a sensitivity update as well, not an NLP solve in the loop's first sample."""
+        if self._xhat is not None or self._pending:
+            raise ControllerError("AdvancedStepMHE: prepare() after the first update(); call reset() first")
+        m = self.model
+        return self._solve_predicted(m.output(self.x0, self.mhe.arrival.u0)[0], None)
 
     def background(self, u: np.ndarray) -> dict:
         """The NLP of the next window with the predicted measurement, and its sensitivity (after u_k is applied)."""
         if self._xhat is None:
             raise ControllerError("AdvancedStepMHE: background() before the first update()")
-        t0 = time.perf_counter()
-        m = self.mhe.model
+        m = self.model
         u = np.asarray(u, dtype=float).reshape(m.nu)
-        y_pred = m.output(m.predict(self._xhat, u)[0], u)[0]
+        return self._solve_predicted(m.output(m.advance(self._xhat, u), u)[0], u)
+
+    def _solve_predicted(self, y_pred: np.ndarray, u: np.ndarray | None) -> dict:
+        """The window with y_pred as its newest measurement (taken under the input u, None at k = 0) solved, and
+        the sensitivity of its last node to that measurement."""
+        t0 = time.perf_counter()
         self.mhe.push(y_pred, u)
-        self._pushed = u.copy()
+        self._pending, self._pushed = True, None if u is None else u.copy()
         z_N, diag = self.mhe.solve()
         if diag["est_success"]:
-            self._prepared = Prepared(u.copy(), y_pred, z_N, self.mhe.sensitivity(), diag)
+            self._prepared = Prepared(self._pushed, y_pred, z_N, self.mhe.sensitivity(), diag)
         return {"est_bg_status": diag["est_status"], "est_bg_iterations": diag["est_iterations"],
                 "est_bg_time": time.perf_counter() - t0}
 

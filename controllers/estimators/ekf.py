@@ -5,6 +5,7 @@ Estimation, 2006, Sec. 13.2):
     x^-_k = F(x_{k-1}, u_{k-1}),   P^-_k = A P_{k-1} A' + Q
 Measurement update with C = dh/dx at x^-_k, in Joseph form (symmetric and positive semi-definite by construction):
     S = C P^- C' + R,  K = P^- C' S^-1,  x_k = x^-_k + K (y_k - h(x^-_k)),  P_k = (I - K C) P^- (I - K C)' + K R K'
+(the Joseph form evaluated as P^- - K C P^- - (K C P^-)' + K S K', the same matrix in O(nx^2 ny) instead of O(nx^3)).
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from controllers.estimators.model import Covariance, SampledModel, covariance
+from controllers.estimators.model import Covariance, OnModel, SampledModel, covariance
 from controllers.ocp import OCPProblem
 
 Q_DEFAULT = 1e-4   # [unit^2] process-noise variance of a state Q leaves out
@@ -20,7 +21,7 @@ R_DEFAULT = 1e-4   # [unit^2] measurement-noise variance of a sensor R leaves ou
 P0_DEFAULT = 1e-2  # [unit^2] initial variance of a state P0 leaves out
 
 
-class EKF:
+class EKF(OnModel):
     """Extended Kalman filter for `problem`'s model from the named `sensors` (states or extra outputs).
 
     Q: variances of the state disturbance w_k per state [state unit^2] (or a full nx x nx matrix), default
@@ -41,16 +42,6 @@ class EKF:
         self.x0 = problem.model.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(m.nx)
         self.u0 = problem.model.u0  # the input held at k = 0, when no u_prev is known
         self.reset()
-
-    @property
-    def state_names(self) -> tuple[str, ...]:
-        """The estimated states, in the model's order (the order of every estimate)."""
-        return self.model.state_names
-
-    @property
-    def sensor_names(self) -> tuple[str, ...]:
-        """The sensors, in the order `update` reads y."""
-        return self.model.sensor_names
 
     @property
     def x(self) -> np.ndarray:
@@ -83,12 +74,13 @@ class EKF:
         returns the innovation y - h(x^-)."""
         y = self.model.checked(y, "EKF")
         y_pred, C = self.model.output(self._x, self._u if u is None else u)
-        S = C @ self._P @ C.T + self.R
-        K = np.linalg.solve(S, C @ self._P).T  # S and P symmetric: K = P C' S^-1
+        G = C @ self._P                        # C P^- (ny x nx)
+        S = G @ C.T + self.R
+        K = np.linalg.solve(S, G).T            # S and P symmetric: K = P C' S^-1
         innovation = y - y_pred
         self._x = self._x + K @ innovation
-        I_KC = np.eye(self.model.nx) - K @ C
-        self._P = I_KC @ self._P @ I_KC.T + K @ self.R @ K.T
+        KG = K @ G                             # the Joseph form multiplied out in rank-ny products, O(nx^2 ny):
+        self._P = self._P - KG - KG.T + K @ S @ K.T  # (I - KC) P (I - KC)' + K R K' = P - KCP - PC'K' + K S K'
         return innovation
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:

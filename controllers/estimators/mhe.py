@@ -25,7 +25,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from controllers.estimators.ekf import EKF
-from controllers.estimators.model import Covariance
+from controllers.estimators.model import Covariance, OnModel
 from controllers.ocp import ACCEPTABLE, SUCCESS, OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
 from controllers.sensitivity import RESIDUAL_TOL
@@ -38,7 +38,7 @@ ACTIVE_TOL = 1e-6  # a bound multiplier above this counts as active in `sensitiv
 MHE_SOLVER = SolverOptions(warm_mu_init=1e-6)
 
 
-class MHE:
+class MHE(OnModel):
     """Moving-horizon estimator of `problem`'s model from `sensors`, over N_e samples (N_e >= 1).
 
     Q, R, P0, x0: as `EKF` (variances by name [unit^2], the prior mean), shared with the arrival-cost EKF.
@@ -70,16 +70,6 @@ class MHE:
         self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
         self._kkt = self._kkt_functions()
         self.reset()
-
-    @property
-    def state_names(self) -> tuple[str, ...]:
-        """The estimated states, in the model's order (the order of every estimate)."""
-        return self.model.state_names
-
-    @property
-    def sensor_names(self) -> tuple[str, ...]:
-        """The sensors, in the order `update` reads y."""
-        return self.model.sensor_names
 
     @property
     def x0(self) -> np.ndarray:

@@ -2,7 +2,10 @@
 and covariances given by variable name.
 
 The step is `controllers.radau.radau_step` with the OCP's own model, element length and parameters (the function
-`CollocationOCP` predicts with), so an estimator and the controller it feeds see one discrete model.
+`CollocationOCP` predicts with), so an estimator and the controller it feeds see one discrete model. Its Jacobian
+dF/dx comes from the implicit function theorem on the collocation equations G(Z, x) = 0 at the solved Z:
+dZ/dx = -(dG/dZ)^-1 dG/dx, by CasADi's sparse QR (the train: 13 to 20 ms, against 120 to 180 ms for CasADi's
+Jacobian through the Newton rootfinder, whose csparse LU is the slow part; the same A to 1e-14).
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from controllers.ocp import OCPProblem
-from controllers.radau import radau_step
+from controllers.radau import element_residual, radau_step, symbol_type
 from cosim.errors import ControllerError, OptionError, VariableError
 
 Covariance = Mapping[str, float] | np.ndarray  # variances by name [unit^2], or a full symmetric matrix
@@ -55,9 +58,16 @@ class SampledModel:
         self.nx, self.nu, self.ny = len(model.states), len(model.inputs), len(self.sensor_names)
         self.p = np.asarray(problem.p, dtype=float)
         self.radau = radau_step(model.ode_function(), problem.h, degree)  # the OCP's step (CollocationOCP._step)
+        residual = element_residual(model.ode_function(), problem.h, degree)
+        sym = symbol_type(residual)
+        x, Zc, u = sym.sym("x", self.nx), sym.sym("Zc", self.nx * degree), sym.sym("u", self.nu)
+        G = residual(x, Zc, u, self.p)
+        ift = ca.Function("radau_ift", [x, Zc, u], [ca.jacobian(G, Zc), ca.jacobian(G, x)])
         x, u = ca.MX.sym("x", self.nx), ca.MX.sym("u", self.nu)
-        x_next = self.radau(x, u, self.p)[0]
-        self.step = ca.Function("estimator_step", [x, u], [x_next, ca.jacobian(x_next, x)], ["x", "u"], ["x_next", "A"])
+        x_next, Zc = self.radau(x, u, self.p)
+        G_Z, G_x = ift(x, Zc, u)
+        A = -ca.solve(G_Z, G_x, "qr")[-self.nx:, :]  # sparse QR: csparse's LU (the rootfinder's) is 10x slower here
+        self.step = ca.Function("estimator_step", [x, u], [x_next, A], ["x", "u"], ["x_next", "A"])
         xs, us, ps = model.symbols()
         y = measurement(model, self.sensor_names)(xs, us, ps)
         y = ca.substitute(y, ps, ca.DM(self.p)) if self.p.size else y
@@ -72,8 +82,13 @@ class SampledModel:
                                   f"{list(self.sensor_names)}")
         return y
 
+    def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """F(x, u) alone (the Newton solve of the element, no Jacobian)."""
+        return np.asarray(self.radau(x, u, self.p)[0]).ravel()
+
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F(x, u) and its Jacobian A = dF/dx (nx x nx)."""
+        """F(x, u) and its Jacobian A = dF/dx (nx x nx): the element's Newton solve, then the implicit function
+        theorem on its collocation equations (module docstring)."""
         x_next, A = self.step(x, u)
         return np.asarray(x_next).ravel(), np.asarray(A)
 
@@ -81,6 +96,23 @@ class SampledModel:
         """h(x, u) and its Jacobian C = dh/dx (ny x nx)."""
         y, C = self.measure(x, u)
         return np.asarray(y).ravel(), np.asarray(C)
+
+
+class OnModel:
+    """What an estimator on a `SampledModel` (its attribute `model`) says of itself: the states it estimates and the
+    sensors it reads (the one home of these names for EKF, MHE and AdvancedStepMHE)."""
+
+    model: SampledModel
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """The estimated states, in the model's order (the order of every estimate)."""
+        return self.model.state_names
+
+    @property
+    def sensor_names(self) -> tuple[str, ...]:
+        """The sensors, in the order `update` reads y."""
+        return self.model.sensor_names
 
 
 def measurement(model, sensors: Sequence[str]) -> ca.Function:
