@@ -117,8 +117,10 @@ def distillation_system() -> System:
                   advanced=True)
 
 
-def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int = N_E) -> dict[str, Result]:
-    """The full-state, EKF and MHE loops of `system` on one plant and one realization."""
+def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int = N_E,
+          prediction: str = "integrator") -> dict[str, Result]:
+    """The full-state, EKF and MHE loops of `system` on one plant and one realization (`prediction`: how the
+    advanced-step controller predicts over a sample, AdvancedStepMPC's option)."""
     plant = system.make_plant()
     pb = system.problem(horizon)
     model = pb.model
@@ -137,7 +139,7 @@ def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int =
                                                             MPC(pb, system.formulation)), disturbances=w, **options)
         mhe = MHE(pb, system.sensors, n_e, **tuning)
         if system.advanced:
-            ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation))
+            ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation, prediction=prediction))
             options["timing"] = Timing("advanced-step", time_unit=60.0)  # model minutes, wall seconds
         else:
             ctrl = OutputFeedback(mhe, MPC(pb, system.formulation))
@@ -320,14 +322,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the realization (default 0)")
     parser.add_argument("--horizon", type=int, default=None, help="controller horizon N (default the paper's)")
     parser.add_argument("--estimator-horizon", type=int, default=N_E, help=f"MHE window N_e (default {N_E})")
+    parser.add_argument("--prediction", choices=("integrator", "element"), default="integrator",
+                        help="the train's advanced-step controller: its prediction over a sample (AdvancedStepMPC; "
+                             "default integrator, CVODES; element: one Radau element, the controller's own model)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON to FILE")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called", category=FutureWarning)
     system = cstr_system() if args.system == "cstr" else distillation_system()
     steps = args.steps or system.table_steps
     t0 = time.perf_counter()
-    runs = loops(system, steps, args.seed, args.horizon, args.estimator_horizon)
+    runs = loops(system, steps, args.seed, args.horizon, args.estimator_horizon, args.prediction)
     out = report(system, runs, steps, args.horizon, args.estimator_horizon)
+    out["prediction"] = args.prediction
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out, indent=2))
     if args.json:

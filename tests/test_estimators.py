@@ -337,6 +337,24 @@ def test_observability_of_the_linear_model_through_an_output():
     assert unobservable_states(linear_model(hidden), ["y13"], *origin) == ["x2"]
 
 
+def test_the_rank_test_accepts_what_the_kalman_filter_cannot_see_on_the_train():
+    """The purities and the two column holdups pass the rank test, yet the steady-state Kalman filter (Q = R = 1e-6,
+    the benchmark's) leaves the split of column 2's holdup between its drums at a std of 53 kmol (measured); the 15
+    installed sensors (SENSORS) bring every state within 1.5 times the per-sample noise std 1e-3 (measured 1.43e-3)."""
+    from controllers import distillation as D
+    from controllers.estimators.observability import kalman_std
+    from scenarios import distillation_study as S
+    pb = D.problem(N=2)
+    totals = ("xD1_A", "xD2_B", "xB2_C", "col1.holdup", "col2.holdup")
+    Q = np.eye(len(pb.x_ss)) * 1e-6
+    std = {name: kalman_std(pb, sensors, Q, np.eye(len(sensors)) * 1e-6) for name, sensors in
+           (("totals", totals), ("installed", S.SENSORS))}
+    assert unobservable_states(pb.model, totals, pb.x_ss, pb.u_ss, pb.p) == []
+    names = pb.model.state_names
+    assert std["totals"].max() > 10.0 and names[int(np.argmax(std["totals"]))] == "col2.M[1]"
+    assert 1e-3 < std["installed"].max() < 1.5e-3
+
+
 def test_observable_basis_of_a_rotated_kalman_decomposition():
     """A = T [[A11, 0], [A21, A22]] T', C = [C1, 0] T' with random blocks: the observable subspace is the span of
     T's first r columns (r = the size of A11, (A11, C1) generically observable). Over 100 random systems of 8 states

@@ -69,6 +69,7 @@ class MHE(OnModel):
         shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
         self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
         self._kkt = self._kkt_functions()
+        self._bounds_of: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
 
     @property
@@ -167,12 +168,21 @@ class MHE(OnModel):
         U = np.column_stack([np.tile(self.arrival.u0[:, None], s), *self._u])
         hold, mask_y = (np.arange(N) < s).astype(float), (np.arange(N + 1) >= s).astype(float)
         p = np.concatenate([xbar, Pinv.ravel(order="F"), hold, mask_y, Y.ravel(order="F"), U.ravel(order="F")])
+        if s not in self._bounds_of:
+            self._bounds_of[s] = self._variable_bounds(s)
+        return p, *self._bounds_of[s], U, s
+
+    def _variable_bounds(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """lbx, ubx with s held elements: the state bounds on every node, the held elements' w_i pinned to 0
+        (read-only: `_window` keeps one pair per s)."""
+        m = self.model
         lbx, ubx = np.full(self.n_w, -np.inf), np.full(self.n_w, np.inf)
         for iz in self._iz:
             lbx[iz:iz + m.nx], ubx[iz:iz + m.nx] = self.x_lb, self.x_ub
         for iw in self._iw[:s]:  # the held elements' w_i
             lbx[iw:iw + m.nx] = ubx[iw:iw + m.nx] = 0.0
-        return p, lbx, ubx, U, s
+        lbx.flags.writeable = ubx.flags.writeable = False
+        return lbx, ubx
 
     def solve(self) -> tuple[np.ndarray, dict]:
         """The NLP on the window from the shifted previous solution: (the newest state's estimate, diagnostics)."""

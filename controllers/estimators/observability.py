@@ -6,6 +6,11 @@ V <- orth[V, A' V_new] (Gram-Schmidt twice, then an SVD), stable where the power
 lose rank to round-off (numpy's matrix_rank of it miscounts on 8-state random systems); a direction counts when its
 singular value exceeds RANK_TOL times the scale of [C; A]. A state is named unobservable when a
 share of its unit vector above SHARE_TOL lies outside that subspace.
+
+The rank test says whether any information on a state reaches the sensors, not how much: on the train a chain of
+trays is observable from its ends, however weakly. `kalman_std` grades a sensor set in the states' units: the
+posterior standard deviation of each state under the steady-state Kalman filter of the sampled model, with the
+noise levels the estimators are tuned to (docs/estimation.md, Observability).
 """
 from __future__ import annotations
 
@@ -13,8 +18,11 @@ from typing import Sequence
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 
-from controllers.estimators.model import measurement
+from controllers.ocp import OCPProblem
+
+from controllers.estimators.model import SampledModel, measurement
 from cosim.errors import OptionError
 from fmus.model import ModelDefinition
 
@@ -72,3 +80,20 @@ def check_observable(model: ModelDefinition, sensors: Sequence[str], x: np.ndarr
         raise OptionError(f"--measure {','.join(sensors)}: model {model.name!r} is not observable from these sensors "
                           f"(linearization at the steady state, rank tolerance {tol:g}); cannot see "
                           f"{', '.join(hidden)}; add a sensor that depends on them")
+
+
+def kalman_std(problem: OCPProblem, sensors: Sequence[str], Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Per state [state unit]: sqrt of the diagonal of the steady-state Kalman filter's posterior covariance on the
+    sampled linearization at (problem.x_ss, problem.u_ss) (A = dF/dx of the estimators' Radau step, C = dh/dx),
+    Q [state unit^2] and R [sensor unit^2] as the EKF's; inf everywhere if the discrete Riccati equation has no
+    stabilizing solution (a mode on or outside the unit circle that the sensors do not see)."""
+    m = SampledModel(problem, sensors)
+    _, A = m.predict(problem.x_ss, problem.u_ss)
+    _, C = m.output(problem.x_ss, problem.u_ss)
+    try:
+        P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)  # the prior covariance P^- of the filter's steady state
+    except (np.linalg.LinAlgError, ValueError):
+        return np.full(m.nx, np.inf)
+    G = C @ P
+    posterior = P - G.T @ np.linalg.solve(G @ C.T + R, G)
+    return np.sqrt(np.clip(np.diag(posterior), 0.0, None))
