@@ -38,6 +38,7 @@ from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.output_feedback import OutputFeedback, check_output_feedback, output_feedback
 from controllers.radau import radau_step
 from cosim.disturbances import Realization
+from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.results import Result
 from cosim.timing import Timing
@@ -134,20 +135,31 @@ def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int =
     full_state = Realization(seed=w.seed, n_steps=w.n_steps, states=w.states, inputs=w.inputs,
                              parameters=w.parameters, additive_inputs=w.additive_inputs)
     try:
-        runs = {"full_state": run_closed_loop(plant, MPC(pb, system.formulation), disturbances=full_state, **options)}
-        runs["ekf"] = run_closed_loop(plant, OutputFeedback(EKF(pb, system.sensors, **tuning),
-                                                            MPC(pb, system.formulation)), disturbances=w, **options)
+        runs = {"full_state": completed(plant, MPC(pb, system.formulation), disturbances=full_state, **options)}
+        runs["ekf"] = completed(plant, OutputFeedback(EKF(pb, system.sensors, **tuning), MPC(pb, system.formulation)),
+                                disturbances=w, **options)
         mhe = MHE(pb, system.sensors, n_e, **tuning)
         if system.advanced:
             ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation, prediction=prediction))
             options["timing"] = Timing("advanced-step", time_unit=60.0)  # model minutes, wall seconds
         else:
             ctrl = OutputFeedback(mhe, MPC(pb, system.formulation))
-        runs["mhe"] = run_closed_loop(plant, ctrl, disturbances=w, **options)
+        runs["mhe"] = completed(plant, ctrl, disturbances=w, **options)
         runs["mhe"].manifest["tuning"] = tuning
     finally:
         plant.close()
     return runs
+
+
+def completed(plant: Any, controller: Any, **options: Any) -> Result:
+    """run_closed_loop, or where the plant fails (SimulationError) the steps it completed, the error in the
+    manifest's "failed" (the report names it): a loop that breaks the plant still shows its latencies."""
+    try:
+        return run_closed_loop(plant, controller, **options)
+    except SimulationError as e:
+        res = e.partial_result
+        res.manifest["failed"] = f"after {res.n_steps} steps: {e}"
+        return res
 
 
 def rmse(res: Result) -> dict[str, float]:
@@ -306,7 +318,8 @@ def report(system: System, runs: dict[str, Result], steps: int, horizon: int | N
         "cost": {name: float(system.cost(r)) for name, r in runs.items()},
         "rmse": {name: rmse(runs[name]) for name in ("ekf", "mhe")},
         "update_latency_s": {name: spread(runs[name].diagnostics["est_time"]) for name in ("ekf", "mhe")},
-        "online_latency_s": spread(runs["mhe"].diagnostics["online_latency"])}
+        "online_latency_s": spread(runs["mhe"].diagnostics["online_latency"]),
+        "failed": {name: r.manifest["failed"] for name, r in runs.items() if "failed" in r.manifest}}
     if system.name == "cstr":
         out["do_mpc"] = compare_do_mpc(system, runs["mhe"], horizon, n_e)
     out["steps"], out["N_e"], out["horizon"] = steps, n_e, horizon

@@ -73,7 +73,7 @@ class Sensing:
 def add_options(parser: argparse.ArgumentParser, states: tuple[str, ...], installed: tuple[str, ...] = ()) -> None:
     """The sensing options of a study's CLI; the default sensors are `states` (the full state), `--measure
     installed` the study's `installed` sensors (when it names some)."""
-    preset = f"; {INSTALLED}: the {len(installed)} installed sensors ({','.join(installed)})" if installed else ""
+    preset = f"; {INSTALLED}: the study's {len(installed)} installed sensors, docs/estimation.md" if installed else ""
     full = "" if not states else f": {','.join(states)}" if len(states) <= 4 else f": {len(states)} states"
     parser.add_argument("--measure", default=",".join(states), metavar="NAMES",
                         help=f"comma-separated plant outputs the controller reads (default the full state{full}"
