@@ -58,7 +58,9 @@ DO_MPC_NOTES = (
     "compared from k = N_e (do-mpc's own start-up repeats the first measurement, ours holds the states); do-mpc is "
     "driven through its solve() with those parameters, make_step would overwrite the arrival prior",
     "time: ours re-run offline on the loop's measurements, interleaved with do-mpc per sample (PASSES passes): the "
-    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(), and their CPU "
+    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(); ours_solve: "
+    "our update without its arrival EKF (MHE.solve, the work do-mpc's timed solve() does: its arrival prior is "
+    "computed outside it, above); and their CPU "
     "(thread) times, which a loaded machine's preemptions do not inflate; max_abs_diff "
     "over do-mpc's and the offline run's estimates against the loop's",
 )
@@ -281,12 +283,15 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
         posterior.append((ekf.x, ekf.P))
     xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in pb.model.state_names])
     diffs, ok = [], True
-    walls, cpus, solves, iterations = ({"ours": [], "theirs": []} for _ in range(4))
+    walls, cpus = ({"ours": [], "ours_solve": [], "theirs": []} for _ in range(2))
+    solves, iterations = ({"ours": [], "theirs": []} for _ in range(2))
     for _ in range(PASSES):
         ours.reset()
         for k in range(res.n_steps):
             t0, c0 = time.perf_counter(), time.thread_time()
-            x_ours, d = ours.update(y[[k]], None if k == 0 else q[[k - 1]])
+            ours.push(y[[k]], None if k == 0 else q[[k - 1]])  # update = push (the arrival EKF), then solve
+            t1, c1 = time.perf_counter(), time.thread_time()
+            x_ours, d = ours.solve()
             wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
             if k < n_e:
                 continue
@@ -294,6 +299,8 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
             x, (their_wall, their_cpu), stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
             diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
             walls["ours"].append(wall)
+            walls["ours_solve"].append(time.perf_counter() - t1)
+            cpus["ours_solve"].append(time.thread_time() - c1)
             walls["theirs"].append(their_wall)
             cpus["ours"].append(cpu)
             cpus["theirs"].append(their_cpu)
@@ -304,6 +311,7 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
             ok &= bool(stats["success"]) and d["est_success"]
     return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(walls["ours"])),
             "theirs_median_s": float(np.median(walls["theirs"])),
+            "ours_solve_median_s": float(np.median(walls["ours_solve"])),
             "cpu_median_s": {w: float(np.median(v)) for w, v in cpus.items()},
             "ipopt_wall_median_s": {w: float(np.median(v)) for w, v in solves.items()},
             "iterations_median": {w: float(np.median(v)) for w, v in iterations.items()},
