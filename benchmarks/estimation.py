@@ -293,14 +293,15 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
             t1, c1 = time.perf_counter(), time.thread_time()
             x_ours, d = ours.solve()
             wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+            solve_wall, solve_cpu = time.perf_counter() - t1, time.thread_time() - c1
             if k < n_e:
                 continue
             x_prev, P_prev = posterior[k - n_e]
             x, (their_wall, their_cpu), stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
             diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
             walls["ours"].append(wall)
-            walls["ours_solve"].append(time.perf_counter() - t1)
-            cpus["ours_solve"].append(time.thread_time() - c1)
+            walls["ours_solve"].append(solve_wall)
+            cpus["ours_solve"].append(solve_cpu)
             walls["theirs"].append(their_wall)
             cpus["ours"].append(cpu)
             cpus["theirs"].append(their_cpu)
