@@ -186,7 +186,8 @@ def case(case: str, condition: str = "nominal", seed: int | None = None, N: int 
     return {"case": case, "condition": condition, "plant_kind": plant, "timing": timing, "cost": cost,
             "stage_costs": terms, "build_time": build, **steps_record(res), "plant_bounds": plant_bounds(res),
             "prediction_error": prediction_error(res), "controller": ctrl.manifest,
-            "first_solve_continuation": start_record, **({"estimation": estimation(res)} if sensing and sensing["estimator"] else {})}
+            "first_solve_continuation": start_record,
+            **({"estimation": estimation(res)} if sensing and sensing["estimator"] else {})}
 
 
 def estimation(res: Result) -> dict[str, Any]:
@@ -196,7 +197,8 @@ def estimation(res: Result) -> dict[str, Any]:
     err = {n: float(np.sqrt(np.mean((res.diagnostics[f"xhat:{n}"] - res.output(n)[:res.n_steps]) ** 2)))
            for n in names}
     out: dict[str, Any] = {}
-    for kind, members in (("composition", [n for n in names if ".x" in n]), ("holdup", [n for n in names if ".M" in n])):
+    for kind, members in (("composition", [n for n in names if ".x" in n]),
+                          ("holdup", [n for n in names if ".M" in n])):
         worst = max(members, key=err.get)
         out[f"rmse_max_{kind}"], out[f"rmse_max_{kind}_state"] = err[worst], worst
     t = res.diagnostics["est_time"]
@@ -260,8 +262,9 @@ def table4(names: Sequence[str] | None, out: str | Path, *, seed: int = 7, N: in
     First the rows that need no economic start and the first solve (if a chosen row needs it), then, once it is
     stored, Economic and eMPC-sc; finished cases are read back, not rerun (cosim.sweep). `report_only` runs
     nothing. `sensing` (Sensing.config) closes every row from those sensors (a case of its own; the full-state
-    rows' identities stay as they were). Returns {"cases": {condition: {row: result}}, "failed": {condition: {row: why}}, "wall_time":
-    {condition: {row: s}}, "first_solve": its record or None}; rows neither finished nor failed are missing.
+    rows' identities stay as they were). Returns {"cases": {condition: {row: result}}, "failed": {condition:
+    {row: why}}, "wall_time": {condition: {row: s}}, "first_solve": its record or None}; rows neither finished nor
+    failed are missing.
     """
     names = list(names or study.DISTILLATION_TABLE4)
     check_options(names, conditions, plant, ltr, timing)

@@ -113,10 +113,10 @@ def _states_for(model: ModelDefinition) -> tuple[str, str]:
 
 
 def run(fmu: Path, model_kind: str = "fmu", steps: int = 40, out_dir: Path | None = None,
-        sensors: argparse.Namespace | None = None, seed: int = 0) -> tuple[Result, str]:
+        sensing_args: argparse.Namespace | None = None, seed: int = 0) -> tuple[Result, str]:
     """Close the loop; returns the result and the model check's summary (empty for the user's model).
 
-    sensors: the sensing options (scenarios.sensing.add_options) when the loop runs from the FMU's outputs through
+    sensing_args: the sensing options (scenarios.sensing.add_options) when the loop runs from the FMU's outputs through
     an estimator on the controller's model (prior: the model's start values), v_k drawn with `seed`."""
     plant = FMUPlant(fmu, rtol=1e-8, atol=1e-10)
     try:
@@ -132,8 +132,8 @@ def run(fmu: Path, model_kind: str = "fmu", steps: int = 40, out_dir: Path | Non
             raise OptionError(f"--model must be 'fmu' or 'user', got {model_kind!r}")
         problem = tracking_problem(model)
         controller, w, fed = MPC(problem, formulations.tracking(), measurements=measurements), None, {}
-        if sensors is not None and requested(sensors, ()):
-            sensed = sensing(sensors, problem, plant.output_names, steps)  # refuses bad input before any solve
+        if sensing_args is not None and requested(sensing_args, ()):
+            sensed = sensing(sensing_args, problem, plant.output_names, steps)  # refuses bad input before any solve
             controller = sensed.controller(problem, controller, q=ESTIMATOR_Q, x0=model.x0)
             w = DisturbanceModel(measurements=sensed.noise).realize(steps, H, seed) if sensed.noise else None
             fed = {"sensors": list(sensed.sensors), "estimator": sensed.estimator}

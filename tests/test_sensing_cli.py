@@ -147,7 +147,7 @@ def test_the_third_party_fmu_runs_from_one_output_through_its_imported_model(gem
     parser = __import__("argparse").ArgumentParser()
     scenario.add_options(parser, ())
     args = parser.parse_args(["--measure", "x1", "--measurement-noise", "0.001", "--estimator", "ekf"])
-    result, _ = scenario.run(fmu, "fmu", steps=30, out_dir=tmp_path, sensors=args)
+    result, _ = scenario.run(fmu, "fmu", steps=30, out_dir=tmp_path, sensing_args=args)
     assert result.manifest["sensors"] == ["x1"] and "v:x1" in result.disturbance_names
     v1 = result.output("v1")
     xhat_v1 = next(v for k, v in result.diagnostics.items() if k.startswith("xhat:") and k.endswith("v1"))
