@@ -147,7 +147,8 @@ def _run_table4(args: argparse.Namespace) -> int:
             "wall_time": out["wall_time"], "failed": out["failed"],
             "missing": {c: [n for n in names if n not in costs[c] and n not in out["failed"][c]] for c in conditions},
             "settings": {**{k: getattr(args, k) for k in ("seed", "N", "mapping", "max_cpu_time", "plant", "ltr",
-                                                          "timing", "lookahead")}, "sensing": sensed},
+                                                          "timing", "lookahead")},
+                         **({"sensing": sensed} if sensed is not None else {})},
             "first_solve": first_solve_summary(out["first_solve"])})
         print(f"wrote {args.json}")
     return 1 if any(out["failed"].values()) else 0
