@@ -339,7 +339,7 @@ def test_observability_of_the_linear_model_through_an_output():
 
 def test_the_rank_test_accepts_what_the_kalman_filter_cannot_see_on_the_train():
     """The purities and the two column holdups pass the rank test, yet the steady-state Kalman filter (Q = R = 1e-6,
-    the benchmark's) leaves the split of column 2's holdup between its drums at a std of 53 kmol (measured); the 15
+    the benchmark's) leaves the split of column 2's holdup between its drums at a std of 36 kmol (measured); the 15
     installed sensors (SENSORS) bring every state within 1.5 times the per-sample noise std 1e-3 (measured 1.43e-3)."""
     from controllers import distillation as D
     from controllers.estimators.observability import kalman_std
