@@ -93,6 +93,9 @@ def test_the_mhe_window_defaults_to_the_run_when_it_is_shorter(tmp_path, estimat
                           "--estimator", estimator)
     manifest = json.loads((tmp_path / estimator / "manifest.json").read_text())
     assert manifest["controller_settings"]["estimator"]["N_e"] == 3
+    # the advanced-step MHE's first window is prepared before the plant starts: no NLP solve online, even at k = 0
+    expected = "sensitivity update" if estimator == "as-mhe" else "Solve_Succeeded"
+    assert set(result.diagnostics["est_status"]) == {expected}
     ekf, _ = run(tmp_path, "ekf", "--measure", "cB", "--measurement-noise", "0.005", "--estimator", "ekf")
     # the CSTR is linear in x for a given q, its bounds inactive: the MHE is the EKF (docs/estimation.md)
     assert summary["accumulated"] == pytest.approx(ekf["accumulated"], abs=1e-6)
