@@ -20,20 +20,20 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
 from fmpy import read_model_description
-from fmpy.model_description import BaseUnit
+from fmpy.model_description import BaseUnit, ModelDescription
 from fmpy.ssp.ssd import Component, ParameterSet, System as SSDSystem, ns, read_ssd
 from lxml import etree
 
 from cosim.errors import SSPFileError, VariableError
 from cosim.paths import check_output_file
 from cosim.plants.archive import ArchiveLimits, check_archive, check_zip, extract_entries
-from cosim.plants.system import Connection, System, TYPE_GROUPS
-from cosim.tempdirs import WorkDir
+from cosim.plants.connections import EXPONENTS, TYPE_GROUPS, Connection, Interface
+from cosim.plants.system import System
+from cosim.tempdirs import WorkDir, one_orphan_scan
 from cosim.variables import suggest
 
 SSD_ENTRY = "SystemStructure.ssd"
 FMU_TYPE = "application/x-fmu-sharedlibrary"
-_EXPONENTS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
 _CONNECTOR_TYPES = ("Real", "Integer", "Boolean", "String", "Enumeration", "Binary")
 
 
@@ -84,7 +84,7 @@ def read_structure(path: str | os.PathLike, archive_limits: ArchiveLimits | None
     components = [e for e in system.elements if isinstance(e, Component)]
     xml_system = root.find("ssd:System", ns)
     structure = SystemStructure(name=system.name or path.stem, sources={},
-                                units={u.name: BaseUnit(**{e: getattr(u, e) for e in (*_EXPONENTS, "factor",
+                                units={u.name: BaseUnit(**{e: getattr(u, e) for e in (*EXPONENTS, "factor",
                                                                                        "offset")})
                                        for u in ssd.units})
     for component, xml in zip(components, xml_system.findall("ssd:Elements/ssd:Component", ns)):
@@ -110,6 +110,14 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
     declared; `system_options` go to System.from_fmus (isolated, algorithm, step_size, algebraic_loops, ...)."""
     path = Path(path)
     structure = read_structure(path, archive_limits)
+    with one_orphan_scan():  # the archive's folder and each component's: one scan of the temp root
+        return _load(path, structure, archive_limits, plant_options, system_options)
+
+
+def _load(path: Path, structure: SystemStructure, archive_limits: ArchiveLimits | None,
+          plant_options: Mapping[str, Any] | None, system_options: Mapping[str, Any]) -> System:
+    """load_ssp's System from the read `structure`: the component FMUs extracted from the archive (or next to a
+    bare .ssd), their connectors checked, their FMUPlants opened."""
     work = WorkDir(prefix=f"ssp-{path.stem}-")
     try:
         if zipfile.is_zipfile(path):
@@ -123,10 +131,10 @@ def load_ssp(path: str | os.PathLike, *, archive_limits: ArchiveLimits | None = 
             if not fmu.is_file():
                 raise SSPFileError(f"{path}: component {name!r} source {structure.sources[name]!r} is missing"
                                    f"{' from the archive' if folder is work.path else f' (no file {fmu})'}")
-        _check_connectors(path, structure, fmus, archive_limits)
+        interfaces = _check_connectors(path, structure, fmus, archive_limits)
         system = System.from_fmus(fmus, structure.connections, start_values=structure.parameters,
                                   plant_options={"archive_limits": archive_limits, **(plant_options or {})},
-                                  **system_options)
+                                  interfaces=interfaces, **system_options)
         try:
             system.sha256  # each component digests its file now (and keeps it), before the file goes with `work`
         except BaseException:
@@ -213,8 +221,8 @@ def ssd_xml(structure: SystemStructure) -> bytes:
         connectors = etree.SubElement(component, E["ssd"] + "Connectors")
         for cname, c in structure.connectors.get(name, {}).items():
             xml = etree.SubElement(connectors, E["ssd"] + "Connector", name=cname, kind=c.kind)
-            etree.SubElement(xml, E["ssc"] + TYPE_GROUPS.get(c.type, c.type), **({"unit": c.unit} if c.unit and
-                                                                                 c.type == "Real" else {}))
+            group = TYPE_GROUPS.get(c.type, c.type)  # FMI 3 Float64/Float32 are SSP's Real, units and all
+            etree.SubElement(xml, E["ssc"] + group, **({"unit": c.unit} if c.unit and group == "Real" else {}))
         own = {k.split(".", 1)[1]: v for k, v in structure.parameters.items() if k.split(".", 1)[0] == name}
         if own:
             bindings = etree.SubElement(component, E["ssd"] + "ParameterBindings")
@@ -238,7 +246,7 @@ def ssd_xml(structure: SystemStructure) -> bytes:
     if structure.units:
         units = etree.SubElement(root, E["ssd"] + "Units")
         for uname, d in structure.units.items():
-            base = {e: str(getattr(d, e)) for e in _EXPONENTS if getattr(d, e)}
+            base = {e: str(getattr(d, e)) for e in EXPONENTS if getattr(d, e)}
             base.update({k: repr(getattr(d, k)) for k, default in (("factor", 1.0), ("offset", 0.0))
                          if getattr(d, k) != default})
             etree.SubElement(etree.SubElement(units, E["ssc"] + "Unit", name=uname), E["ssc"] + "BaseUnit", **base)
@@ -358,10 +366,15 @@ def _connection(path: Path, structure: SystemStructure, c: Any, xml: etree._Elem
 
 
 def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str, Path],
-                      limits: ArchiveLimits | None) -> None:
-    """Every declared connector is a variable of its FMU, of the same kind and type group."""
-    for name, connectors in structure.connectors.items():
-        variables = {v.name: v for v in _component_description(path, structure, name, fmus[name], limits)}
+                      limits: ArchiveLimits | None) -> dict[str, Interface]:
+    """Every declared connector is a variable of its FMU, of the same kind and type group; the interface of
+    each component FMU so read."""
+    interfaces = {}
+    for name in structure.sources:
+        md = _component_description(path, structure, name, fmus[name], limits)
+        interfaces[name] = Interface.of_description(md)
+        variables = {v.name: v for v in md.modelVariables}
+        connectors = structure.connectors.get(name, {})
         for cname, c in connectors.items():
             v = variables.get(cname)
             if v is None:
@@ -373,16 +386,17 @@ def _check_connectors(path: Path, structure: SystemStructure, fmus: Mapping[str,
             if TYPE_GROUPS.get(v.type, v.type) != TYPE_GROUPS.get(c.type, c.type):
                 raise VariableError(f"{path}: component {name!r} connector {cname!r} is declared {c.type} but the "
                                     f"FMU's variable is {v.type}")
+    return interfaces
 
 
 def _component_description(path: Path, structure: SystemStructure, name: str, fmu: Path,
-                           limits: ArchiveLimits | None) -> list[Any]:
-    """The model variables of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError names
-    the SSP, the component and its source (not the extraction folder)."""
+                           limits: ArchiveLimits | None) -> ModelDescription:
+    """The model description of component `name`'s FMU after the archive checks of an .fmu; an SSPFileError
+    names the SSP, the component and its source (not the extraction folder)."""
     source = structure.sources[name]
     try:
         check_archive(fmu, limits)
-        return read_model_description(fmu, validate=False).modelVariables
+        return read_model_description(fmu, validate=False)
     except Exception as e:  # our FMUFileError, or lxml's and fmpy's errors on a damaged model description
         detail = " ".join(str(e).replace(str(fmu), source).split()) or type(e).__name__
         raise SSPFileError(f"{path}: component {name!r} source {source!r} is not a usable FMU: {detail}") from e
