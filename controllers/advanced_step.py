@@ -239,7 +239,8 @@ class AdvancedStepMPC:
 
     def _safeguarded(self, x: np.ndarray, u_ref: np.ndarray, du: np.ndarray) -> tuple[float, np.ndarray]:
         """(tau, clip(u_ref + tau du)) of the class docstring's safeguard: the largest tau of STEP_FRACTIONS whose
-        predicted sample breaks the soft bounds by at most `safeguard` more than tau = 0's, else (0, u_ref) clipped."""
+        predicted sample breaks the soft bounds by at most `safeguard` more than tau = 0's, else (0, u_ref) clipped;
+        a fraction whose prediction fails is refused, also when tau = 0's fails too."""
         pb = self.ocp.problem
 
         def tried(tau: float) -> tuple[np.ndarray, float]:
@@ -257,7 +258,7 @@ class AdvancedStepMPC:
         u0, v0 = tried(0.0)
         for tau in STEP_FRACTIONS:
             u, v = (u_full, v_full) if tau == STEP_FRACTIONS[0] else tried(tau)
-            if v <= v0 + self.safeguard:
+            if math.isfinite(v) and v <= v0 + self.safeguard:  # a failed prediction never passes (inf <= inf)
                 return tau, u
         return 0.0, u0
 

@@ -124,6 +124,23 @@ def test_the_safeguard_cuts_a_correction_that_would_break_the_soft_bounds(safegu
     assert all(violation(u0 + f * (20.0 - u0)) > violation(u0) + 1e-6 for f in larger)
 
 
+def test_when_every_prediction_fails_the_safeguard_applies_no_correction(monkeypatch):
+    """The model cannot be integrated from the measured state under any fraction, the uncorrected input
+    included: the safeguard cannot judge a correction, so it applies none (a failed prediction is never within
+    the tolerance of another failed one)."""
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    u0 = ctrl.prepared.plan.u[0]
+
+    def fails(x, u, method="element"):
+        raise RuntimeError("CVODES: the integration failed")
+
+    monkeypatch.setattr(ctrl.ocp, "trajectory", fails)
+    u, diag = ctrl.control(0, 0.0, C.X0 + np.array([0.05, -0.02]))
+    assert diag["step_fraction"] == 0.0
+    np.testing.assert_allclose(u, np.clip(u0, 10.0, 20.0), atol=0)
+
+
 @pytest.fixture(scope="module")
 def cstr_loops(cstr_fmu_file):
     """The CSTR eMPC-sc 0.99 loop with the Table 2 noise (seed 0) as ideal MPC and as advanced-step, 1 s ticks."""
