@@ -336,7 +336,7 @@ def _check_options(workers: Any, dask: Any, dask_timeout: Any, case_timeout: Any
                           f"number of seconds, or None")
     if dask is not None or workers == 0:
         where = "on Dask" if dask is not None else "serially in this process (workers=0)"
-        raise OptionError(f"case_timeout cannot end a case run {where}; use local workers (workers >= 1)")
+        raise OptionError(f"case_timeout cannot end a case run {where}; use local workers (workers >= 1; cosim sweep --workers N)")
 
 
 def _keep(record: dict[str, Any] | None, retry_failed: bool, records: dict[str, dict[str, Any]]) -> bool:

@@ -19,26 +19,8 @@ import pytest
 import cosim.pool as pool
 from cosim.errors import OptionError
 from cosim.sweep import Case, grid, parse_grid, run_sweep
+from tests.children import cosim, one_line, start, strict_json
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def env(tmp: Path) -> dict[str, str]:
-    """The environment of a user's `cosim` with its temporary folders under `tmp` (to see what is left)."""
-    tmp.mkdir(exist_ok=True)
-    return {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
-
-
-def cosim(*args: str | Path, tmp: Path, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    cwd.mkdir(exist_ok=True)
-    return subprocess.run([sys.executable, "-m", "cosim", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd, env=env(tmp))
-
-
-def one_line(stderr: str, *needles: str) -> None:
-    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
-    for needle in needles:
-        assert needle in stderr, stderr
 
 
 def gone(pid: int) -> bool:
@@ -83,11 +65,8 @@ def test_a_stopped_sweep_ends_its_workers_and_keeps_finished_cases(tmp_path: Pat
     what its case started, within the grace; more presses meanwhile change nothing; the finished case stays
     stored; exit 1, one line naming the signal."""
     out, tmp, cwd = tmp_path / "out", tmp_path / "tmp", tmp_path / "cwd"
-    cwd.mkdir()
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.hostile_cases:lingering",
-                             "--grid", "seconds=0,300,301", "--grid", f"marks={marks}", "--workers", "3",
-                             "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=cwd, env=env(tmp),
-                            start_new_session=True)
+    proc = start("--quiet", "sweep", "tests.hostile_cases:lingering", "--grid", "seconds=0,300,301", "--grid",
+                 f"marks={marks}", "--workers", "3", "--out", out, tmp=tmp, cwd=cwd, start_new_session=True)
     wait_for(lambda: len(marked_pids(marks)) == 3 and len(list((out / "cases").glob("*.json"))) == 1)
     pids = marked_pids(marks)
     t0 = time.monotonic()
@@ -113,10 +92,8 @@ def test_workers_of_a_killed_sweep_end_with_it(tmp_path: Path, marks: Path) -> N
     if not sys.platform.startswith("linux"):
         pytest.skip("the parent-death signal is Linux's (prctl); elsewhere workers end at their next read")
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.hostile_cases:lingering",
-                             "--grid", "seconds=0,300", "--grid", f"marks={marks}", "--workers", "2",
-                             "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                            env=env(tmp_path / "tmp"))
+    proc = start("--quiet", "sweep", "tests.hostile_cases:lingering", "--grid", "seconds=0,300", "--grid",
+                 f"marks={marks}", "--workers", "2", "--out", out, tmp=tmp_path / "tmp", cwd=tmp_path)
     wait_for(lambda: len(marked_pids(marks)) == 2 and len(list((out / "cases").glob("*.json"))) == 1)
     proc.kill()
     _, stderr = proc.communicate(timeout=60)
@@ -130,10 +107,8 @@ def test_workers_of_a_killed_sweep_end_with_it(tmp_path: Path, marks: Path) -> N
 def test_a_serial_sweep_stopped_by_sigterm_keeps_its_finished_cases(tmp_path: Path) -> None:
     """--workers 0: the signal stops the case running in the sweep's own process (its finally clauses run)."""
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "--quiet", "sweep", "tests.sweep_cases:slow_sum",
-                             "--grid", "n=2", "--grid", "seed=0,1", "--grid", "seconds=0,300", "--workers", "0",
-                             "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                            env=env(tmp_path / "tmp"))
+    proc = start("--quiet", "sweep", "tests.sweep_cases:slow_sum", "--grid", "n=2", "--grid", "seed=0,1", "--grid",
+                 "seconds=0,300", "--workers", "0", "--out", out, tmp=tmp_path / "tmp", cwd=tmp_path)
     wait_for(lambda: len(list((out / "cases").glob("*.json"))) == 1)
     time.sleep(0.5)  # into the sleep of the second case
     proc.send_signal(signal.SIGTERM)
@@ -187,20 +162,48 @@ def test_case_timeout_refused_where_it_cannot_work(tmp_path: Path, timeout, work
 # -- 2. malformed grids and case results; 3. NaN in records and summary.json ----------------------------------
 
 @pytest.mark.parametrize("grid_args, needle", [
-    (["--grid", "n", "--grid", "seed=0"], "--grid: expected NAME=V1,V2,..., got 'n'"),
-    (["--grid", "n=", "--grid", "seed=0"], "--grid: expected NAME=V1,V2,..., got 'n='"),
-    (["--grid", "n=1", "--grid", "n=2", "--grid", "seed=0"], "--grid axis n given more than once"),
+    (["--grid", "n", "--grid", "seed=0"], "--grid 'n': expected NAME=V1,V2,..."),
+    (["--grid", "n=", "--grid", "seed=0"], "--grid 'n=': value 1 of 'n' is empty"),
+    (["--grid", "n=1,,2", "--grid", "seed=0"], "--grid 'n=1,,2': value 2 of 'n' is empty"),
+    (["--grid", "n=1", "--grid", "n=2", "--grid", "seed=0"], "--grid 'n=2': axis 'n' given twice"),
+    (["--grid", "max_cases=3", "--grid", "seed=0"], "--grid 'max_cases=3': max_cases is the name of an option"),
     (["--grid", "n=1,1", "--grid", "seed=0"], "grid axis 'n' has the value 1 more than once"),
     (["--grid", "a b=1"], "grid axis 'a b' is not a valid parameter name"),
     (["--grid", "nn=1", "--grid", "seed=0"], "grid axis 'nn' is not a parameter of tests.sweep_cases:noisy_sum"),
     (["--grid", "n=1"], "tests.sweep_cases:noisy_sum needs seed (no default); give a grid axis for each"),
+    (["--grid", "n=1", "--grid", "seed=0", "--case-timeout", "0"], "--case-timeout: must be > 0, got 0"),
+    (["--grid", "n=1", "--grid", "seed=0", "--case-timeout", "5", "--workers", "0"],
+     "case_timeout cannot end a case run serially in this process (workers=0)"),
 ])
 def test_malformed_grid_is_one_line_before_any_case(tmp_path: Path, grid_args: list[str], needle: str) -> None:
+    """A grid or a case timeout that cannot be run: exit 2, one line naming the option text and the key, before
+    any case is stored."""
     out = cosim("sweep", "tests.sweep_cases:noisy_sum", *grid_args, "--out", tmp_path / "out", tmp=tmp_path / "tmp",
                 cwd=tmp_path / "cwd")
     assert out.returncode == 2, out.stderr
     one_line(out.stderr, needle)
+    assert out.stdout == ""
     assert not (tmp_path / "out" / "cases").exists() or not list((tmp_path / "out" / "cases").iterdir())
+    assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_case_timeout_from_the_command_line(tmp_path: Path, marks: Path) -> None:
+    """`cosim sweep --case-timeout 2`: the case over it is ended and recorded as failed (its line on stderr), the
+    other case completes, exit 1; stdout holds only the closing summary; nothing of the cases is left running."""
+    out = cosim("sweep", "tests.hostile_cases:lingering", "--grid", "seconds=0.1,300", "--grid", f"marks={marks}",
+                "--workers", "2", "--case-timeout", "2", "--out", tmp_path / "out", tmp=tmp_path / "tmp",
+                cwd=tmp_path / "cwd", timeout=120)
+    assert out.returncode == 1, out.stderr
+    one_line(out.stderr, "case marks=", " failed: timed out after 2 s")
+    assert out.stdout == f"1/2 cases completed; records in {tmp_path / 'out'}/cases, summary in " \
+                         f"{tmp_path / 'out' / 'summary.json'}\n"
+    stored = {r["config"]["seconds"]: r for r in map(strict_json, (p.read_text() for p in
+                                                                   (tmp_path / "out" / "cases").glob("*.json")))}
+    assert (stored[0.1]["status"], stored[0.1]["result"]) == ("completed", {"slept": 0.1})
+    assert (stored[300]["status"], stored[300]["error"]) == ("failed", "timed out after 2 s")
+    assert 2 <= stored[300]["wall_time"] < 2 + pool.END_GRACE + 30
+    for worker, child, folder in marked_pids(marks):
+        assert gone(worker) and gone(child) and not folder.exists(), (worker, child, folder)
     assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
 
 
@@ -236,23 +239,13 @@ def test_a_case_returning_what_it_must_not_fails_naming_the_key(tmp_path: Path, 
     out = cosim("sweep", "tests.hostile_cases:returns", "--grid", f"kind={kind}", "--workers", "1",
                 "--out", tmp_path / "out", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
     assert out.returncode == 1, out.stderr
-    # the CLI reports a failed case with its progress bar's write (stdout today), the summary after it
-    said = (out.stderr + out.stdout).splitlines()
-    assert [line for line in said if line.startswith("case ")] == [line for line in said if needle in line]
-    one_line(said[0] + "\n", f"case kind={kind}-", " failed: ", needle)
-    assert "Traceback" not in out.stdout + out.stderr
+    one_line(out.stderr, f"case kind={kind}-", " failed: ", needle)  # on stderr, as the progress is
+    assert out.stdout.startswith("0/1 cases completed; ") and out.stdout.count("\n") == 1, out.stdout
     record, = [json.loads(p.read_text()) for p in (tmp_path / "out" / "cases").glob("*.json")]
     assert record["status"] == "failed" and needle in record["error"] and "traceback" not in record
     assert list((tmp_path / "cwd").iterdir()) == [] and list((tmp_path / "tmp").iterdir()) == []
     if kind == "nested":
         assert "at key 'stats.steps[2]'" in record["error"]
-
-
-def strict_json(text: str) -> object:
-    """json.loads that refuses NaN and infinities (which Python's json accepts and writes by default)."""
-    def refuse(name: str) -> None:
-        raise ValueError(f"{name} is not JSON")
-    return json.loads(text, parse_constant=refuse)
 
 
 def test_nonfinite_results_are_null_in_strict_json_and_said_so(tmp_path: Path) -> None:

@@ -7,12 +7,10 @@ written outside --out, no process or temporary folder left behind, every finishe
 from __future__ import annotations
 
 import csv
-import json
 import os
 import signal
 import stat
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,35 +19,10 @@ import numpy as np
 import pytest
 
 from cosim.results import Result, json_text, write_json_atomic
+from tests.children import cosim, one_line, start, strict_json
 
-ROOT = Path(__file__).resolve().parents[1]
 STEP = ["--stop-time", "3", "--step", "1"]
 CSTR_ROWS = 4  # t = 0, 1, 2, 3
-
-
-def env(tmp: Path) -> dict[str, str]:
-    """A user's environment, the temporary folders under `tmp` (to see what is left)."""
-    tmp.mkdir(exist_ok=True)
-    return {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
-
-
-def cosim(*args: str | Path, tmp: Path, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    cwd.mkdir(exist_ok=True)
-    return subprocess.run([sys.executable, "-m", "cosim", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd, env=env(tmp))
-
-
-def one_line(stderr: str, *needles: str) -> None:
-    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
-    for needle in needles:
-        assert needle in stderr, stderr
-
-
-def strict_json(text: str) -> object:
-    """json.loads refusing NaN and infinities (which Python's json reads and writes by default)."""
-    def refuse(name: str) -> None:
-        raise ValueError(f"{name} is not JSON")
-    return json.loads(text, parse_constant=refuse)
 
 
 def rows(path: Path) -> list[list[str]]:
@@ -145,9 +118,7 @@ def test_out_folder_through_a_link_keeps_the_link(tmp_path: Path) -> None:
 def _interrupt(args: list[str | Path], tmp: Path, cwd: Path, ready, presses: int = 1) -> tuple[int, str, float]:
     """Start `cosim ARGS`, wait for `ready()`, press Ctrl-C `presses` times (SIGINT to the process group, as a
     terminal sends it); (exit code, stderr, seconds from the first press to the exit)."""
-    cwd.mkdir(exist_ok=True)
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", *map(str, args)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd, env=env(tmp), start_new_session=True)
+    proc = start(*args, tmp=tmp, cwd=cwd, stdout=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 180
         while not ready():

@@ -6,9 +6,8 @@ what was given and what would be valid (argparse prints it as the one-line usage
 from __future__ import annotations
 
 import argparse
-import json
 import math
-from typing import Any, Callable
+from typing import Callable
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -76,16 +75,3 @@ def fmu_limit(text: str) -> tuple[str, str]:
         raise argparse.ArgumentTypeError(f"{name.strip()} must be a positive finite number, got {value!r}")
     return LIMIT_ENV[name.strip()], value.strip()
 
-
-def grid_axis(text: str) -> tuple[str, list[Any]]:
-    """Parse NAME=V1,V2,... (values as JSON where possible: numbers, true/false, null; else strings)."""
-    name, sep, values = text.partition("=")
-    if not sep or not name or not values:
-        raise argparse.ArgumentTypeError(f"expected NAME=V1,V2,..., got {text!r}")
-
-    def parse(v: str) -> Any:
-        try:
-            return json.loads(v)
-        except ValueError:
-            return v
-    return name.strip(), [parse(v.strip()) for v in values.split(",")]

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from cosim.cli.options import EXIT_FAILED, EXIT_OK, count, grid_axis, positive
-from cosim.errors import OptionError
+from cosim.cli.options import EXIT_FAILED, EXIT_OK, count, positive
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,8 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "grid axis) over the cartesian product of the --grid axes. Each case is "
                                    "stored in OUT/cases as it finishes; a rerun skips finished cases.")
     p.add_argument("function", help="case function, e.g. scenarios.cstr_sweep:case")
-    p.add_argument("--grid", type=grid_axis, action="append", default=[], metavar="NAME=V1,V2",
-                   help="one axis of the grid (repeatable)")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
+                   help="one axis of the grid (repeatable; values as JSON where they parse: numbers, true/false, "
+                        "null; else strings)")
     p.add_argument("--out", type=Path, required=True, help="sweep folder (created)")
     p.add_argument("--workers", type=count(0), default=None, help="local worker processes, >= 1 (0: serially "
                                                                   "in this process; default: one per core)")
@@ -27,6 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help=f"how long to wait for the Dask scheduler to answer (default {DASK_TIMEOUT:g})")
     p.add_argument("--max-cases", type=count(1), default=MAX_CASES,
                    help=f"refuse grids of more cases than this (default {MAX_CASES})")
+    p.add_argument("--case-timeout", type=positive, default=None, metavar="SECONDS",
+                   help="end a case that runs longer than this and record it as failed ('timed out after S s'), "
+                        "the sweep going on (local workers only; default: no limit)")
     p.add_argument("--retry-failed", action="store_true", help="rerun cases stored as failed (crashed cases, "
                                                                "whose worker died, are always rerun)")
     p.set_defaults(func=run)
@@ -36,24 +40,22 @@ def run(args: argparse.Namespace) -> int:
     """Run the grid of cases of a case function locally (worker processes) or on Dask; skip finished ones."""
     from cosim.paths import check_output_dir
     from cosim.progress import progress_bar
-    from cosim.sweep import grid, resolve, run_sweep, write_summary
+    from cosim.sweep import grid, parse_grid, resolve, run_sweep, write_summary
     check_output_dir(args.out)  # fail before importing or starting anything
+    axes = parse_grid(args.grid)
     resolve(args.function)
-    axes = dict(args.grid)
-    if len(axes) != len(args.grid):
-        twice = sorted({n for n, _ in args.grid if [m for m, _ in args.grid].count(n) > 1})
-        raise OptionError(f"--grid axis {', '.join(twice)} given more than once; give each axis once as NAME=V1,V2")
     cases = grid(args.function, max_cases=args.max_cases, **axes)
     bar = progress_bar(len(cases), "cases", args.quiet)
 
     def progress(done: int, total: int, record: dict) -> None:
         bar.update(1)
         if record["status"] != "completed":
-            bar.write(f"case {record['case_id']} {record['status']}: {record.get('error', '')}")
+            bar.write(f"case {record['case_id']} {record['status']}: {record.get('error', '')}", file=sys.stderr)
 
     bar.update(0)
     records = run_sweep(cases, args.out, workers=args.workers, dask=args.dask, retry_failed=args.retry_failed,
-                        progress=progress, max_cases=args.max_cases, dask_timeout=args.dask_timeout)
+                        progress=progress, max_cases=args.max_cases, dask_timeout=args.dask_timeout,
+                        case_timeout=args.case_timeout)
     bar.close()
     summary = write_summary(args.out, records)
     bad = [r for r in records.values() if r["status"] != "completed"]
