@@ -20,8 +20,10 @@ from cosim.variables import suggest
 
 
 def read_input_file(path: str | Path, input_names: Sequence[str], output_names: Sequence[str] = (),
-                    constants: Mapping[str, float] | None = None) -> InputSequence:
-    """The inputs of the CSV file `path` as an InputSequence, with `constants` (name -> value) added to every row.
+                    constants: Mapping[str, float] | None = None,
+                    defaults: Mapping[str, float] | None = None) -> InputSequence:
+    """The inputs of the CSV file `path` as an InputSequence, with `constants` (name -> value) added to every row
+    and `defaults` (e.g. declared start values) for the inputs neither the file nor `constants` sets.
 
     Rows must be in increasing time and the first must set every input column; a bad file raises OptionError
     naming the file, the line and what is valid.
@@ -47,6 +49,8 @@ def read_input_file(path: str | Path, input_names: Sequence[str], output_names: 
         elif h not in output_names:
             raise OptionError(f"{where} line 1: {h!r} is not an input of the FMU{suggest(name, input_names)}; "
                               f"inputs: {', '.join(input_names) or 'none'}")
+    in_file = {name for _, name in columns}
+    constants = {**{n: v for n, v in (defaults or {}).items() if n not in in_file}, **constants}
     table: list[tuple[float, dict[str, float]]] = []
     previous = -math.inf
     for number, row in enumerate(lines[1:], start=2):

@@ -21,7 +21,7 @@ import fmpy
 import pytest
 
 __all__ = ["c_fmus", "c3_fmus", "crash_fmu", "cstr_fmu_file", "gemseo_fmus", "tank_fmu", "c_fmu", "c3_fmu",
-           "crash_cs_fmu", "rezip", "in_fresh_process", "C_MODELS", "C3_MODELS", "COUPLED_MODELS",
+           "crash_cs_fmu", "edited", "faults_fmu", "rezip", "in_fresh_process", "C_MODELS", "C3_MODELS", "COUPLED_MODELS",
            "coupled_me_fmu"]
 
 SOURCES = Path(__file__).parent / "fmu_sources"
@@ -319,6 +319,26 @@ def crash_fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The FMI 2.0 CS FMU whose doStep segfaults from t >= crash_time (5 unless set) and asks to terminate from
     t >= stop_time (never unless set), compiled once."""
     return crash_cs_fmu(tmp_path_factory.mktemp("crash"))
+
+
+@pytest.fixture(scope="session")
+def faults_fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The FMI 2.0 CS FMU with the faults of real FMUs (y = 1 / (t - pole), a faulty or failing fmi2Reset, an exact
+    fixed-step check: fmu_sources), compiled once."""
+    return crash_cs_fmu(tmp_path_factory.mktemp("faults"), "faults")
+
+
+def edited(src: Path, dst: Path, edit: Callable[[str], str]) -> Path:
+    """`src` copied to `dst` with its modelDescription.xml passed through `edit` (which must change it)."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            if info.filename == "modelDescription.xml":
+                new = edit(data.decode())
+                assert new != data.decode()
+                data = new.encode()
+            zout.writestr(info, data)
+    return dst
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,7 @@
 """`cosim simulate` and `cosim info` on third-party FMUs as their exporters meant them (issue 32), run as a user
 runs them (a child process): --no-validate as FMPy's validate=False, --allow-nonfinite recording and counting
-non-finite outputs, and the FMU's DefaultExperiment as the defaults of --stop-time, --step and --rtol."""
+non-finite outputs, the FMU's DefaultExperiment as the defaults of --stop-time, --step and --rtol, and every
+input recorded (u:NAME) whether an option sets it or not."""
 from __future__ import annotations
 
 import csv
@@ -8,15 +9,13 @@ import json
 import os
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
-from typing import Callable
 
 import fmpy
 import numpy as np
 import pytest
 
-from tests.fmu_factory import c_fmu, crash_cs_fmu
+from tests.fmu_factory import edited
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,19 +34,6 @@ def one_line(out: subprocess.CompletedProcess, code: int, *needles: str) -> None
         assert needle in out.stderr, out.stderr
 
 
-def edited(src: Path, dst: Path, edit: Callable[[str], str]) -> Path:
-    """`src` copied to `dst` with its modelDescription.xml passed through `edit` (which must change it)."""
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
-        for info in zin.infolist():
-            data = zin.read(info)
-            if info.filename == "modelDescription.xml":
-                new = edit(data.decode())
-                assert new != data.decode()
-                data = new.encode()
-            zout.writestr(info, data)
-    return dst
-
-
 def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -59,12 +45,11 @@ def column(path: Path, name: str) -> np.ndarray:
     return np.array([float(row[header.index(name)]) for row in rows])
 
 
-@pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+@pytest.fixture
+def models(c_fmus: dict[str, Path], faults_fmu: Path) -> dict[str, Path]:
     """The factory FMUs these tests edit: timer (FMI 2 ME, x' = a * gain + u, a = +-1 toggled every 0.5), blowup
     (FMI 2 ME, x' = x^2 from x(0) = 1) and faults (FMI 2 CS, y = 1 / (t - pole))."""
-    out = tmp_path_factory.mktemp("cli_importer")
-    return {"timer": c_fmu("timer", out), "blowup": c_fmu("blowup", out), "faults": crash_cs_fmu(out, "faults")}
+    return {"timer": c_fmus["timer"], "blowup": c_fmus["blowup"], "faults": faults_fmu}
 
 
 GAIN = '<ScalarVariable name="gain" valueReference="5" causality="input" variability="discrete"><Integer start="1"/>'
@@ -95,6 +80,19 @@ def test_no_validate_runs_what_only_fmpy_validation_refuses(models: dict[str, Pa
     assert any(line.split()[:4] == ["gain", "input", "continuous", "Integer"] for line in listed.stdout.splitlines())
 
 
+def test_every_input_is_recorded_without_input_options(models: dict[str, Path], tmp_path: Path) -> None:
+    """No --input: the CSV still records the inputs applied, each at its declared start (u = 0.0, gain = 1), and
+    the run is the one with nothing set: x' = a * gain + u = +-1, a flipping every 0.5, so x = 0, 0.5, 0, ..."""
+    out = tmp_path / "free.csv"
+    done = cosim("simulate", models["timer"], "--stop-time", "2", "--step", "0.5", "--out", out)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert done.stdout == f"wrote 5 rows x 2 outputs and 2 inputs to {out}\n"
+    header, rows = read_csv(out)
+    assert header == ["time", "x", "a", "u:u", "u:gain"]
+    assert [row[3:] for row in rows] == [["0.0", "1.0"]] * 4 + [["", ""]]  # nothing is applied at the last instant
+    np.testing.assert_allclose(column(out, "x"), [0.0, 0.5, 0.0, 0.5, 0.0], rtol=0, atol=1e-7)
+
+
 def test_no_validate_silences_the_enumeration_warning(models: dict[str, Path], tmp_path: Path) -> None:
     """An Enumeration declared continuous runs with one warning naming the FMU and the variable; --no-validate
     (fmpy's validation off) runs it without, to the same numbers."""
@@ -112,7 +110,12 @@ def test_no_validate_silences_the_enumeration_warning(models: dict[str, Path], t
     quiet = cosim(*run, "--no-validate", "--out", tmp_path / "b.csv")
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
-    assert column(tmp_path / "b.csv", "x")[1] == pytest.approx(1.0, rel=1e-6)  # x' = a * gain + u = 1 + 1
+    # x' = a * gain + u = 1 + 1: the binary holds gain = 1 whatever this edited XML declares; gain is not set (as
+    # FMPy leaves it), so the numbers are FMPy's, while its column shows the declared start
+    assert column(tmp_path / "b.csv", "x")[1] == pytest.approx(1.0, rel=1e-6)
+    assert read_csv(tmp_path / "b.csv")[1][0][-2:] == ["1.0", "2.0"]  # u:u, then u:gain (declared start)
+    assert fmpy.simulate_fmu(str(path), stop_time=0.5, output_interval=0.5, input=np.array(
+        [(0.0, 1.0)], dtype=[("time", float), ("u", float)]), validate=False)["x"][-1] == pytest.approx(1.0, rel=1e-6)
 
 
 def test_allow_nonfinite_records_and_counts(models: dict[str, Path], tmp_path: Path) -> None:

@@ -77,10 +77,11 @@ def test_simulate_an_ssp_writes_component_variables(ssp: Path, fmus: dict[str, P
     out, manifest = tmp_path / "run.csv", tmp_path / "run.json"
     done = cosim("simulate", ssp, "--step", "0.01", "--out", out, "--manifest", manifest)
     assert done.returncode == 0 and done.stderr == "", done.stderr
-    assert done.stdout == f"wrote 201 rows x 3 outputs and 0 inputs to {out}\n"
+    assert done.stdout == f"wrote 201 rows x 3 outputs and 1 inputs to {out}\n"
     header, table = read_csv(out)
-    assert header == ["time", "osc.x", "osc.v", "fb.y"]
-    np.testing.assert_array_equal(table, in_process(ssp, 200, 0.01, step_size=0.01))
+    assert header == ["time", "osc.x", "osc.v", "fb.y", "u:fb.hold"]  # the free input, at its declared start
+    np.testing.assert_array_equal(table[:, :4], in_process(ssp, 200, 0.01, step_size=0.01))
+    assert (table[:-1, 4] == 0.0).all() and np.isnan(table[-1, 4])
     assert table[-1, 0] == pytest.approx(2.0, abs=1e-12)
     record = json.loads(manifest.read_text())
     assert record["ssp_sha256"] == hashlib.sha256(ssp.read_bytes()).hexdigest()
@@ -101,7 +102,7 @@ def test_algorithm_and_step_size_are_passed_through(ssp: Path, tmp_path: Path) -
     done = cosim("--quiet", "simulate", ssp, "--step", "0.05", "--stop-time", "1", "--algorithm", "gauss-seidel",
                  "--step-size", "0.001", "--out", out, "--in-process")
     assert done.returncode == 0, done.stderr
-    table = read_csv(out)[1]
+    table = read_csv(out)[1][:, :4]  # time and outputs (u:fb.hold, at its start, is the last column)
     np.testing.assert_array_equal(table, in_process(ssp, 20, 0.05, algorithm="gauss-seidel", step_size=0.001))
     jacobi = in_process(ssp, 20, 0.05, algorithm="jacobi", step_size=0.001)
     assert np.max(np.abs(table - jacobi)) > 1e-4

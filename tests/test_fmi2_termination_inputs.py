@@ -75,7 +75,8 @@ def test_fmi2_me_input_file_holds_each_row_as_fmpy_with_a_step_signal(c_fmus, tm
     assert main(["--quiet", "simulate", str(c_fmus["timer"]), "--stop-time", "10", "--step", "0.5",
                  "--interface", "ModelExchange", "--input-file", str(path), "--out", str(out)]) == 0
     header, ours = read_csv(out)
-    assert header == ["time", "x", "a", "u:u"]
+    assert header == ["time", "x", "a", "u:gain", "u:u"]  # every input recorded, gain at its declared start 1
+    assert (ours[:-1, 3] == 1.0).all()
     raw = fmpy.simulate_fmu(str(c_fmus["timer"]), fmi_type="ModelExchange", stop_time=10, output_interval=0.5,
                             input=signal("u"))
     # FMPy ME records both sides of an event: the input changes (at 2, 3, 7) are applied after the outputs are
@@ -84,8 +85,8 @@ def test_fmi2_me_input_file_holds_each_row_as_fmpy_with_a_step_signal(c_fmus, tm
     np.testing.assert_array_equal(ours[:, 0], ref["time"])
     # x = integral of a + held u: exact for CVode up to rounding and its tolerance
     np.testing.assert_allclose(ours[:, 1], ref["x"], rtol=1e-7, atol=1e-9)
-    np.testing.assert_array_equal(ours[:-1, 3], held(ours[:-1, 0]))  # the applied input, recorded after outputs
-    assert np.isnan(ours[-1, 3])  # nothing is applied at the last instant
+    np.testing.assert_array_equal(ours[:-1, 4], held(ours[:-1, 0]))  # the applied input, recorded after outputs
+    assert np.isnan(ours[-1, 4])  # nothing is applied at the last instant
     np.testing.assert_array_equal(ours[:, 2], after["a"])  # a after the flip at t_k: +1, -1, +1, ...
     np.testing.assert_array_equal(ours[:, 2], np.where(np.arange(len(ours)) % 2, -1.0, 1.0))
 

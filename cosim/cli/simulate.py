@@ -147,13 +147,16 @@ def _run_open_loop(plant: Any, args: argparse.Namespace, step: float, n_steps: i
     from cosim.master import ConstantInput, run_closed_loop
     constants = _element_values(plant, args.input, is_system(args.model))
     plant.set_inputs(constants)  # the plant's check names the causality of a wrong name
+    declared = _declared_inputs(plant, is_system(args.model))  # so that every input is recorded as u:NAME
     if args.input_file is not None:
         from cosim.inputs import read_input_file
-        controller = read_input_file(args.input_file, plant.input_names, plant.output_names, constants)
+        controller = read_input_file(args.input_file, plant.input_names, plant.output_names, constants, declared)
     else:
-        controller = ConstantInput(constants)
-    # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does)
-    first = dict(zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist()))
+        controller = ConstantInput({**declared, **constants})
+    # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does); those at their
+    # declared start are left as the FMU holds them
+    first = {n: v for n, v in zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist())
+             if declared.get(n) != v}
     starts = _element_values(plant, args.start, is_system(args.model))
     return run_closed_loop(plant, controller, sample_time=step, n_steps=n_steps, start_values={**first, **starts},
                            manifest=manifest)
@@ -175,3 +178,15 @@ def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]], system
             plant.set_inputs({name: values[0]})  # raises the plant's VariableError with suggestions
         out.update(element_values(plant.variables, name, values, plant.path.name))
     return out
+
+
+def _declared_inputs(plant: Any, system: bool) -> dict[str, float]:
+    """The inputs at their declared start values (what the FMU holds until set; setting them so writes nothing),
+    so that the CSV records every applied input as u:NAME; an input declaring no start is left out."""
+    values: dict[str, float] = {}
+    for name in plant.input_names:
+        component, _, variable = name.partition(".")
+        start = (plant.components[component].variables[variable] if system else plant.variables[name]).start_value
+        if start is not None:
+            values[name] = start
+    return values

@@ -51,6 +51,15 @@ class VariableInfo:
         """Scalar and of a type `FMUPlant` exchanges as float (Real/Float*/Int*/Enumeration/Boolean)."""
         return not self.shape and self.type in NUMERIC_TYPES
 
+    @property
+    def start_value(self) -> float | None:
+        """The declared start as the float `FMUPlant` exchanges (a Boolean's 'true'/'false' as 1/0); None if the
+        variable declares none."""
+        if self.start is None:
+            return None
+        text = self.start.strip()
+        return {"true": 1.0, "false": 0.0}[text] if text in ("true", "false") else float(text)
+
 
 CAUSALITIES = ("input", "output", "parameter", "calculatedParameter", "structuralParameter", "local",
                "independent")
@@ -131,6 +140,8 @@ class Catalogue:
         self._units = variable_units(md)
         numeric = [v for v in infos.values() if v.numeric]
         self.input_names = tuple(v.name for v in numeric if v.causality == "input")
+        # what an input holds until it is set: its declared start (FMI), None when it declares none
+        self.input_starts = {n: infos[n].start_value for n in self.input_names}
         self.output_names = tuple(v.name for v in numeric if v.causality == "output")
         self.parameter_names = tuple(v.name for v in numeric
                                      if v.causality == "parameter" and v.variability == "tunable")
@@ -166,9 +177,9 @@ class Catalogue:
                 continue
             for element in self.arrays[array[0]]:
                 if element not in out:
-                    start = self.variables[element].start
+                    start = self.variables[element].start_value
                     out[element] = values[element] if element in values else \
-                        held.get(element, float(start) if start is not None else 0.0)
+                        held.get(element, start if start is not None else 0.0)
         return out
 
     def role(self, name: str, role: str) -> None:

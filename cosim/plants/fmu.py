@@ -168,6 +168,8 @@ class FMUPlant:
             instance.fmu.exitInitializationMode()
             stepper.initialize()
         variables = catalogue.model_variables
+        # the inputs hold their declared starts (FMI): setting one to it writes nothing, as FMPy leaves it
+        self._held.update((n, v) for n, v in catalogue.input_starts.items() if v is not None)
         self._held.update((n, v) for n, v in values.items() if variables[n].causality in ("input", "parameter"))
         self._pristine = start
 
