@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 import subprocess
 import sys
 import zipfile
@@ -95,12 +96,25 @@ def test_debug_anywhere_on_the_command_line(tmp_path: Path) -> None:
 
 
 def test_closed_stdout_ends_quietly(cstr_fmu: Path) -> None:
-    """`cosim info X | head -0`: the reader is gone before the first line; no BrokenPipeError, no message."""
+    """`cosim info X | head -0`: the reader is gone before the first line; no BrokenPipeError, no message, exit 1
+    (what Python's docs recommend on EPIPE, and non-zero as a SIGPIPE death is: not all of it was delivered)."""
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "info", str(cstr_fmu)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
     proc.stdout.close()
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 1 and err == ""
+
+
+def test_head_of_a_pipe_as_a_shell_runs_it(cstr_fmu: Path, tmp_path: Path) -> None:
+    """`cosim info --all X | head -1` in a shell: the first line, nothing on stderr. The exit code is 0 when the
+    whole listing fit in the pipe before head left, else 1 (the closed pipe); never a traceback or a message."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    whole = cosim("info", "--all", cstr_fmu)
+    assert whole.returncode == 0 and whole.stdout.count("\n") > 1
+    script = f'"{sys.executable}" -m cosim info --all "{cstr_fmu}" | head -1; echo "exit ${{PIPESTATUS[0]}}" >&2'
+    piped = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert piped.stdout == whole.stdout.splitlines(keepends=True)[0]
+    assert piped.stderr in ("exit 0\n", "exit 1\n"), piped.stderr
 
 
 def test_native_crash_is_a_run_failure(crash_fmu: Path, tmp_path: Path) -> None:

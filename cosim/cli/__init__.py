@@ -51,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cosim` console script; returns the process exit code.
 
-    `--debug` may stand anywhere before a `--` (also after the subcommand or a scenario's name); a closed
-    stdout (`cosim info X | head`) ends the command quietly.
+    `--debug` may stand anywhere before a `--` (also after the subcommand or a scenario's name). A closed stdout
+    (`cosim info X | head -1`) ends the command quietly with exit 1, as Python's signal docs ("Note on SIGPIPE")
+    recommend: BrokenPipeError caught, stdout pointed at devnull, SIGPIPE left ignored; not all was delivered.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     end = argv.index("--") if "--" in argv else len(argv)
@@ -69,8 +70,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = args.func(args)
             sys.stdout.flush()  # a closed pipe shows here, not at exit
             return code
-    except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to say to a closed pipe
+    except BrokenPipeError:  # the reader left: no message (it would have no reader either), exit 1
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the flush at exit raises no more
         return EXIT_FAILED
     except KeyboardInterrupt:  # Ctrl-C just outside the handler's block (cosim.interrupts): nothing ran to keep
         print(f"cosim {args.command}: error: interrupted by SIGINT (Ctrl-C)", file=sys.stderr)
