@@ -111,3 +111,46 @@ def test_info_lists_the_interface_by_default_and_filters_by_causality(c3_fmus, c
     assert names == ["u", "y"]
     assert main(["info", str(c3_fmus["arrays"]), "--causality", "inptu"]) == 2
     assert "did you mean 'input'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, largest", [
+    (('<Dimension start="3"/>', '<Dimension start="100000000000"/>'), "array 'y' declares dimensions [100000000000] "
+                                                                      "(100000000000 elements; 100000000010 in all"),
+    (('name="n" valueReference="0" causality="structuralParameter" variability="fixed" initial="exact" start="2"',
+      'name="n" valueReference="0" causality="structuralParameter" variability="fixed" initial="exact" '
+      'start="4000000000000"'), "dimensions [4000000000000] (4000000000000 elements; 12000000000007 in all"),
+], ids=["fixed dimension", "structural parameter"])
+def test_a_declared_size_beyond_memory_is_refused_before_allocating(c3_fmus, tmp_path, capsys, edit, largest):
+    """An array of 1e11 elements (or three of 4e12, sized by n): refused by the plant, and by cosim simulate (exit 2),
+    with the sizes and the limit, before any element is made (no MemoryError, no minutes of allocating)."""
+    from cosim.errors import FMUFileError
+    from cosim.plants.catalogue import MAX_ELEMENTS
+    from tests.fmu_factory import edited
+    path = edited(c3_fmus["arrays"], tmp_path / "huge.fmu", lambda xml: xml.replace(*edit))
+    with pytest.raises(FMUFileError) as e:
+        FMUPlant(path)
+    assert str(e.value).startswith("huge.fmu: array ") and largest in str(e.value)
+    assert f" its arrays), more than the limit of {MAX_ELEMENTS} array elements" in str(e.value)
+    assert "cosim --fmu-limit elements=N or $EMPC_COSIM_FMU_MAX_ELEMENTS; nothing allocated" in str(e.value)
+    assert main(["simulate", str(path), "--in-process", "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and largest in err and not (tmp_path / "o.csv").exists()
+
+
+def test_the_element_limit_counts_every_array_and_can_be_raised(c3_fmus, monkeypatch, capsys, tmp_path):
+    """13 elements in all (x, der(x), u: 2 each; A: 4; y: 3): a limit of 12 refuses the FMU, 13 takes it."""
+    from cosim.errors import FMUFileError
+    monkeypatch.setenv("EMPC_COSIM_FMU_MAX_ELEMENTS", "12")
+    with pytest.raises(FMUFileError, match=r"array 'A' declares dimensions \[2, 2\] \(4 elements; 13 in all its "
+                                           r"arrays\), more than the limit of 12"):
+        FMUPlant(c3_fmus["arrays"])
+    monkeypatch.setenv("EMPC_COSIM_FMU_MAX_ELEMENTS", "13")
+    with FMUPlant(c3_fmus["arrays"]) as plant:
+        assert len(plant.output_names) == 3
+    monkeypatch.delenv("EMPC_COSIM_FMU_MAX_ELEMENTS")
+    assert main(["--fmu-limit", "elements=12", "info", str(c3_fmus["arrays"])]) == 0  # info makes no elements
+    assert main(["--fmu-limit", "elements=12", "simulate", str(c3_fmus["arrays"]), "--in-process", "--out",
+                 str(tmp_path / "o.csv")]) == 2
+    assert "more than the limit of 12 array elements" in capsys.readouterr().err
+    assert main(["--quiet", "--fmu-limit", "elements=13", "simulate", str(c3_fmus["arrays"]), "--in-process",
+                 "--stop-time", "1", "--out", str(tmp_path / "o.csv")]) == 0

@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fmu-limit", type=fmu_limit, action="append", default=[], metavar="NAME=VALUE",
                         help="raise an archive limit (of an .fmu or .ssp) checked before extraction (repeatable): "
                              "size (bytes unpacked, default 2 GiB), ratio (per entry, default 200), entries "
-                             "(default 10000)")
+                             "(default 10000); or elements, the FMI 3 array elements an FMU may declare (default "
+                             "1000000)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for verb in VERBS:
         verb.add_parser(sub)

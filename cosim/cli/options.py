@@ -62,7 +62,7 @@ def count(minimum: int) -> Callable[[str], int]:
 
 
 def fmu_limit(text: str) -> tuple[str, str]:
-    """Parse NAME=VALUE of --fmu-limit into (environment variable, value), NAME one of size, ratio, entries."""
+    """Parse NAME=VALUE of --fmu-limit into (environment variable, value), NAME one of size, ratio, entries, elements."""
     from cosim.plants.archive import LIMIT_ENV
     name, sep, value = text.partition("=")
     if not sep or name.strip() not in LIMIT_ENV:

@@ -7,7 +7,8 @@ before anything is extracted, and Python's zipfile never inflates an entry past 
 directory ends in a CRC error, not a full disk). Defaults: 2 GiB uncompressed in all, a compression ratio of
 at most 200 for any entry over 1 MiB, 10 000 entries; raise them with `FMUPlant(archive_limits=...)`, the
 environment variables EMPC_COSIM_FMU_MAX_SIZE (bytes), EMPC_COSIM_FMU_MAX_RATIO, EMPC_COSIM_FMU_MAX_ENTRIES,
-or `cosim --fmu-limit size=...,ratio=...,entries=...`.
+or `cosim --fmu-limit size=...,ratio=...,entries=...`. (`--fmu-limit elements=N`, $EMPC_COSIM_FMU_MAX_ELEMENTS, is
+the FMI 3 array elements an FMU may declare: cosim.plants.catalogue.check_elements.)
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ SUPPORTED_FMI_VERSIONS = ("2.0", "3.x")
 READABLE_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA)
 RATIO_FLOOR = 1 << 20         # bytes: smaller entries are not held to max_ratio (their damage is bounded)
 LIMIT_ENV = {"size": "EMPC_COSIM_FMU_MAX_SIZE", "ratio": "EMPC_COSIM_FMU_MAX_RATIO",
-             "entries": "EMPC_COSIM_FMU_MAX_ENTRIES"}
+             "entries": "EMPC_COSIM_FMU_MAX_ENTRIES",
+             "elements": "EMPC_COSIM_FMU_MAX_ELEMENTS"}  # array elements: cosim.plants.catalogue.check_elements
 ArchiveKind = Literal["FMU", "SSP"]
 ARCHIVE_ERRORS: dict[str, type[FMUFileError]] = {"FMU": FMUFileError, "SSP": SSPFileError}
 
@@ -64,7 +66,7 @@ class ArchiveLimits:
         values = {}
         for key, variable in LIMIT_ENV.items():
             text = environ.get(variable)
-            if text:
+            if text and key in fields:
                 name, kind = fields[key]
                 try:
                     values[name] = kind(float(text)) if kind is int else kind(text)

@@ -25,6 +25,9 @@ Interface = Literal["auto", "ModelExchange", "CoSimulation"]
 NUMERIC_TYPES = frozenset({"Real", "Integer", "Enumeration", "Boolean", "Float64", "Float32", "Int8", "UInt8",
                            "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64"})
 FLOAT_TYPES = frozenset({"Real", "Float64", "Float32"})
+# FMI 3.0 array elements of one FMU: each is a named variable here (about 0.5 KB), so a declared size is checked
+# against this before any is made; raise it with $EMPC_COSIM_FMU_MAX_ELEMENTS (cosim --fmu-limit elements=N)
+MAX_ELEMENTS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -128,7 +131,9 @@ class Catalogue:
         self.element: dict[str, tuple[str, int]] = {}    # element name -> (array name, row-major index)
         self.arrays: dict[str, tuple[str, ...]] = {}     # array name -> its element names
         infos: dict[str, VariableInfo] = {}
-        for name, info in _variable_infos(md).items():
+        declared = _variable_infos(md)
+        check_elements(self.name, declared)
+        for name, info in declared.items():
             infos[name] = info
             elements = _elements(info) if info.shape else {}
             if elements:
@@ -324,10 +329,32 @@ def element_values(variables: Mapping[str, VariableInfo], name: str, values: Seq
     return dict(zip(elements, values))
 
 
+def check_elements(fmu: str, infos: Mapping[str, VariableInfo]) -> None:
+    """FMUFileError, before any element is made, when the declared array sizes exceed the element limit
+    (MAX_ELEMENTS or $EMPC_COSIM_FMU_MAX_ELEMENTS): naming the largest array, its dimensions and the limit."""
+    from cosim.plants.archive import LIMIT_ENV
+    variable = LIMIT_ENV["elements"]
+    text = os.environ.get(variable)
+    try:
+        limit = int(float(text)) if text else MAX_ELEMENTS
+    except (ValueError, OverflowError):
+        raise OptionError(f"{variable}={text!r} is not a number; it sets the FMU array element limit") from None
+    sizes = {n: math.prod(i.shape) for n, i in infos.items() if i.shape}
+    total = sum(sizes.values())
+    if total > limit:
+        largest = max(sizes, key=sizes.__getitem__)
+        raise FMUFileError(f"{fmu}: array {largest!r} declares dimensions {list(infos[largest].shape)} "
+                           f"({sizes[largest]} elements; {total} in all its arrays), more than the limit of {limit} "
+                           f"array elements; if the FMU is trusted, raise the limit with cosim --fmu-limit "
+                           f"elements=N or ${variable}; nothing allocated")
+
+
 def variable_units(md: ModelDescription) -> dict[str, str]:
     """Unit of every variable that declares one (array elements, y[1], ... too; `time` for the independent)."""
     units = {}
-    for info in _variable_infos(md).values():
+    infos = _variable_infos(md)
+    check_elements(md.modelName, infos)
+    for info in infos.values():
         if info.unit:
             names = _element_names(info.name, info.shape) if info.shape else [info.name]
             units.update((n, info.unit) for n in names)
