@@ -6,6 +6,7 @@ the getter names) lives in `FMI2Instance` and `FMI3Instance`; the rest is FMPy's
 """
 from __future__ import annotations
 
+import abc
 import contextlib
 import ctypes
 import weakref
@@ -113,7 +114,7 @@ class StepOutcome(NamedTuple):
     note: str = ""  # how the FMU said it, for the termination message
 
 
-class Instance:
+class Instance(abc.ABC):
     """One instantiated FMU: `fmu` is FMPy's object; subclasses hold what FMI 2.0 and 3.0 do differently."""
 
     accessors: ClassVar[Mapping[str, tuple[str, str]]]   # variable type -> (getter, setter) of fmpy's classes
@@ -142,31 +143,32 @@ class Instance:
         return cls(fmu)
 
     @staticmethod
+    @abc.abstractmethod
     def _instantiate(fmu: FMU, log: FMULog) -> None:
-        raise NotImplementedError
+        """fmi*Instantiate on fmpy's object, with `log` as the callback."""
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
         """fmi2SetupExperiment; FMI 3.0 passes these to enter_initialization_mode instead."""
 
+    @abc.abstractmethod
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
         """fmi*EnterInitializationMode (FMI 3.0 takes the tolerance and start time here)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def update_discrete_states(self) -> tuple:
         """One step of the event iteration: (needed, terminate, _, _, nextEventTimeDefined, nextEventTime)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def derivatives(self) -> Callable[..., None]:
         """fmpy's raw (status-checked) getter of the state derivatives, called as f(component, dx, nx)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def do_step(self, t: float, h: float) -> StepOutcome:
         """doStep from t over h; FMICallException when the FMU refuses the step."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
         """The text of a refused doStep, as this FMI version's plant has always said it."""
-        raise NotImplementedError
 
     def batch(self, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
               elements: Sequence[int | None]) -> ValueBatch:

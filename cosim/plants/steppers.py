@@ -8,6 +8,7 @@ integrates with others in one CVODE (cosim.plants.strong): its states, derivativ
 """
 from __future__ import annotations
 
+import abc
 import contextlib
 import ctypes
 import math
@@ -35,7 +36,7 @@ class Coupling(Protocol):
         """Integrate every coupled component to t_next (`caller`: the stepper whose advance asked)."""
 
 
-class Stepper:
+class Stepper(abc.ABC):
     """What both interfaces share: the plant time, termination, and FMI failures as SimulationErrors."""
 
     tolerance: float | None          # the tolerance passed to the FMU at initialization
@@ -75,8 +76,9 @@ class Stepper:
         self.time = t_next
         return kept
 
+    @abc.abstractmethod
     def _step(self, t_next: float, outputs: Outputs) -> np.ndarray | None:
-        raise NotImplementedError
+        """Step the FMU to t_next (the interface's way); the outputs to keep at t_next, or None."""
 
     def terminate(self, t: float, where: str) -> None:
         """Record the FMU's request to end the simulation at t (raised by `advance`)."""
