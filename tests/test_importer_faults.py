@@ -6,6 +6,7 @@ its fixed communication step exactly, a pre-release FMI version, and outputs tha
 from __future__ import annotations
 
 import warnings
+import zipfile
 from pathlib import Path
 
 import fmpy
@@ -156,3 +157,17 @@ def test_non_finite_outputs_recorded_as_nan_when_allowed(faults_fmu: Path) -> No
     y = res.outputs[:, 1]
     assert np.isnan(y[4]) and np.isfinite(np.delete(y, 4)).all()
     np.testing.assert_allclose(np.delete(y, 4), np.delete(ref["y"], 4), rtol=1e-12)
+
+
+def test_a_failed_instantiation_says_why_the_fmu_said(faults_fmu: Path, tmp_path: Path) -> None:
+    """An FMU that says why fmi2Instantiate failed only with loggingOn (a PythonFMU whose Python lacks a module):
+    the plant asks once more with logging on, so the refusal names the fault; FMPy's says only that it failed."""
+    path = tmp_path / "needs_module.fmu"
+    with zipfile.ZipFile(rezip(faults_fmu, path), "a") as z:
+        z.writestr("resources/needs_module", "pint")
+    with pytest.raises(Exception, match="Failed to instantiate model"):
+        _fmpy(path)
+    with pytest.raises(SimulationError, match=r"needs_module.fmu: instantiating faults \(CoSimulation\) failed: "
+                                              r"Failed to instantiate model; FMU log:\n  \[FATAL\] logStatusFatal: "
+                                              r"ModuleNotFoundError: No module named 'pint'"):
+        FMUPlant(path)

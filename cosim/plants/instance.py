@@ -135,17 +135,28 @@ class Instance(abc.ABC):
         except Exception as e:
             raise FMUPlatformError(f"{path}: the binary {library.name} does not load on {platform}: {e}") from e
         try:  # ... and plain Exception when fmi*Instantiate returns NULL
-            cls._instantiate(fmu, log)
+            cls._instantiate(fmu, log, log.logging_on)
         except Exception as e:
-            fmu.freeLibrary()
-            raise SimulationError(f"{path}: instantiating {identifier} ({interface}) failed: {e}"
-                                  f"{log.report()}") from e
+            if log.messages or log.logging_on or not cls._instantiated_logging(fmu, log):
+                fmu.freeLibrary()
+                raise SimulationError(f"{path}: instantiating {identifier} ({interface}) failed: {e}"
+                                      f"{log.report()}") from e
         return cls(fmu)
+
+    @classmethod
+    def _instantiated_logging(cls, fmu: FMU, log: FMULog) -> bool:
+        """fmi*Instantiate once more, with loggingOn: some FMUs say why they fail only so (a PythonFMU whose Python
+        lacks a module it imports); True if it succeeded this time."""
+        try:
+            cls._instantiate(fmu, log, True)
+        except Exception:
+            return False
+        return True
 
     @staticmethod
     @abc.abstractmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
-        """fmi*Instantiate on fmpy's object, with `log` as the callback."""
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
+        """fmi*Instantiate on fmpy's object, with `log` as the callback and `logging_on` as loggingOn."""
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
         """fmi2SetupExperiment; FMI 3.0 passes these to enter_initialization_mode instead."""
@@ -185,14 +196,14 @@ class FMI2Instance(Instance):
     classes = {"ModelExchange": FMU2Model, "CoSimulation": FMU2Slave}
 
     @staticmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
         callbacks = fmi2CallbackFunctions()
         callbacks.logger = _FMI2_LOGGER
         callbacks.componentEnvironment = _FMI2_LOGS.key(log)
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic message in C, as fmpy does
-        fmu.instantiate(callbacks=callbacks, loggingOn=log.logging_on)
+        fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
         """fmi2SetupExperiment with the tolerance and start time (no stop time)."""
@@ -240,10 +251,10 @@ class FMI3Instance(Instance):
     classes = {"ModelExchange": FMU3Model, "CoSimulation": FMU3Slave}
 
     @staticmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
         # FMU3Slave.instantiate takes the Co-Simulation options (no event mode, no early return) besides
         options = {"eventModeUsed": False, "earlyReturnAllowed": False} if isinstance(fmu, FMU3Slave) else {}
-        fmu.instantiate(loggingOn=log.logging_on, logMessage=log.fmi3, **options)
+        fmu.instantiate(loggingOn=logging_on, logMessage=log.fmi3, **options)
 
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
         """fmi3EnterInitializationMode with the tolerance and start time."""

@@ -7,11 +7,14 @@
  *   fmi2Terminated true and fmi2LastSuccessfulTime t.
  *   y = 1 / (time - pole) (output; pole a fixed parameter, default 1e300): infinite at t = pole;
  *   fixed_step > 0 (fixed parameter, default 0): doStep refuses (fmi2Error) any h other than fixed_step exactly;
- *   reset_fault (fixed parameter): 1: fmi2Reset corrupts x (leaves it at 42), 2: fmi2Reset fails (fmi2Error).
+ *   reset_fault (fixed parameter): 1: fmi2Reset corrupts x (leaves it at 42), 2: fmi2Reset fails (fmi2Error);
+ *   a file resources/needs_module: fmi2Instantiate fails (NULL), saying why only when loggingOn (as a PythonFMU
+ *   whose Python lacks a module it imports does).
  * Value references: 0 x (output), 1 u (input), 2 crash_time, 3 stop_time (parameters), 4 y (output),
  * 5 fixed_step, 6 reset_fault, 7 pole (parameters).
  * canGetAndSetFMUstate="false".
  */
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -43,10 +46,25 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n, const 
     (void)c; (void)on; (void)n; (void)cat; return fmi2OK;
 }
 
+static int has_resource(fmi2String res, const char *file) {
+    if (!res) return 0;
+    const char *path = strncmp(res, "file://", 7) == 0 ? res + 7 : strncmp(res, "file:", 5) == 0 ? res + 5 : res;
+    char full[4096];
+    snprintf(full, sizeof full, "%s/%s", path, file);
+    FILE *f = fopen(full, "r");
+    if (f) fclose(f);
+    return f != NULL;
+}
+
 fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String res,
                               const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging) {
-    (void)guid; (void)res; (void)visible; (void)logging;
+    (void)guid; (void)visible;
     if (type != fmi2CoSimulation || !cb || !cb->logger) return NULL;
+    if (has_resource(res, "needs_module")) {
+        if (logging) cb->logger(cb->componentEnvironment, name, fmi2Fatal, "logStatusFatal",
+                                "ModuleNotFoundError: No module named 'pint'");
+        return NULL;
+    }
     Model *m = calloc(1, sizeof(Model));
     if (!m) return NULL;
     m->cb = *cb;
