@@ -7,8 +7,14 @@ instant fmpy records twice (an event), the closer of its two rows counts. The di
 max |cosim - fmpy| / max |fmpy| over the run (a column that is zero throughout: the absolute difference), and a
 run agrees when every column's is within max(1e-6, the FMU's own tolerance).
 
-Verdicts: "same" (both completed, agree), "differs" (both completed, disagree), "both refuse" (neither
-completed; the table keeps each one's message), "cosim only fails", "fmpy only fails".
+Two CVODEs at the FMU's own tolerance differ by their integration errors (global errors of 10 rtol and more, each
+its own: fmpy caps the step at stop/50 and sets abstol = rtol * nominal, cosim does neither), so a Model Exchange
+run that disagrees is run again both ways at rtol 1e-10: when those agree within 1e-6 the model's numbers are the
+same, and the verdict says so ("same at rtol 1e-10"), with the difference at the FMU's tolerance kept in the table.
+
+Verdicts: "same" (both completed, agree), "same at rtol 1e-10" (Model Exchange, as above), "differs" (both
+completed, disagree), "both refuse" (neither completed; the table keeps each one's message), "cosim only fails",
+"fmpy only fails".
 
     python benchmarks/corpus.py FOLDER [FOLDER ...] [--factory DIR] [--json corpus.json] [--timeout 120]
 
@@ -30,6 +36,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 FLOOR = 1e-6          # relative agreement asked of every run, unless the FMU's own tolerance is looser
+TIGHT = 1e-10         # the rtol of the second Model Exchange runs, where integration errors are below FLOOR
 INTERFACES = ("ModelExchange", "CoSimulation")
 
 
@@ -83,12 +90,12 @@ def compare(fmpy_file: Path, cosim_file: Path) -> dict[str, Any]:
     from cosim.results import load_result
     ref = np.load(fmpy_file)
     ours = load_result(cosim_file)
-    names = [n for n in ours.output_names if n in (ref.dtype.names or ())]
-    if not names:
+    columns = {n: c for n in ours.output_names if (c := _fmpy_column(ref, n)) is not None}
+    if not columns:
         return {"max_rel_diff": None, "columns": 0, "worst": None}
-    worst, worst_name = 0.0, None
-    for name in names:
-        mine, theirs = ours.output(name), ref[name].astype(float)
+    worst, worst_name, names = 0.0, None, list(columns)
+    for name, theirs in columns.items():
+        mine = ours.output(name)
         diffs = []
         for t, value in zip(ours.time, mine):
             rows = np.flatnonzero(np.isclose(ref["time"], t, rtol=0, atol=1e-9 * max(1.0, abs(t))))
@@ -102,12 +109,36 @@ def compare(fmpy_file: Path, cosim_file: Path) -> dict[str, Any]:
     return {"max_rel_diff": worst, "columns": len(names), "worst": worst_name}
 
 
+def _fmpy_column(ref: np.ndarray, name: str) -> np.ndarray | None:
+    """fmpy's column of output `name`: an FMI 3 array element y[2] / A[1,2] is a slice of fmpy's column y / A."""
+    if name in (ref.dtype.names or ()):
+        return ref[name].astype(float)
+    base, bracket, index = name.partition("[")
+    if not bracket or base not in (ref.dtype.names or ()):
+        return None
+    column = ref[base]
+    flat = np.ravel_multi_index(tuple(int(i) - 1 for i in index.rstrip("]").split(",")), column.shape[1:])
+    return column.reshape(len(column), -1)[:, flat].astype(float)
+
+
 def verdict(row: dict[str, Any]) -> str:
+    """The row's verdict from what completed and the differences (see the module docstring)."""
     fm, co = row["fmpy"]["completed"], row["cosim"]["completed"]
     if fm and co:
-        diff = row.get("max_rel_diff")
-        return "same" if diff is not None and diff <= row["tolerance"] else "differs"
+        diff, tight = row.get("max_rel_diff"), row.get("tight_rel_diff")
+        if diff is not None and diff <= row["tolerance"]:
+            return "same"
+        return "same at rtol 1e-10" if tight is not None and tight <= FLOOR else "differs"
     return {(False, False): "both refuse", (True, False): "cosim only fails", (False, True): "fmpy only fails"}[fm, co]
+
+
+def run_both(path: Path, interface: str, settings: dict[str, float], stem: Path, timeout: float) -> dict[str, Any]:
+    """Both runs of one FMU on one interface, and their comparison when both completed."""
+    row: dict[str, Any] = {"fmpy": run_fmpy(path, interface, settings, stem.with_suffix(".npy"), timeout),
+                           "cosim": run_cosim(path, interface, settings, stem.with_suffix(".csv"), timeout)}
+    if row["fmpy"]["completed"] and row["cosim"]["completed"]:
+        row.update(compare(stem.with_suffix(".npy"), stem.with_suffix(".csv")))
+    return row
 
 
 def run_corpus(paths: list[Path], timeout: float) -> list[dict[str, Any]]:
@@ -126,10 +157,11 @@ def run_corpus(paths: list[Path], timeout: float) -> list[dict[str, Any]]:
                 row = {"fmu": path.name, "exporter": (md.generationTool if md else None) or "unknown",
                        "fmi": md.fmiVersion if md else "?", "kind": interface, **settings,
                        "tolerance": max(FLOOR, settings["rtol"])}
-                row["fmpy"] = run_fmpy(path, interface, settings, stem.with_suffix(".npy"), timeout)
-                row["cosim"] = run_cosim(path, interface, settings, stem.with_suffix(".csv"), timeout)
-                if row["fmpy"]["completed"] and row["cosim"]["completed"]:
-                    row.update(compare(stem.with_suffix(".npy"), stem.with_suffix(".csv")))
+                row.update(run_both(path, interface, settings, stem, timeout))
+                if interface == "ModelExchange" and verdict(row) == "differs":
+                    tight = run_both(path, interface, {**settings, "rtol": TIGHT}, stem.with_name(stem.name + "-t"),
+                                     timeout)
+                    row["tight_rel_diff"] = tight.get("max_rel_diff")
                 row["verdict"] = verdict(row)
                 print(f"{row['fmu']} {interface}: {row['verdict']} {row.get('max_rel_diff', '')}", file=sys.stderr)
                 rows.append(row)

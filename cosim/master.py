@@ -9,6 +9,7 @@ manipulators that change variables at t_k (cosim.manipulators) and observers tha
 """
 from __future__ import annotations
 
+import math
 import time as wallclock
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -219,8 +220,9 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     start_values: Mapping[str, float] | None = None, reset: bool = True,
                     out_dir: str | Path | None = None, manifest: Mapping[str, Any] | None = None,
                     progress: ProgressCallback | None = None, timing: Timing | str | None = None,
-                    observers: Sequence[Observer] = (), manipulators: Sequence[Manipulator] = ()) -> Result:
-    """Run K = n_steps sampling intervals of `plant` under `controller` and return the Result.
+                    observers: Sequence[Observer] = (), manipulators: Sequence[Manipulator] = (),
+                    start_time: float = 0.0) -> Result:
+    """Run K = n_steps sampling intervals of `plant` under `controller` from t_0 = `start_time` and return the Result.
 
     At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) from t_k + its delay (`timing`,
     cosim.timing) until t_{k+1}, then add the state disturbance w_k. A controller with a background call
@@ -235,7 +237,9 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     """
     if not isinstance(n_steps, int) or n_steps < 0:
         raise OptionError(f"n_steps must be an integer >= 0, got {n_steps!r}")
-    timebase = TimeBase(float(sample_time), substeps)
+    if not (isinstance(start_time, (int, float)) and math.isfinite(start_time)):
+        raise OptionError(f"start_time must be a finite number, got {start_time!r}")
+    timebase = TimeBase(float(sample_time), substeps, float(start_time))
     timing = Timing.of(timing)
     background = isinstance(controller, BackgroundController)
     if timing.mode == "advanced-step" and not background:

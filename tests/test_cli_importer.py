@@ -163,21 +163,29 @@ def test_default_experiment_gives_the_defaults(models: dict[str, Path], tmp_path
     tight_error = np.max(np.abs(column(tight, "x") - 1 / (1 - t)))
     assert 1e-4 < loose_error < 1e-2 and tight_error < 1e-5
     record = json.loads((tmp_path / "m.json").read_text())
-    assert record["experiment"] == {"stop_time": 0.5, "step": 0.05, "rtol": 1e-4, "from": {
-        "stop-time": "DefaultExperiment", "step": "DefaultExperiment", "rtol": "DefaultExperiment"}}
+    assert record["experiment"] == {"start_time": 0.0, "stop_time": 0.5, "step": 0.05, "rtol": 1e-4, "from": {
+        "start-time": "DefaultExperiment", "stop-time": "DefaultExperiment", "step": "DefaultExperiment",
+        "rtol": "DefaultExperiment"}}
     assert record["rtol"] == 1e-4 and record["n_steps"] == 10
 
 
 def test_default_experiment_missing_or_unusable(models: dict[str, Path], tmp_path: Path) -> None:
     """No DefaultExperiment: --stop-time and --step are required, as before, named. A startTime other than 0 is
-    a warning (runs start at t = 0); a stepSize that does not divide the stopTime is named as the FMU's."""
+    where the run starts (as FMPy's), unless --start-time says otherwise; a stepSize that does not divide the run
+    is named as the FMU's."""
     one_line(cosim("simulate", models["blowup"], "--step", "0.1", "--out", tmp_path / "x.csv"), 2,
              "--stop-time is required: blowup.fmu declares no DefaultExperiment stopTime")
     late = edited(models["blowup"], tmp_path / "late.fmu", lambda xml: xml.replace(
         "  <ModelVariables>", DEFAULT_EXPERIMENT.format(start=0.1) + "  <ModelVariables>"))
     done = cosim("--quiet", "simulate", late, "--out", tmp_path / "late.csv")
-    one_line(done, 0, "warning: late.fmu: DefaultExperiment startTime=0.1 is not used; cosim simulate runs from "
-                      "t=0 to 0.5")
-    assert column(tmp_path / "late.csv", "time")[0] == 0.0
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    np.testing.assert_allclose(column(tmp_path / "late.csv", "time"), 0.1 + 0.05 * np.arange(9), rtol=0, atol=1e-12)
+    ref = fmpy.simulate_fmu(str(late), output_interval=0.05)  # FMPy starts at the startTime too
+    np.testing.assert_allclose(column(tmp_path / "late.csv", "x"), ref["x"], rtol=1e-3)  # its tolerance, 1e-4
+    done = cosim("--quiet", "simulate", late, "--start-time", "0", "--out", tmp_path / "early.csv")
+    assert done.returncode == 0 and column(tmp_path / "early.csv", "time")[0] == 0.0
     one_line(cosim("simulate", late, "--step", "0.3", "--out", tmp_path / "x.csv"), 2,
-             "stopTime 0.5 (the DefaultExperiment; --stop-time overrides it) is not a multiple of --step 0.3")
+             "stopTime 0.5 (the DefaultExperiment; --stop-time overrides it) after startTime 0.1 (the "
+             "DefaultExperiment; --start-time overrides it) is not a multiple of --step 0.3")
+    one_line(cosim("simulate", late, "--start-time", "0.5", "--out", tmp_path / "x.csv"), 2,
+             "stopTime 0.5 (the DefaultExperiment; --stop-time overrides it) is not after --start-time 0.5")

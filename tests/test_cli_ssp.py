@@ -90,8 +90,8 @@ def test_simulate_an_ssp_writes_component_variables(ssp: Path, fmus: dict[str, P
                                     for n, f in fmus.items()}
     assert (record["algorithm"], record["step_size"], record["algebraic_loops"]) == ("jacobi", 0.01, "refuse")
     assert (record["loop_tolerance"], record["loop_max_iterations"]) == (1e-10, 100)
-    assert record["experiment"]["from"] == {"stop-time": "DefaultExperiment", "step": "command line",
-                                            "rtol": "default"}
+    assert record["experiment"]["from"] == {"start-time": "DefaultExperiment", "stop-time": "DefaultExperiment",
+                                            "step": "command line", "rtol": "default"}
     assert record["status"] == "completed" and record["n_steps"] == 200 and record["plant"] == "System"
 
 

@@ -1,23 +1,22 @@
 """The time settings of `cosim simulate`: each option as given, else the model's DefaultExperiment (an FMU's
 stopTime, stepSize and tolerance; an SSD's stopTime), else the command's own default (rtol 1e-8; the others are
-then required). Runs start at t = 0: a DefaultExperiment startTime other than 0 is said in a warning.
+then required); a run starts at --start-time, else the DefaultExperiment's startTime, else 0.
 """
 from __future__ import annotations
 
 import argparse
 import math
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cosim.errors import ModelDescriptionWarning, OptionError
+from cosim.errors import OptionError
 
 DEFAULT_RTOL = 1e-8
 SYSTEM_SUFFIXES = (".ssp", ".ssd")
 # option -> (its dest in the parsed arguments, the DefaultExperiment attribute that stands in for it)
-_DECLARED = {"--stop-time": ("stop_time", "stopTime"), "--step": ("step", "stepSize"),
-             "--rtol": ("rtol", "tolerance")}
+_DECLARED = {"--start-time": ("start_time", "startTime"), "--stop-time": ("stop_time", "stopTime"),
+             "--step": ("step", "stepSize"), "--rtol": ("rtol", "tolerance")}
 
 
 def is_system(path: Path) -> bool:
@@ -27,12 +26,13 @@ def is_system(path: Path) -> bool:
 
 @dataclass(frozen=True)
 class Experiment:
-    """stop_time and step (model time unit) and rtol of a run, with where each came from (`origin`: option ->
-    "command line", "DefaultExperiment" or "default"), for messages and the manifest."""
+    """start_time, stop_time and step (model time unit) and rtol of a run, with where each came from (`origin`:
+    option -> "command line", "DefaultExperiment" or "default"), for messages and the manifest."""
 
     stop_time: float
     step: float
     rtol: float
+    start_time: float = 0.0
     origin: dict[str, str] = field(default_factory=dict)
 
     def label(self, option: str) -> str:
@@ -44,19 +44,23 @@ class Experiment:
         return f"{option} {value:g}"
 
     def n_steps(self, max_steps: int) -> int:
-        """The number of steps from 0 to stop_time, refused when over `max_steps` or not a whole number."""
-        ratio = self.stop_time / self.step
+        """The number of steps from start_time to stop_time, refused when over `max_steps` or not a whole number."""
+        if not self.stop_time > self.start_time:
+            raise OptionError(f"{self.label('--stop-time')} is not after {self.label('--start-time')}")
+        ratio = (self.stop_time - self.start_time) / self.step
         if not ratio <= max_steps + 0.5:
             raise OptionError(f"{self.label('--stop-time')} / {self.label('--step')} is {ratio:.3g} steps, more "
                               f"than --max-steps {max_steps}; use a larger --step or raise --max-steps")
         n_steps = round(ratio)
-        if abs(n_steps * self.step - self.stop_time) > 1e-9 * self.stop_time:
-            raise OptionError(f"{self.label('--stop-time')} is not a multiple of {self.label('--step')}")
+        span = self.stop_time - self.start_time
+        if abs(n_steps * self.step - span) > 1e-9 * span:
+            after = f" after {self.label('--start-time')}" if self.start_time else ""
+            raise OptionError(f"{self.label('--stop-time')}{after} is not a multiple of {self.label('--step')}")
         return n_steps
 
     def manifest(self) -> dict[str, Any]:
         """The settings and their origins, as the manifest records them."""
-        return {"stop_time": self.stop_time, "step": self.step, "rtol": self.rtol,
+        return {"start_time": self.start_time, "stop_time": self.stop_time, "step": self.step, "rtol": self.rtol,
                 "from": {option.lstrip("-"): origin for option, origin in self.origin.items()}}
 
 
@@ -105,26 +109,24 @@ def resolve(args: argparse.Namespace, declared: dict[str, float]) -> Experiment:
         elif attribute in declared:
             values[dest], origin[option] = _checked(args.model, option, attribute, declared[attribute]), \
                 "DefaultExperiment"
-        elif option == "--rtol":
-            values[dest], origin[option] = DEFAULT_RTOL, "default"
+        elif option in ("--rtol", "--start-time"):
+            values[dest], origin[option] = (DEFAULT_RTOL if option == "--rtol" else 0.0), "default"
         elif option == "--step" and getattr(args, "step_size", None) is not None:
             values[dest], origin[option] = args.step_size, "--step-size"  # a system: one step per sample
         else:
             raise OptionError(f"{option} is required: {args.model.name} declares no DefaultExperiment {attribute}"
                               f"{' (SSP 1.0 has none; --step-size also sets it)' if is_system(args.model) else ''}")
-    experiment = Experiment(values["stop_time"], values["step"], values["rtol"], origin)
+    experiment = Experiment(values["stop_time"], values["step"], values["rtol"], values["start_time"], origin)
     experiment.n_steps(args.max_steps)
-    start = declared.get("startTime", 0.0)
-    if start != 0.0:
-        warnings.warn(f"{args.model.name}: DefaultExperiment startTime={start:g} is not used; cosim simulate "
-                      f"runs from t=0 to {experiment.stop_time:g}", ModelDescriptionWarning, stacklevel=2)
     return experiment
 
 
 def _checked(path: Path, option: str, attribute: str, value: float) -> float:
     """A declared value where the option's own check would accept it: finite, > 0 (and < 1 for a tolerance)."""
+    if option == "--start-time" and math.isfinite(value):
+        return value
     if not (math.isfinite(value) and value > 0 and (option != "--rtol" or value < 1)):
-        valid = "in (0, 1)" if option == "--rtol" else "a finite number > 0"
+        valid = {"--rtol": "in (0, 1)", "--start-time": "a finite number"}.get(option, "a finite number > 0")
         raise OptionError(f"{path.name}: DefaultExperiment {attribute}={value:g} cannot be the default of {option} "
                           f"(it must be {valid}); give {option}")
     return value

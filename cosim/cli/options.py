@@ -27,6 +27,17 @@ def name_values(text: str) -> tuple[str, list[float]]:
     return name.strip(), numbers
 
 
+def finite(text: str) -> float:
+    """argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
 def positive(text: str) -> float:
     """argparse type: a finite number > 0."""
     try:

@@ -10,7 +10,7 @@ from typing import Any, Sequence
 
 from cosim.cli.experiment import declared_experiment, is_system, resolve
 from cosim.cli.models import nonfinite_steps, open_model
-from cosim.cli.options import EXIT_OK, count, fraction, name_values, positive
+from cosim.cli.options import EXIT_OK, count, finite, fraction, name_values, positive
 from cosim.errors import CosimError, OptionError, SimulationError, ValueRangeError
 from cosim.results import run_status
 
@@ -20,15 +20,17 @@ MAX_STEPS = 1_000_000  # communication steps of `cosim simulate` unless --max-st
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """The `simulate` subcommand and its options."""
     p = sub.add_parser("simulate", help="open-loop run of an FMU or a system of FMUs with held inputs",
-                       description="Step an FMU, or a system of FMUs (an .ssp archive or a bare .ssd), from t=0 "
-                                   "to --stop-time in steps of --step with inputs held; write a CSV with time, "
-                                   "every output and the applied inputs (u:NAME; a system's variables are "
-                                   "COMPONENT.VARIABLE). --stop-time, --step and --rtol not given are the "
-                                   "model's DefaultExperiment stopTime, stepSize and tolerance (an SSD declares "
-                                   "only stopTime); --rtol then defaults to 1e-8. Runs start at t=0 (a "
-                                   "DefaultExperiment startTime is not used). If the FMU asks to terminate, the "
-                                   "run ends there (exit 0).")
+                       description="Step an FMU, or a system of FMUs (an .ssp archive or a bare .ssd), from "
+                                   "--start-time to --stop-time in steps of --step with inputs held; write a CSV "
+                                   "with time, every output and every applied input (u:NAME, at its declared "
+                                   "start unless set; a system's variables are COMPONENT.VARIABLE). --start-time, "
+                                   "--stop-time, --step and --rtol not given are the model's DefaultExperiment "
+                                   "startTime, stopTime, stepSize and tolerance (an SSD declares only startTime "
+                                   "and stopTime); else --start-time is 0 and --rtol 1e-8. If the FMU asks to "
+                                   "terminate, the run ends there (exit 0).")
     p.add_argument("model", type=Path, metavar="MODEL", help="an .fmu, or a system of FMUs: .ssp or .ssd")
+    p.add_argument("--start-time", type=finite, default=None,
+                   help="start time (model time unit; default: the DefaultExperiment's startTime, else 0)")
     p.add_argument("--stop-time", type=positive, default=None,
                    help="end time (model time unit; default: the DefaultExperiment's stopTime)")
     p.add_argument("--step", type=positive, default=None,
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     record = {"command": "simulate", **described, "experiment": experiment.manifest()}
     counted: dict[str, Any] = {}  # nonfinite_steps, with --allow-nonfinite
     try:
-        result = _run_open_loop(plant, args, experiment.step, n_steps, record)
+        result = _run_open_loop(plant, args, experiment, n_steps, record)
         counted = _counted(plant, args)
     except CosimError as e:
         partial = getattr(e, "partial_result", None)
@@ -140,7 +142,8 @@ def _report(args: argparse.Namespace, result: Any, out: Path, counts: int | dict
               f"{len(result.input_names)} inputs to {out}")
 
 
-def _run_open_loop(plant: Any, args: argparse.Namespace, step: float, n_steps: int, manifest: dict[str, Any]) -> Any:
+def _run_open_loop(plant: Any, args: argparse.Namespace, experiment: Any, n_steps: int,
+                   manifest: dict[str, Any]) -> Any:
     """The master's loop over `plant` with the inputs of --input and --input-file held, from --start values."""
     import numpy as np
 
@@ -155,11 +158,12 @@ def _run_open_loop(plant: Any, args: argparse.Namespace, step: float, n_steps: i
         controller = ConstantInput({**declared, **constants})
     # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does); those at their
     # declared start are left as the FMU holds them
-    first = {n: v for n, v in zip(controller.input_names, controller.control(0, 0.0, np.zeros(0)).tolist())
+    t0 = experiment.start_time
+    first = {n: v for n, v in zip(controller.input_names, controller.control(0, t0, np.zeros(0)).tolist())
              if declared.get(n) != v}
     starts = _element_values(plant, args.start, is_system(args.model))
-    return run_closed_loop(plant, controller, sample_time=step, n_steps=n_steps, start_values={**first, **starts},
-                           manifest=manifest)
+    return run_closed_loop(plant, controller, sample_time=experiment.step, n_steps=n_steps,
+                           start_values={**first, **starts}, manifest=manifest, start_time=t0)
 
 
 def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]], system: bool) -> dict[str, float]:
