@@ -7,6 +7,9 @@ instant fmpy records twice (an event), the closer of its two rows counts. The di
 max |cosim - fmpy| / max |fmpy| over the run (a column that is zero throughout: the absolute difference), and a
 run agrees when every column's is within max(1e-6, the FMU's own tolerance).
 
+Both run as a user runs them, fmpy's validation on; an FMU fmpy refuses as invalid is run again both ways without
+it (fmpy's validate=False, cosim's --no-validate), as a row of its own ("..., not validated").
+
 Two CVODEs at the FMU's own tolerance differ by their integration errors (global errors of 10 rtol and more, each
 its own: fmpy caps the step at stop/50 and sets abstol = rtol * nominal, cosim does neither), so a Model Exchange
 run that disagrees is run again both ways at rtol 1e-10: when those agree within 1e-6 the model's numbers are the
@@ -61,7 +64,7 @@ def run_cosim(path: Path, interface: str, settings: dict[str, float], out: Path,
     """`cosim simulate` as a user runs it, the same stop time, step and tolerance."""
     args = [sys.executable, "-m", "cosim", "--quiet", "simulate", str(path), "--interface", interface,
             "--stop-time", repr(settings["stop"]), "--step", repr(settings["step"]), "--rtol", repr(settings["rtol"]),
-            "--max-steps", "10000000", "--out", str(out)]
+            "--max-steps", "10000000", "--out", str(out)] + ([] if settings.get("validate", True) else ["--no-validate"])
     return _child(args, timeout, out)
 
 
@@ -70,10 +73,11 @@ def _child(args: list[str], timeout: float, out: Path) -> dict[str, Any]:
     try:
         done = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
-        return {"completed": False, "message": f"no answer in {timeout:g} s"}
+        return {"completed": False, "message": f"no answer in {timeout:g} s", "invalid": False}
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     message = lines[-1] if lines else ""
-    return {"completed": done.returncode == 0 and out.exists(), "exit": done.returncode, "message": message[:400]}
+    return {"completed": done.returncode == 0 and out.exists(), "exit": done.returncode, "message": message[:400],
+            "invalid": "ValidationError" in done.stderr}  # fmpy's validation refused the model description
 
 
 def _fmpy_one(path: str, interface: str, settings: str, out: str) -> None:
@@ -81,7 +85,7 @@ def _fmpy_one(path: str, interface: str, settings: str, out: str) -> None:
     import fmpy
     s = json.loads(settings)
     result = fmpy.simulate_fmu(path, fmi_type=interface, stop_time=s["stop"], output_interval=s["step"],
-                               relative_tolerance=s["rtol"], validate=False)
+                               relative_tolerance=s["rtol"], validate=s.get("validate", True))
     np.save(out, result)
 
 
@@ -153,19 +157,26 @@ def run_corpus(paths: list[Path], timeout: float) -> list[dict[str, Any]]:
                 print(f"{path.name}: fmpy cannot read its description: {e}", file=sys.stderr)
             offered = [k for k in INTERFACES if md is None or getattr(md, k[0].lower() + k[1:]) is not None]
             for interface in offered:
-                stem = Path(work, f"{i}-{interface}")
-                row = {"fmu": path.name, "exporter": (md.generationTool if md else None) or "unknown",
-                       "fmi": md.fmiVersion if md else "?", "kind": interface, **settings,
-                       "tolerance": max(FLOOR, settings["rtol"])}
-                row.update(run_both(path, interface, settings, stem, timeout))
-                if interface == "ModelExchange" and verdict(row) == "differs":
-                    tight = run_both(path, interface, {**settings, "rtol": TIGHT}, stem.with_name(stem.name + "-t"),
-                                     timeout)
-                    row["tight_rel_diff"] = tight.get("max_rel_diff")
-                row["verdict"] = verdict(row)
-                print(f"{row['fmu']} {interface}: {row['verdict']} {row.get('max_rel_diff', '')}", file=sys.stderr)
+                row = one_row(path, md, interface, settings, Path(work, f"{i}-{interface}"), timeout)
                 rows.append(row)
+                if row["fmpy"]["invalid"]:
+                    rows.append(one_row(path, md, interface, {**settings, "validate": False},
+                                        Path(work, f"{i}-{interface}-nv"), timeout))
     return rows
+
+
+def one_row(path: Path, md: Any, interface: str, settings: dict[str, Any], stem: Path, timeout: float) -> dict:
+    """The table row of one FMU on one interface (validated or not, as `settings` say)."""
+    kind = interface if settings.get("validate", True) else f"{interface}, not validated"
+    row = {"fmu": path.name, "exporter": (md.generationTool if md else None) or "unknown",
+           "fmi": md.fmiVersion if md else "?", "kind": kind, **settings, "tolerance": max(FLOOR, settings["rtol"])}
+    row.update(run_both(path, interface, settings, stem, timeout))
+    if interface == "ModelExchange" and verdict(row) == "differs":
+        tight = run_both(path, interface, {**settings, "rtol": TIGHT}, stem.with_name(stem.name + "-t"), timeout)
+        row["tight_rel_diff"] = tight.get("max_rel_diff")
+    row["verdict"] = verdict(row)
+    print(f"{row['fmu']} {kind}: {row['verdict']} {row.get('max_rel_diff', '')}", file=sys.stderr)
+    return row
 
 
 def factory(out: Path) -> list[Path]:
