@@ -29,25 +29,25 @@ def name_values(text: str) -> tuple[str, list[float]]:
 
 def finite(text: str) -> float:
     """argparse type: a finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
-    return value
+    return _finite(text, "a finite number")
 
 
 def positive(text: str) -> float:
     """argparse type: a finite number > 0."""
+    value = _finite(text, "a finite number > 0")
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _finite(text: str, valid: str) -> float:
+    """The number `text` names, or the ArgumentTypeError that says it must be `valid`."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        raise argparse.ArgumentTypeError(f"must be {valid}, got {text}")
     return value
 
 
