@@ -20,6 +20,7 @@ completed, disagree), "both refuse" (neither completed; the table keeps each one
 "fmpy only fails".
 
     python benchmarks/corpus.py FOLDER [FOLDER ...] [--factory DIR] [--json corpus.json] [--timeout 120]
+    python benchmarks/corpus.py --json corpus.json --markdown table.md     # the table of that run
 
 --factory DIR builds the test factory's FMUs (tests/fmu_factory.py: handwritten C FMUs with the faults of real
 ones) into DIR and adds them to the corpus.
@@ -179,6 +180,25 @@ def one_row(path: Path, md: Any, interface: str, settings: dict[str, Any], stem:
     return row
 
 
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The table of docs/notes/corpus.md: one line per run, the refusals' messages cut to their first clause."""
+    lines = ["| FMU | exporter | FMI | kind | fmpy | cosim | max rel. diff | verdict |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        said = [("completed" if r[k]["completed"] else _short(r[k]["message"])) for k in ("fmpy", "cosim")]
+        diff = r.get("max_rel_diff")
+        shown = "" if diff is None else f"{diff:.1e}"
+        if r.get("tight_rel_diff") is not None:
+            shown += f" ({r['tight_rel_diff']:.1e} at rtol 1e-10)"
+        lines.append(f"| {r['fmu']} | {r['exporter']} | {r['fmi']} | {r['kind']} | {said[0]} | {said[1]} | {shown} "
+                     f"| {r['verdict']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _short(message: str) -> str:
+    text = message.replace("cosim simulate: error: ", "").replace("|", "/")
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
 def factory(out: Path) -> list[Path]:
     """The test factory's FMUs (C, FMI 2 and 3, ME and CS; the faults FMU), built into `out`."""
     sys.path.insert(0, str(ROOT))
@@ -194,10 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--factory", type=Path, default=None, metavar="DIR", help="also build the factory's FMUs here")
     ap.add_argument("--json", type=Path, default=Path("corpus.json"), help="the table to write")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds for one run")
+    ap.add_argument("--markdown", type=Path, default=None, metavar="FILE",
+                    help="write the table of an earlier --json run as Markdown, and run nothing")
     ap.add_argument("--fmpy-one", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.fmpy_one:
         _fmpy_one(*args.fmpy_one)
+        return 0
+    if args.markdown is not None:
+        args.markdown.write_text(markdown(json.loads(args.json.read_text())))
         return 0
     paths = sorted(p for folder in args.folders for p in folder.glob("*.fmu"))
     if args.factory is not None:

@@ -53,7 +53,7 @@ def test_out_at_a_fifo_is_written_through(cstr_fmu: Path, tmp_path: Path) -> Non
     assert out.returncode == 0 and out.stderr == "", out.stderr
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
     lines = got[0].decode().splitlines()
-    assert lines[0] == "time,cA,cB" and len(lines) == 1 + CSTR_ROWS
+    assert lines[0] == "time,cA,cB,u:q" and len(lines) == 1 + CSTR_ROWS  # q at its declared start
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cwd", "pipe.csv", "tmp"]
 
 
@@ -71,7 +71,7 @@ def test_out_at_a_link_writes_its_target(cstr_fmu: Path, tmp_path: Path, target_
     assert out.returncode == 0 and out.stderr == "", out.stderr
     assert link.is_symlink() and os.readlink(link) == str(target)
     table = rows(target)
-    assert table[0] == ["time", "cA", "cB"] and len(table) == 1 + CSTR_ROWS
+    assert table[0] == ["time", "cA", "cB", "u:q"] and len(table) == 1 + CSTR_ROWS
     assert [p.name for p in (tmp_path / "data").iterdir()] == ["target.csv"]  # no temporary file left
 
 
@@ -160,10 +160,10 @@ def test_ctrl_c_during_simulate_keeps_every_finished_row(cstr_fmu: Path, tmp_pat
     one_line(stderr, "cosim simulate: error: interrupted by SIGINT (Ctrl-C)")
     kept = int(stderr.split("; the ")[-1].split(" rows")[0])
     table = rows(out)
-    assert table[0] == ["time", "cA", "cB"] and len(table) == 1 + kept and kept > 10
+    assert table[0] == ["time", "cA", "cB", "u:q"] and len(table) == 1 + kept and kept > 10
     times = np.array([float(r[0]) for r in table[1:]])
     np.testing.assert_allclose(times, 0.01 * np.arange(kept), rtol=0, atol=1e-9)
-    assert all(len(r) == 3 and all(v != "" for v in r) for r in table[1:])
+    assert all(len(r) == 4 and all(v != "" for v in r[:3]) for r in table[1:])  # outputs at every kept instant
     _group_gone(tmp)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cwd", "run.csv", "tmp"]
 
@@ -207,14 +207,14 @@ def test_ctrl_c_during_a_closed_loop_then_a_rerun(tmp_path: Path) -> None:
 # -- 3. runs too large for memory ------------------------------------------------------------------------------
 
 def test_a_run_too_large_for_memory_is_refused_before_allocating(cstr_fmu: Path, tmp_path: Path) -> None:
-    """1e11 steps of 2 outputs: the tables would need ~4500 GiB; refused with the number and the limit (a quarter
+    """1e11 steps of 2 outputs and 1 input: the tables would need ~5200 GiB; refused with the number and the limit (a quarter
     of physical memory, os.sysconf), exit 2, instead of a MemoryError."""
     from cosim.record import MEMORY_SHARE
     out = cosim("simulate", cstr_fmu, "--stop-time", "1e11", "--step", "1", "--max-steps", "1000000000000",
                 "--out", tmp_path / "big.csv", tmp=tmp_path / "tmp", cwd=tmp_path / "cwd")
     assert out.returncode == 2
     physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    need = 8 * ((10**11 + 1) * 3 + 10**11 * 3)  # time + 2 outputs per instant; 3 timing columns per step
+    need = 8 * ((10**11 + 1) * 3 + 10**11 * 4)  # time + 2 outputs per instant; u:q and 3 timing columns per step
     one_line(out.stderr, "a run of 100000000000 steps needs", f"{need / 2**30:.3g} GiB",
              f"more than the limit of {MEMORY_SHARE * physical / 2**30:.3g} GiB")
     assert not (tmp_path / "big.csv").exists()
