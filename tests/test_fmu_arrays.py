@@ -154,3 +154,17 @@ def test_the_element_limit_counts_every_array_and_can_be_raised(c3_fmus, monkeyp
     assert "more than the limit of 12 array elements" in capsys.readouterr().err
     assert main(["--quiet", "--fmu-limit", "elements=13", "simulate", str(c3_fmus["arrays"]), "--in-process",
                  "--stop-time", "1", "--out", str(tmp_path / "o.csv")]) == 0
+
+
+@pytest.mark.parametrize("size, shown", [(12, "y[12]"), (13, "y[12], ...")])
+def test_a_wrong_name_lists_at_most_twelve_of_the_valid_ones(c3_fmus, tmp_path, size, shown):
+    """The message of an unknown output names up to 12 outputs, and says '...' only when there are more."""
+    from cosim.plants.archive import read_description
+    from cosim.plants.catalogue import Catalogue
+    from tests.fmu_factory import edited
+    path = edited(c3_fmus["arrays"], tmp_path / "wide.fmu",
+                  lambda xml: xml.replace('<Dimension start="3"/>', f'<Dimension start="{size}"/>'))
+    catalogue = Catalogue("wide.fmu", read_description(path, False))
+    with pytest.raises(VariableError) as e:
+        catalogue.role("z", "output")
+    assert str(e.value).endswith(f"outputs: y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8], y[9], y[10], y[11], {shown}")

@@ -123,6 +123,16 @@ def test_do_step_takes_the_same_h_at_every_step(faults_fmu: Path) -> None:
     np.testing.assert_allclose(res.outputs[:, 0], np.arange(31) * 0.1, rtol=1e-13, atol=1e-15)
 
 
+def test_do_step_from_a_start_time_takes_the_decimal_h(faults_fmu: Path) -> None:
+    """From t = 0.3 the first step's float difference 0.4 - 0.3 is 0.10000000000000003: doStep gets its shortest
+    decimal 0.1 (0.3 + 0.1 is 0.4 exactly), which the fixed_step=0.1 FMU takes, and the same h after it."""
+    assert 0.4 - 0.3 != 0.1 and 0.3 + 0.1 == 0.4
+    with FMUPlant(faults_fmu, start_values={"fixed_step": 0.1}) as plant:
+        res = run_closed_loop(plant, ConstantInput({"u": 1.0}), sample_time=0.1, n_steps=5, start_time=0.3)
+    np.testing.assert_allclose(res.time, 0.3 + 0.1 * np.arange(6), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(res.outputs[:, 0], 0.1 * np.arange(6), rtol=1e-13, atol=1e-15)  # x' = u = 1
+
+
 def test_a_pre_release_fmi_version(c3_fmus: dict[str, Path], c_fmus: dict[str, Path], tmp_path: Path) -> None:
     """'3.0-beta.2' runs as FMI 3.0 (as FMPy runs it) with one warning naming it; '2.0-rc1' is refused naming
     the declared and the supported versions."""

@@ -260,3 +260,18 @@ def test_pythonfmu_cs_tank_matches_simulate_fmu(tank_fmu: Path) -> None:
     assert r["time_after_rollback"] == 20.0
     np.testing.assert_array_equal(r["replayed"], r["after"])
     assert "Model Exchange" in r["add_to_state_error"]
+
+
+@pytest.mark.parametrize("interface", ["ModelExchange", "CoSimulation"])
+def test_a_termination_on_the_sampling_instant_ends_the_next_advance(c3_fmus: dict[str, Path], interface: str) -> None:
+    """counter with stop_at=4 asks to terminate at t = 4, a sampling instant: advance(4.0) completes (the row at
+    t = 4 is the run's last), the request is held, and the next advance raises it at t = 4 without stepping."""
+    from cosim.errors import TerminationRequested
+    with FMUPlant(c3_fmus["counter"], start_values={"stop_at": 4.0}, interface=interface) as plant:
+        for t in (1.0, 2.0, 3.0, 4.0):
+            plant.advance(t)
+        assert plant.time == 4.0 and plant.terminated is not None and plant.terminated.time == 4.0
+        assert plant.get_outputs(["x"])[0] == pytest.approx(4.0, rel=1e-9)
+        with pytest.raises(TerminationRequested) as e:
+            plant.advance(5.0)
+        assert e.value.time == 4.0 and plant.time == 4.0

@@ -6,7 +6,8 @@
  *   FEEDTHROUGH  y = u (direct feedthrough), x' = u                               (state x)
  * Float64 variables are slices of r[]: value reference vr covers r[OFF[vr] .. OFF[vr] + LEN[vr]). CS advances
  * with classic RK4 in SUBSTEPS substeps per doStep, stopping at time events; value reference 100 is `time`.
- * The framework below the models is common.
+ * The framework below the models is common. Co-Simulation instantiation refuses eventModeUsed (the descriptions
+ * declare no hasEventMode), as a strict FMU does.
  */
 #include <math.h>
 #include <stdio.h>
@@ -97,8 +98,12 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String name, fmi3String token, fmi3
                                          fmi3Boolean earlyReturnAllowed, const fmi3ValueReference req[],
                                          size_t nreq, fmi3InstanceEnvironment env, fmi3LogMessageCallback log,
                                          fmi3IntermediateUpdateCallback cb) {
-    (void)name; (void)token; (void)res; (void)visible; (void)loggingOn; (void)eventModeUsed;
+    (void)name; (void)token; (void)res; (void)visible; (void)loggingOn;
     (void)earlyReturnAllowed; (void)req; (void)nreq; (void)cb;
+    if (eventModeUsed) {   /* the description declares no hasEventMode: an importer may not use event mode */
+        if (log) log(env, fmi3Error, "logStatusError", "eventModeUsed, but hasEventMode is false");
+        return NULL;
+    }
     return create(env, log, 1);
 }
 
