@@ -82,12 +82,17 @@ def _child(args: list[str], timeout: float, out: Path) -> dict[str, Any]:
 
 
 def _fmpy_one(path: str, interface: str, settings: str, out: str) -> None:
-    """The --fmpy-one mode: one fmpy run, its structured array saved as .npy."""
+    """The --fmpy-one mode: one fmpy run, its structured array saved as .npy; then the process ends at once, as
+    cosim's worker does, since some FMUs' libraries fault at interpreter exit (PythonFMU: "corrupted double-linked
+    list"), after a run that completed."""
     import fmpy
     s = json.loads(settings)
     result = fmpy.simulate_fmu(path, fmi_type=interface, stop_time=s["stop"], output_interval=s["step"],
                                relative_tolerance=s["rtol"], validate=s.get("validate", True))
     np.save(out, result)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def compare(fmpy_file: Path, cosim_file: Path) -> dict[str, Any]:
