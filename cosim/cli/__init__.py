@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fmu-limit", type=fmu_limit, action="append", default=[], metavar="NAME=VALUE",
                         help="raise an archive limit (of an .fmu or .ssp) checked before extraction (repeatable): "
                              "size (bytes unpacked, default 2 GiB), ratio (per entry, default 200), entries "
-                             "(default 10000)")
+                             "(default 10000); or elements, the FMI 3 array elements an FMU may declare (default "
+                             "1000000)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for verb in VERBS:
         verb.add_parser(sub)
@@ -51,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `cosim` console script; returns the process exit code.
 
-    `--debug` may stand anywhere before a `--` (also after the subcommand or a scenario's name); a closed
-    stdout (`cosim info X | head`) ends the command quietly.
+    `--debug` may stand anywhere before a `--` (also after the subcommand or a scenario's name). A closed stdout
+    (`cosim info X | head -1`) ends the command quietly with exit 1, as Python's signal docs ("Note on SIGPIPE")
+    recommend: BrokenPipeError caught, stdout pointed at devnull, SIGPIPE left ignored; not all was delivered.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     end = argv.index("--") if "--" in argv else len(argv)
@@ -69,8 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = args.func(args)
             sys.stdout.flush()  # a closed pipe shows here, not at exit
             return code
-    except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to say to a closed pipe
+    except BrokenPipeError:  # the reader left: no message (it would have no reader either), exit 1
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the flush at exit raises no more
         return EXIT_FAILED
     except KeyboardInterrupt:  # Ctrl-C just outside the handler's block (cosim.interrupts): nothing ran to keep
         print(f"cosim {args.command}: error: interrupted by SIGINT (Ctrl-C)", file=sys.stderr)

@@ -6,6 +6,7 @@ the getter names) lives in `FMI2Instance` and `FMI3Instance`; the rest is FMPy's
 """
 from __future__ import annotations
 
+import abc
 import contextlib
 import ctypes
 import weakref
@@ -117,7 +118,7 @@ class StepOutcome(NamedTuple):
 COMPLETED = StepOutcome(False, False, None)   # a doStep that completed, with no request: the common outcome
 
 
-class Instance:
+class Instance(abc.ABC):
     """One instantiated FMU: `fmu` is FMPy's object; subclasses hold what FMI 2.0 and 3.0 do differently."""
 
     accessors: ClassVar[Mapping[str, tuple[str, str]]]   # variable type -> (getter, setter) of fmpy's classes
@@ -138,39 +139,51 @@ class Instance:
         except Exception as e:
             raise FMUPlatformError(f"{path}: the binary {library.name} does not load on {platform}: {e}") from e
         try:  # ... and plain Exception when fmi*Instantiate returns NULL
-            cls._instantiate(fmu, log)
+            cls._instantiate(fmu, log, log.logging_on)
         except Exception as e:
-            fmu.freeLibrary()
-            raise SimulationError(f"{path}: instantiating {identifier} ({interface}) failed: {e}"
-                                  f"{log.report()}") from e
+            if log.messages or log.logging_on or not cls._instantiated_logging(fmu, log):
+                fmu.freeLibrary()
+                raise SimulationError(f"{path}: instantiating {identifier} ({interface}) failed: {e}"
+                                      f"{log.report()}") from e
         return cls(fmu)
 
+    @classmethod
+    def _instantiated_logging(cls, fmu: FMU, log: FMULog) -> bool:
+        """fmi*Instantiate once more, with loggingOn: some FMUs say why they fail only so (a PythonFMU whose Python
+        lacks a module it imports); True if it succeeded this time."""
+        try:
+            cls._instantiate(fmu, log, True)
+        except Exception:
+            return False
+        return True
+
     @staticmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
+        """fmi*Instantiate on fmpy's object, with `log` as the callback and `logging_on` as loggingOn."""
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
         """fmi2SetupExperiment; FMI 3.0 passes these to enter_initialization_mode instead."""
 
+    @abc.abstractmethod
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
         """fmi*EnterInitializationMode (FMI 3.0 takes the tolerance and start time here)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def update_discrete_states(self) -> tuple:
         """One step of the event iteration: (needed, terminate, _, _, nextEventTimeDefined, nextEventTime)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def derivatives(self) -> Callable[..., None]:
         """fmpy's raw (status-checked) getter of the state derivatives, called as f(component, dx, nx)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def do_step(self, t: float, h: float) -> StepOutcome:
         """doStep from t over h; FMICallException when the FMU refuses the step."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def step_error(self, e: FMICallException, where: str, t: float) -> str:
         """The text of a refused doStep, as this FMI version's plant has always said it."""
-        raise NotImplementedError
 
     def batch(self, variables: Sequence[ModelVariable], infos: Sequence[VariableInfo],
               elements: Sequence[int | None]) -> ValueBatch:
@@ -191,14 +204,14 @@ class FMI2Instance(Instance):
         self._do_step = raw_function(fmu, "fmi2DoStep") if isinstance(fmu, FMU2Slave) else None
 
     @staticmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
         callbacks = fmi2CallbackFunctions()
         callbacks.logger = _FMI2_LOGGER
         callbacks.componentEnvironment = _FMI2_LOGS.key(log)
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic message in C, as fmpy does
-        fmu.instantiate(callbacks=callbacks, loggingOn=log.logging_on)
+        fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
 
     def setup_experiment(self, tolerance: float | None, start_time: float) -> None:
         """fmi2SetupExperiment with the tolerance and start time (no stop time)."""
@@ -251,10 +264,10 @@ class FMI3Instance(Instance):
     classes = {"ModelExchange": FMU3Model, "CoSimulation": FMU3Slave}
 
     @staticmethod
-    def _instantiate(fmu: FMU, log: FMULog) -> None:
+    def _instantiate(fmu: FMU, log: FMULog, logging_on: bool) -> None:
         # FMU3Slave.instantiate takes the Co-Simulation options (no event mode, no early return) besides
         options = {"eventModeUsed": False, "earlyReturnAllowed": False} if isinstance(fmu, FMU3Slave) else {}
-        fmu.instantiate(loggingOn=log.logging_on, logMessage=log.fmi3, **options)
+        fmu.instantiate(loggingOn=logging_on, logMessage=log.fmi3, **options)
 
     def enter_initialization_mode(self, tolerance: float | None, start_time: float) -> None:
         """fmi3EnterInitializationMode with the tolerance and start time."""
