@@ -38,6 +38,7 @@ from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.output_feedback import OutputFeedback, check_output_feedback, output_feedback
 from controllers.radau import radau_step
 from cosim.disturbances import Realization
+from cosim.errors import SimulationError
 from cosim.master import run_closed_loop
 from cosim.results import Result
 from cosim.timing import Timing
@@ -57,7 +58,9 @@ DO_MPC_NOTES = (
     "compared from k = N_e (do-mpc's own start-up repeats the first measurement, ours holds the states); do-mpc is "
     "driven through its solve() with those parameters, make_step would overwrite the arrival prior",
     "time: ours re-run offline on the loop's measurements, interleaved with do-mpc per sample (PASSES passes): the "
-    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(), and their CPU "
+    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(); ours_solve: "
+    "our update without its arrival EKF (MHE.solve, the work do-mpc's timed solve() does: its arrival prior is "
+    "computed outside it, above); and their CPU "
     "(thread) times, which a loaded machine's preemptions do not inflate; max_abs_diff "
     "over do-mpc's and the offline run's estimates against the loop's",
 )
@@ -117,8 +120,10 @@ def distillation_system() -> System:
                   advanced=True)
 
 
-def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int = N_E) -> dict[str, Result]:
-    """The full-state, EKF and MHE loops of `system` on one plant and one realization."""
+def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int = N_E,
+          prediction: str = "integrator") -> dict[str, Result]:
+    """The full-state, EKF and MHE loops of `system` on one plant and one realization (`prediction`: how the
+    advanced-step controller predicts over a sample, AdvancedStepMPC's option)."""
     plant = system.make_plant()
     pb = system.problem(horizon)
     model = pb.model
@@ -132,20 +137,31 @@ def loops(system: System, steps: int, seed: int, horizon: int | None, n_e: int =
     full_state = Realization(seed=w.seed, n_steps=w.n_steps, states=w.states, inputs=w.inputs,
                              parameters=w.parameters, additive_inputs=w.additive_inputs)
     try:
-        runs = {"full_state": run_closed_loop(plant, MPC(pb, system.formulation), disturbances=full_state, **options)}
-        runs["ekf"] = run_closed_loop(plant, OutputFeedback(EKF(pb, system.sensors, **tuning),
-                                                            MPC(pb, system.formulation)), disturbances=w, **options)
+        runs = {"full_state": completed(plant, MPC(pb, system.formulation), disturbances=full_state, **options)}
+        runs["ekf"] = completed(plant, OutputFeedback(EKF(pb, system.sensors, **tuning), MPC(pb, system.formulation)),
+                                disturbances=w, **options)
         mhe = MHE(pb, system.sensors, n_e, **tuning)
         if system.advanced:
-            ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation))
+            ctrl = output_feedback(AdvancedStepMHE(mhe), AdvancedStepMPC(pb, system.formulation, prediction=prediction))
             options["timing"] = Timing("advanced-step", time_unit=60.0)  # model minutes, wall seconds
         else:
             ctrl = OutputFeedback(mhe, MPC(pb, system.formulation))
-        runs["mhe"] = run_closed_loop(plant, ctrl, disturbances=w, **options)
+        runs["mhe"] = completed(plant, ctrl, disturbances=w, **options)
         runs["mhe"].manifest["tuning"] = tuning
     finally:
         plant.close()
     return runs
+
+
+def completed(plant: Any, controller: Any, **options: Any) -> Result:
+    """run_closed_loop, or where the plant fails (SimulationError) the steps it completed, the error in the
+    manifest's "failed" (the report names it): a loop that breaks the plant still shows its latencies."""
+    try:
+        return run_closed_loop(plant, controller, **options)
+    except SimulationError as e:
+        res = e.partial_result
+        res.manifest["failed"] = f"after {res.n_steps} steps: {e}"
+        return res
 
 
 def rmse(res: Result) -> dict[str, float]:
@@ -267,19 +283,25 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
         posterior.append((ekf.x, ekf.P))
     xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in pb.model.state_names])
     diffs, ok = [], True
-    walls, cpus, solves, iterations = ({"ours": [], "theirs": []} for _ in range(4))
+    walls, cpus = ({"ours": [], "ours_solve": [], "theirs": []} for _ in range(2))
+    solves, iterations = ({"ours": [], "theirs": []} for _ in range(2))
     for _ in range(PASSES):
         ours.reset()
         for k in range(res.n_steps):
             t0, c0 = time.perf_counter(), time.thread_time()
-            x_ours, d = ours.update(y[[k]], None if k == 0 else q[[k - 1]])
+            ours.push(y[[k]], None if k == 0 else q[[k - 1]])  # update = push (the arrival EKF), then solve
+            t1, c1 = time.perf_counter(), time.thread_time()
+            x_ours, d = ours.solve()
             wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+            solve_wall, solve_cpu = time.perf_counter() - t1, time.thread_time() - c1
             if k < n_e:
                 continue
             x_prev, P_prev = posterior[k - n_e]
             x, (their_wall, their_cpu), stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
             diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
             walls["ours"].append(wall)
+            walls["ours_solve"].append(solve_wall)
+            cpus["ours_solve"].append(solve_cpu)
             walls["theirs"].append(their_wall)
             cpus["ours"].append(cpu)
             cpus["theirs"].append(their_cpu)
@@ -290,6 +312,7 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
             ok &= bool(stats["success"]) and d["est_success"]
     return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(walls["ours"])),
             "theirs_median_s": float(np.median(walls["theirs"])),
+            "ours_solve_median_s": float(np.median(walls["ours_solve"])),
             "cpu_median_s": {w: float(np.median(v)) for w, v in cpus.items()},
             "ipopt_wall_median_s": {w: float(np.median(v)) for w, v in solves.items()},
             "iterations_median": {w: float(np.median(v)) for w, v in iterations.items()},
@@ -304,7 +327,8 @@ def report(system: System, runs: dict[str, Result], steps: int, horizon: int | N
         "cost": {name: float(system.cost(r)) for name, r in runs.items()},
         "rmse": {name: rmse(runs[name]) for name in ("ekf", "mhe")},
         "update_latency_s": {name: spread(runs[name].diagnostics["est_time"]) for name in ("ekf", "mhe")},
-        "online_latency_s": spread(runs["mhe"].diagnostics["online_latency"])}
+        "online_latency_s": spread(runs["mhe"].diagnostics["online_latency"]),
+        "failed": {name: r.manifest["failed"] for name, r in runs.items() if "failed" in r.manifest}}
     if system.name == "cstr":
         out["do_mpc"] = compare_do_mpc(system, runs["mhe"], horizon, n_e)
     out["steps"], out["N_e"], out["horizon"] = steps, n_e, horizon
@@ -320,14 +344,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the realization (default 0)")
     parser.add_argument("--horizon", type=int, default=None, help="controller horizon N (default the paper's)")
     parser.add_argument("--estimator-horizon", type=int, default=N_E, help=f"MHE window N_e (default {N_E})")
+    parser.add_argument("--prediction", choices=("integrator", "element"), default="integrator",
+                        help="the train's advanced-step controller: its prediction over a sample (AdvancedStepMPC; "
+                             "default integrator, CVODES; element: one Radau element, the controller's own model)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON to FILE")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called", category=FutureWarning)
     system = cstr_system() if args.system == "cstr" else distillation_system()
     steps = args.steps or system.table_steps
     t0 = time.perf_counter()
-    runs = loops(system, steps, args.seed, args.horizon, args.estimator_horizon)
+    runs = loops(system, steps, args.seed, args.horizon, args.estimator_horizon, args.prediction)
     out = report(system, runs, steps, args.horizon, args.estimator_horizon)
+    out["prediction"] = args.prediction
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out, indent=2))
     if args.json:

@@ -9,6 +9,7 @@ manipulators that change variables at t_k (cosim.manipulators) and observers tha
 """
 from __future__ import annotations
 
+import math
 import time as wallclock
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -234,6 +235,9 @@ class TimeBase:
             raise OptionError(f"sample_time must be a number > 0, got {self.sample_time!r}")
         if not isinstance(self.substeps, int) or self.substeps < 1:
             raise OptionError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if isinstance(self.start_time, bool) or not (isinstance(self.start_time, (int, float))
+                                                     and math.isfinite(self.start_time)):
+            raise OptionError(f"start_time must be a finite number, got {self.start_time!r}")
 
     @property
     def tick(self) -> float:
@@ -254,8 +258,8 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
                     out_dir: str | Path | None = None, manifest: Mapping[str, Any] | None = None,
                     progress: ProgressCallback | None = None, timing: Timing | str | None = None,
                     observers: Sequence[Observer] = (), manipulators: Sequence[Manipulator] = (),
-                    resume: bool = False) -> Result:
-    """Run K = n_steps sampling intervals of `plant` under `controller` and return the Result.
+                    resume: bool = False, start_time: float = 0.0) -> Result:
+    """Run K = n_steps sampling intervals of `plant` under `controller` from t_0 = `start_time` and return the Result.
 
     At t_k: measure y_k, u_k = controller(y_k), apply u_k (+ input disturbance) from t_k + its delay (`timing`,
     cosim.timing) until t_{k+1}, then add the state disturbance w_k. A controller with a background call
@@ -271,7 +275,7 @@ def run_closed_loop(plant: Plant, controller: Controller, *, sample_time: float,
     its manifest has status "terminated" and `terminated_at`. Another error propagates with the completed
     steps as its `partial_result`.
     """
-    timebase, timing = TimeBase(float(sample_time), substeps), Timing.of(timing)
+    timebase, timing = TimeBase(float(sample_time), substeps, start_time), Timing.of(timing)
     background = isinstance(controller, BackgroundController)
     _check_options(n_steps, timing, controller, resume, out_dir)
     w = disturbances if disturbances is not None else Realization.none(n_steps)

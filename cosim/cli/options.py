@@ -6,9 +6,8 @@ what was given and what would be valid (argparse prints it as the one-line usage
 from __future__ import annotations
 
 import argparse
-import json
 import math
-from typing import Any, Callable
+from typing import Callable
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -28,16 +27,27 @@ def name_values(text: str) -> tuple[str, list[float]]:
     return name.strip(), numbers
 
 
+def finite(text: str) -> float:
+    """argparse type: a finite number."""
+    return _finite(text, "a finite number")
+
+
 def positive(text: str) -> float:
     """argparse type: a finite number > 0."""
+    value = _finite(text, "a finite number > 0")
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _finite(text: str, valid: str) -> float:
+    """The number `text` names, or the ArgumentTypeError that says it must be `valid`."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        raise argparse.ArgumentTypeError(f"must be {valid}, got {text}")
     return value
 
 
@@ -63,7 +73,7 @@ def count(minimum: int) -> Callable[[str], int]:
 
 
 def fmu_limit(text: str) -> tuple[str, str]:
-    """Parse NAME=VALUE of --fmu-limit into (environment variable, value), NAME one of size, ratio, entries."""
+    """Parse NAME=VALUE of --fmu-limit into (environment variable, value), NAME one of size, ratio, entries, elements."""
     from cosim.plants.archive import LIMIT_ENV
     name, sep, value = text.partition("=")
     if not sep or name.strip() not in LIMIT_ENV:
@@ -76,16 +86,3 @@ def fmu_limit(text: str) -> tuple[str, str]:
         raise argparse.ArgumentTypeError(f"{name.strip()} must be a positive finite number, got {value!r}")
     return LIMIT_ENV[name.strip()], value.strip()
 
-
-def grid_axis(text: str) -> tuple[str, list[Any]]:
-    """Parse NAME=V1,V2,... (values as JSON where possible: numbers, true/false, null; else strings)."""
-    name, sep, values = text.partition("=")
-    if not sep or not name or not values:
-        raise argparse.ArgumentTypeError(f"expected NAME=V1,V2,..., got {text!r}")
-
-    def parse(v: str) -> Any:
-        try:
-            return json.loads(v)
-        except ValueError:
-            return v
-    return name.strip(), [parse(v.strip()) for v in values.split(",")]
