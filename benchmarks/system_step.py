@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import tempfile
 import time
@@ -149,9 +150,11 @@ def _slaves(fmus: dict[str, Path]) -> dict[str, FMU2Slave]:
 
 
 def _free(slaves: dict[str, FMU2Slave]) -> None:
+    """Terminate and free each slave and remove the folder fmpy's extract made for it (as simulate_ssp does)."""
     for slave in slaves.values():
         slave.terminate()
         slave.freeInstance()
+        shutil.rmtree(slave.unzipDirectory, ignore_errors=True)
 
 
 def run_plants(fmus: dict[str, Path], steps: int) -> tuple[np.ndarray, float]:
