@@ -323,11 +323,12 @@ class FMUPlant:
             y = self._y = self._all_outputs()
         return y
 
-    def advance_sampled(self, times: np.ndarray, outputs: np.ndarray) -> None:
+    def advance_sampled(self, times: np.ndarray, outputs: np.ndarray, count: np.ndarray | None = None) -> None:
         """`advance` to each of `times` in turn, writing all outputs after each into the rows of `outputs`.
 
         The master's open-loop path (cosim.master.OpenLoop): a run of equal inputs in one call. On an error or a
         termination request it raises as `advance`, with the number of rows filled as the error's `samples_done`.
+        `count`: a one-element array set to the rows filled after each row (IsolatedPlant's worker shares it).
         """
         advance = self.advance
         for i, t in enumerate(np.asarray(times, dtype=float).tolist()):
@@ -337,6 +338,8 @@ class FMUPlant:
                 e.samples_done = i
                 raise
             outputs[i] = self._y
+            if count is not None:
+                count[0] = i + 1
 
     def get_outputs(self, names: Sequence[str] | None = None) -> np.ndarray:
         """Outputs by name (all `output_names` when None), as a float array in that order.

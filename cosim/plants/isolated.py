@@ -334,8 +334,9 @@ class _SampledRows:
 
 
 def _worker_rows(path: Path, n_values: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
-    """The worker's view of `_SampledRows`: (count, rows)."""
-    values = np.memmap(path, dtype=float, mode="r+", shape=(n_values,))
+    """The worker's view of `_SampledRows`: (count, rows), plain arrays over the map (a np.memmap view costs 5 us
+    a written row against 1 us: benchmarks/isolated_step.py)."""
+    values = np.asarray(np.memmap(path, dtype=float, mode="r+", shape=(n_values,)))
     return values[:1], values[1:].reshape(-1, ny)
 
 
@@ -439,10 +440,7 @@ def _dispatch(plant: FMUPlant, states: dict[int, Any], method: str, args: tuple)
         times, path, n_values = args
         count, rows = _worker_rows(Path(path), n_values, len(plant.output_names))
         try:
-            for i, t in enumerate(times.tolist()):
-                plant.advance(t)
-                rows[i] = plant.get_outputs()
-                count[0] = i + 1
+            plant.advance_sampled(times, rows, count)
         except Exception as e:  # the rows before it are kept; the parent sets samples_done
             return _portable(e)
         return None
