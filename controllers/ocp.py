@@ -73,6 +73,8 @@ class SolverOptions:
     (default False, because (11g) and the descent certificate are claimed for converged solves only).
     `early_stop`: an EarlyStop for the warm solves (None: every warm solve converges to `tol`); its acceptable
     iterates count as success.
+    `hessian_shift`: delta >= 0 added to the diagonal of the warm solves' Lagrangian Hessian (a convexified
+    Newton step: the KKT conditions and so the optimum are unchanged, IPOPT's inertia test passes more often).
     `extra`: further IPOPT options, passed verbatim to both solves (names without "ipopt.").
     """
 
@@ -84,8 +86,13 @@ class SolverOptions:
     warm_start_push: float = 1e-6
     accept_acceptable: bool = False
     early_stop: EarlyStop | None = None
+    hessian_shift: float = 0.0
     print_level: int = 0
     extra: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.hessian_shift) and self.hessian_shift >= 0.0):
+            raise OptionError(f"SolverOptions(hessian_shift={self.hessian_shift!r}): need a finite delta >= 0")
 
     def ipopt(self, warm: bool) -> dict:
         """IPOPT options of the cold (warm=False) or the warm-started solve."""
@@ -137,6 +144,16 @@ def _refused(ipopt: dict) -> str | None:
     solver(x0=0.0)
     status = solver.stats()["return_status"]
     return "an invalid value, or a solver library IPOPT cannot load" if status == "Invalid_Option" else None
+
+
+def _shifted(hess_lag: ca.Function, delta: float) -> ca.Function:
+    """`hess_lag` (upper triangle of the Lagrangian Hessian) plus delta on its diagonal; itself when delta = 0."""
+    if delta == 0.0:
+        return hess_lag
+    args = [ca.MX.sym(hess_lag.name_in(i), hess_lag.sparsity_in(i)) for i in range(hess_lag.n_in())]
+    H = hess_lag(*args)
+    return ca.Function(hess_lag.name(), args, [H + delta * ca.DM.eye(H.size1())],
+                       hess_lag.name_in(), hess_lag.name_out())
 
 
 @dataclass(frozen=True)
@@ -360,6 +377,7 @@ class CollocationOCP:
         self._observer = None if iteration_callback is None else _IterationObserver(iteration_callback, b.n_w, b.n_g)
         self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
         self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum, end_dev])
+        self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
         self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
         self.n_w, self.n_g = b.n_w, b.n_g
@@ -454,7 +472,7 @@ class CollocationOCP:
         cold = ca.nlpsol("ocp_cold", "ipopt", nlp, {**base, "ipopt": self.problem.solver.ipopt(warm=False)})
         shared = {"grad_f": cold.get_function("nlp_grad_f")}
         if cold.has_function("nlp_hess_l"):  # absent under a quasi-Newton Hessian approximation
-            shared["hess_lag"] = cold.get_function("nlp_hess_l")
+            shared["hess_lag"] = _shifted(cold.get_function("nlp_hess_l"), self.problem.solver.hessian_shift)
         warm = ca.nlpsol("ocp", "ipopt", nlp, {**base, **shared, "ipopt": self.problem.solver.ipopt(warm=True)})
         return cold, warm
 
@@ -593,10 +611,16 @@ class CollocationOCP:
         status = str(stats["return_status"])
         ok = self.problem.solver.accepts(status, warm=not cold)
         it = Iterate(*(np.asarray(out[k]).ravel() for k in ("x", "lam_x", "lam_g")))
-        g = np.asarray(out["g"]).ravel()
-        infeasibility = max(float(np.max(np.maximum(self._lbg - g, g - ubg), initial=0.0)),
-                            float(np.max(np.maximum(self._lbw - it.w, it.w - self._ubw), initial=0.0)))
+        infeasibility = self._violation(it.w, np.asarray(out["g"]).ravel(), ubg)
         return Outcome(status, ok, int(stats["iter_count"]), wall, infeasibility), self.decode(it, x)
+
+    def infeasibility(self, w: np.ndarray, x: np.ndarray, sc: tuple[float, float] | None) -> float:
+        """The largest violation of the NLP's constraints and bounds at w, for the state x and (11g) data sc."""
+        return self._violation(w, np.asarray(self._g(w, self.params(x, sc))).ravel(), self.upper_g(sc))
+
+    def _violation(self, w: np.ndarray, g: np.ndarray, ubg: np.ndarray) -> float:
+        return max(float(np.max(np.maximum(self._lbg - g, g - ubg), initial=0.0)),
+                   float(np.max(np.maximum(self._lbw - w, w - self._ubw), initial=0.0)))
 
     def decode(self, it: Iterate, x: np.ndarray) -> Plan:
         """Predictions and cost terms of an iterate whose first element starts at x."""

@@ -56,3 +56,32 @@ def test_without_early_stop_the_warm_solve_is_unchanged():
     b, plan_b = _warm_solve(replace(EarlyStop(), rtol=1e-30, constr_viol=1e-30))  # a stop that never triggers
     assert (a.status, a.iterations) == (b.status, b.iterations)
     np.testing.assert_array_equal(plan_a.iterate.w, plan_b.iterate.w)
+
+
+def _shifted_warm_solve(delta: float):
+    """The CSTR's warm eMPC-sc solve of _warm_solve with SolverOptions.hessian_shift = delta."""
+    pb = C.problem(N=40)
+    ocp = CollocationOCP(replace(pb, solver=replace(pb.solver, hessian_shift=delta)), F.stabilizing(0.5))
+    x0 = C.X0
+    first = ocp.solve(x0, ocp.cold_guess(x0), None, cold=True)
+    x1 = ocp.predict(x0, first[1].u[0]) + np.array([0.05, -0.02])
+    return ocp, ocp.solve(x1, ocp.shift(first[1].iterate), None, cold=False)
+
+
+def test_a_hessian_shift_changes_the_newton_steps_not_the_optimum():
+    """delta on the Hessian's diagonal leaves the KKT conditions as they are: the same optimum, other iterates."""
+    _, (a, plan_a) = _shifted_warm_solve(0.0)
+    ocp, (b, plan_b) = _shifted_warm_solve(1e-2)
+    assert a.status == b.status == SUCCESS and a.iterations != b.iterations
+    np.testing.assert_allclose(plan_b.u, plan_a.u, atol=1e-5)
+    assert abs(plan_b.objective - plan_a.objective) <= 1e-7 * abs(plan_a.objective)
+    H = ocp.solver.get_function("nlp_hess_l")
+    args = [np.random.default_rng(1).normal(size=H.sparsity_in(i).shape) for i in range(H.n_in())]
+    exact = ocp.cold_solver.get_function("nlp_hess_l")
+    np.testing.assert_allclose(np.asarray(H(*args) - exact(*args)), 1e-2 * np.eye(ocp.n_w), atol=1e-12)
+
+
+@pytest.mark.parametrize("delta", [-1e-6, float("nan"), float("inf")])
+def test_a_bad_hessian_shift_is_refused(delta):
+    with pytest.raises(OptionError, match="hessian_shift"):
+        SolverOptions(hessian_shift=delta)
