@@ -20,10 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 from dataclasses import fields, replace
 from pathlib import Path
+
+import numpy as np
 
 from controllers import distillation as D
 from controllers import formulations as F
@@ -41,7 +44,8 @@ PAPER = {"sc": (271.0, 188), "reg": (83.0, 70)}
 
 
 class _Timed:
-    """Wraps an MPC to keep IPOPT's timing statistics of every solve (evaluations vs the rest)."""
+    """Wraps an MPC to keep IPOPT's timing statistics of every solve (evaluations vs the rest) and its plan's u_0,
+    objective, S and descent margin."""
 
     def __init__(self, mpc: MPC):
         self.mpc, self.input_names, self.measurement_names = mpc, mpc.input_names, mpc.measurement_names
@@ -58,7 +62,11 @@ class _Timed:
         self.stats.append({"k": k, "cold": diag["cold"], "status": diag["status"], "iterations": int(diag["iterations"]),
                            "wall_s": float(diag["solve_time"]), "cpu_s": float(st.get("t_proc_total", "nan")),
                            "evaluations_s": evals,
-                           "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals})
+                           "linear_algebra_and_rest_s": float(diag["solve_time"]) - evals,
+                           # what the applied plan is, to compare variants: u_0, (11a), S and the margin of (11g)
+                           "u0": np.asarray(u, dtype=float).tolist(), "objective": float(diag["objective"]),
+                           "S": float(diag.get("S", math.nan)),
+                           "descent_margin": float(diag.get("descent_margin", math.nan))})
         _print_step(self.mpc.name, self.stats[-1])
         return u, diag
 
