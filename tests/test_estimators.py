@@ -151,16 +151,18 @@ def test_ekf_on_a_linear_model_is_the_kalman_filter():
                                [np.diag(P) for P in P_ref], rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("nlp_solver", ["auto", "ipopt"])
 @pytest.mark.parametrize("N_e", [1, 4])
-def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian_model(N_e):
+def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian_model(N_e, nlp_solver):
     """Linear model, Gaussian noise, no bounds: the window's objective is the negative log posterior of its states
     given its data and a prior that summarizes all earlier data exactly (the lagged KF's), so its last node is the
     KF's mean (Rao, Rawlings & Mayne 2003). The NLP is an unconstrained QP, which IPOPT solves by one exact Newton
-    step (1 iteration each, measured): agreement to 1e-10 (measured 6e-15), while the window grows (k < N_e) and while
-    it slides."""
+    step, and "auto"'s sqpmethod by one SQP step (1 iteration each, measured): agreement to 1e-10 (measured 6e-15),
+    while the window grows (k < N_e) and while it slides."""
     U, _, Y = linear_data(12, seed=5)
     mhe = MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, N_e, Q=Q_LIN, R=R_LIN,
-              P0=P0_LIN, x0=X0_PRIOR)
+              P0=P0_LIN, x0=X0_PRIOR, nlp_solver=nlp_solver)
+    assert mhe.nlp_method == ("sqpmethod" if nlp_solver == "auto" else "ipopt")
     xs, diags = run_estimator(mhe, U, Y)
     x_ref, _ = numpy_kalman(U, Y)
     assert all(d["est_success"] for d in diags) and diags[0]["est_cold"] and not diags[-1]["est_cold"]
@@ -222,6 +224,26 @@ def test_mhe_without_noise_recovers_the_true_state():
     assert np.all(err[5:] < 1e-6) and np.all(err[-1] < 1e-9)
     xhat_ekf, _ = noise_free_run(EKF(pb, ["cB"], **off), 2, C.X0)
     assert err[1, 0] < 0.1 * abs(xhat_ekf[1, 0] - x[1, 0])
+
+
+def test_a_qp_window_is_solved_by_sqpmethod_to_ipopts_estimates():
+    """The CSTR (28) is affine in the state for given q and cB is a state, so its window is a QP: "auto" takes
+    sqpmethod with qrqp, IPOPT's estimates to IPOPT's tol 1e-8 over 12 noisy samples (measured 8e-10) with
+    one SQP iteration each; the second-order CSTR's window is not a QP and goes to IPOPT. A misspelt nlp_solver is
+    named with the valid ones."""
+    rng = np.random.default_rng(1)
+    Y, U = 0.52 + 0.01 * rng.standard_normal((12, 1)), 12.0 + 3.0 * rng.standard_normal((11, 1))
+    runs = {}
+    for name in ("auto", "ipopt"):
+        mhe = MHE(C.problem(N=2), ["cB"], 5, x0=C.X0, nlp_solver=name)
+        runs[name] = run_estimator(mhe, U, Y)
+        assert mhe.manifest["nlp_solver"] == {"auto": "sqpmethod/qrqp", "ipopt": "ipopt"}[name]
+        assert all(d["est_success"] for d in runs[name][1])
+    assert all(d["est_iterations"] == 1 for d in runs["auto"][1][1:])
+    np.testing.assert_allclose(runs["auto"][0], runs["ipopt"][0], rtol=0, atol=1e-8)
+    assert MHE(problem_of(second_order_cstr(), C.H, C.X_SS, C.U_SS), ["cB"], 2).nlp_method == "ipopt"
+    with pytest.raises(OptionError, match="nlp_solver='qrqp'; valid: auto, ipopt"):
+        MHE(C.problem(N=2), ["cB"], 2, nlp_solver="qrqp")
 
 
 @pytest.mark.parametrize("samples", [3, 8], ids=["growing window", "sliding window"])

@@ -12,6 +12,11 @@ Until N samples exist (k < N) the first s = N - k elements hold their state (z_{
 its bounds, their measurements weighted zero), so the arrival cost on z_0 is on the state at t_0. NLP parameters: xbar,
 P^-1, the hold switches, the measurement mask, the window's y and u. (A one-hot parameter placing the arrival cost on
 node s instead made the Hessian dense over all nodes: the train's NLP did not build in 15 minutes.)
+
+Where the window is a QP (g affine and f quadratic in the variables: a model affine in the state for given inputs,
+linear sensors, as the CSTR (28)), `nlp_solver="auto"` solves it by CasADi's sqpmethod with its qrqp active-set QP
+solver: one SQP step is the exact solution, and it skips IPOPT's fixed cost per call (about 1.3 ms of the CSTR
+window's 1.5, for 2 barrier iterations; docs/notes/mhe-speed.md). Other windows go to IPOPT.
 """
 from __future__ import annotations
 
@@ -36,6 +41,8 @@ ACTIVE_TOL = 1e-6  # a bound multiplier above this counts as active in `sensitiv
 # The shifted window starts close to its solution and the state bounds are mostly inactive: warm solves start the
 # barrier at mu = 1e-6 (2 IPOPT iterations per CSTR window, against 3 at the controller's 1e-4; docs/estimation.md)
 MHE_SOLVER = SolverOptions(warm_mu_init=1e-6)
+NLP_SOLVERS = ("auto", "ipopt")  # auto: sqpmethod with qrqp where the window is a QP, else IPOPT
+QP_SOLVER = "qrqp"
 
 
 class MHE(OnModel):
@@ -45,14 +52,18 @@ class MHE(OnModel):
     x_lb, x_ub: hard bounds on the estimated states by name [state unit]; default the model variables' min and max
     (e.g. concentrations >= 0). solver: IPOPT settings (SolverOptions, default MHE_SOLVER); the first solve after
     `reset` is cold, every later one starts from the previous solution shifted by one sample, primal and dual.
+    nlp_solver: "auto" (a window that is a QP by sqpmethod + qrqp, to `solver.tol` on the KKT conditions; its
+    IPOPT-only settings unused) or "ipopt" (always IPOPT); `nlp_method` says which one runs.
     """
 
     def __init__(self, problem: OCPProblem, sensors: Sequence[str], N_e: int = 10, *, Q: Covariance | None = None,
                  R: Covariance | None = None, P0: Covariance | None = None, x0: np.ndarray | None = None,
                  x_lb: Bounds | None = None, x_ub: Bounds | None = None, solver: SolverOptions = MHE_SOLVER,
-                 degree: int = 3) -> None:
+                 degree: int = 3, nlp_solver: str = "auto") -> None:
         if not isinstance(N_e, int) or N_e < 1:
             raise OptionError(f"MHE N_e={N_e!r}: the horizon must be an integer >= 1 samples")
+        if nlp_solver not in NLP_SOLVERS:
+            raise OptionError(f"MHE nlp_solver={nlp_solver!r}; valid: {', '.join(NLP_SOLVERS)}")
         solver.check()
         self.arrival = EKF(problem, sensors, Q=Q, R=R, P0=P0, x0=x0, degree=degree)
         self.model, self.N, self.options = self.arrival.model, N_e, solver
@@ -64,10 +75,8 @@ class MHE(OnModel):
         self.n_w, self.n_g = self._nlp["x"].numel(), self._nlp["g"].numel()
         self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])  # z_j
         self._iw = self._iz[1:] - m.nx  # w_i
-        base = {"print_time": False, "error_on_fail": False}
-        self._cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
-        shared = {"grad_f": self._cold.get_function("nlp_grad_f"), "hess_lag": self._cold.get_function("nlp_hess_l")}
-        self._warm = ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
+        self.nlp_method = "sqpmethod" if nlp_solver == "auto" and _is_qp(self._nlp) else "ipopt"
+        self._cold, self._warm = self._solvers(solver)
         self._kkt = self._kkt_functions()
         self._bounds_of: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
@@ -79,9 +88,24 @@ class MHE(OnModel):
 
     @property
     def manifest(self) -> dict:
-        """The arrival EKF's settings plus the horizon, the state bounds and the arrival-cost update."""
+        """The arrival EKF's settings plus the horizon, the state bounds, the arrival-cost update, the NLP solver."""
         return {**self.arrival.manifest, "estimator": "MHE", "N_e": self.N, "x_lb": self.x_lb.tolist(),
-                "x_ub": self.x_ub.tolist(), "arrival": "filtering EKF"}
+                "x_ub": self.x_ub.tolist(), "arrival": "filtering EKF",
+                "nlp_solver": f"sqpmethod/{QP_SOLVER}" if self.nlp_method == "sqpmethod" else "ipopt"}
+
+    def _solvers(self, solver: SolverOptions) -> tuple[ca.Function, ca.Function]:
+        """The cold and the warm-started solver: IPOPT's two instances (the warm one sharing the cold one's
+        derivatives), or one sqpmethod for both (a QP needs no barrier start)."""
+        base = {"print_time": False, "error_on_fail": False}
+        if self.nlp_method == "sqpmethod":
+            quiet = {"print_iter": False, "print_header": False, "print_info": False}
+            sqp = ca.nlpsol("mhe", "sqpmethod", self._nlp, {
+                **base, "qpsol": QP_SOLVER, "qpsol_options": quiet, "tol_pr": solver.tol, "tol_du": solver.tol,
+                "max_iter": solver.max_iter, "print_header": False, "print_iteration": False, "print_status": False})
+            return sqp, sqp
+        cold = ca.nlpsol("mhe_cold", "ipopt", self._nlp, {**base, "ipopt": solver.ipopt(warm=False)})
+        shared = {"grad_f": cold.get_function("nlp_grad_f"), "hess_lag": cold.get_function("nlp_hess_l")}
+        return cold, ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
 
     def _kkt_functions(self) -> dict[str, ca.Function]:
         """The pieces of the KKT system `sensitivity` needs: the Hessian of the Lagrangian and the constraint Jacobian
@@ -91,8 +115,10 @@ class MHE(OnModel):
         grad_L = ca.gradient(nlp["f"] + ca.dot(lam, nlp["g"]), nlp["x"])
         cross = ca.Function("mhe_cross", [nlp["x"], nlp["p"], lam],
                             [ca.jacobian(grad_L, self._y_N), ca.jacobian(nlp["g"], self._y_N)])
-        return {"hess": self._warm.get_function("nlp_hess_l"), "jac": self._warm.get_function("nlp_jac_g"),
-                "cross": cross}
+        w, p = nlp["x"], nlp["p"]
+        jac = (ca.Function("mhe_jac_g", [w, p], [ca.jacobian(nlp["g"], w)]) if self.nlp_method == "sqpmethod"
+               else self._warm.get_function("nlp_jac_g").slice("mhe_jac_g", [0, 1], [1]))
+        return {"hess": self._warm.get_function("nlp_hess_l"), "jac": jac, "cross": cross}
 
     def _transcribe(self, problem: OCPProblem, d: int) -> tuple[dict, int]:
         """The NLP dict (variables z_0, then per element [Z_i, w_i, z_{i+1}]) and the size of one element block."""
@@ -226,9 +252,9 @@ class MHE(OnModel):
         w, p, lam_g = out["x"], args["p"], out["lam_g"]
         lam_x = np.asarray(out["lam_x"]).ravel()
         free = np.flatnonzero((args["lbx"] < args["ubx"]) & (np.abs(lam_x) <= ACTIVE_TOL))
-        H = self._kkt["hess"](w, p, 1.0, lam_g).sparse()
-        H = (H + sp.triu(H, 1).T)[free][:, free]          # casadi returns the upper triangle
-        J = self._kkt["jac"](w, p)[1].sparse()[:, free]
+        H = sp.triu(self._kkt["hess"](w, p, 1.0, lam_g).sparse())  # IPOPT's is the upper triangle, sqpmethod's full
+        H = (H + sp.triu(H, 1).T).tocsr()[free][:, free]
+        J = self._kkt["jac"](w, p).sparse()[:, free]
         Lwy, gy = (m.sparse() for m in self._kkt["cross"](w, p, lam_g))
         M = sp.bmat([[H, J.T], [J, None]], format="csc")
         b = -sp.vstack([Lwy[free], gy]).toarray()
@@ -268,6 +294,19 @@ class MHE(OnModel):
         ng = self.n_g // N
         lam_g[:(N - 1) * ng] = old_g[ng:]
         return w, lam_x, lam_g
+
+
+def _is_qp(nlp: dict) -> bool:
+    """Whether the NLP is a QP: constraints affine and objective quadratic in its variables, decided on its SX
+    expansion (an MX one's calls hide that; one that cannot be expanded, as an FMU's, counts as no QP)."""
+    w, p = nlp["x"], nlp["p"]
+    try:
+        sx = ca.Function("mhe_fg", [w, p], [nlp["f"], nlp["g"]]).expand()
+    except RuntimeError:
+        return False
+    w, p = sx.sx_in()
+    f, g = sx(w, p)
+    return not (ca.depends_on(ca.jacobian(g, w), w) or ca.depends_on(ca.hessian(f, w)[0], w))
 
 
 def _bounds(problem: OCPProblem, given: Bounds | None, side: str) -> np.ndarray:
