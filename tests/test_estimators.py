@@ -17,14 +17,14 @@ from controllers import formulations as F
 from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
-from controllers.estimators.model import SampledModel
+from controllers.estimators.model import Evaluation, SampledModel
 from controllers.estimators.observability import check_observable, observable_basis, unobservable_states
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
 from cosim.disturbances import Realization
-from cosim.errors import OptionError, VariableError
+from cosim.errors import ControllerError, OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
 from fmus import cstr
@@ -134,6 +134,25 @@ def test_the_step_jacobian_by_the_implicit_function_theorem_is_casadis_through_t
         np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12)
         assert np.abs(A_ref).max() > 1.0  # a real Jacobian (its diagonal ~ 1, couplings between the trays)
         np.testing.assert_array_equal(m.advance(x0, pb.u_ss), F)
+
+
+def test_an_evaluation_is_the_functions_call():
+    """`Evaluation` (the buffer interface) gives Function's own values, dense, in its shapes: a 2 x 3 matrix input
+    read column-major, an output with structural zeros, repeated calls independent (returned arrays are copies);
+    a sparse input is refused by name."""
+    M, v = ca.SX.sym("M", 2, 3), ca.SX.sym("v", 2)
+    zero = ca.SX(1, 1)  # a structural zero
+    f = ca.Function("f", [M, v], [ca.blockcat([[zero, M[0, 1] * v[0]], [M[1, 2] * v[1], zero]]), ca.sum2(M) * v[0]])
+    assert f.nnz_out(0) == 2
+    ev = Evaluation(f)
+    A, b = np.arange(6.0).reshape(2, 3), np.array([2.0, -1.0])
+    first = ev(A, b)
+    ev(2 * A, b)
+    for ours, ref in zip(first, f(A, b)):
+        assert ours.shape == ref.shape
+        np.testing.assert_array_equal(ours, np.asarray(ref))
+    with pytest.raises(ControllerError, match="inputs \\['s'\\] are sparse"):
+        Evaluation(ca.Function("g", [ca.SX.sym("s", ca.Sparsity.diag(2))], [ca.SX(1)], ["s"], ["o"]))
 
 
 def test_ekf_on_a_linear_model_is_the_kalman_filter():

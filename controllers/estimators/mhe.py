@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from controllers.estimators.ekf import EKF
-from controllers.estimators.model import Covariance, OnModel
+from controllers.estimators.model import Covariance, Evaluation, OnModel
 from controllers.ocp import OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
 from controllers.sensitivity import RESIDUAL_TOL
@@ -76,8 +76,11 @@ class MHE(OnModel):
         self._iz = np.array([0] + [m.nx + i * self._n_block + self._n_block - m.nx for i in range(N_e)])  # z_j
         self._iw = self._iz[1:] - m.nx  # w_i
         self.nlp_method = "sqpmethod" if nlp_solver == "auto" and _is_qp(self._nlp) else "ipopt"
-        self._cold, self._warm = self._solvers(solver)
-        self._kkt = self._kkt_functions()
+        cold, warm = self._solvers(solver)
+        self._kkt = self._kkt_functions(warm)
+        self._cold = Evaluation(cold)
+        self._warm = self._cold if warm is cold else Evaluation(warm)
+        self._g0 = np.zeros(self.n_g)  # lbg = ubg: every row of g is an equality
         self._bounds_of: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
 
@@ -107,7 +110,7 @@ class MHE(OnModel):
         shared = {"grad_f": cold.get_function("nlp_grad_f"), "hess_lag": cold.get_function("nlp_hess_l")}
         return cold, ca.nlpsol("mhe", "ipopt", self._nlp, {**base, **shared, "ipopt": solver.ipopt(warm=True)})
 
-    def _kkt_functions(self) -> dict[str, ca.Function]:
+    def _kkt_functions(self, solver: ca.Function) -> dict[str, ca.Function]:
         """The pieces of the KKT system `sensitivity` needs: the Hessian of the Lagrangian and the constraint Jacobian
         (the solver's own), and their cross derivatives with respect to the newest measurement y_N."""
         nlp = self._nlp
@@ -117,8 +120,8 @@ class MHE(OnModel):
                             [ca.jacobian(grad_L, self._y_N), ca.jacobian(nlp["g"], self._y_N)])
         w, p = nlp["x"], nlp["p"]
         jac = (ca.Function("mhe_jac_g", [w, p], [ca.jacobian(nlp["g"], w)]) if self.nlp_method == "sqpmethod"
-               else self._warm.get_function("nlp_jac_g").slice("mhe_jac_g", [0, 1], [1]))
-        return {"hess": self._warm.get_function("nlp_hess_l"), "jac": jac, "cross": cross}
+               else solver.get_function("nlp_jac_g").slice("mhe_jac_g", [0, 1], [1]))
+        return {"hess": solver.get_function("nlp_hess_l"), "jac": jac, "cross": cross}
 
     def _transcribe(self, problem: OCPProblem, d: int) -> tuple[dict, int]:
         """The NLP dict (variables z_0, then per element [Z_i, w_i, z_{i+1}]) and the size of one element block."""
@@ -156,7 +159,7 @@ class MHE(OnModel):
         self._u: deque = deque(maxlen=self.N + 2)  # the input held at each measurement
         self._w: np.ndarray | None = None           # the last solution (the guess where a solve failed)
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
-        self._solved: tuple[dict, dict] | None = None  # the last successful solve's arguments and outputs
+        self._solved: dict[str, np.ndarray] | None = None  # the last successful solve's p, bounds, primal-dual
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with IPOPT's status,
@@ -217,17 +220,16 @@ class MHE(OnModel):
         cold = self._lam is None
         guess, lam_x, lam_g = self._guess(self.arrival.x, U, s)
         solver = self._cold if cold else self._warm
-        args = dict(x0=guess, lam_x0=lam_x, lam_g0=lam_g, p=p, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
         t0 = time.perf_counter()
-        out = solver(**args)
+        w, _, _, lam_x, lam_g, _ = solver(guess, p, lbx, ubx, self._g0, self._g0, lam_x, lam_g)
         wall = time.perf_counter() - t0
         stats = solver.stats()
         status = str(stats["return_status"])
         ok = self.options.accepts(status, warm=not cold)
-        sol = np.asarray(out["x"]).ravel()
+        sol, lam_x, lam_g = w.ravel(), lam_x.ravel(), lam_g.ravel()
         if ok:
-            self._lam = (np.asarray(out["lam_x"]).ravel(), np.asarray(out["lam_g"]).ravel())
-            self._solved = (args, out)
+            self._lam = (lam_x, lam_g)
+            self._solved = dict(w=sol, p=p, lbx=lbx, ubx=ubx, lam_x=lam_x, lam_g=lam_g)
         else:  # keep the guess: its last node is the model's prediction from the last estimate
             sol, self._solved = guess, None
         self._w = sol
@@ -248,10 +250,9 @@ class MHE(OnModel):
         """
         if self._solved is None:
             raise ControllerError("MHE: no successful solve to take the sensitivity at")
-        args, out = self._solved
-        w, p, lam_g = out["x"], args["p"], out["lam_g"]
-        lam_x = np.asarray(out["lam_x"]).ravel()
-        free = np.flatnonzero((args["lbx"] < args["ubx"]) & (np.abs(lam_x) <= ACTIVE_TOL))
+        sol = self._solved
+        w, p, lam_g = sol["w"], sol["p"], sol["lam_g"]
+        free = np.flatnonzero((sol["lbx"] < sol["ubx"]) & (np.abs(sol["lam_x"]) <= ACTIVE_TOL))
         H = sp.triu(self._kkt["hess"](w, p, 1.0, lam_g).sparse())  # IPOPT's is the upper triangle, sqpmethod's full
         H = (H + sp.triu(H, 1).T).tocsr()[free][:, free]
         J = self._kkt["jac"](w, p).sparse()[:, free]
@@ -278,12 +279,12 @@ class MHE(OnModel):
             w = np.empty(self.n_w)
             w[:m.nx] = xbar
             for i in range(N):
-                x_next, Zc = (np.asarray(v).ravel() for v in m.radau(xbar, U[:, i + 1], m.p))
+                x_next, Zc = m.element(xbar, U[:, i + 1])
                 gap = xbar - x_next if i >= s else np.zeros(m.nx)
                 w[m.nx + i * nb:m.nx + (i + 1) * nb] = np.concatenate([Zc, gap, xbar])
         else:
             old = self._w
-            x_next, Zc = (np.asarray(v).ravel() for v in m.radau(old[-m.nx:], U[:, N], m.p))
+            x_next, Zc = m.element(old[-m.nx:], U[:, N])
             w = np.concatenate([old[nb:m.nx + nb], old[m.nx + nb:], Zc, np.zeros(m.nx), x_next])
         if self._lam is None:
             return w, np.zeros(self.n_w), np.zeros(self.n_g)

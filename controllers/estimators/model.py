@@ -5,7 +5,9 @@ The step is `controllers.radau.radau_step` with the OCP's own model, element len
 `CollocationOCP` predicts with), so an estimator and the controller it feeds see one discrete model. Its Jacobian
 dF/dx comes from the implicit function theorem on the collocation equations G(Z, x) = 0 at the solved Z:
 dZ/dx = -(dG/dZ)^-1 dG/dx, by CasADi's sparse QR (the train: 13 to 20 ms, against 120 to 180 ms for CasADi's
-Jacobian through the Newton rootfinder, whose csparse LU is the slow part; the same A to 1e-14).
+Jacobian through the Newton rootfinder, whose csparse LU is the slow part; the same A to 1e-14). Every numeric
+call goes through `Evaluation` (CasADi's buffer interface), whose overhead is about 1 us against 30 to 60 us for a
+Function called with numpy arrays: on the CSTR most of an EKF update's time was that overhead.
 """
 from __future__ import annotations
 
@@ -38,6 +40,41 @@ def covariance(names: Sequence[str], given: Covariance | None, default: float, w
     if not np.all(np.isfinite(M)) or np.linalg.eigvalsh(M).min() <= 0.0:
         raise OptionError(f"{what}: must be finite and positive definite (variances > 0), got {M.tolist()}")
     return M
+
+
+class Evaluation:
+    """Numeric evaluation of `f` through `Function.buffer()` on input and output arrays it owns (CasADi writes the
+    outputs' nonzeros; they are returned as new dense arrays in f's shapes). Dense inputs only; not reentrant: one
+    call at a time, as an estimator makes them."""
+
+    def __init__(self, f: ca.Function) -> None:
+        sparse = [f.name_in(i) for i in range(f.n_in()) if not f.sparsity_in(i).is_dense()]
+        if sparse:
+            raise ControllerError(f"Evaluation of {f.name()}: inputs {sparse} are sparse; dense inputs only")
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._out = [(f.size_out(i), np.asarray(f.sparsity_out(i).find(), dtype=np.intp)) for i in range(f.n_out())]
+        self._buffer, self._eval = f.buffer()
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        """f(*args) as dense arrays (column-major inputs, as CasADi reads them; vectors need no care)."""
+        for a, v in zip(self._args, args, strict=True):
+            a[:] = np.ravel(v, order="F")
+        self._eval()
+        outs = []
+        for r, (shape, nz) in zip(self._res, self._out):
+            dense = np.zeros(shape[0] * shape[1])
+            dense[nz] = r
+            outs.append(dense.reshape(shape, order="F"))
+        return outs
+
+    def stats(self) -> dict:
+        """CasADi's statistics of the last call (a solver's return_status, iter_count, timings)."""
+        return self._buffer.stats()
 
 
 class SampledModel:
@@ -73,6 +110,7 @@ class SampledModel:
         y = ca.substitute(y, ps, ca.DM(self.p)) if self.p.size else y
         self.h = ca.Function("h_sensors", [xs, us], [y], ["x", "u"], ["y"])  # symbolic use: the MHE's NLP
         self.measure = ca.Function("estimator_measure", [xs, us], [y, ca.jacobian(y, xs)], ["x", "u"], ["y", "C"])
+        self._step, self._measure, self._radau = (Evaluation(f) for f in (self.step, self.measure, self.radau))
 
     def checked(self, y: np.ndarray, who: str) -> np.ndarray:
         """y as ny finite floats in sensor order (ControllerError naming `who` otherwise)."""
@@ -84,18 +122,23 @@ class SampledModel:
 
     def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """F(x, u) alone (the Newton solve of the element, no Jacobian)."""
-        return np.asarray(self.radau(x, u, self.p)[0]).ravel()
+        return self.element(x, u)[0]
+
+    def element(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """F(x, u) and the element's collocation states Zc (nx * degree, the points in order)."""
+        x_next, Zc = self._radau(x, u, self.p)
+        return x_next.ravel(), Zc.ravel(order="F")
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """F(x, u) and its Jacobian A = dF/dx (nx x nx): the element's Newton solve, then the implicit function
         theorem on its collocation equations (module docstring)."""
-        x_next, A = self.step(x, u)
-        return np.asarray(x_next).ravel(), np.asarray(A)
+        x_next, A = self._step(x, u)
+        return x_next.ravel(), A
 
     def output(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """h(x, u) and its Jacobian C = dh/dx (ny x nx)."""
-        y, C = self.measure(x, u)
-        return np.asarray(y).ravel(), np.asarray(C)
+        y, C = self._measure(x, u)
+        return y.ravel(), C
 
 
 class OnModel:
