@@ -58,11 +58,14 @@ DO_MPC_NOTES = (
     "compared from k = N_e (do-mpc's own start-up repeats the first measurement, ours holds the states); do-mpc is "
     "driven through its solve() with those parameters, make_step would overwrite the arrival prior",
     "time: ours re-run offline on the loop's measurements, interleaved with do-mpc per sample (PASSES passes): the "
-    "wall time of our MHE's update (arrival EKF, warm start, NLP) against that of do-mpc's solve(); ours_solve: "
-    "our update without its arrival EKF (MHE.solve, the work do-mpc's timed solve() does: its arrival prior is "
-    "computed outside it, above); and their CPU "
-    "(thread) times, which a loaded machine's preemptions do not inflate; max_abs_diff "
-    "over do-mpc's and the offline run's estimates against the loop's",
+    "wall time of our MHE's update (push: the arrival EKF; solve: the window's parameters, the shifted guess, the "
+    "NLP, its stats) against that of do-mpc's solve() (its NLP call from its last solution, its stats and aux "
+    "expressions; the parameters it is given are set before the clock starts); ours_solve: our update without its "
+    "arrival EKF (MHE.solve, the work do-mpc's timed solve() does: its arrival prior is computed outside it, above); "
+    "ours_ipopt: our MHE with nlp_solver='ipopt' (IPOPT against IPOPT), interleaved as well; solver_wall: the "
+    "solver's own t_wall_total (ours: est_solve_time, the call); and the CPU (thread) times, which a loaded "
+    "machine's preemptions do not inflate; max_abs_diff over do-mpc's and the offline run's estimates against the "
+    "loop's",
 )
 
 
@@ -260,8 +263,16 @@ def _upper(P: np.ndarray) -> ca.DM:
     return ca.DM([P[i, j] for i in range(len(P)) for j in range(i, len(P))])
 
 
+def timed(call: Callable[[], Any]) -> tuple[Any, float, float]:
+    """call()'s result, its wall time and its CPU (thread) time [s]."""
+    t0, c0 = time.perf_counter(), time.thread_time()
+    out = call()
+    return out, time.perf_counter() - t0, time.thread_time() - c0
+
+
 def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -> dict:
-    """do-mpc's MHE on the MHE loop's measurements and inputs, from k = N_e, against our estimates."""
+    """do-mpc's MHE on the MHE loop's measurements and inputs, from k = N_e, against our estimates (ours: the
+    default MHE and, interleaved, the same with nlp_solver="ipopt", IPOPT against IPOPT)."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -270,10 +281,11 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
         return {"unavailable": f"do-mpc cannot be imported ({err}); pip install 'empc-cosim[bench]'"}
     pb = system.problem(horizon)
     tuning = res.manifest["tuning"]
-    ours = MHE(pb, system.sensors, n_e, **tuning)
+    ours = {"ours": MHE(pb, system.sensors, n_e, **tuning), "ours_ipopt": MHE(pb, system.sensors, n_e, **tuning,
+                                                                               nlp_solver="ipopt")}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        theirs = DoMPCMHE(pb, ours)
+        theirs = DoMPCMHE(pb, ours["ours"])
     ekf = EKF(pb, system.sensors, **tuning)
     y = res.output("cB")[:-1] + res.disturbances[:, res.disturbance_names.index("v:cB")]
     q = res.input("q")
@@ -282,41 +294,47 @@ def compare_do_mpc(system: System, res: Result, horizon: int | None, n_e: int) -
         ekf.update(y[[k]], None if k == 0 else q[[k - 1]])
         posterior.append((ekf.x, ekf.P))
     xhat = np.column_stack([res.diagnostics[f"xhat:{n}"] for n in pb.model.state_names])
-    diffs, ok = [], True
-    walls, cpus = ({"ours": [], "ours_solve": [], "theirs": []} for _ in range(2))
-    solves, iterations = ({"ours": [], "theirs": []} for _ in range(2))
+    diffs, ok = {"ours": [], "ours_ipopt": []}, True
+    walls, cpus = ({"ours": [], "ours_solve": [], "ours_ipopt": [], "theirs": []} for _ in range(2))
+    solves, iterations = ({"ours": [], "ours_ipopt": [], "theirs": []} for _ in range(2))
     for _ in range(PASSES):
-        ours.reset()
+        for mhe in ours.values():
+            mhe.reset()
         for k in range(res.n_steps):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            ours.push(y[[k]], None if k == 0 else q[[k - 1]])  # update = push (the arrival EKF), then solve
-            t1, c1 = time.perf_counter(), time.thread_time()
-            x_ours, d = ours.solve()
-            wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
-            solve_wall, solve_cpu = time.perf_counter() - t1, time.thread_time() - c1
+            u_prev = None if k == 0 else q[[k - 1]]
+            steps = {}
+            for name, mhe in ours.items():  # update = push (the arrival EKF), then solve; timed apart
+                _, push_wall, push_cpu = timed(lambda: mhe.push(y[[k]], u_prev))
+                steps[name] = (*timed(mhe.solve), push_wall, push_cpu)
             if k < n_e:
                 continue
             x_prev, P_prev = posterior[k - n_e]
             x, (their_wall, their_cpu), stats = theirs.estimate(x_prev, P_prev, y[k - n_e + 1:k + 1], q[k - n_e:k])
-            diffs += [np.max(np.abs(x - xhat[k])), np.max(np.abs(x_ours - xhat[k]))]
-            walls["ours"].append(wall)
-            walls["ours_solve"].append(solve_wall)
-            cpus["ours_solve"].append(solve_cpu)
+            diffs["ours"].append(np.max(np.abs(x - xhat[k])))
+            for name, ((x_ours, d), wall, cpu, push_wall, push_cpu) in steps.items():
+                diffs[name].append(np.max(np.abs(x_ours - xhat[k])))
+                walls[name].append(push_wall + wall)
+                cpus[name].append(push_cpu + cpu)
+                solves[name].append(d["est_solve_time"])
+                iterations[name].append(d["est_iterations"])
+                ok &= d["est_success"]
+            walls["ours_solve"].append(steps["ours"][1])
+            cpus["ours_solve"].append(steps["ours"][2])
             walls["theirs"].append(their_wall)
-            cpus["ours"].append(cpu)
             cpus["theirs"].append(their_cpu)
-            solves["ours"].append(d["est_solve_time"])
             solves["theirs"].append(float(stats["t_wall_total"]))
-            iterations["ours"].append(d["est_iterations"])
             iterations["theirs"].append(int(stats["iter_count"]))
-            ok &= bool(stats["success"]) and d["est_success"]
-    return {"max_abs_diff": float(np.max(diffs)), "ours_median_s": float(np.median(walls["ours"])),
+            ok &= bool(stats["success"])
+    median = lambda d: {w: float(np.median(v)) for w, v in d.items()}  # noqa: E731
+    return {"max_abs_diff": float(np.max(diffs["ours"])), "ours_median_s": float(np.median(walls["ours"])),
             "theirs_median_s": float(np.median(walls["theirs"])),
             "ours_solve_median_s": float(np.median(walls["ours_solve"])),
-            "cpu_median_s": {w: float(np.median(v)) for w, v in cpus.items()},
-            "ipopt_wall_median_s": {w: float(np.median(v)) for w, v in solves.items()},
-            "iterations_median": {w: float(np.median(v)) for w, v in iterations.items()},
-            "samples": len(walls["ours"]), "success": bool(ok), "notes": list(DO_MPC_NOTES)}
+            "nlp_solver": ours["ours"].manifest["nlp_solver"],
+            "ours_ipopt": {"max_abs_diff": float(np.max(diffs["ours_ipopt"])),
+                           "median_s": float(np.median(walls["ours_ipopt"]))},
+            "wall_median_s": median(walls), "cpu_median_s": median(cpus), "solver_wall_median_s": median(solves),
+            "iterations_median": median(iterations), "samples": len(walls["ours"]), "success": bool(ok),
+            "notes": list(DO_MPC_NOTES)}
 
 
 def report(system: System, runs: dict[str, Result], steps: int, horizon: int | None, n_e: int) -> dict:
