@@ -162,7 +162,7 @@ class MHE(OnModel):
         self._solved: dict[str, np.ndarray] | None = None  # the last successful solve's p, bounds, primal-dual
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
-        """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with IPOPT's status,
+        """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with the solver's status,
         iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
         self.push(y, u_prev)
         return self.solve()
