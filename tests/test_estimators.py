@@ -17,14 +17,14 @@ from controllers import formulations as F
 from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
-from controllers.estimators.model import SampledModel
+from controllers.estimators.model import Evaluation, SampledModel
 from controllers.estimators.observability import check_observable, observable_basis, unobservable_states
 from controllers.advanced_step import AdvancedStepMPC
 from controllers.mpc import MPC
 from controllers.ocp import OCPProblem
 from controllers.output_feedback import BackgroundOutputFeedback, OutputFeedback, output_feedback
 from cosim.disturbances import Realization
-from cosim.errors import OptionError, VariableError
+from cosim.errors import ControllerError, OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
 from fmus import cstr
@@ -136,6 +136,25 @@ def test_the_step_jacobian_by_the_implicit_function_theorem_is_casadis_through_t
         np.testing.assert_array_equal(m.advance(x0, pb.u_ss), F)
 
 
+def test_an_evaluation_is_the_functions_call():
+    """`Evaluation` (the buffer interface) gives Function's own values, dense, in its shapes: a 2 x 3 matrix input
+    read column-major, an output with structural zeros, repeated calls independent (returned arrays are copies);
+    a sparse input is refused by name."""
+    M, v = ca.SX.sym("M", 2, 3), ca.SX.sym("v", 2)
+    zero = ca.SX(1, 1)  # a structural zero
+    f = ca.Function("f", [M, v], [ca.blockcat([[zero, M[0, 1] * v[0]], [M[1, 2] * v[1], zero]]), ca.sum2(M) * v[0]])
+    assert f.nnz_out(0) == 2
+    ev = Evaluation(f)
+    A, b = np.arange(6.0).reshape(2, 3), np.array([2.0, -1.0])
+    first = ev(A, b)
+    ev(2 * A, b)
+    for ours, ref in zip(first, f(A, b)):
+        assert ours.shape == ref.shape
+        np.testing.assert_array_equal(ours, np.asarray(ref))
+    with pytest.raises(ControllerError, match="inputs \\['s'\\] are sparse"):
+        Evaluation(ca.Function("g", [ca.SX.sym("s", ca.Sparsity.diag(2))], [ca.SX(1)], ["s"], ["o"]))
+
+
 def test_ekf_on_a_linear_model_is_the_kalman_filter():
     """Means and covariances over 25 samples equal the numpy KF's to 1e-10 (the Joseph form and the standard form
     agree in exact arithmetic; the rest is round-off and the step's Newton tolerance 1e-12;
@@ -151,16 +170,18 @@ def test_ekf_on_a_linear_model_is_the_kalman_filter():
                                [np.diag(P) for P in P_ref], rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("nlp_solver", ["auto", "ipopt"])
 @pytest.mark.parametrize("N_e", [1, 4])
-def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian_model(N_e):
+def test_mhe_with_the_ekf_arrival_cost_is_the_kalman_filter_on_a_linear_gaussian_model(N_e, nlp_solver):
     """Linear model, Gaussian noise, no bounds: the window's objective is the negative log posterior of its states
     given its data and a prior that summarizes all earlier data exactly (the lagged KF's), so its last node is the
     KF's mean (Rao, Rawlings & Mayne 2003). The NLP is an unconstrained QP, which IPOPT solves by one exact Newton
-    step (1 iteration each, measured): agreement to 1e-10 (measured 6e-15), while the window grows (k < N_e) and while
-    it slides."""
+    step, and "auto"'s sqpmethod by one SQP step (1 iteration each, measured): agreement to 1e-10 (measured 6e-15),
+    while the window grows (k < N_e) and while it slides."""
     U, _, Y = linear_data(12, seed=5)
     mhe = MHE(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, N_e, Q=Q_LIN, R=R_LIN,
-              P0=P0_LIN, x0=X0_PRIOR)
+              P0=P0_LIN, x0=X0_PRIOR, nlp_solver=nlp_solver)
+    assert mhe.nlp_method == ("sqpmethod" if nlp_solver == "auto" else "ipopt")
     xs, diags = run_estimator(mhe, U, Y)
     x_ref, _ = numpy_kalman(U, Y)
     assert all(d["est_success"] for d in diags) and diags[0]["est_cold"] and not diags[-1]["est_cold"]
@@ -222,6 +243,26 @@ def test_mhe_without_noise_recovers_the_true_state():
     assert np.all(err[5:] < 1e-6) and np.all(err[-1] < 1e-9)
     xhat_ekf, _ = noise_free_run(EKF(pb, ["cB"], **off), 2, C.X0)
     assert err[1, 0] < 0.1 * abs(xhat_ekf[1, 0] - x[1, 0])
+
+
+def test_a_qp_window_is_solved_by_sqpmethod_to_ipopts_estimates():
+    """The CSTR (28) is affine in the state for given q and cB is a state, so its window is a QP: "auto" takes
+    sqpmethod with qrqp, IPOPT's estimates to IPOPT's tol 1e-8 over 12 noisy samples (measured 8e-10) with
+    one SQP iteration each; the second-order CSTR's window is not a QP and goes to IPOPT. A misspelt nlp_solver is
+    named with the valid ones."""
+    rng = np.random.default_rng(1)
+    Y, U = 0.52 + 0.01 * rng.standard_normal((12, 1)), 12.0 + 3.0 * rng.standard_normal((11, 1))
+    runs = {}
+    for name in ("auto", "ipopt"):
+        mhe = MHE(C.problem(N=2), ["cB"], 5, x0=C.X0, nlp_solver=name)
+        runs[name] = run_estimator(mhe, U, Y)
+        assert mhe.manifest["nlp_solver"] == {"auto": "sqpmethod/qrqp", "ipopt": "ipopt"}[name]
+        assert all(d["est_success"] for d in runs[name][1])
+    assert all(d["est_iterations"] == 1 for d in runs["auto"][1][1:])
+    np.testing.assert_allclose(runs["auto"][0], runs["ipopt"][0], rtol=0, atol=1e-8)
+    assert MHE(problem_of(second_order_cstr(), C.H, C.X_SS, C.U_SS), ["cB"], 2).nlp_method == "ipopt"
+    with pytest.raises(OptionError, match="nlp_solver='qrqp'; valid: auto, ipopt"):
+        MHE(C.problem(N=2), ["cB"], 2, nlp_solver="qrqp")
 
 
 @pytest.mark.parametrize("samples", [3, 8], ids=["growing window", "sliding window"])
