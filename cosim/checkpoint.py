@@ -5,13 +5,18 @@
 the finished rows of the tables at full float64 precision, the plant's state at t_K, the controller's own state
 (`Resumable`), the timing part's and what identifies the run (`identity`). A later call with the same options
 continues from sample K; one that differs in what decides the numbers is refused, naming what differs.
+
+While the run goes, the rows are appended to `checkpoint-rows.jsonl` (a JSON line per sample, `RowLog`) and
+`checkpoint.npz` is only the head: the state at t_K and the length of the log's first K lines, replaced atomically
+after the lines are written; so a sample's checkpoint costs the same after 100 samples as after 20,000, and a kill
+at any moment leaves a head whose K lines are whole (what follows them is ignored). At the run's end, and when a
+killed run's checkpoint is taken out of its partial folder, the checkpoint is written whole into `checkpoint.npz`.
 """
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, BinaryIO, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -21,6 +26,7 @@ from cosim.plants.base import Plant
 from cosim.record import RunTables
 
 CHECKPOINT = "checkpoint.npz"
+ROWS = "checkpoint-rows.jsonl"  # a running run's finished rows, beside its head checkpoint (RowLog)
 PARTIAL = ".partial-run"  # where a running (or killed) run keeps its files: cosim.results.ResultWriter
 State = dict[str, "np.ndarray | float | int | str"]
 # what must be equal for a checkpoint to belong to this run (the manifest's keys); n_steps may grow, and the
@@ -94,7 +100,8 @@ def identity(manifest: Mapping[str, Any]) -> dict[str, Any]:
 
 class Checkpoint:
     """A run's state after K finished samples: the tables' rows, the plant's state at t_K, the controller's and the
-    timing part's state, the run's identity and manifest (`meta`). `save` writes it (atomically), `load` reads it."""
+    timing part's state, the run's identity and manifest (`meta`). `save` writes it (atomically), `load` reads it:
+    whole, or a head (`of_run`, meta["rows"]) whose rows are in a RowLog beside it."""
 
     def __init__(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         self.meta, self.arrays = meta, arrays
@@ -116,12 +123,15 @@ class Checkpoint:
 
     @classmethod
     def load(cls, path: Path) -> "Checkpoint":
-        """Read a checkpoint written by `save` (OptionError naming the file when it is not one)."""
+        """Read a checkpoint written by `save`, whole or a head with its RowLog beside it (OptionError naming the
+        file when it is not one)."""
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {key: z[key] for key in z.files}
             meta = json.loads(str(arrays.pop("meta")))
             int(meta["samples"])
+            if "rows" in meta:
+                _read_rows(Path(path).parent, meta, arrays)
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise OptionError(f"{str(path)!r} is not a readable checkpoint (written by a run with resume=True): "
                               f"{type(e).__name__}: {e}") from None
@@ -129,21 +139,13 @@ class Checkpoint:
 
     @classmethod
     def of_run(cls, tables: RunTables, plant: Plant, controller: Resumable, timing: Mapping[str, Any],
-               run: Mapping[str, Any]) -> "Checkpoint":
-        """The checkpoint after the samples done in `tables`; `timing` the timing part's state, `run` the identity,
-        manifest and CSV keys (RunCheckpoints)."""
-        done = tables.done
-        arrays = {"time": tables.time[:done].copy(), "outputs": tables.outputs[:done].copy(),
-                  "inputs": tables.inputs[:done].copy(), "plant_state": plant_state(plant),
-                  "disturbances": _disturbances(tables, done),
-                  **{f"timing_column.{k}": v[:done].copy() for k, v in tables.timing.items()},
-                  **{f"pred.{k}": np.stack(v) for k, v in tables.predictions.items()},
-                  **_arrays(controller.checkpoint(), "controller"), **_arrays(timing, "timing")}
-        if tables.deadline_met is not None:
-            arrays["deadline_met"] = tables.deadline_met[:done].copy()
-        meta = {**run, "samples": done, "plant_time": float(plant.time),
-                "diagnostics": {key: [_scalar(v) for v in column[:done]] for key, column in tables.diagnostics.items()}}
-        return cls(meta, arrays)
+               run: Mapping[str, Any], rows: "RowLog") -> "Checkpoint":
+        """The head checkpoint after the samples done in `tables`, whose rows `rows` holds (appended first): the
+        plant's, the controller's and the timing part's state (`timing`), `run` the identity, manifest and CSV keys
+        (RunCheckpoints), and where the rows are (RowLog.reference)."""
+        arrays = {"plant_state": plant_state(plant), **_arrays(controller.checkpoint(), "controller"),
+                  **_arrays(timing, "timing")}
+        return cls({**run, "samples": tables.done, "plant_time": float(plant.time), "rows": rows.reference()}, arrays)
 
     def check_matches(self, run_identity: Mapping[str, Any], tables: RunTables, where: Path, background: bool) -> None:
         """OptionError naming what differs between this checkpoint's run and the one asked for: an IDENTITY entry,
@@ -211,23 +213,107 @@ def find(out_dir: Path) -> Path | None:
     return None
 
 
+class RowLog:
+    """A running run's finished rows, a JSON line per sample in `path`, appended as the samples finish: what a head
+    checkpoint refers to by the length of its first K lines (`reference`). The first `append` writes the file from
+    row 0 (a resumed run's restored rows with it); every later one only the rows since."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.rows, self.bytes = path, 0, 0
+        self._predictions: dict[str, int] = {}  # the prediction entries written, by key
+        self._file: BinaryIO | None = None
+
+    def append(self, tables: RunTables) -> None:
+        """Write rows self.rows..tables.done-1 (the predictions added since the last call with the last of them) and
+        flush them to the operating system: a kill of the process after this loses none."""
+        if self._file is None:
+            self._file = open(self.path, "wb")
+        done, written = tables.done, self._predictions
+        new = {key: [v.tolist() for v in values[written.get(key, 0):]] for key, values in tables.predictions.items()
+               if len(values) > written.get(key, 0)}
+        text = b"".join(_row_line(tables, k, new if k == done - 1 else {}) for k in range(self.rows, done))
+        self._file.write(text)
+        self._file.flush()
+        self._predictions = {key: len(values) for key, values in tables.predictions.items()}
+        self.rows, self.bytes = done, self.bytes + len(text)
+
+    def reference(self) -> dict[str, Any]:
+        """Where a head checkpoint finds its rows: the log's file name and the length of its whole lines [bytes]."""
+        return {"file": self.path.name, "bytes": self.bytes}
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
 class RunCheckpoints:
-    """An observer: after each sample, the run's Checkpoint written to `folder/checkpoint.npz` (the run folder's
-    partial folder, moved into the run folder with the other files by ResultWriter.finish)."""
+    """An observer: after each sample, the sample's row appended to `folder/checkpoint-rows.jsonl` (RowLog), then the
+    head Checkpoint written to `folder/checkpoint.npz` (the run folder's partial folder); at the end the checkpoint
+    written whole into checkpoint.npz, which ResultWriter.finish moves into the run folder with the other files."""
 
     def __init__(self, folder: Path, plant: Plant, controller: Resumable, timing: Any, run: dict[str, Any]) -> None:
         self.path, self.plant, self.controller, self.timing, self.run = folder / CHECKPOINT, plant, controller, \
             timing, run
+        self.rows = RowLog(folder / ROWS)
 
     def observe(self, k0: int, k1: int, tables: RunTables) -> None:
         """Write the checkpoint of samples 0..k1-1 (the CSV keys are those after the first sample, as the run
-        folder's header: cosim.observers.ResultFiles)."""
+        folder's header: cosim.observers.ResultFiles): the rows first, then the head that counts them."""
         if self.run.get("csv_keys") is None:
             self.run["csv_keys"] = list(tables.diagnostics)
-        Checkpoint.of_run(tables, self.plant, self.controller, self.timing.checkpoint(), self.run).save(self.path)
+        self.rows.append(tables)
+        Checkpoint.of_run(tables, self.plant, self.controller, self.timing.checkpoint(), self.run,
+                          self.rows).save(self.path)
 
     def finish(self, result: Any, error: BaseException | None) -> None:
-        """Nothing to close: the run folder's writer moves the file."""
+        """The last checkpoint made whole (one file, O(K) once) and the row log removed."""
+        self.rows.close()
+        if self.rows.path.is_file():
+            if self.path.is_file():
+                Checkpoint.load(self.path).save(self.path)
+            self.rows.path.unlink()
+
+
+def _row_line(tables: RunTables, k: int, predictions: Mapping[str, list]) -> bytes:
+    """Row k of the tables as one JSON line (floats as repr: exact; NaN and infinities as Python's JSON writes them),
+    with the prediction entries `predictions` (lists) added since the last line."""
+    row: dict[str, Any] = {"time": float(tables.time[k]), "outputs": tables.outputs[k].tolist(),
+                           "inputs": tables.inputs[k].tolist(),
+                           "disturbances": [float(c[k]) for c in tables.disturbance_columns],
+                           "timing": {key: float(v[k]) for key, v in tables.timing.items()},
+                           "diagnostics": {key: _scalar(v[k]) for key, v in tables.diagnostics.items() if k < len(v)},
+                           "pred": predictions}
+    if tables.deadline_met is not None:
+        row["deadline_met"] = bool(tables.deadline_met[k])
+    return json.dumps(row, default=str, separators=(",", ":")).encode() + b"\n"
+
+
+def _read_rows(folder: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """A head checkpoint made whole: the K rows of its RowLog (the first `bytes` of the file; a line written after
+    the head is ignored) into `arrays` (the tables' columns) and meta["diagnostics"]; its `rows` entry dropped."""
+    reference, K = meta.pop("rows"), int(meta["samples"])
+    with open(folder / reference["file"], "rb") as f:
+        lines = f.read(reference["bytes"]).split(b"\n")
+    rows = [json.loads(line) for line in lines[:-1]]
+    if len(rows) != K or lines[-1]:
+        raise ValueError(f"{reference['file']} holds {len(rows)} whole rows in its first {reference['bytes']} bytes, "
+                         f"where the checkpoint counts {K}")
+    for key, names in (("outputs", "output_names"), ("inputs", "input_names"), ("disturbances", "disturbance_names")):
+        arrays[key] = np.array([r[key] for r in rows], dtype=float).reshape(K, len(meta[names]))
+    arrays["time"] = np.array([r["time"] for r in rows], dtype=float)
+    for key in rows[0]["timing"] if rows else ():
+        arrays[f"timing_column.{key}"] = np.array([r["timing"][key] for r in rows], dtype=float)
+    if rows and "deadline_met" in rows[0]:
+        arrays["deadline_met"] = np.array([r["deadline_met"] for r in rows], dtype=bool)
+    predictions: dict[str, list] = {}
+    for r in rows:
+        for key, entries in r["pred"].items():
+            predictions.setdefault(key, []).extend(entries)
+    arrays.update({f"pred.{key}": np.array(entries, dtype=float) for key, entries in predictions.items()})
+    keys = dict.fromkeys(key for r in rows for key in r["diagnostics"])  # first-seen order: the tables' order
+    meta["diagnostics"] = {key: [r["diagnostics"].get(key) for r in rows] for key in keys}
 
 
 def _difference(there: Any, here: Any, path: str) -> tuple[str, Any, Any]:
@@ -277,18 +363,19 @@ def is_finished(out_dir: Path, checkpoint: Checkpoint, n_steps: int) -> bool:
 def open_checkpoint(out_dir: Path, run_identity: Mapping[str, Any], tables: RunTables,
                     background: bool = False) -> Checkpoint | None:
     """The newest checkpoint of `out_dir` (find), checked against this run (Checkpoint.check_matches); one of a run
-    stopped while running is moved beside the run folder's files first, where it is safe while the resumed run
-    makes its own partial folder (cosim.results.ResultWriter). None when there is none: a fresh run. `background`: the
-    controller is a BackgroundController (Checkpoint.check_matches)."""
+    stopped while running is written whole beside the run folder's files first, where it is safe while the resumed
+    run makes its own partial folder (cosim.results.ResultWriter). None when there is none: a fresh run.
+    `background`: the controller is a BackgroundController (Checkpoint.check_matches)."""
     path = find(out_dir)
     if path is None:
         return None
     checkpoint = Checkpoint.load(path)
     checkpoint.check_matches(run_identity, tables, out_dir, background)
-    if path != out_dir / CHECKPOINT:
-        os.replace(path, out_dir / CHECKPOINT)
+    if path != out_dir / CHECKPOINT:  # whole: the partial folder (its row log with it) is made anew
+        checkpoint.save(out_dir / CHECKPOINT)
     return checkpoint
 
 
-__all__ = ["CHECKPOINT", "Checkpoint", "IDENTITY", "Resumable", "RunCheckpoints", "State", "check_resumable",
-           "find", "identity", "is_finished", "open_checkpoint", "part_of", "plant_state", "prefixed", "restore_plant"]
+__all__ = ["CHECKPOINT", "Checkpoint", "IDENTITY", "ROWS", "Resumable", "RowLog", "RunCheckpoints", "State",
+           "check_resumable", "find", "identity", "is_finished", "open_checkpoint", "part_of", "plant_state",
+           "prefixed", "restore_plant"]
