@@ -79,13 +79,12 @@ class OutputFeedback:
 
     def checkpoint(self) -> dict[str, Any]:
         """The estimator's state (`estimator.*`), the controller's (`controller.*`) and the input held since the last
-        sample (`u`), for cosim.checkpoint; OptionError naming the part without `checkpoint()` (e.g. MHE: its window
-        and arrival cost are not saved)."""
+        sample (`u`), for cosim.checkpoint; OptionError naming the part without `checkpoint()`."""
         for role, part in (("estimator", self.estimator), ("controller", self.controller)):
             if not callable(getattr(part, "checkpoint", None)):
                 raise OptionError(f"resume=True: OutputFeedback's {role} {type(part).__name__} has no checkpoint(), "
-                                  f"so its state at a sample cannot be saved; resume an EKF with MPC or "
-                                  f"AdvancedStepMPC, or run without resume")
+                                  f"so its state at a sample cannot be saved; resume an EKF, MHE or AdvancedStepMHE "
+                                  f"with MPC or AdvancedStepMPC, or run without resume")
         state = {**{f"estimator.{k}": v for k, v in self.estimator.checkpoint().items()},  # type: ignore[attr-defined]
                  **{f"controller.{k}": v for k, v in self.controller.checkpoint().items()}}
         if self._u is not None:

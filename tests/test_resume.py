@@ -21,7 +21,8 @@ from controllers.advanced_step import AdvancedStepMPC
 from controllers.estimators.ekf import EKF
 from controllers.estimators.mhe import MHE
 from controllers.mpc import MPC
-from controllers.output_feedback import OutputFeedback
+from controllers.estimators.advanced_step_mhe import AdvancedStepMHE
+from controllers.output_feedback import OutputFeedback, output_feedback
 from cosim.checkpoint import CHECKPOINT, Checkpoint
 from cosim.disturbances import DisturbanceModel, InputDisturbance, ParameterDisturbance, Realization
 from cosim.errors import OptionError
@@ -35,6 +36,7 @@ STEPS, STOP = 8, 4
 # wall-clock columns: measured anew in every run, so a resumed run's differ from an unbroken one's (and so do the
 # k >= STOP ones of the stopped run it holds); everything else is a function of the run's data alone
 WALL_CLOCK = {"solve_time", "factor_time", "online_latency", "plant_time", "background_time", "background_budget"}
+ESTIMATOR_CLOCK = frozenset({"est_time", "est_solve_time", "est_bg_time"})  # an estimator's wall times [s]
 ADVANCED = dict(substeps=60, timing=Timing("advanced-step", time_unit=60.0))
 
 
@@ -74,14 +76,15 @@ def unbroken(plant, tmp_path_factory):
     return run_closed_loop(plant, MPC(C.problem(), F.stabilizing(0.99)), **options(), out_dir=out), out
 
 
-def assert_same_run(a, b) -> None:
-    """States, inputs, predictions and every diagnostic but the wall-clock ones equal bit for bit (NaN as NaN)."""
+def assert_same_run(a, b, wall_clock: frozenset[str] = frozenset()) -> None:
+    """States, inputs, predictions and every diagnostic but the wall-clock ones (WALL_CLOCK and `wall_clock`) equal
+    bit for bit (NaN as NaN)."""
     np.testing.assert_array_equal(a.time, b.time)
     np.testing.assert_array_equal(a.outputs, b.outputs)
     np.testing.assert_array_equal(a.inputs, b.inputs)
     np.testing.assert_array_equal(a.disturbances, b.disturbances)
     assert a.diagnostics.keys() == b.diagnostics.keys() and a.predictions.keys() == b.predictions.keys()
-    for key in a.diagnostics.keys() - WALL_CLOCK:
+    for key in a.diagnostics.keys() - WALL_CLOCK - wall_clock:
         np.testing.assert_array_equal(a.diagnostics[key], b.diagnostics[key], err_msg=key)
     for key in a.predictions:
         np.testing.assert_array_equal(a.predictions[key], b.predictions[key], err_msg=key)
@@ -198,6 +201,54 @@ def test_a_checkpoint_of_other_options_is_refused_naming_what_differs(plant, tmp
     assert Checkpoint.load(tmp_path / CHECKPOINT).samples == 2  # the refusals left it as it was
 
 
+@pytest.mark.parametrize("advanced", [False, True], ids=["mhe", "advanced-step-mhe"])
+def test_output_feedback_with_an_mhe_resumes_to_the_unbroken_run(plant, tmp_path, advanced):
+    """OutputFeedback(MHE on cB alone over 3 samples, MPC), and its advanced-step form (the window solved in the
+    background with the predicted measurement, corrected by its sensitivity): stopped after sample 3 (the window
+    full, its arrival EKF started) and resumed, the estimates, the inputs, the states and the estimator's
+    diagnostics are the unbroken run's bit for bit. Saved: the window, the arrival EKF, the warm start and the
+    background result with its gain."""
+    def controller() -> OutputFeedback:
+        mhe = MHE(C.problem(), ["cB"], 3, x0=C.X0)
+        return output_feedback(AdvancedStepMHE(mhe) if advanced else mhe, MPC(C.problem(), F.stabilizing(0.99)))
+    ref = run_closed_loop(plant, controller(), **options(6))
+    with pytest.raises(Stop):
+        run_closed_loop(plant, controller(), **options(6), out_dir=tmp_path, resume=True, observers=[StopAt(4)])
+    res = run_closed_loop(plant, controller(), **options(6), out_dir=tmp_path, resume=True)
+    assert res.manifest["resumed_at"] == [4]
+    assert_same_run(ref, res, ESTIMATOR_CLOCK)
+    statuses = list(res.diagnostics["est_status"])
+    assert statuses.count("sensitivity update") == (6 if advanced else 0), statuses
+
+
+def test_an_mhe_restored_into_a_fresh_one_continues_as_the_first():
+    """MHE.checkpoint() after 4 updates (the window of N_e = 3 full, the arrival EKF started) restored into a fresh MHE:
+    the sensitivity at the last solve (its KKT point rebuilt from the warm start) and the next 3 estimates equal the
+    first's bit for bit; the same for AdvancedStepMHE with its background result pending."""
+    problem = C.problem()
+    u = problem.model.u0 * np.array([1.1])
+    ys = [np.array([C.X0[1] + 0.01 * np.sin(k)]) for k in range(7)]
+    for advanced in (False, True):
+        def estimator():
+            mhe = MHE(problem, ["cB"], 3, x0=C.X0)
+            return AdvancedStepMHE(mhe) if advanced else mhe
+        first, second = estimator(), estimator()
+        for k in range(4):
+            first.update(ys[k], None if k == 0 else u)
+            if advanced:
+                first.background(u)
+        second.restore(first.checkpoint())
+        if not advanced:
+            np.testing.assert_array_equal(first.sensitivity(), second.sensitivity())
+        for k in range(4, 7):
+            a, b = first.update(ys[k], u), second.update(ys[k], u)
+            np.testing.assert_array_equal(a[0], b[0])
+            assert a[1]["est_status"] == b[1]["est_status"] and a[1]["est_iterations"] == b[1]["est_iterations"]
+            if advanced:
+                first.background(u)
+                second.background(u)
+
+
 def test_output_feedback_with_an_ekf_resumes_to_the_unbroken_run(plant, tmp_path):
     """OutputFeedback(EKF on cB alone, MPC): the estimator's mean, covariance and held input are part of the state."""
     def controller() -> OutputFeedback:
@@ -223,14 +274,27 @@ class Stateless:
         return np.array([15.0])
 
 
+class Forgetful:
+    """An estimator without checkpoint(): an EKF's estimates, its state kept to itself."""
+
+    def __init__(self, ekf: EKF) -> None:
+        self.ekf, self.state_names, self.sensor_names, self.x0 = ekf, ekf.state_names, ekf.sensor_names, ekf.x0
+
+    def reset(self) -> None:
+        self.ekf.reset()
+
+    def update(self, y, u_prev):
+        return self.ekf.update(y, u_prev)
+
+
 def test_what_cannot_be_resumed_is_refused_before_the_first_sample(plant, c_fmus, crash_fmu, tmp_path):
-    """No checkpoint()/restore() on the controller, or on its estimator (MHE: its window); an FMU with discrete variables (the timer's output a), which
+    """No checkpoint()/restore() on the controller, or on its estimator; an FMU with discrete variables (the timer's output a), which
     get_state/set_state do not cover; a Co-Simulation FMU, whose state lives in its process; no out_dir."""
     with pytest.raises(OptionError, match="Stateless has no checkpoint"):
         run_closed_loop(plant, Stateless(), sample_time=1.0, n_steps=2, out_dir=tmp_path / "a", resume=True)
-    mhe = OutputFeedback(MHE(C.problem(), ["cB"], 3, x0=C.X0), MPC(C.problem(), F.stabilizing(0.99)))
-    with pytest.raises(OptionError, match="OutputFeedback's estimator MHE has no checkpoint"):
-        run_closed_loop(plant, mhe, **options(), out_dir=tmp_path / "a", resume=True)
+    forgetful = OutputFeedback(Forgetful(EKF(C.problem(), ["cB"], x0=C.X0)), MPC(C.problem(), F.stabilizing(0.99)))
+    with pytest.raises(OptionError, match="OutputFeedback's estimator Forgetful has no checkpoint"):
+        run_closed_loop(plant, forgetful, **options(), out_dir=tmp_path / "a", resume=True)
     from cosim.master import ConstantInput
     with FMUPlant(c_fmus["timer"]) as timer:
         with pytest.raises(OptionError, match="discrete variables \\(a\\)"):

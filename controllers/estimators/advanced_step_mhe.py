@@ -10,7 +10,7 @@ replaces the predicted one in the window, so the next solve sees the data, not t
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -63,6 +63,33 @@ class AdvancedStepMHE(OnModel):
         self._pending = False                    # the window's newest measurement is a predicted one
         self._pushed: np.ndarray | None = None   # the input it assumed (None: k = 0, the prior's)
         self._prepared: Prepared | None = None
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The state between two samples (cosim.checkpoint, through OutputFeedback): the MHE's (`mhe.*`), the last
+        estimate (`xhat`), whether the window's newest measurement is a predicted one (`pending`) and the input it
+        assumed (`pushed`), and the background result (`prepared.*`: y_pred, z_N, K and its diagnostics), each left
+        out where there is none."""
+        state: dict[str, Any] = {f"mhe.{k}": v for k, v in self.mhe.checkpoint().items()}
+        state["pending"] = int(self._pending)
+        for key, value in (("xhat", self._xhat), ("pushed", self._pushed)):
+            if value is not None:
+                state[key] = value.copy()
+        pr = self._prepared
+        if pr is not None:
+            state.update({"prepared.y_pred": pr.y_pred, "prepared.z_N": pr.z_N, "prepared.K": pr.K,
+                          **{f"prepared.diag.{k}": v for k, v in pr.diag.items()}})
+        return state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Bring back a `checkpoint()` after `reset()`: the next `update` corrects (or solves) as the stopped run's
+        would have."""
+        self.mhe.restore({k[4:]: v for k, v in state.items() if k.startswith("mhe.")})
+        self._pending = bool(state["pending"])
+        self._xhat, self._pushed = (np.array(state[k], dtype=float) if k in state else None for k in ("xhat", "pushed"))
+        if "prepared.K" in state:
+            y_pred, z_N, K = (np.array(state[f"prepared.{k}"], dtype=float) for k in ("y_pred", "z_N", "K"))
+            diag = {k[14:]: v for k, v in state.items() if k.startswith("prepared.diag.")}
+            self._prepared = Prepared(self._pushed, y_pred, z_N, K, diag)
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """x_hat_k from y_k: the sensitivity update of the background result, else a full solve."""

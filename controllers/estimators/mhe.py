@@ -132,6 +132,35 @@ class MHE(OnModel):
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
         self._solved: tuple[dict, dict] | None = None  # the last successful solve's arguments and outputs
 
+    def checkpoint(self) -> dict[str, np.ndarray | int]:
+        """The state between two samples (cosim.checkpoint, through OutputFeedback): the arrival EKF's (`arrival.*`),
+        the window's measurements `y` and inputs `u` (a row each), the warm start (`w`, and `lam_x`, `lam_g` once a
+        solve succeeded; left out before the first solve) and whether the last solve succeeded (`solved`: its
+        KKT point is the warm start, so `sensitivity` is taken there again after `restore`)."""
+        m = self.model
+        state: dict[str, np.ndarray | int] = {f"arrival.{k}": v for k, v in self.arrival.checkpoint().items()}
+        state.update(y=np.array(self._y, dtype=float).reshape(-1, m.ny),
+                     u=np.array(self._u, dtype=float).reshape(-1, m.nu), solved=int(self._solved is not None))
+        if self._w is not None:
+            state["w"] = self._w.copy()
+        if self._lam is not None:
+            state["lam_x"], state["lam_g"] = (v.copy() for v in self._lam)
+        return state
+
+    def restore(self, state: Mapping[str, np.ndarray | int]) -> None:
+        """Bring back a `checkpoint()` after `reset()`: the next `update` solves as the stopped run's would have."""
+        m = self.model
+        self.arrival.restore({k[8:]: v for k, v in state.items() if k.startswith("arrival.")})
+        self._y.extend(np.array(state["y"], dtype=float).reshape(-1, m.ny))
+        self._u.extend(np.array(state["u"], dtype=float).reshape(-1, m.nu))
+        self._w = np.array(state["w"], dtype=float) if "w" in state else None
+        self._lam = (tuple(np.array(state[k], dtype=float) for k in ("lam_x", "lam_g"))  # type: ignore[assignment]
+                     if "lam_x" in state else None)
+        if state["solved"] and self._lam is not None:  # the last solve's arguments: this window's, its outputs
+            p, lbx, ubx, _, _ = self._window()
+            self._solved = ({"p": p, "lbx": lbx, "ubx": ubx},
+                            {"x": self._w, "lam_x": self._lam[0], "lam_g": self._lam[1]})
+
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with IPOPT's status,
         iterations and wall time and the arrival-cost weight diag(P^-1) `arrival_weight:NAME` [1/unit^2]."""
