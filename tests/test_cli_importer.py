@@ -110,9 +110,10 @@ def test_no_validate_silences_the_enumeration_warning(models: dict[str, Path], t
     quiet = cosim(*run, "--no-validate", "--out", tmp_path / "b.csv")
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
-    # x' = a * gain + u = 1 + 1: the binary holds gain = 1 whatever this edited XML declares; gain is not set (as
-    # FMPy leaves it), so the numbers are FMPy's, while its column shows the declared start
-    assert column(tmp_path / "b.csv", "x")[1] == pytest.approx(1.0, rel=1e-6)
+    # x' = a * gain + u: the binary holds gain = 1 whatever this edited XML declares (start 2); the run records
+    # gain at its declared start and writes it (FMUPlant does not take a declared start for what the instance holds),
+    # so the FMU computes with what the CSV says: x(0.5) = 0.5 (2 + 1); FMPy leaves gain unset: 0.5 (1 + 1)
+    assert column(tmp_path / "b.csv", "x")[1] == pytest.approx(1.5, rel=1e-6)
     assert read_csv(tmp_path / "b.csv")[1][0][-2:] == ["1.0", "2.0"]  # u:u, then u:gain (declared start)
     assert fmpy.simulate_fmu(str(path), stop_time=0.5, output_interval=0.5, input=np.array(
         [(0.0, 1.0)], dtype=[("time", float), ("u", float)]), validate=False)["x"][-1] == pytest.approx(1.0, rel=1e-6)

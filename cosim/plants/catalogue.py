@@ -145,8 +145,6 @@ class Catalogue:
         self._units = variable_units(md)
         numeric = [v for v in infos.values() if v.numeric]
         self.input_names = tuple(v.name for v in numeric if v.causality == "input")
-        # what an input holds until it is set: its declared start (FMI), None when it declares none
-        self.input_starts = {n: infos[n].start_value for n in self.input_names}
         self.output_names = tuple(v.name for v in numeric if v.causality == "output")
         self.parameter_names = tuple(v.name for v in numeric
                                      if v.causality == "parameter" and v.variability == "tunable")

@@ -203,8 +203,8 @@ class FMUPlant:
             instance.fmu.exitInitializationMode()
             stepper.initialize()
         variables = catalogue.model_variables
-        # the inputs hold their declared starts (FMI): setting one to it writes nothing, as FMPy leaves it
-        self._held.update((n, v) for n, v in catalogue.input_starts.items() if v is not None)
+        # held: what was written (an input's declared start is not trusted to be what the instance holds: an
+        # exporter's bug, or a start computed in initialization), so the first value set is always written
         self._held.update((n, v) for n, v in values.items() if variables[n].causality in ("input", "parameter"))
         self._pristine = start
 
