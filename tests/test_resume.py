@@ -288,8 +288,9 @@ class Forgetful:
 
 
 def test_what_cannot_be_resumed_is_refused_before_the_first_sample(plant, c_fmus, crash_fmu, tmp_path):
-    """No checkpoint()/restore() on the controller, or on its estimator; an FMU with discrete variables (the timer's output a), which
-    get_state/set_state do not cover; a Co-Simulation FMU, whose state lives in its process; no out_dir."""
+    """No checkpoint()/restore() on the controller, or on its estimator; an FMU with discrete variables (the timer's
+    output a), which get_state/set_state do not cover; a Co-Simulation FMU, whose state lives in its process; no
+    out_dir."""
     with pytest.raises(OptionError, match="Stateless has no checkpoint"):
         run_closed_loop(plant, Stateless(), sample_time=1.0, n_steps=2, out_dir=tmp_path / "a", resume=True)
     forgetful = OutputFeedback(Forgetful(EKF(C.problem(), ["cB"], x0=C.X0)), MPC(C.problem(), F.stabilizing(0.99)))

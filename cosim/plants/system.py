@@ -318,6 +318,26 @@ class System:
             raise VariableError(f"system output {bad!r} does not exist{suggest(bad, self.output_names)}; outputs "
                                 f"are COMPONENT.VARIABLE: {', '.join(self.output_names[:12])}") from None
 
+    @property
+    def resume_refusal(self) -> str | None:
+        """Why a run on this system cannot be resumed from a file (cosim.checkpoint), None when it can: a component's
+        own reason (e.g. a Co-Simulation FMU), and a Jacobi master, which holds each connected input over a
+        communication step at a value from the outputs of the last point: state that `get_state` (the components'
+        continuous states) does not cover, where `set_state` at t_K exchanges the outputs of t_K. Gauss-Seidel and
+        the strong coupling exchange at t_K what `set_state` does (the outputs of the states at t_K, in
+        direct-feedthrough order), so their state is `get_state`."""
+        for name, plant in self.components.items():
+            reason = getattr(plant, "resume_refusal", f"{type(plant).__name__} does not say that get_state() holds "
+                                                      f"all of its state")
+            if reason:
+                return f"component {name!r} of the system: {reason}"
+        if self.algorithm == "jacobi":
+            return ("the system's jacobi master holds each connected input over a communication step at a value from "
+                    "the outputs of the last communication point: state that get_state() (the components' continuous "
+                    "states) does not cover, so a resumed run would start its step at t_K from other inputs; use "
+                    "algorithm='gauss-seidel' or 'strong' to resume")
+        return None
+
     def get_state(self) -> np.ndarray:
         """The components' continuous states, concatenated in the order of `state_names`."""
         parts = [np.asarray(p.get_state(), dtype=float).reshape(-1) for p in self.components.values()
@@ -325,7 +345,9 @@ class System:
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def set_state(self, x: np.ndarray) -> None:
-        """Overwrite the components' continuous states (ordered as `state_names`)."""
+        """Overwrite the components' continuous states (ordered as `state_names`), then exchange the connected values
+        as `reset` does (from the outputs at the new states, in direct-feedthrough order, the loops solved): a
+        connected input fed straight through to an output must not keep the value of the states before."""
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape != (len(self.state_names),):
             raise ValueRangeError(f"set_state of a system: expected {len(self.state_names)} values "
@@ -338,6 +360,7 @@ class System:
                     plant.set_state(x[k:k + m])
                 k += m
         self._master.invalidate()
+        self._master.initial_exchange(self.time)
 
     def close(self) -> None:
         """Close every component (idempotent as the components are)."""
