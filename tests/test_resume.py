@@ -221,6 +221,23 @@ def test_output_feedback_with_an_mhe_resumes_to_the_unbroken_run(plant, tmp_path
     assert statuses.count("sensitivity update") == (6 if advanced else 0), statuses
 
 
+def test_advanced_step_mhe_with_the_advanced_step_controller_resumes_to_the_unbroken_run(plant, tmp_path):
+    """Both parts in the background (advanced-step timing on 1 s ticks): the estimator's background result and the
+    controller's due ones are saved and brought back; stopped after sample 3 and resumed, the run is the unbroken one
+    bit for bit but for wall-clock columns, every deadline met, no fallback."""
+    def controller() -> OutputFeedback:
+        return output_feedback(AdvancedStepMHE(MHE(C.problem(), ["cB"], 3, x0=C.X0)),
+                               AdvancedStepMPC(C.problem(), F.stabilizing(0.99)))
+    ref = run_closed_loop(plant, controller(), **options(6), **ADVANCED)
+    with pytest.raises(Stop):
+        run_closed_loop(plant, controller(), **options(6), **ADVANCED, out_dir=tmp_path, resume=True,
+                        observers=[StopAt(3)])
+    res = run_closed_loop(plant, controller(), **options(6), **ADVANCED, out_dir=tmp_path, resume=True)
+    assert_same_run(ref, res, ESTIMATOR_CLOCK)
+    assert np.all(res.diagnostics["deadline_met"]) and not np.any(res.diagnostics["fallback"])
+    assert list(res.diagnostics["est_status"]) == ["sensitivity update"] * 6
+
+
 def test_an_mhe_restored_into_a_fresh_one_continues_as_the_first():
     """MHE.checkpoint() after 4 updates (the window of N_e = 3 full, the arrival EKF started) restored into a fresh MHE:
     the sensitivity at the last solve (its KKT point rebuilt from the warm start) and the next 3 estimates equal the
