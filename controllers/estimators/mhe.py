@@ -187,8 +187,7 @@ class MHE(OnModel):
                      if "lam_x" in state else None)
         if state["solved"] and self._lam is not None:  # the last solve's arguments: this window's, its outputs
             p, lbx, ubx, _, _ = self._window()
-            self._solved = ({"p": p, "lbx": lbx, "ubx": ubx},
-                            {"x": self._w, "lam_x": self._lam[0], "lam_g": self._lam[1]})
+            self._solved = dict(w=self._w, p=p, lbx=lbx, ubx=ubx, lam_x=self._lam[0], lam_g=self._lam[1])
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with the solver's status,

@@ -157,7 +157,7 @@ def _run_open_loop(plant: Any, args: argparse.Namespace, experiment: Any, n_step
     else:
         controller = ConstantInput({**declared, **constants})
     # the inputs at t = 0 are start values too, so that the first row sees them (as fmpy's does); those at their
-    # declared start are left as the FMU holds them
+    # declared start are written by the first step's set_inputs (docs/cli.md, Inputs)
     t0 = experiment.start_time
     first = {n: v for n, v in zip(controller.input_names, controller.control(0, t0, np.zeros(0)).tolist())
              if declared.get(n) != v}
@@ -185,8 +185,8 @@ def _element_values(plant: Any, pairs: Sequence[tuple[str, list[float]]], system
 
 
 def _declared_inputs(plant: Any, system: bool) -> dict[str, float]:
-    """The inputs at their declared start values (what the FMU holds until set; setting them so writes nothing),
-    so that the CSV records every applied input as u:NAME; an input declaring no start is left out."""
+    """The inputs at their declared start values (what the FMU holds until set, by FMI), so that every input is
+    applied and recorded as u:NAME; an input declaring no start is left out."""
     values: dict[str, float] = {}
     for name in plant.input_names:
         component, _, variable = name.partition(".")
