@@ -148,6 +148,7 @@ class AdvancedStepMPC:
         self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
         self._late: Prepared | None = None  # a background result dropped at its deadline: the next solve's guess
         self._unapplied: Prepared | None = None  # a stopped or failed background NLP: a candidate guess for the next
+        self._retired: list[Prepared | None] = []  # results replaced by the online call, freed by the next background
 
     def checkpoint(self) -> dict[str, Any]:
         """The state between two samples (cosim.checkpoint.Resumable): the MPC's (`mpc.*`: its recursion of (10)),
@@ -216,9 +217,9 @@ class AdvancedStepMPC:
         shifted plan when it is missing."""
         x = self.mpc.measured(y)
         check_sampling(self.name, self.ocp.problem.h, self._t_prev, t)
-        pb, prep = self.ocp.problem, self._due.pop(k, None)
-        self._due = {due: r for due, r in self._due.items() if due > k}  # none is older than its step
+        pb, prep = self.ocp.problem, self._take_due(k)
         if prep is not None and prep.factorization is not None:
+            self._retired.append(self._last)
             base = self._last = prep
             u_ref, x_ref, plan, fallback = prep.plan.u[0], prep.x_hat, prep.plan, False
         elif self._applied_last is None or self._last is None:
@@ -244,6 +245,13 @@ class AdvancedStepMPC:
                           "factor_time": math.nan if fallback else base.factorization.factor_time,
                           "du_sensitivity": float(np.max(np.abs(du))) if du.size else 0.0,
                           "clipped": bool(np.any(u != u_ref + du)), "step_fraction": tau}
+
+    def _take_due(self, k: int) -> Prepared | None:
+        """The background result due at k; older ones are retired (none is older than its step)."""
+        prep = self._due.pop(k, None)
+        self._retired.extend(r for due, r in self._due.items() if due <= k)
+        self._due = {due: r for due, r in self._due.items() if due > k}
+        return prep
 
     def _safeguarded(self, x: np.ndarray, u_ref: np.ndarray, du: np.ndarray) -> tuple[float, np.ndarray]:
         """(tau, clip(u_ref + tau du)) of the class docstring's safeguard: the largest tau of STEP_FRACTIONS whose
@@ -289,6 +297,7 @@ class AdvancedStepMPC:
         started = time.perf_counter()
         if self._applied is None:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: background(k={k}) before control()")
+        self._retired.clear()  # the factorizations replaced online are freed here (PARDISO: ~27 ms on the train)
         x, u, dx, plan = self._applied
         applied, moved = self._applied_plan(x, u, dx, plan)
         self._applied_last = applied

@@ -397,3 +397,20 @@ def test_after_a_stopped_solve_the_next_starts_from_the_candidate_nearer_to_feas
     # here the applied plan wins: 7e-4 against the stopped iterate's 1.8e-3 (its own NLP's 1.4e-4, shifted)
     assert not np.array_equal(*candidates)
     assert ctrl.ocp.infeasibility(guess.w, x_hat, sc) < ctrl.ocp.infeasibility(candidates[0], x_hat, sc)
+
+
+def test_the_factorization_an_online_call_replaces_is_freed_in_the_next_background_call():
+    """Freeing a PARDISO factorization takes ~27 ms on the train: not in the online call, but after it."""
+    import gc
+    import weakref
+    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5))
+    ctrl.prepare(0.0, C.X0)
+    first = weakref.ref(ctrl.prepared.factorization)  # the first solve's, behind u_0
+    ctrl.control(0, 0.0, C.X0)
+    applied = ctrl.background(0, 0.0, final=False)
+    ctrl.control(1, 1.0, applied["pred_x"][1])  # u_1 from the background result: the first one is replaced
+    gc.collect()
+    assert first() is not None  # still held: the online call freed nothing
+    ctrl.background(1, 1.0, final=False)
+    gc.collect()
+    assert first() is None
