@@ -209,8 +209,8 @@ class AdvancedStepMPC:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: the first solve at x_0 failed "
                                   f"({first.outcome.status}); there is no plan to start from")
         self._due, self._newest = {0: first}, 0
-        if self.safeguard is not None and self.ocp.has_soft_bounds:  # builds the safeguard's integrator now, not in
-            self.ocp.trajectory(x, first.plan.u[0], self.prediction)  # the first online call (0.1 s on the train)
+        if self.safeguard is not None and self.ocp.has_soft_bounds:  # not in the first online call
+            self.ocp.prepare_prediction(self.prediction)
 
     def control(self, k: int, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """Online (the feedback phase): u = clip(u_0* + K (x - x_hat)) from the background result, or from the

@@ -493,6 +493,14 @@ class CollocationOCP:
         """
         if method == "element":
             return np.asarray(self._step(x, u, self.problem.p)[1]).reshape(self.degree, self.nx).T
+        p = np.concatenate([np.asarray(u, dtype=float), np.asarray(self.problem.p, dtype=float).ravel()])
+        return np.asarray(self.prepare_prediction(method)(x0=x, p=p)["xf"]).reshape(self.nx, PREDICTION_POINTS)
+
+    def prepare_prediction(self, method: Prediction) -> ca.Function | None:
+        """Build what `trajectory(..., method)` integrates with now, not at its first call (the train's CVODES
+        integrator takes 0.1 s to build): the integrator for "integrator", None for "element"."""
+        if method == "element":
+            return None
         if method != "integrator":
             raise OptionError(f"prediction {method!r}; valid: element, integrator")
         if self._integrator is None:
@@ -503,8 +511,7 @@ class CollocationOCP:
             self._integrator = ca.integrator("prediction", "cvodes",
                                              {"x": xs, "p": ca.vertcat(us, ps), "ode": ode(xs, us, ps)},
                                              0.0, grid, {"abstol": PREDICTION_TOL, "reltol": PREDICTION_TOL})
-        p = np.concatenate([np.asarray(u, dtype=float), np.asarray(self.problem.p, dtype=float).ravel()])
-        return np.asarray(self._integrator(x0=x, p=p)["xf"]).reshape(self.nx, PREDICTION_POINTS)
+        return self._integrator
 
     @property
     def has_soft_bounds(self) -> bool:
