@@ -28,6 +28,9 @@ Prediction = Literal["element", "integrator"]  # how `CollocationOCP.predict` ad
 PREDICTIONS: tuple[str, ...] = get_args(Prediction)
 PREDICTION_TOL = 1e-10  # CVODES' absolute and relative tolerance of the "integrator" prediction
 PREDICTION_POINTS = 4   # where the "integrator" trajectory is sampled: h/4, h/2, 3h/4, h
+# CVODES steps allowed between two of those points: 18x the train's ~55 near its steady state, so that a prediction
+# crawling through a stiff region (a drum near empty: 697 s for one sample measured) fails in seconds instead
+PREDICTION_MAX_STEPS = 1000
 # sees (w, f, g) of every IPOPT iterate; a true return asks IPOPT to stop there (status User_Requested_Stop)
 IterationCallback = Callable[[np.ndarray, float, np.ndarray], "bool | None"]
 SUCCESS = "Solve_Succeeded"
@@ -489,7 +492,8 @@ class CollocationOCP:
 
         "element": one Radau element at its points, the OCP's own discretization (exact for the collocation
         plant); "integrator": the ODE by CVODES (PREDICTION_TOL) at PREDICTION_POINTS, close to a continuous
-        plant (an FMU). Raises RuntimeError when the integration fails (e.g. a drum run dry).
+        plant (an FMU). Raises RuntimeError when the integration fails (e.g. a drum run dry) or needs more than
+        PREDICTION_MAX_STEPS steps between two of its points.
         """
         if method == "element":
             return np.asarray(self._step(x, u, self.problem.p)[1]).reshape(self.degree, self.nx).T
@@ -510,7 +514,8 @@ class CollocationOCP:
             grid = [self.problem.h * (j + 1) / PREDICTION_POINTS for j in range(PREDICTION_POINTS)]
             self._integrator = ca.integrator("prediction", "cvodes",
                                              {"x": xs, "p": ca.vertcat(us, ps), "ode": ode(xs, us, ps)},
-                                             0.0, grid, {"abstol": PREDICTION_TOL, "reltol": PREDICTION_TOL})
+                                             0.0, grid, {"abstol": PREDICTION_TOL, "reltol": PREDICTION_TOL,
+                                                         "max_num_steps": PREDICTION_MAX_STEPS})
         return self._integrator
 
     @property

@@ -414,3 +414,14 @@ def test_the_factorization_an_online_call_replaces_is_freed_in_the_next_backgrou
     ctrl.background(1, 1.0, final=False)
     gc.collect()
     assert first() is None
+
+
+def test_a_prediction_that_needs_more_steps_than_allowed_fails_as_a_failed_integration(monkeypatch):
+    """The CVODES step cap (PREDICTION_MAX_STEPS) turns a crawl into the RuntimeError of a failed prediction."""
+    import controllers.ocp as O
+    ocp = CollocationOCP(C.problem(N=10), F.stabilizing(0.5))
+    assert ocp.trajectory(C.X0, C.U_SS, "integrator").shape == (2, O.PREDICTION_POINTS)
+    monkeypatch.setattr(O, "PREDICTION_MAX_STEPS", 2)
+    capped = CollocationOCP(C.problem(N=10), F.stabilizing(0.5))
+    with pytest.raises(RuntimeError):
+        capped.trajectory(C.X0, C.U_SS, "integrator")
