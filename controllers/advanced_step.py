@@ -82,8 +82,7 @@ class AdvancedStepMPC:
     user's iteration_callback stops), else it fails.
     A background solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan
     shifted by one element, corrected with its own gain K (flagged "fallback"); the next background solve starts
-    from the late solution, else from the applied plan or the failed solve's last iterate, whichever violates its
-    constraints less (`_warm_start`).
+    from the late solution, else from the applied plan (`_warm_start`).
     Diagnostics per step: the online update (du_sensitivity = tau K dx, clipped, step_fraction tau), the NLP
     behind the input (status, iterations, solve_time, factor_time), and from the background call the applied
     plan's V, objective, S and descent_margin of (10)-(11g), predictions included.
@@ -147,7 +146,6 @@ class AdvancedStepMPC:
         self._applied: tuple[np.ndarray, np.ndarray, np.ndarray, Plan] | None = None  # x_k, u_k, dx, base plan
         self._applied_last: Plan | None = None  # the plan applied at the last step, moved to its measured state
         self._late: Prepared | None = None  # a background result dropped at its deadline: the next solve's guess
-        self._unapplied: Prepared | None = None  # a stopped or failed background NLP: a candidate guess for the next
         self._retired: list[Prepared | None] = []  # results replaced by the online call, freed by the next background
 
     def checkpoint(self) -> dict[str, Any]:
@@ -162,8 +160,7 @@ class AdvancedStepMPC:
             state["t_prev"] = self._t_prev
         if self._newest is not None:
             state["newest"] = self._newest
-        named = {**{f"due.{due}": prep for due, prep in self._due.items()}, "last": self._last, "late": self._late,
-                 "unapplied": self._unapplied}
+        named = {**{f"due.{due}": prep for due, prep in self._due.items()}, "last": self._last, "late": self._late}
         for name, prep in named.items():
             if prep is not None:
                 state.update(_prepared_state(name, prep))
@@ -183,7 +180,6 @@ class AdvancedStepMPC:
         self._due = {due: self._restored(state, f"due.{due}") for due in dues}
         self._last = self._restored(state, "last") if "last.x_hat" in state else None
         self._late = self._restored(state, "late") if "late.x_hat" in state else None
-        self._unapplied = self._restored(state, "unapplied") if "unapplied.x_hat" in state else None
         self._applied_last = (self.ocp.decode(_iterate(state, "applied"), np.array(state["applied.x"], dtype=float))
                               if "applied.w" in state else None)
 
@@ -226,8 +222,6 @@ class AdvancedStepMPC:
             raise ControllerError(f"AdvancedStepMPC {self.name!r}: control(k={k}) before prepare()")
         else:  # the background NLP failed or missed its deadline: the applied plan shifted, with its own gain
             base = self._last
-            if prep is not None and not prep.outcome.status.startswith(PREDICTION_FAILED):
-                self._unapplied = prep
             plan = self.ocp.decode(self.ocp.shift(self._applied_last.iterate), self._applied_last.x[1])
             u_ref, x_ref, fallback = plan.u[0], plan.x[0], True
         missing = "deadline_missed" if k >= self.lookahead else "none_due_yet"  # k < M: no solve was for this step
@@ -319,7 +313,7 @@ class AdvancedStepMPC:
         from `_warm_start`; it stops iterating at perf_counter time `stop_at` (None: never). A failed prediction
         gives no NLP: a fallback."""
         M = self.lookahead
-        late, unapplied, self._late, self._unapplied = self._late, self._unapplied, None, None
+        late, self._late = self._late, None
         try:
             x_hat = self.ocp.predict(x, u, self.prediction)
             for j in range(1, M):  # through the applied plan's next inputs to x_hat_{k+M}
@@ -330,22 +324,20 @@ class AdvancedStepMPC:
                             Outcome(f"{PREDICTION_FAILED}: {why}", False, 0, math.nan), sc)
         self._stop_at = stop_at
         try:
-            return self._solve_at(x_hat, self._warm_start(applied, late, unapplied, x_hat, sc), sc, False)
+            return self._solve_at(x_hat, self._warm_start(applied, late), sc, False)
         finally:
             self._stop_at = self._last_iterate = None
             self._longest_iteration = 0.0
 
-    def _warm_start(self, applied: Plan, late: Prepared | None, unapplied: Prepared | None, x_hat: np.ndarray,
-                    sc: SCData | None) -> Iterate:
-        """The guess of the background NLP at x_hat: a late solution shifted (solved one step before this target),
-        else the best plan at hand, shifted M times: the applied plan, or a stopped solve's last iterate when it
-        violates the new NLP's constraints less (so a stopped solve neither seeds a worse start nor is wasted)."""
+    def _warm_start(self, applied: Plan, late: Prepared | None) -> Iterate:
+        """The guess of the background NLP: a late solution shifted (solved one step before this target), else the
+        applied plan shifted M times (a stopped solve's last iterate is not used: docs/notes/solver-levers.md)."""
         if late is not None and late.outcome.success:
             return self.ocp.shift(late.plan.iterate)
-        candidates = [applied.iterate] + ([unapplied.plan.iterate] if unapplied is not None else [])
+        start = applied.iterate
         for _ in range(self.lookahead):
-            candidates = [self.ocp.shift(it) for it in candidates]
-        return min(candidates, key=lambda it: self.ocp.infeasibility(it.w, x_hat, sc))
+            start = self.ocp.shift(start)
+        return start
 
     def drop_background(self) -> None:
         """The newest background result came after its deadline: its input comes from the shifted applied plan.

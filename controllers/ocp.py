@@ -380,7 +380,6 @@ class CollocationOCP:
         self._observer = None if iteration_callback is None else _IterationObserver(iteration_callback, b.n_w, b.n_g)
         self.cold_solver, self.solver = self._solvers(nlp, g_sparse, g_sc)
         self._summary = ca.Function("summary", [nlp["x"], nlp["p"]], [nlp["f"], V, Lec_sum, end_dev])
-        self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self._lbw, self._ubw = np.concatenate(b.lbw), np.concatenate(b.ubw)
         self._lbg, self._ubg = np.concatenate(b.lbg), np.concatenate(b.ubg)
         self.n_w, self.n_g = b.n_w, b.n_g
@@ -626,11 +625,8 @@ class CollocationOCP:
         infeasibility = self._violation(it.w, np.asarray(out["g"]).ravel(), ubg)
         return Outcome(status, ok, int(stats["iter_count"]), wall, infeasibility), self.decode(it, x)
 
-    def infeasibility(self, w: np.ndarray, x: np.ndarray, sc: tuple[float, float] | None) -> float:
-        """The largest violation of the NLP's constraints and bounds at w, for the state x and (11g) data sc."""
-        return self._violation(w, np.asarray(self._g(w, self.params(x, sc))).ravel(), self.upper_g(sc))
-
     def _violation(self, w: np.ndarray, g: np.ndarray, ubg: np.ndarray) -> float:
+        """The largest violation of the constraints (values g, upper bounds ubg) and of the bounds at w."""
         return max(float(np.max(np.maximum(self._lbg - g, g - ubg), initial=0.0)),
                    float(np.max(np.maximum(self._lbw - w, w - self._ubw), initial=0.0)))
 

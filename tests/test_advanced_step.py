@@ -353,52 +353,6 @@ def test_an_early_stopped_background_solve_is_a_finished_input_with_its_gain():
     assert 10.0 <= u_early[0] <= 20.0
 
 
-def _stopped_then_next_guess(monkeypatch, prefer_stopped: bool | None):
-    """A background solve stopped after two iterates (infeasible: the input falls back), then the next background
-    solve: (the stopped result, the applied plan behind the fallback, the x_hat and guess of that next solve).
-    prefer_stopped: None keeps the true infeasibility, else it is faked to favour the stopped iterate or not."""
-    count, armed = [0], [False]
-
-    def stop_early(w, f, g):
-        count[0] += 1
-        return armed[0] and count[0] > 2
-
-    ctrl = AdvancedStepMPC(C.problem(N=40), F.stabilizing(0.5), iteration_callback=stop_early)
-    ctrl.prepare(0.0, C.X0)
-    ctrl.control(0, 0.0, C.X0)
-    armed[0], count[0] = True, 0
-    applied = ctrl.background(0, 0.0, final=False)
-    armed[0] = False
-    stopped = ctrl.prepared
-    assert stopped.outcome.status == "User_Requested_Stop" and stopped.outcome.iterations == 2
-    assert not stopped.outcome.success
-    _, diag = ctrl.control(1, 1.0, applied["pred_x"][1])
-    assert diag["fallback"]
-    seen, solve, violation = [], ctrl.ocp.solve, ctrl.ocp.infeasibility
-    monkeypatch.setattr(ctrl.ocp, "solve", lambda x, guess, *a, **k: seen.append((x, guess)) or solve(x, guess, *a, **k))
-    if prefer_stopped is not None:
-        target = ctrl.ocp.shift(stopped.plan.iterate).w
-        monkeypatch.setattr(ctrl.ocp, "infeasibility", lambda w, x, sc: float(np.array_equal(w, target) != prefer_stopped))
-    ctrl.background(1, 1.0, final=False)
-    monkeypatch.setattr(ctrl.ocp, "infeasibility", violation)
-    return ctrl, stopped, seen[0]
-
-
-def test_after_a_stopped_solve_the_next_starts_from_the_candidate_nearer_to_feasibility(monkeypatch):
-    """The cascade guard: the stopped solve's last iterate and the applied plan, each shifted, compete as the next
-    background solve's guess; the one that violates the new NLP's constraints less wins (either way)."""
-    for prefer in (True, False):
-        ctrl, stopped, (_, guess) = _stopped_then_next_guess(monkeypatch, prefer)
-        from_stopped = ctrl.ocp.shift(stopped.plan.iterate).w
-        assert np.array_equal(guess.w, from_stopped) == prefer
-    ctrl, stopped, (x_hat, guess) = _stopped_then_next_guess(monkeypatch, None)
-    sc = ctrl.prepared.sc
-    candidates = [ctrl.ocp.shift(stopped.plan.iterate).w, guess.w]
-    # here the applied plan wins: 7e-4 against the stopped iterate's 1.8e-3 (its own NLP's 1.4e-4, shifted)
-    assert not np.array_equal(*candidates)
-    assert ctrl.ocp.infeasibility(guess.w, x_hat, sc) < ctrl.ocp.infeasibility(candidates[0], x_hat, sc)
-
-
 def test_the_factorization_an_online_call_replaces_is_freed_in_the_next_background_call():
     """Freeing a PARDISO factorization takes ~27 ms on the train: not in the online call, but after it."""
     import gc
