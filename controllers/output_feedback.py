@@ -197,15 +197,19 @@ ESTIMATORS = ("ekf", "mhe", "as-mhe")  # --estimator: EKF, MHE, advanced-step MH
 
 
 def make_estimator(kind: str, problem: OCPProblem, sensors: Sequence[str], noise: Mapping[str, float], *,
-                   q: float, x0: np.ndarray, N_e: int = 10) -> Estimator:
+                   q: float, x0: np.ndarray, N_e: int = 10, elements: int = 1) -> Estimator:
     """The `--estimator` KIND on `problem`'s model, tuned to the run: R = sigma^2 of each sensor's noise [unit^2]
-    (R_DEFAULT where a sensor has none), Q = P0 = q [state unit^2] on every state, prior mean x0; MHE window N_e."""
+    (R_DEFAULT where a sensor has none), Q = P0 = q [state unit^2] on every state, prior mean x0; MHE window N_e;
+    the EKF's prediction over `elements` Radau elements per sample (the MHE collocates one per sample)."""
     if kind not in ESTIMATORS:
         raise OptionError(f"--estimator {kind!r}: valid: {', '.join(ESTIMATORS)}")
+    if elements != 1 and kind != "ekf":
+        raise OptionError(f"--estimator-elements {elements!r}: for --estimator ekf only; the MHE ({kind}) "
+                          f"collocates one Radau element per sample, give 1")
     names = problem.model.state_names
     tuning = dict(Q=dict.fromkeys(names, q), P0=dict.fromkeys(names, q), x0=x0,
                   R={n: noise[n] ** 2 if noise.get(n, 0.0) > 0 else R_DEFAULT for n in sensors})
     if kind == "ekf":
-        return EKF(problem, sensors, **tuning)
+        return EKF(problem, sensors, elements=elements, **tuning)
     mhe = MHE(problem, sensors, N_e, **tuning)
     return AdvancedStepMHE(mhe) if kind == "as-mhe" else mhe

@@ -28,6 +28,7 @@ from cosim.errors import ControllerError, OptionError, VariableError
 from cosim.master import run_closed_loop
 from cosim.timing import Timing
 from fmus import cstr
+from fmus import distillation as F_TRAIN
 from fmus.model import ModelDefinition, Variable
 from scenarios import cstr_common as CC
 
@@ -153,6 +154,81 @@ def test_an_evaluation_is_the_functions_call():
         np.testing.assert_array_equal(ours, np.asarray(ref))
     with pytest.raises(ControllerError, match="inputs \\['s'\\] are sparse"):
         Evaluation(ca.Function("g", [ca.SX.sym("s", ca.Sparsity.diag(2))], [ca.SX(1)], ["s"], ["o"]))
+
+
+@pytest.mark.parametrize("elements", [2, 5])
+def test_the_ekf_predicts_a_sample_over_several_elements(elements):
+    """elements = n: F is n Radau elements of h/n and A = dF/dx their chain, against the Pade map of h/n to the n-th
+    power (independent of controllers.radau), and closer to exp(h A) than one element of h."""
+    from scipy.linalg import expm
+    ekf = EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, elements=elements)
+    Ad, Bd = radau_map(A_LIN, B_LIN, H_LIN / elements)
+    x, u = np.array([0.4, -1.0, 2.0]), np.array([0.3])
+    x_ref, A_ref = x.copy(), np.eye(3)
+    for _ in range(elements):
+        x_ref, A_ref = Ad @ x_ref + Bd @ u, Ad @ A_ref
+    x_next, A = ekf.model.predict(x, u)
+    np.testing.assert_allclose(x_next, x_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ekf.model.advance(x, u), x_next, rtol=0, atol=1e-14)
+    one = EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS).model.predict(x, u)[1]
+    assert np.abs(A - expm(H_LIN * A_LIN)).max() < np.abs(one - expm(H_LIN * A_LIN)).max()
+    assert ekf.manifest["elements"] == elements
+
+
+@pytest.mark.parametrize("elements", [0, 1.5, True])
+def test_bad_elements_are_named(elements):
+    with pytest.raises(OptionError, match="elements"):
+        EKF(problem_of(linear_model(), H_LIN, np.zeros(3), np.zeros(1)), SENSORS, elements=elements)
+
+
+# The first 5 inputs (LT1, VB1, D1, B1, LT2, VB2, D2, B2) of the eMPC-sc 0.9 loop from the installed sensors
+# (docs/results/table4-of, nominal), rounded: drums swung between their bounds within a sample.
+TRAIN_INPUTS = [[0.951, 3.605, 2.911, 2.845, 7.119, 7.045, 0.0, 1.882], [2.336, 2.69, 0.0, 3.069, 7.603, 10.0, 2.055, 0.044],
+                [3.668, 3.866, 0.051, 0.0, 7.644, 9.517, 1.873, 0.0], [3.353, 2.852, 0.0, 0.0, 0.588, 7.937, 7.849, 0.0],
+                [3.234, 5.356, 2.123, 0.0, 0.607, 5.248, 4.141, 0.624]]
+
+
+class _Replay:
+    """A controller that applies TRAIN_INPUTS whatever it reads (the train's 246 states)."""
+
+    def __init__(self, state_names) -> None:
+        self.input_names, self.measurement_names = tuple(F_TRAIN.MANIPULATED), tuple(state_names)
+
+    def reset(self) -> None:
+        pass
+
+    def control(self, k, t, y):
+        return np.array(TRAIN_INPUTS[k]), {}
+
+
+def train_estimate_errors(distillation_fmu, elements: int) -> tuple[float, float]:
+    """Largest |xhat - x| over t_1..t_4 of the EKF from the 15 installed sensors (sigma 1e-3, seed 7) on the FMU
+    plant under TRAIN_INPUTS: (compositions, holdups [kmol])."""
+    from controllers import distillation as D
+    from cosim.plants.fmu import FMUPlant
+    from scenarios import distillation_study as S
+    from scenarios.sensing import Sensing
+    pb = D.problem(N=2)
+    sensed = Sensing(S.SENSORS, dict.fromkeys(S.SENSORS, 1e-3), "ekf", 10, elements)
+    loop = sensed.controller(pb, _Replay(pb.model.state_names), q=S.ESTIMATOR_Q, x0=S.TRAIN.x0)
+    with FMUPlant(distillation_fmu) as plant:
+        res = S.TRAIN.run(plant, loop, len(TRAIN_INPUTS), sensed.realization(S.TRAIN, 7, S.K + 1, False))
+    names = pb.model.state_names
+    err = np.array([[res.diagnostics[f"xhat:{n}"][k] - res.output(n)[k] for n in names] for k in range(1, 5)])
+    held = np.array([".M[" in n for n in names])
+    return float(np.abs(err[:, ~held]).max()), float(np.abs(err[:, held]).max())
+
+
+def test_on_the_train_the_estimate_error_is_the_one_element_discretization_error(distillation_fmu):
+    """With one 1-min Radau element per sample (the controller's step) the EKF's estimate carries that element's
+    error against the FMU plant (CVODE) in the unmeasured tray holdups: measured 0.0296 kmol and 0.0124 in a
+    composition by t_4; four elements of 15 s take both to about the sensors' sigma 1e-3 (measured 0.0011 kmol,
+    0.0012; two elements 0.0055, 0.0030) (docs/notes/output-feedback-gap.md)."""
+    one = train_estimate_errors(distillation_fmu, 1)
+    four = train_estimate_errors(distillation_fmu, 4)
+    assert one[1] > 0.02 and one[0] > 0.008
+    assert four[1] < 0.003 and four[0] < 0.003
 
 
 def test_ekf_on_a_linear_model_is_the_kalman_filter():

@@ -62,6 +62,8 @@ def test_the_default_is_the_loop_without_sensing(tmp_path):
      ["--measurement-noise", "not measured"]),
     (["--measure", "cB", "--measurement-noise", "0.005"], ["--measure cB", "--estimator"]),
     (["--measure", "cB", "--estimator", "mhe", "--estimator-horizon", "5"], ["--estimator-horizon 5", "1..3"]),
+    (["--measure", "cB", "--estimator", "mhe", "--estimator-elements", "4"], ["--estimator-elements 4", "ekf"]),
+    (["--measure", "cB", "--estimator", "ekf", "--estimator-elements", "0"], ["--estimator-elements 0", ">= 1"]),
 ])
 def test_bad_sensing_exits_2_with_one_line_before_any_solve(tmp_path, capsys, options, words):
     out = tmp_path / "bad"
@@ -99,6 +101,16 @@ def test_the_mhe_window_defaults_to_the_run_when_it_is_shorter(tmp_path, estimat
     ekf, _ = run(tmp_path, "ekf", "--measure", "cB", "--measurement-noise", "0.005", "--estimator", "ekf")
     # the CSTR is linear in x for a given q, its bounds inactive: the MHE is the EKF (docs/estimation.md)
     assert summary["accumulated"] == pytest.approx(ekf["accumulated"], abs=1e-6)
+
+
+def test_the_ekf_elements_enter_a_case_identity_only_when_not_one():
+    """Cases run before `--estimator-elements` existed keep their identities; 4 elements are a case of their own."""
+    from scenarios.sensing import Sensing
+    one, four = (Sensing(("cB",), {"cB": 0.005}, "ekf", 10, e) for e in (1, 4))
+    assert one.config(7) == {"sensors": ["cB"], "noise": {"cB": 0.005}, "estimator": "ekf", "window": 10, "seed": 7}
+    assert four.config(7) == {**one.config(7), "elements": 4}
+    assert Sensing.from_config(four.config(7)) == four and Sensing.from_config(one.config(7)) == one
+    assert four.label.endswith("EKF (4 elements per sample)")
 
 
 TRACKING_N2_FULL_STATE = -22.4547  # Table 4's Tracking row (nominal) at N = 2 from the full state, measured

@@ -1,6 +1,7 @@
 """`EKF`: the discrete-time extended Kalman filter on the controller's model (do-mpc's `EKF` is the anchor).
 
-Time update over one sample by the OCP's Radau step F, with A = dF/dx from CasADi (Simon, Optimal State
+Time update over one sample by the OCP's Radau step F (or `elements` Radau elements of h / elements), with
+A = dF/dx from CasADi (Simon, Optimal State
 Estimation, 2006, Sec. 13.2):
     x^-_k = F(x_{k-1}, u_{k-1}),   P^-_k = A P_{k-1} A' + Q
 Measurement update with C = dh/dx at x^-_k, in Joseph form (symmetric and positive semi-definite by construction):
@@ -27,14 +28,15 @@ class EKF(OnModel):
     Q: variances of the state disturbance w_k per state [state unit^2] (or a full nx x nx matrix), default
     Q_DEFAULT; R: variances of the measurement noise v_k per sensor [sensor unit^2], default R_DEFAULT; P0: the
     covariance of the prior x0 [state unit^2], default P0_DEFAULT; x0: the prior mean at k = 0 (default: the
-    model's start values). `update(y, u_prev)` is one sample: time update with the input held since the last
+    model's start values); elements: Radau elements per sample in the prediction (SampledModel; 1: the OCP's
+    step). `update(y, u_prev)` is one sample: time update with the input held since the last
     sample (None at k = 0), then the measurement update; it returns the estimate and its diagnostics.
     """
 
     def __init__(self, problem: OCPProblem, sensors: Sequence[str], *, Q: Covariance | None = None,
                  R: Covariance | None = None, P0: Covariance | None = None, x0: np.ndarray | None = None,
-                 degree: int = 3) -> None:
-        self.model = SampledModel(problem, sensors, degree)
+                 degree: int = 3, elements: int = 1) -> None:
+        self.model = SampledModel(problem, sensors, degree, elements)
         m = self.model
         self.Q = covariance(m.state_names, Q, Q_DEFAULT, "EKF Q")
         self.R = covariance(m.sensor_names, R, R_DEFAULT, "EKF R")
@@ -55,9 +57,11 @@ class EKF(OnModel):
 
     @property
     def manifest(self) -> dict:
-        """The settings behind the estimates (sensors, the diagonals of Q, R, P0 [unit^2], x0), for manifest.json."""
-        return {"estimator": "EKF", "sensors": list(self.sensor_names), "Q": np.diag(self.Q).tolist(),
-                "R": np.diag(self.R).tolist(), "P0": np.diag(self.P0).tolist(), "x0": self.x0.tolist()}
+        """The settings behind the estimates (sensors, Radau elements per sample, the diagonals of Q, R, P0 [unit^2],
+        x0), for manifest.json."""
+        return {"estimator": "EKF", "sensors": list(self.sensor_names), "elements": self.model.elements,
+                "Q": np.diag(self.Q).tolist(), "R": np.diag(self.R).tolist(), "P0": np.diag(self.P0).tolist(),
+                "x0": self.x0.tolist()}
 
     def reset(self) -> None:
         """Back to the prior (x0, P0) at k = 0."""

@@ -80,22 +80,28 @@ class Evaluation:
 class SampledModel:
     """x_{k+1} = F(x_k, u_k) + w_k and y_k = h(x_k, u_k) + v_k on the controller's model, with Jacobians.
 
-    F: one 3-point Radau element of length problem.h (the OCP's step), u held over it; h: the `sensors`, each a
-    state or an extra output of problem.model (VariableError with close names otherwise). CasADi Functions,
-    built once: `step(x, u) -> (x_next, dF/dx)`, `measure(x, u) -> (y, dh/dx)`.
+    F: `elements` 3-point Radau elements of length problem.h / elements, u held over them (1: the OCP's step;
+    more: a finer integration of the same model over the sample, where one element's error is larger than the
+    disturbance w_k, docs/notes/output-feedback-gap.md); h: the `sensors`, each a state or an extra output of
+    problem.model (VariableError with close names otherwise). CasADi Functions, built once: `step(x, u) ->
+    (x_next, dF/dx)` over one element, `measure(x, u) -> (y, dh/dx)`.
     """
 
-    def __init__(self, problem: OCPProblem, sensors: Sequence[str], degree: int = 3) -> None:
+    def __init__(self, problem: OCPProblem, sensors: Sequence[str], degree: int = 3, elements: int = 1) -> None:
         model = problem.model
-        self.problem, self.degree = problem, degree
+        if isinstance(elements, bool) or not isinstance(elements, int) or elements < 1:
+            raise OptionError(f"estimator elements={elements!r}: the Radau elements per sample must be an integer "
+                              f">= 1")
+        self.problem, self.degree, self.elements = problem, degree, elements
         self.state_names: tuple[str, ...] = tuple(model.state_names)
         self.sensor_names: tuple[str, ...] = tuple(sensors)
         if not self.sensor_names:
             raise OptionError(f"sensors: none given; valid: {', '.join(model.state_names + model.extra_output_names)}")
         self.nx, self.nu, self.ny = len(model.states), len(model.inputs), len(self.sensor_names)
         self.p = np.asarray(problem.p, dtype=float)
-        self.radau = radau_step(model.ode_function(), problem.h, degree)  # the OCP's step (CollocationOCP._step)
-        residual = element_residual(model.ode_function(), problem.h, degree)
+        h = problem.h / elements  # elements = 1: the OCP's step (CollocationOCP._step)
+        self.radau = radau_step(model.ode_function(), h, degree)
+        residual = element_residual(model.ode_function(), h, degree)
         sym = symbol_type(residual)
         x, Zc, u = sym.sym("x", self.nx), sym.sym("Zc", self.nx * degree), sym.sym("u", self.nu)
         G = residual(x, Zc, u, self.p)
@@ -121,19 +127,25 @@ class SampledModel:
         return y
 
     def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """F(x, u) alone (the Newton solve of the element, no Jacobian)."""
-        return self.element(x, u)[0]
+        """F(x, u) alone (the Newton solves of the elements, no Jacobian)."""
+        for _ in range(self.elements):
+            x = self.element(x, u)[0]
+        return x
 
     def element(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F(x, u) and the element's collocation states Zc (nx * degree, the points in order)."""
+        """One element from x under u (of the `elements` per sample; the MHE's take 1): its end state and its
+        collocation states Zc (nx * degree, the points in order)."""
         x_next, Zc = self._radau(x, u, self.p)
         return x_next.ravel(), Zc.ravel(order="F")
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F(x, u) and its Jacobian A = dF/dx (nx x nx): the element's Newton solve, then the implicit function
-        theorem on its collocation equations (module docstring)."""
-        x_next, A = self._step(x, u)
-        return x_next.ravel(), A
+        """F(x, u) and its Jacobian A = dF/dx (nx x nx): per element its Newton solve, then the implicit function
+        theorem on its collocation equations (module docstring), the elements' Jacobians chained."""
+        x, A = self._step(x, u)
+        for _ in range(self.elements - 1):
+            x, A_element = self._step(x, u)
+            A = A_element @ A
+        return x.ravel(), A
 
     def output(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """h(x, u) and its Jacobian C = dh/dx (ny x nx)."""
