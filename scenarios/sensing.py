@@ -1,6 +1,6 @@
 """What a study's closed loop needs to run from its sensors (docs/estimation.md): the options `--measure`,
-`--measurement-noise`, `--estimator`, `--estimator-horizon`, `--estimator-elements`, their one check before any solve, the realization with
-the measurement noise v_k, and the controller wrapped in its estimator.
+`--measurement-noise`, `--estimator`, `--estimator-horizon`, `--estimator-elements`, their one check before any
+solve, the realization with the measurement noise v_k, and the controller wrapped in its estimator.
 
 The default `--measure` is the model's full state and no estimator: the loop every published number comes from;
 `--measure installed` names the study's own sensor set (the train's: `scenarios.distillation_study.SENSORS`).
