@@ -159,7 +159,7 @@ class MHE(OnModel):
         self._u: deque = deque(maxlen=self.N + 2)  # the input held at each measurement
         self._w: np.ndarray | None = None           # the last solution (the guess where a solve failed)
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
-        self._solved: dict[str, np.ndarray] | None = None  # the last successful solve's p, bounds, primal-dual
+        self._solved: tuple[np.ndarray, ...] | None = None  # (p, lbx, ubx) of the last solve if it succeeded
 
     def checkpoint(self) -> dict[str, np.ndarray | int]:
         """The state between two samples (cosim.checkpoint, through OutputFeedback): the arrival EKF's (`arrival.*`),
@@ -186,8 +186,7 @@ class MHE(OnModel):
         self._lam = (tuple(np.array(state[k], dtype=float) for k in ("lam_x", "lam_g"))  # type: ignore[assignment]
                      if "lam_x" in state else None)
         if state["solved"] and self._lam is not None:  # the last solve's arguments: this window's, its outputs
-            p, lbx, ubx, _, _ = self._window()
-            self._solved = dict(w=self._w, p=p, lbx=lbx, ubx=ubx, lam_x=self._lam[0], lam_g=self._lam[1])
+            self._solved = self._window()[:3]
 
     def update(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, dict]:
         """One sample: `push` (y_k, u_{k-1}), then `solve`; (x_k estimate, diagnostics) with the solver's status,
@@ -257,7 +256,7 @@ class MHE(OnModel):
         sol, lam_x, lam_g = w.ravel(), lam_x.ravel(), lam_g.ravel()
         if ok:
             self._lam = (lam_x, lam_g)
-            self._solved = dict(w=sol, p=p, lbx=lbx, ubx=ubx, lam_x=lam_x, lam_g=lam_g)
+            self._solved = (p, lbx, ubx)  # its primal-dual point: _w and _lam
         else:  # keep the guess: its last node is the model's prediction from the last estimate
             sol, self._solved = guess, None
         self._w = sol
@@ -276,11 +275,10 @@ class MHE(OnModel):
         zeros on this NLP (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would build a
         PARDISO solver per call, whose library search took 1.3 to 2.7 s here (docs/estimation.md).
         """
-        if self._solved is None:
+        if self._solved is None or self._w is None or self._lam is None:
             raise ControllerError("MHE: no successful solve to take the sensitivity at")
-        sol = self._solved
-        w, p, lam_g = sol["w"], sol["p"], sol["lam_g"]
-        free = np.flatnonzero((sol["lbx"] < sol["ubx"]) & (np.abs(sol["lam_x"]) <= ACTIVE_TOL))
+        (p, lbx, ubx), w, (lam_x, lam_g) = self._solved, self._w, self._lam
+        free = np.flatnonzero((lbx < ubx) & (np.abs(lam_x) <= ACTIVE_TOL))
         H = sp.triu(self._kkt["hess"](w, p, 1.0, lam_g).sparse())  # IPOPT's is the upper triangle, sqpmethod's full
         H = (H + sp.triu(H, 1).T).tocsr()[free][:, free]
         J = self._kkt["jac"](w, p).sparse()[:, free]
