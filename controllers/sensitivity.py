@@ -40,7 +40,8 @@ from controllers.ocp import CollocationOCP, Iterate
 from cosim.errors import ControllerError
 
 BOUND_RELAX = 1e-8     # IPOPT's bound_relax_factor: its bounds sit this far (relative) outside the given ones
-RESIDUAL_TOL = 1e-8    # largest accepted ||M d - b|| / ||b|| of a solve, after one step of iterative refinement
+RESIDUAL_TOL = 1e-8    # largest accepted ||M d - b|| / ||b|| of a solve, after iterative refinement
+REFINEMENT_STEPS = 4  # at most; a step after the first only while the residual fails RESIDUAL_TOL and still falls
 LINEAR_SOLVER = "pardiso" if pypardiso is not None else "superlu"
 Solve = Callable[[np.ndarray], np.ndarray]
 
@@ -75,6 +76,23 @@ def factorize_sparse(M: sp.csc_matrix, owner: object) -> Solve:
         return lambda b: solver.solve(A, b)
     except (RuntimeError, ValueError) as e:  # SuperLU: exactly singular; PARDISO: empty rows or a failed phase
         raise ControllerError(f"BarrierKKT: the KKT matrix ({M.shape[0]} rows) cannot be factorized: {e}") from None
+
+
+def refined_solve(solve: Solve, M: sp.spmatrix, b: np.ndarray, owner: str) -> np.ndarray:
+    """M d = b by `solve` (a factorization of M) and iterative refinement until the residual meets RESIDUAL_TOL;
+    ControllerError naming `owner` when it does not within REFINEMENT_STEPS or stops falling. A pivot that the
+    factorization perturbed costs a step more, not a fallback; a system that passes after one step is solved as before."""
+    d, scale, last = solve(b), max(np.linalg.norm(b), 1e-300), np.inf
+    for _ in range(REFINEMENT_STEPS):
+        d = d + solve(b - M @ d)
+        rel = np.linalg.norm(b - M @ d) / scale
+        if rel <= RESIDUAL_TOL or not rel < last:  # passed, stagnated, or not finite
+            break
+        last = rel
+    if not rel <= RESIDUAL_TOL:
+        raise ControllerError(f"{owner}: KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g} after iterative "
+                              f"refinement (ill-conditioned system)")
+    return d
 
 
 def _csc(dm: ca.DM) -> sp.csc_matrix:
@@ -155,13 +173,8 @@ class KKTFactorization:
         self.factor_time = time.perf_counter() - t_start
 
     def _solve(self, b: np.ndarray) -> np.ndarray:
-        """M d = b with one step of iterative refinement, its residual checked (ControllerError above RESIDUAL_TOL)."""
-        d = self._lu(b)
-        d = d + self._lu(b - self.M @ d)
-        rel = np.linalg.norm(b - self.M @ d) / max(np.linalg.norm(b), 1e-300)
-        if not np.isfinite(rel) or rel > RESIDUAL_TOL:
-            raise ControllerError(f"KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g} (ill-conditioned system)")
-        return d
+        """M d = b by the factorization, refined (`refined_solve`)."""
+        return refined_solve(self._lu, self.M, b, "BarrierKKT")
 
     def dw(self, dx: np.ndarray) -> np.ndarray:
         """First-order change of the primal solution w for a change dx of x_k (one forward solve)."""

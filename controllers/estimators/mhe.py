@@ -33,7 +33,7 @@ from controllers.estimators.ekf import EKF
 from controllers.estimators.model import Covariance, Evaluation, OnModel
 from controllers.ocp import OCPProblem, SolverOptions
 from controllers.radau import element_residual, symbol_type
-from controllers.sensitivity import RESIDUAL_TOL
+from controllers.sensitivity import refined_solve
 from cosim.errors import ControllerError, OptionError, VariableError
 
 Bounds = Mapping[str, float]
@@ -270,7 +270,7 @@ class MHE(OnModel):
 
         Free variables: all but the pinned w_i of held elements and the bounds whose multipliers exceed ACTIVE_TOL
         (IPOPT leaves ~mu/distance on the inactive ones). M = [[H_FF, J_F'], [J_F, 0]] (every row of g is an
-        equality) times [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU with one step of iterative refinement, the
+        equality) times [dw; dlam] = -d(grad_w L, g)/d y_N, by SuperLU and iterative refinement (`refined_solve`), the
         residual checked against controllers.sensitivity.RESIDUAL_TOL. casadi's own nlpsol sensitivity returned
         zeros on this NLP (variables with a zero Hessian block; casadi 3.8.2), and `KKTFactorization` would build a
         PARDISO solver per call, whose library search took 1.3 to 2.7 s here (docs/estimation.md).
@@ -289,11 +289,7 @@ class MHE(OnModel):
             lu = splu(M)
         except RuntimeError as e:
             raise ControllerError(f"MHE: the KKT matrix ({M.shape[0]} rows) is singular: {e}") from None
-        d = lu.solve(b)
-        d += lu.solve(b - M @ d)
-        rel = np.linalg.norm(b - M @ d) / max(np.linalg.norm(b), 1e-300)
-        if not np.isfinite(rel) or rel > RESIDUAL_TOL:
-            raise ControllerError(f"MHE: KKT solve residual {rel:.1e} exceeds {RESIDUAL_TOL:g}")
+        d = refined_solve(lu.solve, M, b, "MHE")
         return d[np.searchsorted(free, np.arange(self._iz[-1], self._iz[-1] + self.model.nx))]
 
     def _guess(self, xbar: np.ndarray, U: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
