@@ -19,10 +19,11 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from controllers.backup import AdoptedFactorization, BackupNLP
 from controllers.formulations import Formulation
 from controllers.mpc import MPC, check_sampling
 from controllers.ocp import PREDICTIONS, STOPPED, Iterate, OCPProblem, Outcome, Plan, Prediction, SolverOptions
@@ -35,6 +36,7 @@ STOPPED_FEASIBLE = "stopped_feasible"  # the status of a stopped solve whose ite
 PREDICTION_FAILED = "prediction_failed"  # the status of a background step whose x_hat could not be predicted
 STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.125)  # of the correction K dx, tried in turn by the safeguard; then none
 SAFEGUARD_TOL = 1e-6  # default violation of the soft bounds a correction may add to the uncorrected input's
+BACKUP_RESERVE = 20.0  # [s] of a budgeted background call left to the backup NLP (the train's: 4-19 s warm)
 
 
 @dataclass(frozen=True)
@@ -46,7 +48,7 @@ class Prepared:
 
     x_hat: np.ndarray
     plan: Plan
-    factorization: KKTFactorization | None
+    factorization: KKTFactorization | AdoptedFactorization | None
     K: np.ndarray
     outcome: Outcome
     sc: SCData | None
@@ -80,9 +82,12 @@ class AdvancedStepMPC:
     the KKT factorization and gain to fit (the longest so far kept in reserve); its iterate is used when it is
     feasible to IPOPT's constr_viol_tol (status "stopped_feasible": a feasible, not optimal, plan; so is one the
     user's iteration_callback stops), else it fails.
-    A background solve that fails, or comes after the deadline (`drop_background`), leaves the last applied plan
-    shifted by one element, corrected with its own gain K (flagged "fallback"); the next background solve starts
-    from the late solution, else from the applied plan (`_warm_start`).
+    `backup`: a formulation without (11g) (e.g. tracking (3)) whose NLP (controllers.backup) is solved at the same
+    x_hat, warm from the same start, when the main one gives no plan; the main solve's budget then keeps
+    `backup_reserve` seconds for it. Its plan and gain give the input (status "MAIN; backup BACKUP", not a fallback).
+    A background solve that fails (its backup too), or comes after the deadline (`drop_background`), leaves the last
+    applied plan shifted by one element, corrected with its own gain K (flagged "fallback"); the next background
+    solve starts from the late solution, else from the applied plan (`_warm_start`).
     Diagnostics per step: the online update (du_sensitivity = tau K dx, clipped, step_fraction tau), the NLP
     behind the input (status, iterations, solve_time, factor_time), and from the background call the applied
     plan's V, objective, S and descent_margin of (10)-(11g), predictions included.
@@ -90,7 +95,7 @@ class AdvancedStepMPC:
 
     def __init__(self, problem: OCPProblem, formulation: Formulation, lookahead: int = 1,
                  prediction: Prediction = "integrator", safeguard: float | None = SAFEGUARD_TOL,
-                 **options: Any) -> None:
+                 backup: Formulation | None = None, backup_reserve: float = BACKUP_RESERVE, **options: Any) -> None:
         if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
             raise OptionError(f"AdvancedStepMPC lookahead={lookahead!r}: the samples a background solve may take, "
                               f"an integer >= 1")
@@ -100,6 +105,9 @@ class AdvancedStepMPC:
                               f"add, a number >= 0, or None for no safeguard")
         if prediction not in PREDICTIONS:
             raise OptionError(f"AdvancedStepMPC prediction={prediction!r}; valid: {', '.join(PREDICTIONS)}")
+        if isinstance(backup_reserve, bool) or not isinstance(backup_reserve, (int, float)) or not backup_reserve >= 0:
+            raise OptionError(f"AdvancedStepMPC backup_reserve={backup_reserve!r}: the seconds of a budget left to "
+                              f"the backup NLP, a number >= 0")
         self.lookahead, self.prediction, self.safeguard = lookahead, prediction, safeguard
         self._user_callback = options.pop("iteration_callback", None)
         self._stop_at: float | None = None  # perf_counter time after which the running solve must not iterate
@@ -112,6 +120,8 @@ class AdvancedStepMPC:
         self.input_names, self.measurement_names = self.mpc.input_names, self.mpc.measurement_names
         self.kkt = BarrierKKT(self.ocp)
         self._u_rows = self.ocp.input_indices()[0]
+        self.backup = None if backup is None else BackupNLP(self.ocp, self.ocp.problem, backup, self._over_budget)
+        self.backup_reserve = float(backup_reserve)
         self.reset()
 
     @property
@@ -122,9 +132,11 @@ class AdvancedStepMPC:
     @property
     def manifest(self) -> dict:
         """The MPC's manifest with the advanced-step settings, for the run's manifest.json."""
+        backup = {} if self.backup is None else {"backup": self.backup.formulation.name,
+                                                 "backup_reserve": self.backup_reserve}
         return {**self.mpc.manifest, "controller": "advanced-step", "sensitivity": f"barrier KKT, {LINEAR_SOLVER}",
                 "lookahead": self.lookahead, "prediction": self.prediction, "safeguard": self.safeguard,
-                "budget": "stops the background NLP in time; a feasible stopped iterate is used"}
+                "budget": "stops the background NLP in time; a feasible stopped iterate is used", **backup}
 
     def Ltr(self, x: np.ndarray, u: np.ndarray) -> float:
         """The tracking stage cost Ltr(x, u) of (10)/(11g) (MPC.Ltr)."""
@@ -190,11 +202,16 @@ class AdvancedStepMPC:
                           int(state[f"{name}.iterations"]), float(state[f"{name}.solve_time"]),
                           float(state[f"{name}.primal_infeasibility"]))
         sc = (float(state[f"{name}.sc_V"]), float(state[f"{name}.sc_Ltr"])) if f"{name}.sc_V" in state else None
-        fac, K = None, np.zeros((self.ocp.nu, self.ocp.nx))
-        if bool(state[f"{name}.factorized"]):
+        plan, fac, K = self.ocp.decode(it, x_hat), None, np.zeros((self.ocp.nu, self.ocp.nx))
+        if bool(state.get(f"{name}.backup", False)):
+            if self.backup is None:
+                raise ControllerError(f"AdvancedStepMPC {self.name!r}: the checkpoint's result {name!r} is a backup "
+                                      f"NLP's, and this controller has no backup")
+            fac, K = self.backup.factorized(x_hat, plan)
+        elif bool(state[f"{name}.factorized"]):
             fac = self.kkt.factorize(it, self.ocp.params(x_hat, sc), self.ocp.upper_g(sc))
             K = fac.gain(self._u_rows)
-        return Prepared(x_hat, self.ocp.decode(it, x_hat), fac, K, outcome, sc)
+        return Prepared(x_hat, plan, fac, K, outcome, sc)
 
     def prepare(self, t: float, y: np.ndarray) -> None:
         """The first solve, at the measured x_0 itself (x_hat_0 = x_0, (11g) left out), before the plant starts."""
@@ -273,16 +290,21 @@ class AdvancedStepMPC:
         return 0.0, u0
 
     def _watch(self, w: np.ndarray, f: float, g: np.ndarray) -> bool:
-        """IPOPT's iteration callback: stop when another iteration as long as the longest so far would pass
-        `_stop_at` (the user's callback, if any, sees every iterate and may stop the solve too)."""
+        """IPOPT's iteration callback of the NLP: `_over_budget`, and the user's callback, if any, which sees every
+        iterate and may stop the solve too."""
         stop = bool(self._user_callback(w, f, g)) if self._user_callback is not None else False
+        return self._over_budget(w, f, g) or stop
+
+    def _over_budget(self, w: np.ndarray, f: float, g: np.ndarray) -> bool:
+        """IPOPT's iteration callback of the budget (the backup NLP's own): stop when another iteration as long as
+        the longest so far would pass `_stop_at`."""
         if self._stop_at is None:
-            return stop
+            return False
         now = time.perf_counter()
         if self._last_iterate is not None:
             self._longest_iteration = max(self._longest_iteration, now - self._last_iterate)
         self._last_iterate = now
-        return stop or now + self._longest_iteration > self._stop_at
+        return now + self._longest_iteration > self._stop_at
 
     def background(self, k: int, t: float, final: bool, budget: float | None = None) -> dict:
         """After u_k is applied (the preparation phase): the applied plan's V (10) and certificate, then (unless
@@ -322,12 +344,46 @@ class AdvancedStepMPC:
             why = str(e).strip().splitlines()[-1]
             return Prepared(x, applied, None, np.zeros((self.ocp.nu, self.ocp.nx)),
                             Outcome(f"{PREDICTION_FAILED}: {why}", False, 0, math.nan), sc)
+        reserve = self.backup_reserve if self.backup is not None else 0.0
+        start = self._warm_start(applied, late)
+        prep = self._budgeted(lambda: self._solve_at(x_hat, start, sc, False),
+                              None if stop_at is None else stop_at - reserve)
+        if prep.factorization is not None or self.backup is None:
+            return prep
+        return self._budgeted(lambda: self._solve_backup(prep, start), stop_at)
+
+    def _budgeted(self, solve: Callable[[], Prepared], stop_at: float | None) -> Prepared:
+        """`solve()` with IPOPT stopped by `_watch` in time for `stop_at` (perf_counter time; None: never)."""
         self._stop_at = stop_at
         try:
-            return self._solve_at(x_hat, self._warm_start(applied, late), sc, False)
+            return solve()
         finally:
             self._stop_at = self._last_iterate = None
             self._longest_iteration = 0.0
+
+    def _usable(self, outcome: Outcome) -> Outcome:
+        """A solve stopped by the budget at an iterate feasible to IPOPT's constr_viol_tol is used: stopped_feasible."""
+        tol = float(self.ocp.problem.solver.extra.get("constr_viol_tol", CONSTR_VIOL_TOL))
+        if outcome.status.endswith(STOPPED) and outcome.primal_infeasibility <= tol:
+            return replace(outcome, status=outcome.status[:-len(STOPPED)] + STOPPED_FEASIBLE, success=True)
+        return outcome
+
+    def _solve_backup(self, main: Prepared, start: Iterate) -> Prepared:
+        """The backup NLP at the main solve's x_hat from its start, factorized: the plan for this step's input when
+        it succeeds (or stops feasible), else the failed main result with both statuses."""
+        outcome, plan = self.backup.solve(main.x_hat, start, main.outcome)
+        outcome = self._usable(outcome)
+        fac, K = None, main.K
+        if outcome.success:
+            t0 = time.perf_counter()
+            try:
+                fac, K = self.backup.factorized(main.x_hat, plan)
+            except ControllerError as e:
+                outcome = replace(outcome, status=f"{outcome.status}; no sensitivity: {e}", success=False)
+            self._gain_time = max(self._gain_time, time.perf_counter() - t0)
+        if fac is None:
+            return replace(main, outcome=outcome)
+        return Prepared(main.x_hat, plan, fac, K, outcome, main.sc)
 
     def _warm_start(self, applied: Plan, late: Prepared | None) -> Iterate:
         """The guess of the background NLP: a late solution shifted (solved one step before this target), else the
@@ -366,9 +422,7 @@ class AdvancedStepMPC:
         """Solve at x_hat and factorize there. Without a factorization (IPOPT failed, or the KKT system is singular
         or ill-conditioned) the result is not usable: the next input falls back on the applied plan."""
         outcome, plan = self.ocp.solve(x_hat, guess, sc, cold=cold)
-        tol = float(self.ocp.problem.solver.extra.get("constr_viol_tol", CONSTR_VIOL_TOL))
-        if outcome.status == STOPPED and outcome.primal_infeasibility <= tol:
-            outcome = replace(outcome, status=STOPPED_FEASIBLE, success=True)
+        outcome = self._usable(outcome)
         fac, K = None, np.zeros((self.ocp.nu, self.ocp.nx))
         if outcome.success:
             t0 = time.perf_counter()
@@ -388,7 +442,8 @@ def _prepared_state(name: str, prep: Prepared) -> dict[str, Any]:
     it, o = prep.plan.iterate, prep.outcome
     state = {"x_hat": prep.x_hat, "w": it.w, "lam_x": it.lam_x, "lam_g": it.lam_g, "status": o.status,
              "success": o.success, "iterations": o.iterations, "solve_time": o.solve_time,
-             "primal_infeasibility": o.primal_infeasibility, "factorized": prep.factorization is not None}
+             "primal_infeasibility": o.primal_infeasibility, "factorized": prep.factorization is not None,
+             "backup": isinstance(prep.factorization, AdoptedFactorization)}
     if prep.sc is not None:
         state.update(sc_V=prep.sc[0], sc_Ltr=prep.sc[1])
     return {f"{name}.{key}": value for key, value in state.items()}
