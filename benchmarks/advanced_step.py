@@ -2,8 +2,8 @@
 
     python benchmarks/advanced_step.py --system cstr|distillation [--steps K] [--conditions nominal|uncertain]
                                        [--start-dir DIR] [--out DIR] [--lookahead M] [--loops L,...]
-                                       [--prediction integrator|element] [--load N] [--early-stop] [--backup]
-                                       [--resume]
+                                       [--prediction integrator|element] [--load N] [--early-stop]
+                                       [--backup tracking|regularized] [--resume]
                                        --json F
 
 Three loops of the same formulation (CSTR: eMPC-sc 0.99, distillation: eMPC-sc 0.9) made by scenarios.study.timed:
@@ -23,9 +23,9 @@ JSON's "load" records them and the load averages at the start and the end. Per l
 stopped short (`stopped`, feasible or not, by status), the fallbacks, and the inputs from finished solves.
 `--early-stop`: the advanced-step loop's warm solves end at IPOPT's acceptable level once feasible and stalled
 (controllers.ocp.EarlyStop), counted as `early_stops` (finished, not stopped short).
-`--backup`: where the advanced-step loop's NLP gives no plan within its budget (which then keeps 20 s for this), the
-input comes from the tracking NLP (3) solved at the same state (AdvancedStepMPC backup, controllers.backup), counted
-as `backup_inputs`; its own NLP still counts as stopped.
+`--backup tracking|regularized`: where the advanced-step loop's NLP gives no plan within its budget (which then keeps
+20 s for this), the input comes from the table's tracking NLP (3) or eMPC-reg 100 % (8) solved at the same state
+(AdvancedStepMPC backup, controllers.backup), counted as `backup_inputs`; its own NLP still counts as stopped.
 The cost sums every step run (--steps 60: k = 0..59); the noise of k < 10 is the tables' draw, continued beyond.
 
 `--resume` makes a long run (`--system distillation --steps 60`: an hour of plant time, 40-60 s of solve per train
@@ -89,14 +89,19 @@ class System:
     noise: Callable[[int], Realization]   # the realization of k < n_steps (the tables' draw first)
     cost: Callable[[Result, int], float]  # sum_{k=0}^{last} (Lec - Lss) of a result
     controller_options: dict
-    backup: Formulation                   # the tables' tracking (3): the advanced-step loop's backup NLP (--backup)
+    backups: dict[str, Formulation]       # the backup NLPs --backup can name: the table's tracking (3), eMPC-reg (8)
+
+
+def backups(table: list[Formulation]) -> dict[str, Formulation]:
+    """--backup's choices from a table's rows: "tracking" (3) and "regularized" (8), eMPC-reg 100 %."""
+    return {"tracking": table[0], "regularized": table[1]}
 
 
 def cstr_system() -> System:
     from scenarios import cstr_common as CC
     form = next(f for f in C.table2_formulations() if f.name == "eMPC-sc 0.99")
     return System("cstr", lambda: CC.make_plant("fmu"), C.problem(), form, dict(CC.START),
-                  lambda n: CC.noise(0, n), CC.accumulated_cost, {}, C.table2_formulations()[0])
+                  lambda n: CC.noise(0, n), CC.accumulated_cost, {}, backups(C.table2_formulations()))
 
 
 def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
@@ -108,7 +113,7 @@ def distillation_system(start_dir: Path, max_cpu_time: float) -> System:
     return System("distillation", lambda: S.make_plant("fmu"),
                   D.problem(solver=D.solver_options(form, max_cpu_time)), form, S.start_values(),
                   lambda n: S.noise(7, n), S.TRAIN.accumulated_cost,
-                  {"start": start, "safe_input": D.U_SS}, D.table4_formulations()[0])
+                  {"start": start, "safe_input": D.U_SS}, backups(D.table4_formulations()))
 
 
 class ExactStore:
@@ -240,13 +245,13 @@ class Partial:
 def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Path, lookahead: int = 1,
         loops: tuple[str, ...] = tuple(LOOPS), fd_move: float = 1e-2, prediction: str = "integrator",
         load: dict | None = None, resume: bool = False, early_stop: EarlyStop | None = None,
-        backup: bool = False) -> dict:
+        backup: str | None = None) -> dict:
     """The loops, then the advanced-step loop's checks; a loop whose plant fails is a result of its own:
     its completed steps are summarized (cost None, the plant's error under "failed"). `load`: the record of
     the --load processes (cpu_load), written into the partial and the final JSON. `resume`: each loop continues
     from its checkpoint under `out_dir` (a finished one is read back), the exact re-solves from those stored there.
     `early_stop`: the advanced-step loop's warm solves stop early (controllers.ocp.EarlyStop); the ideal loop's
-    converge. `backup`: the advanced-step loop solves the system's tracking NLP where its own gives no plan."""
+    converge. `backup`: a key of system.backups, the NLP the advanced-step loop solves where its own gives no plan."""
     record = Partial(partial, system.name, steps, load)
     results, costs, wall, failures = run_loops(system, steps, uncertain, out_dir, lookahead, loops, prediction,
                                                resume, record, early_stop, backup)
@@ -257,7 +262,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
            "delayed_latency_s": latency_summary(results["delayed"][1]) if "delayed" in results else None,
            "descent_margin_max": {k: float(np.nanmax(r.diagnostics["descent_margin"])) for k, (_, r) in results.items()},
            "wall_s": wall, "load": load, "early_stop": None if early_stop is None else vars(early_stop),
-           "backup": system.backup.name if backup else None}
+           "backup": system.backups[backup].name if backup else None}
     if "advanced_step" in results:
         out.update(advanced_step_checks(system, *results["advanced_step"], steps, fd_move, out_dir, resume, record))
     return out
@@ -265,7 +270,7 @@ def run(system: System, steps: int, uncertain: bool, partial: Path, out_dir: Pat
 
 def run_loops(system: System, steps: int, uncertain: bool, out_dir: Path, lookahead: int, loops: tuple[str, ...],
               prediction: str, resume: bool, record: Partial,
-              early_stop: EarlyStop | None = None, backup: bool = False) -> tuple[dict, dict, dict, dict]:
+              early_stop: EarlyStop | None = None, backup: str | None = None) -> tuple[dict, dict, dict, dict]:
     """Each loop's run under out_dir/LABEL (resumed with `resume`; the advanced-step loop's warm solves with
     `early_stop`): (controller, result), cost over the steps run, wall time and the plant's error by label; the
     partial record rewritten after each."""
@@ -278,7 +283,7 @@ def run_loops(system: System, steps: int, uncertain: bool, out_dir: Path, lookah
         mode = LOOPS[label]
         extra = {"prediction": prediction} if mode == "advanced-step" else {}
         if mode == "advanced-step" and backup:
-            extra["backup"] = system.backup
+            extra["backup"] = system.backups[backup]
         problem = system.problem
         if mode == "advanced-step" and early_stop is not None:
             problem = replace(problem, solver=replace(problem.solver, early_stop=early_stop))
@@ -363,9 +368,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--early-stop", action="store_true",
                         help="the advanced-step loop's warm solves stop once feasible and stalled "
                              "(controllers.ocp.EarlyStop defaults; docs/notes/solver-levers.md)")
-    parser.add_argument("--backup", action="store_true",
+    parser.add_argument("--backup", choices=("tracking", "regularized"),
                         help="where the advanced-step loop's NLP gives no plan in its budget (kept 20 s shorter), "
-                             "the input comes from the tracking NLP (3) at the same state (controllers.backup)")
+                             "the input comes from this NLP at the same state: the table's tracking (3) or "
+                             "eMPC-reg 100%% (8) (controllers.backup)")
     parser.add_argument("--json", type=Path, required=True, metavar="F")
     parser.add_argument("--out", type=Path, help="where each loop's run is written as it goes (result.csv/npz, "
                                                    "manifest.json per loop; default: beside F, F's stem + '-runs')")

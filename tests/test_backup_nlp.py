@@ -20,14 +20,15 @@ def _stopped_then_backed_up(ctrl: AdvancedStepMPC, budget: float = 10.0):
     return ctrl.background(0, 0.0, final=False, budget=budget)
 
 
-def test_a_stopped_solve_is_backed_up_by_the_tracking_nlp_at_the_same_state():
+@pytest.mark.parametrize("backup", [F.tracking(), F.regularized(0.5)], ids=["tracking", "eMPC-reg"])
+def test_a_stopped_solve_is_backed_up_by_another_nlp_at_the_same_state(backup):
     pb = C.problem(N=40)
-    ctrl = AdvancedStepMPC(pb, F.stabilizing(0.5), backup=F.tracking())
+    ctrl = AdvancedStepMPC(pb, F.stabilizing(0.5), backup=backup)
     applied = _stopped_then_backed_up(ctrl)
     prep = ctrl.prepared
     assert prep.outcome.status == "User_Requested_Stop; backup Solve_Succeeded" and prep.outcome.success
     # the same NLP solved on its own at x_hat (to IPOPT's tolerance; warm from another start)
-    alone = CollocationOCP(ctrl.ocp.problem, F.tracking())
+    alone = CollocationOCP(ctrl.ocp.problem, backup)
     outcome, plan = alone.solve(prep.x_hat, alone.cold_guess(prep.x_hat), None, cold=True)
     assert outcome.success
     np.testing.assert_allclose(prep.plan.u, plan.u, atol=1e-5)
